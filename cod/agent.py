@@ -137,8 +137,9 @@ class CoD(Algorithm):
             "paper": paper,
             "authors": dataclasses.replace(paper, rehearsal_every=14, rehearsal_fraction=0.01,
                                            rehearsal_where="tail"),
-            "cpu": CoDConfig(steps_per_task=3000, batch_size=32, grad_accum=1, horizon=16, dim=32,
-                             dim_mults=(1, 2, 4), sampling_steps=5, ema_start=1000),
+            # small net, few steps: a higher lr, and an EMA window (~200 steps) shorter than a task
+            "cpu": CoDConfig(steps_per_task=1500, batch_size=32, grad_accum=1, lr=1e-3, horizon=16, dim=32,
+                             dim_mults=(1, 2, 4), sampling_steps=5, ema_every=1, ema_start=500),
             "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8,
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),

@@ -50,7 +50,8 @@ class Protocol:
 
 PROTOCOLS: dict[str, Protocol] = {
     "smoke": Protocol(eval_episodes=2, evals_per_task=1, log_every=10),
-    "cpu": Protocol(eval_episodes=5, evals_per_task=2, log_every=100),
+    # one evaluation per task (at its end): on 2 cores evaluation otherwise dominates a cw10 run
+    "cpu": Protocol(eval_episodes=5, evals_per_task=1, log_every=100),
     "paper": Protocol(eval_episodes=10, evals_per_task=10, log_every=1000),
 }
 
