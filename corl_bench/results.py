@@ -559,6 +559,38 @@ def run_metrics(
     return out
 
 
+def data_return_range(run: RunResult,
+                      data_root: str | os.PathLike[str] | None = None) -> tuple[list[float], list[float]]:
+    """(low, high) per stream position for normalizing a return-metric run: low 0 and high the mean
+    episode return of the dataset the run trained on, so 1.0 means "as good as its data".
+
+    The dataset is the file recorded in config.json's `train_data` (or `data_root/<task>/<quality>.hdf5`),
+    read with its checksum verified and required to be the recorded version (same sha256)."""
+    from corl_bench.data.format import DatasetError, read_dataset
+
+    entries = sorted(run.config.get("train_data") or [], key=lambda e: int(e["position"]))
+    if len(entries) != run.n_tasks:
+        raise RunFormatError(f"{run.path}: config.json records {len(entries)} training datasets for "
+                             f"{run.n_tasks} tasks; cannot normalize its returns")
+    highs = []
+    for e in entries:
+        path = Path(data_root) / e["task"] / f"{e['quality']}.hdf5" if data_root is not None else Path(e["path"])
+        try:
+            ds = read_dataset(path, verify=True)
+        except DatasetError as exc:
+            raise RunFormatError(f"{run.path}: normalizing returns needs the training data of {e['task']}: "
+                                 f"{exc} (or point --data-root at a copy of the run's datasets)") from exc
+        if e.get("sha256") and ds.metadata.get("sha256") != e["sha256"]:
+            raise RunFormatError(f"{run.path}: {path} is not the dataset the run trained on (sha256 "
+                                 f"{str(ds.metadata.get('sha256'))[:12]}..., recorded {e['sha256'][:12]}...)")
+        high = ds.statistics()["mean_return"]
+        if not math.isfinite(high) or high <= 0:
+            raise RunFormatError(f"{run.path}: the mean episode return of {path} is {high}; "
+                                 "normalizing by it is undefined (pass no --normalize-returns)")
+        highs.append(high)
+    return [0.0] * len(highs), highs
+
+
 def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     """Run directories among `paths`: each path that holds config.json, or every directory below it
     that does. Sorted, without duplicates. Raises FileNotFoundError / RunFormatError with what is
@@ -661,6 +693,7 @@ def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
 #: (key in the metrics dict, column title) of the leaderboard, success streams and return streams.
 SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("forgetting", "F"), ("total_score", "P+FT-F")]
 RETURN_COLUMNS = [("mean_return", "mean return")]
+NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
 CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
                "cw_performance", "cw_forgetting", "cw_ft"]
 
@@ -689,8 +722,12 @@ def format_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
     return f"{_fmt(agg.mean, decimals)} ± {_fmt(agg.std, decimals)}"
 
 
+def _normalized(g: Group) -> bool:
+    return bool(g.per_run) and all(d.get("normalized") for d in g.per_run)
+
+
 def _primary(g: Group) -> str:
-    return "mean_return" if g.metric_kind == "return" else "total_score"
+    return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
 
 
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
@@ -701,7 +738,8 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
         "",
         "Mean ± std over seeds (std with ddof = 1). P: final average performance; FT: forward "
         "transfer (paper definition, p_0(-1) = 0); F: forgetting; P+FT-F: total score. "
-        "Return-metric streams report the final mean return."
+        "Return-metric streams report the final mean return, or with --normalize-returns P/FT/F "
+        "on returns divided by the mean episode return of each task's training data."
         + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else ""),
         "",
     ]
@@ -721,13 +759,16 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
         lines.append(f"| {lab} | " + " | ".join(cells) + " |")
     for s in streams:
         members = [i for i, g in enumerate(groups) if g.stream == s]
-        cols = list(RETURN_COLUMNS if kind[s] == "return" else SUCCESS_COLUMNS)
+        normalized = kind[s] == "return" and all(_normalized(groups[i]) for i in members)
+        cols = list(NORMALIZED_RETURN_COLUMNS if normalized else
+                    RETURN_COLUMNS if kind[s] == "return" else SUCCESS_COLUMNS)
         if show_cw and kind[s] == "success":
             cols.append(("cw_ft", "CW FT"))
         members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
                                       if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
         g0 = groups[members[0]]
-        lines += ["", f"## {s} ({kind[s]}, {len(g0.tasks)} tasks)", ""]
+        what = "return normalized by the training data's mean return" if normalized else kind[s]
+        lines += ["", f"## {s} ({what}, {len(g0.tasks)} tasks)", ""]
         lines.append("| algorithm | seeds | " + " | ".join(t for _, t in cols) + " |")
         lines.append("|---|---|" + "---|" * len(cols))
         for i in members:
@@ -893,6 +934,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
     p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap generator")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--normalize-returns", action="store_true",
+                   help="for return-metric streams (Ant-dir, Cheetah-dir), divide each task's returns by the "
+                        "mean episode return of its training dataset (read from the path in config.json, "
+                        "checksum verified) and report P, FT, F and P+FT-F on that scale")
+    p.add_argument("--data-root", metavar="DIR", default=None,
+                   help="with --normalize-returns: look for datasets under DIR/<task>/<quality>.hdf5 instead "
+                        "of the paths the runs recorded")
     return p
 
 
@@ -931,7 +979,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 missing = sorted({t for t in g.tasks if t not in reference})
                 if missing:
                     _warn(f"no reference run for {missing}: CW FT of {g.label} on {g.stream} is undefined")
-            g.per_run = [run_metrics(r, reference_aucs=ref) for r in g.runs]
+            norm = args.normalize_returns and g.metric_kind == "return"
+            g.per_run = [run_metrics(r, reference_aucs=ref,
+                                     return_range=data_return_range(r, args.data_root) if norm else None)
+                         for r in g.runs]
     except (RunFormatError, FileNotFoundError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2

@@ -324,3 +324,51 @@ def test_presets_are_not_mixed(tmp_path, capsys):
     rows, _ = _table_rows(capsys.readouterr().out, "toy2 (success, 2 tasks)")
     # P = (0.9 + 1) / 2 = 0.95 and (0.2 + 1) / 2 = 0.6
     assert [r[:3] for r in rows] == [["alpha (paper)", "1", "0.95"], ["alpha (smoke)", "1", "0.60"]]
+
+
+def _return_run_with_data(tmp_path):
+    """A return-metric run whose config.json records two real dataset files (mean returns 6 and 7.5)."""
+    from conftest import make_synthetic
+
+    from corl_bench.data.format import write_dataset
+
+    entries = []
+    for j, (task, lengths) in enumerate((("dir-a", (4, 4)), ("dir-b", (5, 5)))):
+        path = tmp_path / "data" / task / "expert.hdf5"
+        sha = write_dataset(make_synthetic(lengths=lengths, terminal_last=(False, False), task=task), path)
+        entries.append({"position": j, "task": task, "quality": "expert", "path": str(path), "sha256": sha})
+    d = tmp_path / "runs" / "dir"
+    cfg = _config("alpha", "toy-dir-2", 0, ["dir-a", "dir-b"], metric="return")
+    cfg["train_data"] = entries
+    res.write_config(d, cfg)
+    res.write_matrix(d, _matrix_rows([[0, 0], [3.0, 0.0], [6.0, 7.5]], ["dir-a", "dir-b"]))
+    return d, entries
+
+
+def test_normalize_returns_by_training_data(tmp_path, capsys):
+    d, entries = _return_run_with_data(tmp_path)
+    low, high = res.data_return_range(res.read_run(d))
+    assert low == [0.0, 0.0] and high == pytest.approx([6.0, 7.5])  # episode returns (4, 8) and (5, 10)
+    assert res.main([str(d), "--normalize-returns"]) == 0
+    md = capsys.readouterr().out
+    rows, header = _table_rows(md, "toy-dir-2 (return normalized by the training data's mean return, 2 tasks)")
+    assert "P" in header and "F" in header and "mean return" in header
+    # normalized matrix [[0, 0], [0.5, 0], [1, 1]]: P 1, F_0 = 0.5 - 1 = -0.5 (F = mean over positions)
+    cells = dict(zip([c.strip() for c in header.strip("|").split("|")], rows[0]))
+    assert float(cells["P"]) == pytest.approx(1.0)
+    assert float(cells["F"]) == pytest.approx(M.forgetting(np.array([[0, 0], [0.5, 0], [1, 1]])))
+    assert float(cells["mean return"]) == pytest.approx(6.75)
+
+
+def test_normalize_returns_refuses_other_or_missing_data(tmp_path, capsys):
+    from conftest import make_synthetic
+
+    from corl_bench.data.format import write_dataset
+
+    d, entries = _return_run_with_data(tmp_path)
+    write_dataset(make_synthetic(lengths=(3, 3), terminal_last=(False, False), task="dir-b"), entries[1]["path"])
+    assert res.main([str(d), "--normalize-returns"]) == 2
+    assert "not the dataset the run trained on" in capsys.readouterr().err
+    Path(entries[1]["path"]).unlink()
+    assert res.main([str(d), "--normalize-returns"]) == 2
+    assert "needs the training data of dir-b" in capsys.readouterr().err
