@@ -695,7 +695,7 @@ SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("forgetting", "F"), ("to
 RETURN_COLUMNS = [("mean_return", "mean return")]
 NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
 CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
-               "cw_performance", "cw_forgetting", "cw_ft"]
+               "cw_performance", "cw_forgetting", "cw_ft", "wall_time_s"]
 
 
 def _aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int) -> dict[str, M.Aggregate]:
@@ -738,6 +738,7 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
         "",
         "Mean ± std over seeds (std with ddof = 1). P: final average performance; FT: forward "
         "transfer (paper definition, p_0(-1) = 0); F: forgetting; P+FT-F: total score. "
+        "Wall: minutes per run (summary.json). "
         "Return-metric streams report the final mean return, or with --normalize-returns P/FT/F "
         "on returns divided by the mean episode return of each task's training data."
         + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else ""),
@@ -769,11 +770,14 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
         g0 = groups[members[0]]
         what = "return normalized by the training data's mean return" if normalized else kind[s]
         lines += ["", f"## {s} ({what}, {len(g0.tasks)} tasks)", ""]
-        lines.append("| algorithm | seeds | " + " | ".join(t for _, t in cols) + " |")
-        lines.append("|---|---|" + "---|" * len(cols))
+        lines.append("| algorithm | seeds | " + " | ".join(t for _, t in cols) + " | wall (min) |")
+        lines.append("|---|---|" + "---|" * (len(cols) + 1))
         for i in members:
             g = groups[i]
             cells = [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in cols]
+            wall = aggs[i].get("wall_time_s")
+            cells.append("—" if wall is None else format_cell(
+                M.Aggregate(wall.mean / 60, wall.std / 60, (wall.ci[0] / 60, wall.ci[1] / 60)), len(g.runs), 1))
             lines.append(f"| {g.label} | {len(g.runs)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -983,6 +987,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             g.per_run = [run_metrics(r, reference_aucs=ref,
                                      return_range=data_return_range(r, args.data_root) if norm else None)
                          for r in g.runs]
+            for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
+                d["wall_time_s"] = r.summary.get("wall_time_s")
     except (RunFormatError, FileNotFoundError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2

@@ -97,7 +97,8 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     assert (out / "leaderboard.md").read_text() == md
 
     rows, header = _table_rows(md, "toy2 (success, 2 tasks)")
-    assert header.replace(" ", "") == "|algorithm|seeds|P|FT|F|P+FT-F|CWFT|"
+    assert header.replace(" ", "") == "|algorithm|seeds|P|FT|F|P+FT-F|CWFT|wall(min)|"
+    assert rows[0][-1] == "0.2 ± 0.0"  # every toy run's summary says 12.5 s
     # alpha: P mean(0.9, 0.8) = 0.85, std (ddof 1) = 0.1 / sqrt(2) = 0.0707
     #        FT mean(0, 0.1) = 0.05 ± 0.071; F mean(0.1, 0.2) = 0.15 ± 0.071; total mean(0.8, 0.7) = 0.75
     #        CW FT: seed 0 AUCs (0.8, 0.7) vs refs (0.5, 0.8): ((0.3/0.5) + (-0.1/0.2)) / 2 = 0.05
@@ -112,7 +113,7 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     rows, header = _table_rows(md, "toy-dir-2 (return, 2 tasks)")
     assert "mean return" in header
     # mean return: seed 0 (100 + 300) / 2 = 200, seed 1 300 -> 250 ± 100 / sqrt(2) = 70.711
-    assert rows == [["alpha", "2", "250.000 ± 70.711"]]
+    assert rows == [["alpha", "2", "250.000 ± 70.711", "0.2 ± 0.0"]]
 
     rows, header = _table_rows(md, "Overview")
     assert header.replace(" ", "") == "|algorithm|toy-dir-2|toy2|"
