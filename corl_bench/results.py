@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import io
 import json
 import math
@@ -559,6 +560,16 @@ def run_metrics(
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _dataset_return(path: str, mtime_ns: int, size: int) -> tuple[str, float]:
+    """(sha256, mean episode return) of a dataset file, checksum verified; cached per file version,
+    since every seed of a group trained on the same files."""
+    from corl_bench.data.format import read_dataset
+
+    ds = read_dataset(path, verify=True)
+    return str(ds.metadata.get("sha256")), float(ds.statistics()["mean_return"])
+
+
 def data_return_range(run: RunResult,
                       data_root: str | os.PathLike[str] | None = None) -> tuple[list[float], list[float]]:
     """(low, high) per stream position for normalizing a return-metric run: low 0 and high the mean
@@ -566,7 +577,7 @@ def data_return_range(run: RunResult,
 
     The dataset is the file recorded in config.json's `train_data` (or `data_root/<task>/<quality>.hdf5`),
     read with its checksum verified and required to be the recorded version (same sha256)."""
-    from corl_bench.data.format import DatasetError, read_dataset
+    from corl_bench.data.format import DatasetError
 
     entries = sorted(run.config.get("train_data") or [], key=lambda e: int(e["position"]))
     if len(entries) != run.n_tasks:
@@ -576,14 +587,14 @@ def data_return_range(run: RunResult,
     for e in entries:
         path = Path(data_root) / e["task"] / f"{e['quality']}.hdf5" if data_root is not None else Path(e["path"])
         try:
-            ds = read_dataset(path, verify=True)
-        except DatasetError as exc:
+            stat = path.stat()
+            sha, high = _dataset_return(str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+        except (DatasetError, FileNotFoundError) as exc:
             raise RunFormatError(f"{run.path}: normalizing returns needs the training data of {e['task']}: "
                                  f"{exc} (or point --data-root at a copy of the run's datasets)") from exc
-        if e.get("sha256") and ds.metadata.get("sha256") != e["sha256"]:
+        if e.get("sha256") and sha != e["sha256"]:
             raise RunFormatError(f"{run.path}: {path} is not the dataset the run trained on (sha256 "
-                                 f"{str(ds.metadata.get('sha256'))[:12]}..., recorded {e['sha256'][:12]}...)")
-        high = ds.statistics()["mean_return"]
+                                 f"{sha[:12]}..., recorded {e['sha256'][:12]}...)")
         if not math.isfinite(high) or high <= 0:
             raise RunFormatError(f"{run.path}: the mean episode return of {path} is {high}; "
                                  "normalizing by it is undefined (pass no --normalize-returns)")
