@@ -152,7 +152,7 @@ class CoD(Algorithm):
         super().__init__(info, config, device=device, seed=seed)
         self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
-        self.cond_in = 1 if config.condition == "return" else info.cond_dim
+        transition_dim, diffusion_obs, diffusion_act, self.cond_in = self._network_widths()
         s_np, s_train, s_sample, s_init = np.random.SeedSequence(seed).generate_state(4)
         self.rng = np.random.default_rng(int(s_np))
         self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))
@@ -160,13 +160,14 @@ class CoD(Algorithm):
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(s_init))
-            net = TemporalUnet(self.obs_dim + self.act_dim, self.cond_in, config.dim, config.dim_mults)
+            net = TemporalUnet(transition_dim, self.cond_in, config.dim, config.dim_mults)
             if config.lora and self.num_tasks > 1:
                 net.add_lora(self.num_tasks - 1, config.lora_rank)
         self.net = net.to(self.dev)
         self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
-        self.diffusion = GaussianDiffusion(self.net, self.obs_dim, self.act_dim, config.diffusion_steps).to(self.dev)
-        self.ema_diffusion = GaussianDiffusion(self.ema.module, self.obs_dim, self.act_dim,
+        self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act,
+                                           config.diffusion_steps).to(self.dev)
+        self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
                                                config.diffusion_steps).to(self.dev)
 
         self.conditions = np.asarray(info.conditions, np.float32)
@@ -189,6 +190,12 @@ class CoD(Algorithm):
         self.global_step = 0
         self.opt_scope = "all"  # "all", "base" or "slot:<s>"
         self.optimizer = self._make_optimizer(self.opt_scope)
+
+    def _network_widths(self) -> tuple[int, int, int, int]:
+        """(U-Net channels, observed-state channels, action channels, condition width) of the
+        network the constructor builds; planners built on CoD override this one hook."""
+        cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
+        return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
 
     # ------------------------------------------------------------ contract
     @property

@@ -13,8 +13,8 @@ Written for this project from the papers; no code was copied.
 Both are the CoD agent (`cod.agent.CoD`) with a different network input and condition: the
 U-Net (`cod.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
 guidance, inpainting of the observed first state, EMA, per-task normalizers, x0 clipping to the
-task's data range and the optional rehearsal are CoD's own. `_rebuild_network` replaces the U-Net
-CoD builds with one of the right input width and condition width (same seed derivation).
+task's data range and the optional rehearsal are CoD's own. Each overrides CoD's one network hook,
+`_network_widths`, so CoD's constructor builds the U-Net with the right input and condition widths.
 
 DecisionDiffuser (`dd-norehearsal`). Diffusion over windows of *states only* [s_t..s_{t+H-1}],
 conditioned on the return-to-go of the window start (CoD-RCR's condition: divided by the largest
@@ -59,11 +59,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from cod.agent import CoD, CoDConfig
-from cod.diffusion import GaussianDiffusion
-from cod.unet import TemporalUnet
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
 
@@ -79,23 +76,6 @@ if TYPE_CHECKING:
 # starts at K - K // n, so a coarse grid over a small K would start far from pure noise
 # (K = 20, n = 2: t = 10, alpha_bar 0.42; n = 1: t = 0 only, alpha_bar 0.99).
 SMOKE_PLANNER: dict[str, Any] = {"dim_mults": (1,), "horizon": 4, "diffusion_steps": 1, "sampling_steps": 1}
-
-
-def _rebuild_network(agent: CoD, transition_dim: int, obs_dim: int, act_dim: int, cond_in: int) -> None:
-    """Give a CoD agent a U-Net over `transition_dim` channels with a `cond_in` condition, the
-    diffusion processes around it and around its EMA copy, and a fresh optimizer; the weights are
-    drawn from the same seed CoD's constructor uses for its own network."""
-    cfg = agent.config
-    init_seed = int(np.random.SeedSequence(agent.seed).generate_state(4)[3])
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(init_seed)
-        net = TemporalUnet(transition_dim, cond_in, cfg.dim, cfg.dim_mults)
-    agent.net = net.to(agent.dev)
-    agent.cond_in = cond_in
-    agent.ema = AveragedModel(agent.net, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))
-    agent.diffusion = GaussianDiffusion(agent.net, obs_dim, act_dim, cfg.diffusion_steps).to(agent.dev)
-    agent.ema_diffusion = GaussianDiffusion(agent.ema.module, obs_dim, act_dim, cfg.diffusion_steps).to(agent.dev)
-    agent.optimizer = agent._make_optimizer(agent.opt_scope)
 
 
 def _presets_as(config_cls: type, **fixed: Any) -> dict[str, Any]:
@@ -144,13 +124,16 @@ class DecisionDiffuser(CoD):
                  seed: int = 0) -> None:
         config = config if config is not None else DecisionDiffuserConfig()
         super().__init__(info, config, device=device, seed=seed)
-        _rebuild_network(self, self.obs_dim, self.obs_dim, 0, 1)
         (inv_seed,) = np.random.SeedSequence([seed, 31]).generate_state(1)
         gen = torch.Generator().manual_seed(int(inv_seed))
         self.inverse_dynamics = MLP(2 * self.obs_dim, self.act_dim, tuple(config.inv_hidden_sizes), "relu", False,
                                     gen).to(self.dev)
         self.inv_optimizer = torch.optim.Adam(self.inverse_dynamics.parameters(), lr=config.inv_lr)
         self._windows: list[torch.Tensor] = []
+
+    def _network_widths(self) -> tuple[int, int, int, int]:
+        """States only (every channel inpaintable, no action channels), a scalar return condition."""
+        return self.obs_dim, self.obs_dim, 0, 1
 
     def num_parameters(self) -> int:
         return super().num_parameters() + sum(p.numel() for p in self.inverse_dynamics.parameters())
@@ -246,11 +229,19 @@ class MTDiff(CoD):
         config = config if config is not None else MTDiffConfig()
         super().__init__(info, config, device=device, seed=seed)
         c = config
-        self.prompt_dim = c.prompt_segments * c.prompt_length * (self.obs_dim + self.act_dim)
-        _rebuild_network(self, self.obs_dim + self.act_dim, self.obs_dim, self.act_dim,
-                         self.prompt_dim + (1 if c.condition == "return" else 0))
         self.prompts = np.zeros((self.num_tasks, c.prompts_per_task, self.prompt_dim), np.float32)
         self.has_prompt = np.zeros(self.num_tasks, bool)
+
+    @property
+    def prompt_dim(self) -> int:
+        """Width of one flattened prompt: segments x length x (obs + act)."""
+        c = self.config
+        return c.prompt_segments * c.prompt_length * (self.obs_dim + self.act_dim)
+
+    def _network_widths(self) -> tuple[int, int, int, int]:
+        """CoD's [obs | act] windows; the condition is the prompt (plus the return when conditioned on it)."""
+        return (self.obs_dim + self.act_dim, self.obs_dim, self.act_dim,
+                self.prompt_dim + (1 if self.config.condition == "return" else 0))
 
     # ------------------------------------------------------------------ prompts
     def make_prompts(self, i: int, data: OfflineDataset) -> np.ndarray:
