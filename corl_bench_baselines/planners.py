@@ -240,8 +240,8 @@ class MTDiff(CoD):
 
     def _network_widths(self) -> tuple[int, int, int, int]:
         """CoD's [obs | act] windows; the condition is the prompt (plus the return when conditioned on it)."""
-        return (self.obs_dim + self.act_dim, self.obs_dim, self.act_dim,
-                self.prompt_dim + (1 if self.config.condition == "return" else 0))
+        transition, observed, actions, _ = super()._network_widths()
+        return transition, observed, actions, self.prompt_dim + (1 if self.config.condition == "return" else 0)
 
     # ------------------------------------------------------------------ prompts
     def make_prompts(self, i: int, data: OfflineDataset) -> np.ndarray:
