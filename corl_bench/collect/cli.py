@@ -24,7 +24,8 @@ defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir, Cheetah-dir), mediu
 (stable-baselines3) otherwise; medium Meta-World data perturbs the scripted expert with a strength
 calibrated so the dataset's mean success lies in 0.3-0.8. Files go to
 $CORL_BENCH_HOME/datasets/<task>/<quality>.hdf5 (default ~/.cache/corl-bench). A killed run resumes
-from its saved chunks when started again with the same options.
+from its saved chunks when started again with the same options. An existing dataset collected
+with other settings (--seed, --episodes, ...) is an error that names them; --force replaces it.
 """
 
 
@@ -159,9 +160,16 @@ def main(argv: list[str] | None = None) -> int:
 
     opts: dict = {"episodes": args.episodes, "policy": args.policy, "seed": args.seed, "workers": args.workers,
                   "out": args.out, "force": args.force, "progress": not args.no_progress,
-                  "chunk_size": args.chunk_size}
-    from corl_bench.collect.collector import default_policy
+                  "chunk_size": args.chunk_size, "mismatch": "error"}
+    from corl_bench.collect.collector import _identity, _resolve_target, default_policy
+    from corl_bench.fsutil import describe_os_error
     from corl_bench.tasks import get_task
+
+    # what is there before: a dataset returned unchanged was kept, not written
+    before = {}
+    for t, q in zip(tasks, qualities):
+        target = _resolve_target(t, q, None, args.out)[0]
+        before[target] = _identity(target)
 
     # group the datasets by policy and quality (and suite: a shared SAC spans one suite)
     jobs_by_kind: dict[tuple, list[Job]] = {}
@@ -187,12 +195,19 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, ValueError) as exc:
         print(f"corl-collect: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        print(f"corl-collect: {describe_os_error(exc)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("corl-collect: interrupted; the finished chunks are kept: run the same command again to resume",
               file=sys.stderr)
         return 130
     for p in paths:
-        print(f"wrote {p}")
+        old = before.get(p)
+        if old is not None and _identity(p) == old:
+            print(f"kept {p} (it exists with these settings and verifies; --force rebuilds it)")
+        else:
+            print(f"wrote {p}")
         print(f"  {_summary(p)}")
     return 0
 

@@ -3,15 +3,19 @@
 Work is done in chunks of `chunk_size` episodes. Each finished chunk is saved atomically to
 `<task>/.partial-<quality>/chunk-<first>-<last>.npz` beside the target, with `config.json`
 recording what is being collected (and the medium calibration, so a resumed run does not redo
-it). A killed run, restarted with the same settings, keeps the saved chunks and computes only the
-missing ones. The dataset file is written once, atomically, when every chunk exists; the partial
-directory is then removed. Episode k always uses `episode_seed(seed, k)`, so neither the worker
-count nor an interruption changes the data.
+it); every chunk also carries the sha256 of that config. A killed run, restarted with the same
+settings, keeps the saved chunks whose settings digest, episode indices and episode seeds are
+this collection's, and computes the others. The dataset file is written once, atomically, when
+every chunk exists (each checked again), and the partial directory is then removed. Episode k
+always uses `episode_seed(seed, k)`, so neither the worker count nor an interruption changes the
+data. One process at a time writes a dataset: it holds `<task>/.<quality>.hdf5.lock` (an OS file
+lock, released when the process dies), and removes temporaries a killed run left.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import hashlib
 import json
 import logging
 import multiprocessing as mp
@@ -27,10 +31,12 @@ import numpy as np
 
 from corl_bench.collect.medium import DEFAULT_BAND, calibrate_strength
 from corl_bench.collect.policies import POLICY_KINDS, PolicySpec, has_scripted_policy, make_policy
-from corl_bench.collect.rollout import load_chunk, rollout_chunk, save_chunk
-from corl_bench.data.cache import QUALITIES, dataset_path, datasets_dir
+from corl_bench.collect.rollout import CHUNK_KEYS, SETTINGS_KEY, load_chunk, rollout_chunk, save_chunk
+from corl_bench.data.cache import QUALITIES, dataset_lock, dataset_path, datasets_dir
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import DatasetError, read_dataset, write_dataset
+from corl_bench.envs import episode_seed
+from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale_temporaries
 from corl_bench.naming import unknown_name_error
 from corl_bench.tasks import TaskSpec, get_task
 
@@ -99,12 +105,13 @@ def _resolve_target(task: str, quality: str, root: Any, out: Any) -> tuple[Path,
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(task: str, spec: PolicySpec, seed: int, q: Any) -> None:
+def _init_worker(task: str, spec: PolicySpec, seed: int, digest: str, q: Any) -> None:
     import torch
 
     torch.set_num_threads(1)
     env = get_task(task).make_env(seed)
-    _WORKER.update(env=env, policy=make_policy(spec, env.action_space.low, env.action_space.high), seed=seed, q=q)
+    _WORKER.update(env=env, policy=make_policy(spec, env.action_space.low, env.action_space.high), seed=seed,
+                   digest=digest, q=q)
 
 
 def _work_chunk(first: int, last: int, path: str) -> tuple[int, int, int]:
@@ -116,7 +123,7 @@ def _work_chunk(first: int, last: int, path: str) -> tuple[int, int, int]:
             q.put((ep.length, int(ep.succeeded)))
 
     chunk = rollout_chunk(w["env"], w["policy"], w["seed"], range(first, last), report)
-    save_chunk(chunk, Path(path))
+    save_chunk(chunk, Path(path), settings=w["digest"])
     return first, last, int(chunk["ep_success"].sum())
 
 
@@ -148,11 +155,132 @@ class _Progress:
             self.bar.close()
 
 
+# --------------------------------------------------------------------------- errors, settings
+class CollectionError(RuntimeError):
+    """A collection that cannot go on (a full or read-only disk, other settings, a damaged chunk)."""
+
+
+class SettingsMismatchError(CollectionError):
+    """The dataset exists, collected with other settings than the ones asked for."""
+
+
+def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str, seed: int,
+                        opts: dict[str, Any]) -> dict[str, Any]:
+    """What decides a dataset's content (not workers, chunk size or progress), defaults filled in,
+    as it reads back from JSON: compared with an existing file's and with a partial run's."""
+    s: dict[str, Any] = {"task": task.name, "quality": quality, "episodes": episodes, "policy": policy,
+                         "seed": seed}
+    if policy == "scripted" and quality != "expert":
+        if opts.get("strength") is not None:
+            s["strength"] = float(opts["strength"])
+        else:
+            s["calibration_episodes"] = int(opts.get("calibration_episodes", CALIBRATION_EPISODES))
+            s["band"] = [float(x) for x in opts.get("band", DEFAULT_BAND)]
+    elif policy == "sac":
+        from corl_bench.collect.sac import DEFAULT_SAC_STEPS
+
+        s.update(sac_steps=int(opts.get("sac_steps", DEFAULT_SAC_STEPS)),
+                 sac_tasks=[get_task(t).name for t in (opts.get("sac_tasks") or [task.name])],
+                 sac_deterministic=bool(opts.get("sac_deterministic", quality == "expert")),
+                 sac_learning_starts=opts.get("sac_learning_starts"),
+                 sac_checkpoint_every=opts.get("sac_checkpoint_every"),
+                 sac_hyperparameters=opts.get("sac_hyperparameters"))
+    return json.loads(json.dumps(s))
+
+
+def _settings_diff(meta: dict[str, Any], settings: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """(name, existing, asked) of every setting in which an existing dataset differs from `settings`."""
+    old = meta.get("settings")
+    if isinstance(old, dict):
+        return [(k, old.get(k), settings.get(k)) for k in sorted(set(old) | set(settings))
+                if old.get(k) != settings.get(k)]
+    # a file from before the settings were recorded: what its metadata tells
+    pol = meta.get("policy") if isinstance(meta.get("policy"), dict) else {}
+    cal = meta.get("calibration") if isinstance(meta.get("calibration"), dict) else {}
+    legacy = {"seed": meta.get("seed"), "episodes": meta.get("episodes"), "policy": pol.get("kind")}
+    if "strength" in settings:
+        legacy["strength"] = cal.get("strength")
+    return [(k, v, settings[k]) for k, v in legacy.items() if v != settings[k]]
+
+
+def _keep_existing(target: Path, name: str, quality: str, settings: dict[str, Any], mismatch: str) -> bool:
+    """True if `target` holds a valid dataset to return as it is; with other settings than asked,
+    `mismatch="error"` raises `SettingsMismatchError` and `"warn"` keeps it with a warning."""
+    try:
+        meta = read_dataset(target, verify=True, task=name, quality=quality).metadata
+    except DatasetError as exc:
+        log.warning("existing %s is unusable (%s): collecting it again", target, exc)
+        return False
+    diffs = _settings_diff(meta, settings)
+    if not diffs:
+        log.info("%s exists with these settings and verifies: kept (--force rebuilds it)", target)
+        return True
+    what = "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs)
+    msg = (f"{target} already holds {name}/{quality} collected with other settings: {what}. "
+           f"{'It was left as it is' if mismatch == 'error' else 'Keeping it'}: pass --force (force=True) to "
+           "replace it, or --out DIR (out=) to collect the new one elsewhere")
+    if mismatch == "error":
+        raise SettingsMismatchError(msg)
+    log.warning(msg)
+    return True
+
+
+def _settings_digest(config: dict[str, Any]) -> str:
+    """sha256 of a collection's config (without the calibration record): stored in every chunk."""
+    body = {k: v for k, v in config.items() if k != "calibration"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def _read_config(path: Path) -> dict[str, Any] | None:
+    """A partial collection's config.json, or None when it is missing or unreadable."""
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
+def _chunk_problem(chunk: dict[str, Any] | None, bounds: tuple[int, int], seed: int, digest: str) -> str | None:
+    """Why a saved chunk is not episodes `bounds` of this collection, or None when it is."""
+    if chunk is None:
+        return "it cannot be read"
+    if chunk.get(SETTINGS_KEY) != digest:
+        return ("it was saved by a collection with other settings" if chunk.get(SETTINGS_KEY) is not None
+                else "it carries no settings record")
+    first, last = bounds
+    if not np.array_equal(chunk["ep_index"], np.arange(first, last)):
+        return f"it holds episodes {chunk['ep_index'].tolist()[:3]}..., not {first}-{last - 1}"
+    if not np.array_equal(chunk["ep_seed"], [episode_seed(seed, k) for k in range(first, last)]):
+        return f"its episode seeds are not those of seed {seed}"
+    return None
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(inode, mtime) of a file, or None if there is none: tells whether it was replaced."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
+def _os_error_message(exc: OSError, name: str, quality: str, target: Path, partial: Path) -> str:
+    """One line: the path, the cause, what was kept and how to go on."""
+    try:
+        saved = len(list(partial.glob("chunk-*.npz"))) if partial.is_dir() else 0
+    except OSError:
+        saved = 0
+    kept = f"the {saved} saved chunks in {partial} are kept" if saved else "no chunk was saved yet"
+    old = f", {target} is untouched" if target.exists() else ""
+    return (f"collecting {name}/{quality} failed: {describe_os_error(exc)}; {kept}{old}. Fix the cause (free space, "
+            "permissions) and run the same command again to resume")
+
+
 # --------------------------------------------------------------------------- main entry
 def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None = None, policy: str | None = None,
                     seed: int = 0, workers: int = 1, root: str | os.PathLike | None = None,
                     out: str | os.PathLike | None = None, force: bool = False, progress: bool = True,
-                    **policy_options: Any) -> Path:
+                    mismatch: str = "warn", **policy_options: Any) -> Path:
     """Collect the `quality` dataset of `task` into the cache and return the file path.
 
     quality: expert | medium | random. policy: scripted | sac | random (default: random for
@@ -160,7 +288,11 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     `default_episodes(task, quality)`. Episode k is seeded `episode_seed(seed, k)`.
     workers: processes (spawn) rolling out chunks. root: the datasets root (default the cache,
     `$CORL_BENCH_HOME/datasets`); out: a file (*.hdf5) or a root directory instead. An existing
-    valid file is kept unless `force`.
+    valid file is kept unless `force`; if it was collected with other settings (seed, episodes,
+    policy, ...) `mismatch="warn"` keeps it with a warning naming them, `"error"` raises
+    `SettingsMismatchError`. One process at a time writes a dataset (a per-dataset lock; a second
+    one gets `DatasetLockedError`). OS errors (full or read-only disk) raise `CollectionError` in
+    one line, keeping the saved chunks.
 
     policy_options: chunk_size (25); calibration_episodes (40), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
@@ -171,6 +303,8 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     name = spec_task.name
     if quality not in QUALITIES:
         raise unknown_name_error("quality", quality, QUALITIES)
+    if mismatch not in ("warn", "error"):
+        raise ValueError(f"mismatch is 'warn' or 'error', got {mismatch!r}")
     policy = policy or default_policy(spec_task, quality)
     if policy not in POLICY_KINDS:
         raise unknown_name_error("policy", policy, POLICY_KINDS)
@@ -182,84 +316,125 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
         raise ValueError(f"episodes must be positive, got {episodes}")
     opts = dict(policy_options)
     chunk_size = int(opts.pop("chunk_size", DEFAULT_CHUNK_SIZE))
+    if chunk_size <= 0:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    settings = _requested_settings(spec_task, quality, episodes, policy, seed, opts)
     target, base_root = _resolve_target(name, quality, root, out)
-
-    if target.exists() and not force:
-        try:
-            meta = read_dataset(target, verify=True).metadata
-            if meta.get("episodes") != episodes or meta.get("policy", {}).get("kind") != policy:
-                log.warning("keeping existing %s (%s episodes, policy %s); pass force=True / --force to rebuild "
-                            "with %d episodes of %s", target, meta.get("episodes"),
-                            meta.get("policy", {}).get("kind"), episodes, policy)
-            log.info("dataset exists and verifies: %s", target)
-            return target
-        except DatasetError as exc:
-            log.warning("existing %s is unusable (%s): collecting it again", target, exc)
-
     partial = target.parent / f".partial-{target.stem}"
+
+    before = _identity(target)
+    if before is not None and not force and _keep_existing(target, name, quality, settings, mismatch):
+        return target
+    try:
+        with dataset_lock(target, "collecting"):
+            now = _identity(target)
+            if now is not None and now != before and not force and \
+                    _keep_existing(target, name, quality, settings, mismatch):
+                return target  # another process finished it meanwhile
+            return _collect_locked(spec_task, quality, policy, seed, episodes, workers, chunk_size, settings, target,
+                                   base_root, partial, force, progress, opts)
+    except OSError as exc:
+        raise CollectionError(_os_error_message(exc, name, quality, target, partial)) from exc
+
+
+def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, episodes: int, workers: int,
+                    chunk_size: int, settings: dict[str, Any], target: Path, base_root: Path, partial: Path,
+                    force: bool, progress: bool, opts: dict[str, Any]) -> Path:
+    """The collection proper, run while holding the dataset's lock (nobody else writes here)."""
+    name = spec_task.name
+    stale = remove_stale_temporaries(target.parent, names=(target.name,), only_dead=False)
+    stale += remove_stale_temporaries(partial, only_dead=False)
+    if stale:
+        log.info("removed %d temporary files left by an interrupted run: %s", len(stale),
+                 ", ".join(p.name for p in stale))
     if force and partial.exists():
         shutil.rmtree(partial)
+    cfg_path = partial / "config.json"
+    resume_settings = {k: v for k, v in settings.items() if k != "episodes"}  # a resume may change the count
+    old_cfg = _read_config(cfg_path) if partial.exists() else None
+    if partial.exists() and (old_cfg is None or "settings" not in old_cfg):
+        n_old = len(list(partial.glob("chunk-*.npz")))
+        why = "no readable config.json" if old_cfg is None else "a config.json of an older corl-bench"
+        log.warning("%s has %s recording what its %d chunks were collected with: discarding them", partial, why,
+                    n_old)
+        shutil.rmtree(partial)
+        old_cfg = None
+    if old_cfg is not None and old_cfg["settings"] != resume_settings:
+        diffs = [k for k in sorted(set(old_cfg["settings"]) | set(resume_settings))
+                 if old_cfg["settings"].get(k) != resume_settings.get(k)]
+        raise CollectionError(f"{partial} holds a partial collection with other settings ({', '.join(diffs)}); "
+                              "rerun with the same options to resume it, or pass --force to discard it")
+
     t_start = time.time()
     env = spec_task.make_env(seed)
-    metadata: dict[str, Any] = {}
-    spec, extra_cmd = _build_spec(spec_task, quality, policy, seed, episodes, base_root, target, opts, env,
-                                  metadata, progress)
-
-    config = json.loads(json.dumps({"collector_version": COLLECTOR_VERSION, "task": name, "quality": quality,
-                                    "seed": seed, "chunk_size": chunk_size, "policy": spec.describe(),
-                                    "spec": _spec_json(spec)}))  # as it reads back from config.json
-    cfg_path = partial / "config.json"
-    if partial.exists() and cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if {k: v for k, v in old.items() if k != "calibration"} != config:
-            raise RuntimeError(f"{partial} holds a partial collection with other settings; rerun with the same "
-                               "options to resume it, or pass --force to discard it")
-    partial.mkdir(parents=True, exist_ok=True)
-    if "calibration" in metadata:
-        config["calibration"] = metadata["calibration"]
-    tmp_cfg = cfg_path.with_name(".config.json.tmp")
-    tmp_cfg.write_text(json.dumps(config, indent=1))
-    os.replace(tmp_cfg, cfg_path)
-
-    bounds = [(a, min(a + chunk_size, episodes)) for a in range(0, episodes, chunk_size)]
-    chunk_file = {b: partial / f"chunk-{b[0]:07d}-{b[1]:07d}.npz" for b in bounds}
-    done_chunks = {}
-    for b in bounds:
-        if chunk_file[b].exists():
-            c = load_chunk(chunk_file[b])
-            if c is not None and len(c["ep_index"]) == b[1] - b[0]:
-                done_chunks[b] = c
-    todo = [b for b in bounds if b not in done_chunks]
-    n_done = sum(b[1] - b[0] for b in done_chunks)
-    if done_chunks:
-        log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, episodes, partial)
-    bar = _Progress(episodes, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()),
-                    f"{name} {quality}", progress, spec_task.suite)
-    t_roll = time.time()
-    steps_before = bar.steps
     try:
-        if workers <= 1 or len(todo) <= 1:
-            pol = make_policy(spec, env.action_space.low, env.action_space.high)
-            for b in todo:
-                chunk = rollout_chunk(env, pol, seed, range(*b), lambda ep: bar.episode(ep.length, int(ep.succeeded)))
-                save_chunk(chunk, chunk_file[b])
-        else:
-            _run_pool(name, spec, seed, todo, chunk_file, workers, bar)
+        metadata: dict[str, Any] = {}
+        spec, extra_cmd = _build_spec(spec_task, quality, policy, seed, episodes, base_root, target, opts, env,
+                                      metadata, progress, old_cfg)
+        config = json.loads(json.dumps({"collector_version": COLLECTOR_VERSION, "task": name, "quality": quality,
+                                        "seed": seed, "chunk_size": chunk_size, "policy": spec.describe(),
+                                        "spec": _spec_json(spec), "settings": resume_settings}))
+        if old_cfg is not None and {k: v for k, v in old_cfg.items() if k != "calibration"} != config:
+            raise CollectionError(f"{partial} holds a partial collection with other settings; rerun with the same "
+                                  "options to resume it, or pass --force to discard it")
+        digest = _settings_digest(config)
+        partial.mkdir(parents=True, exist_ok=True)
+        if "calibration" in metadata:
+            config["calibration"] = metadata["calibration"]
+        atomic_write_text(cfg_path, json.dumps(config, indent=1))
+
+        bounds = [(a, min(a + chunk_size, episodes)) for a in range(0, episodes, chunk_size)]
+        chunk_file = {b: partial / f"chunk-{b[0]:07d}-{b[1]:07d}.npz" for b in bounds}
+        done_chunks = {}
+        for b in bounds:
+            if chunk_file[b].exists():
+                c = load_chunk(chunk_file[b])
+                problem = _chunk_problem(c, b, seed, digest)
+                if problem is None:
+                    done_chunks[b] = c
+                else:
+                    log.warning("discarding saved chunk %s: %s", chunk_file[b], problem)
+                    chunk_file[b].unlink()
+        todo = [b for b in bounds if b not in done_chunks]
+        n_done = sum(b[1] - b[0] for b in done_chunks)
+        if done_chunks:
+            log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, episodes,
+                     partial)
+        bar = _Progress(episodes, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()),
+                        f"{name} {quality}", progress, spec_task.suite)
+        t_roll = time.time()
+        steps_before = bar.steps
+        try:
+            if workers <= 1 or len(todo) <= 1:
+                pol = make_policy(spec, env.action_space.low, env.action_space.high)
+                for b in todo:
+                    chunk = rollout_chunk(env, pol, seed, range(*b),
+                                          lambda ep: bar.episode(ep.length, int(ep.succeeded)))
+                    save_chunk(chunk, chunk_file[b], settings=digest)
+            else:
+                _run_pool(name, spec, seed, digest, todo, chunk_file, workers, bar)
+        finally:
+            bar.close()
     finally:
-        bar.close()
         env.close()
     roll_seconds = time.time() - t_roll
 
-    chunks = [load_chunk(chunk_file[b]) for b in bounds]
-    if any(c is None for c in chunks):
-        raise RuntimeError(f"a chunk in {partial} could not be read back; rerun to recompute it")
+    chunks = []
+    for b in bounds:  # every chunk again, as it is on disk: one collection, one seed, every episode once
+        c = load_chunk(chunk_file[b])
+        problem = _chunk_problem(c, b, seed, digest)
+        if problem is not None:
+            chunk_file[b].unlink(missing_ok=True)
+            raise CollectionError(f"saved chunk {chunk_file[b]} is not part of this collection ({problem}); it was "
+                                  "removed: run the same command again to recompute it")
+        chunks.append(c)
     ds = _assemble(chunks)
     stats = episode_statistics(ds)
     metadata.update({
         "task": name, "quality": quality, "suite": spec_task.suite, "metric": spec_task.metric,
         "seed": seed, "episode_seeds": f"corl_bench.envs.episode_seed({seed}, k) for episode k",
         "episode_steps": spec_task.max_episode_steps, "policy": spec.describe(),
-        "command": _command(name, quality, episodes, policy, seed, extra_cmd),
+        "command": _command(name, quality, episodes, policy, seed, extra_cmd), "settings": settings,
         "statistics": stats, "versions": _versions(),
         "success_definition": "info['success'] was 1 at some step of the episode" if spec_task.suite == "metaworld"
         else "not defined for this suite (always false); use the return",
@@ -283,7 +458,7 @@ def _spec_json(spec: PolicySpec) -> dict[str, Any]:
 
 def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: int, base_root: Path,
                 target: Path, opts: dict[str, Any], env: Any, metadata: dict[str, Any],
-                progress: bool) -> tuple[PolicySpec, dict[str, Any]]:
+                progress: bool, old_cfg: dict[str, Any] | None = None) -> tuple[PolicySpec, dict[str, Any]]:
     """The policy spec for this collection (training SAC or calibrating medium data as needed)."""
     extra: dict[str, Any] = {}
     if policy == "random":
@@ -300,13 +475,12 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         strength = opts.pop("strength", None)
         _no_unused(opts)
         base = PolicySpec("scripted", task.name)
-        partial_cfg = target.parent / f".partial-{target.stem}" / "config.json"
         if strength is not None:
             cal = {"method": "given", "strength": float(strength)}
             extra["strength"] = strength
-        elif partial_cfg.exists() and "calibration" in json.loads(partial_cfg.read_text()):
-            cal = json.loads(partial_cfg.read_text())["calibration"]
-            log.info("reusing the calibration saved in %s", partial_cfg)
+        elif old_cfg is not None and isinstance(old_cfg.get("calibration"), dict):
+            cal = old_cfg["calibration"]  # the partial run's (same settings, checked by the caller)
+            log.info("reusing the calibration saved with the partial collection of %s", target)
         else:
             n = min(n_cal, episodes)
             if progress:
@@ -356,13 +530,13 @@ def _no_unused(opts: dict[str, Any]) -> None:
         raise ValueError(f"options {sorted(opts)} do not apply to this policy/quality")
 
 
-def _run_pool(task: str, spec: PolicySpec, seed: int, todo: list[tuple[int, int]], chunk_file: dict,
+def _run_pool(task: str, spec: PolicySpec, seed: int, digest: str, todo: list[tuple[int, int]], chunk_file: dict,
               workers: int, bar: _Progress) -> None:
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager:
         q = manager.Queue()
         with cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                    initargs=(task, spec, seed, q)) as pool:
+                                    initargs=(task, spec, seed, digest, q)) as pool:
             futures = [pool.submit(_work_chunk, a, b, str(chunk_file[(a, b)])) for a, b in todo]
             pending = set(futures)
             while pending:
@@ -384,9 +558,9 @@ def _run_pool(task: str, spec: PolicySpec, seed: int, todo: list[tuple[int, int]
 
 
 def _assemble(chunks: list[dict[str, np.ndarray]]) -> OfflineDataset:
-    cat = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    cat = {k: np.concatenate([c[k] for c in chunks]) for k in CHUNK_KEYS}
     if not np.array_equal(cat["ep_index"], np.arange(len(cat["ep_index"]))):
-        raise RuntimeError("chunks do not cover the episodes contiguously")
+        raise CollectionError("chunks do not cover the episodes contiguously")
     lengths = cat["ep_length"]
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     arrays = {"observations": cat["observations"], "actions": cat["actions"], "rewards": cat["rewards"],

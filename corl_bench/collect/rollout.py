@@ -8,7 +8,7 @@ a chunk's data is the same whichever worker runs it and in whichever order.
 from __future__ import annotations
 
 import dataclasses
-import os
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,9 +16,11 @@ import numpy as np
 
 from corl_bench.collect.policies import BehaviourPolicy
 from corl_bench.envs import episode_seed
+from corl_bench.fsutil import atomic_path
 
 CHUNK_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "success",
               "ep_length", "ep_seed", "ep_return", "ep_success", "ep_final_observation", "ep_index")
+SETTINGS_KEY = "settings_sha256"
 
 
 @dataclasses.dataclass
@@ -99,28 +101,27 @@ def rollout_chunk(env, policy: BehaviourPolicy, base_seed: int, episodes: range,
     }
 
 
-def save_chunk(chunk: dict[str, np.ndarray], path: Path) -> None:
-    """Write a chunk atomically (temporary file, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **chunk)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+def save_chunk(chunk: dict[str, np.ndarray], path: Path, settings: str | None = None) -> None:
+    """Write a chunk atomically (temporary file, fsync, rename); `settings` (the collection's settings
+    digest) is stored with it, so a resume can tell chunks of another collection apart."""
+    arrays = dict(chunk)
+    if settings is not None:
+        arrays[SETTINGS_KEY] = np.asarray(settings)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
 
 
 def load_chunk(path: Path) -> dict[str, np.ndarray] | None:
-    """A saved chunk, or None if it is unreadable or incomplete (it is then recomputed)."""
+    """A saved chunk, or None if it is unreadable or incomplete (it is then recomputed). Its settings
+    digest, when stored, is returned under `SETTINGS_KEY` as a str."""
     try:
         with np.load(path, allow_pickle=False) as z:
             chunk = {k: z[k] for k in CHUNK_KEYS}
-    except (OSError, KeyError, ValueError, EOFError):
+            settings = str(z[SETTINGS_KEY][()]) if SETTINGS_KEY in z.files else None
+    except (OSError, KeyError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile):
         return None
     if int(chunk["ep_length"].sum()) != len(chunk["rewards"]):
         return None
+    if settings is not None:
+        chunk[SETTINGS_KEY] = settings  # type: ignore[assignment]
     return chunk

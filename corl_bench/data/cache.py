@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 QUALITIES = ("expert", "medium", "random")
@@ -16,6 +18,7 @@ def home() -> Path:
 
 
 def datasets_dir(root: str | os.PathLike | None = None) -> Path:
+    """The datasets root: `root`, else `$CORL_BENCH_HOME/datasets`."""
     return Path(root).expanduser() if root is not None else home() / "datasets"
 
 
@@ -34,3 +37,37 @@ def list_cached(root: str | os.PathLike | None = None) -> list[tuple[str, str, P
     if not base.exists():
         return []
     return [(p.parent.name, p.stem, p) for p in sorted(base.glob("*/*.hdf5"))]
+
+
+def lock_path(target: str | os.PathLike) -> Path:
+    """The lock file of a dataset file: `.<name>.lock` beside it."""
+    target = Path(target)
+    return target.with_name(f".{target.name}.lock")
+
+
+@contextlib.contextmanager
+def dataset_lock(target: str | os.PathLike, doing: str = "writing") -> Iterator[None]:
+    """Hold the per-dataset lock of `target` (an OS-level file lock, released even if the process is
+    killed) while writing it; raises `DatasetLockedError` at once if another process holds it."""
+    from filelock import FileLock, Timeout
+
+    from corl_bench.data.format import DatasetLockedError
+
+    target = Path(target)
+    path = lock_path(target)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path.parent)) from exc
+    lock = FileLock(str(path), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise DatasetLockedError(f"another process is already {doing} {target} (it holds the lock {path}); wait for "
+                                 "it to finish, then run this again (it will find the dataset or resume the work)") from None
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+    try:
+        yield
+    finally:
+        lock.release()

@@ -97,6 +97,7 @@ class OfflineDataset:
         self._episodes = self._complete_episode_index(dict(episodes))
         self.metadata: dict[str, Any] = dict(metadata or {})
         self.path = path
+        self.metadata_checksummed = False  # set by read_dataset: the file's metadata matched its checksum
         self._window_cache: dict[int, np.ndarray] = {}
         self._normalizer: GaussianNormalizer | None = None
         self._timesteps: np.ndarray | None = None

@@ -1,13 +1,15 @@
 """The on-disk dataset format: one HDF5 file per dataset, flat D4RL arrays, an episode index,
-JSON metadata and a sha256 of the data.
+JSON metadata, a sha256 of the data and a sha256 of the metadata.
 
 Layout (format version 1):
   /observations (N, d) float32, /actions (N, a) float32, /rewards (N,) float32,
   /terminals (N,) bool, /timeouts (N,) bool, /infos/<key> (N, ...),
   /episodes/{start,length,return,success,seed} (E,), /episodes/final_observations (E, d)
-  attrs: format_version, sha256, metadata (JSON)
+  attrs: format, format_version, sha256 (the arrays), metadata (JSON), metadata_sha256 (its text)
 Arrays are stored contiguous and uncompressed: a full load is one read per array and random
-row access stays fast (REFERENCE section 8). Writers write a temporary file, then rename.
+row access stays fast (gzip made loads about 20x slower). Writers write a temporary file, fsync
+it, then rename. The metadata checksum came after the first files were written: a file without
+it still loads, its metadata then checked only against the data (sha256, dims, counts).
 """
 
 from __future__ import annotations
@@ -23,9 +25,14 @@ import h5py
 import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.fsutil import atomic_path
 
 FORMAT_VERSION = 1
 FORMAT_NAME = "corl-bench-hdf5"
+METADATA_CHECKSUM_ATTR = "metadata_sha256"
+
+# what h5py and numpy raise on a damaged file (h5py raises RuntimeError for some header damage)
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, AttributeError, IndexError)
 
 
 class DatasetError(RuntimeError):
@@ -36,14 +43,44 @@ class DatasetNotFoundError(DatasetError, FileNotFoundError):
     """No dataset at the expected place; the message names the command that makes it."""
 
 
+class DatasetLockedError(DatasetError):
+    """Another process is writing this dataset (it holds the dataset's lock)."""
+
+
+def _known_task(name: Any) -> bool:
+    from corl_bench.tasks import list_tasks
+
+    return isinstance(name, str) and name in set(list_tasks())
+
+
 def rebuild_hint(metadata: dict[str, Any] | None, path: str | os.PathLike | None = None) -> str:
-    """The command that rebuilds a dataset (from its metadata when readable)."""
-    if metadata and metadata.get("task") and metadata.get("quality"):
-        return f"corl-collect --env {metadata['task']} --quality {metadata['quality']} --force"
-    if path is not None:
-        p = Path(path)
-        return f"corl-collect --env {p.parent.name} --quality {p.stem} --force"
-    return "corl-collect --env TASK --quality QUALITY --force"
+    """The `corl-collect` command that rebuilds a dataset, from its metadata when readable, else from
+    its place in the cache layout; `--out` names where it is when that is not the default cache."""
+    from corl_bench.data.cache import QUALITIES, datasets_dir
+
+    meta = metadata if isinstance(metadata, dict) else {}
+    p = Path(path) if path is not None else None
+    task, quality = meta.get("task"), meta.get("quality")
+    if not (_known_task(task) and quality in QUALITIES):
+        task = quality = None
+        if p is not None and _known_task(p.parent.name) and p.stem in QUALITIES:
+            task, quality = p.parent.name, p.stem
+    parts = ["corl-collect", "--env", task or "TASK", "--quality", quality or "QUALITY"]
+    for key in ("episodes", "seed"):
+        if task is not None and isinstance(meta.get(key), int) and not isinstance(meta.get(key), bool):
+            parts += [f"--{key}", str(meta[key])]
+    if p is not None:
+        if task is not None and p.parent.name == task and p.name == f"{quality}.hdf5":
+            root = p.parent.parent
+            try:
+                in_cache = root.resolve() == datasets_dir().resolve()
+            except OSError:
+                in_cache = False
+            if not in_cache:
+                parts += ["--out", str(root)]
+        else:
+            parts += ["--out", str(p)]
+    return " ".join(parts + ["--force"])
 
 
 def _digest_update(h: Any, name: str, arr: np.ndarray) -> None:
@@ -62,6 +99,12 @@ def data_checksum(arrays: dict[str, np.ndarray], episodes: dict[str, np.ndarray]
     return h.hexdigest()
 
 
+def metadata_checksum(text: str) -> str:
+    """sha256 of the stored metadata JSON text; the metadata holds the data sha256, so this binds
+    task, quality, dims, seeds and counts to the arrays."""
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def _canonical_arrays(ds: OfflineDataset) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     arrays = {"observations": ds.observations.astype(np.float32), "actions": ds.actions.astype(np.float32),
               "rewards": ds.rewards.astype(np.float32), "terminals": ds.terminals.astype(bool),
@@ -77,11 +120,14 @@ def _canonical_arrays(ds: OfflineDataset) -> tuple[dict[str, np.ndarray], dict[s
 
 
 def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> str:
-    """Write `ds` to `path` atomically (temporary file, fsync, rename); returns the sha256."""
+    """Write `ds` to `path` atomically (temporary file, fsync, rename); returns the data sha256.
+
+    An `OSError` (full disk, read-only directory) names `path` and leaves an existing file there
+    untouched.
+    """
     from corl_bench import __version__
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays, episodes = _canonical_arrays(ds)
     digest = data_checksum(arrays, episodes)
     meta = dict(ds.metadata)
@@ -90,8 +136,8 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
                  "episodes": ds.num_episodes, "transitions": ds.num_transitions,
                  "obs_dim": ds.obs_dim, "act_dim": ds.act_dim, "sha256": digest})
     meta.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    text = json.dumps(meta, default=_json_default)
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for k, v in arrays.items():
                 f.create_dataset(k, data=v)
@@ -101,13 +147,8 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
             f.attrs["format"] = FORMAT_NAME
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["sha256"] = digest
-            f.attrs["metadata"] = json.dumps(meta, default=_json_default)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+            f.attrs["metadata"] = text
+            f.attrs[METADATA_CHECKSUM_ATTR] = metadata_checksum(text)
     return digest
 
 
@@ -121,21 +162,78 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(o)}")
 
 
+def _text(value: Any) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def _header(f: h5py.File) -> tuple[dict[str, Any] | None, str | None, bool | None]:
+    """(metadata, its text, whether its checksum matches: None when the file has no metadata checksum)."""
+    if "metadata" not in f.attrs:
+        return None, None, None
+    text = _text(f.attrs["metadata"])
+    meta = json.loads(text)
+    if not isinstance(meta, dict):
+        raise ValueError("the metadata is not a JSON object")
+    if METADATA_CHECKSUM_ATTR not in f.attrs:
+        return meta, text, None
+    return meta, text, _text(f.attrs[METADATA_CHECKSUM_ATTR]) == metadata_checksum(text)
+
+
+def _metadata_problem(meta: dict[str, Any] | None, meta_ok: bool | None, stored: str) -> str | None:
+    """Why the metadata cannot be trusted, or None."""
+    if meta is None:
+        return "it has no metadata"
+    if meta_ok is False:
+        return "its metadata fails its checksum (the metadata block was altered or damaged)"
+    if meta.get("sha256") != stored:
+        return (f"its metadata names data sha256 {str(meta.get('sha256'))[:12]}..., the file's is {stored[:12]}... "
+                "(the metadata block was altered or damaged)")
+    return None
+
+
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
-    """The metadata of a dataset file, without reading its arrays."""
+    """The metadata of a dataset file, without reading its arrays (its checksum is checked)."""
     path = Path(path)
     if not path.exists():
         raise DatasetNotFoundError(f"no dataset file at {path}")
+    meta = None
     try:
         with h5py.File(path, "r") as f:
-            return json.loads(f.attrs["metadata"])
-    except (OSError, KeyError, ValueError) as exc:
+            meta, _text_unused, meta_ok = _header(f)
+            stored = _text(f.attrs["sha256"]) if "sha256" in f.attrs else ""
+    except _READ_ERRORS as exc:
         raise DatasetError(f"{path} is not a readable corl-bench dataset ({exc}); rebuild it with: "
-                           f"{rebuild_hint(None, path)}") from exc
+                           f"{rebuild_hint(meta, path)}") from exc
+    problem = _metadata_problem(meta, meta_ok, stored)
+    if problem:
+        raise DatasetError(f"{path}: {problem}; rebuild it with: {rebuild_hint(None, path)}")
+    assert meta is not None
+    return meta
 
 
-def read_dataset(path: str | os.PathLike, verify: bool = True) -> OfflineDataset:
-    """Load a dataset file; checks the format version and (with `verify`) the sha256.
+def _counts_problem(meta: dict[str, Any], ds: OfflineDataset) -> str | None:
+    for key, actual in (("episodes", ds.num_episodes), ("transitions", ds.num_transitions),
+                        ("obs_dim", ds.obs_dim), ("act_dim", ds.act_dim)):
+        if key in meta and meta[key] != actual:
+            return f"its metadata says {key} {meta[key]!r}, the data has {actual}"
+    return None
+
+
+def check_identity(ds: OfflineDataset, task: str | None, quality: str | None) -> None:
+    """Refuse a dataset whose metadata names another task or quality than the one asked for."""
+    meta = ds.metadata
+    have_t, have_q = meta.get("task"), meta.get("quality")
+    if (task is not None and have_t not in (None, task)) or (quality is not None and have_q not in (None, quality)):
+        raise DatasetError(f"{ds.path} holds {have_t}/{have_q}, not {task or have_t}/{quality or have_q} (by its "
+                           f"metadata): it is in the wrong place. Rebuild it with: "
+                           f"{rebuild_hint({'task': task, 'quality': quality}, ds.path)}")
+
+
+def read_dataset(path: str | os.PathLike, verify: bool = True, *, task: str | None = None,
+                 quality: str | None = None) -> OfflineDataset:
+    """Load a dataset file; checks the format version and (with `verify`) the data and metadata
+    checksums and that the metadata's counts and dims are the data's. `task`/`quality`, when given,
+    must be the ones the metadata names.
 
     A truncated, altered or foreign file raises `DatasetError` naming the file and the command
     that rebuilds it; nothing partially read is returned.
@@ -146,7 +244,7 @@ def read_dataset(path: str | os.PathLike, verify: bool = True) -> OfflineDataset
     meta: dict[str, Any] | None = None
     try:
         with h5py.File(path, "r") as f:
-            meta = json.loads(f.attrs["metadata"]) if "metadata" in f.attrs else None
+            meta, _text_unused, meta_ok = _header(f)
             fmt, version = f.attrs.get("format"), f.attrs.get("format_version")
             if fmt != FORMAT_NAME:
                 raise DatasetError(f"{path} is not a corl-bench dataset (format {fmt!r}); import foreign "
@@ -154,14 +252,14 @@ def read_dataset(path: str | os.PathLike, verify: bool = True) -> OfflineDataset
             if int(version) != FORMAT_VERSION:
                 raise DatasetError(f"{path} has format version {version}, this corl-bench reads version "
                                    f"{FORMAT_VERSION}; rebuild it with: {rebuild_hint(meta, path)}")
-            stored = str(f.attrs["sha256"])
+            stored = _text(f.attrs["sha256"])
             arrays = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
             if "infos" in f:
                 arrays.update({f"infos/{k}": f["infos"][k][()] for k in f["infos"]})
             episodes = {k: f["episodes"][k][()] for k in f["episodes"]}
     except DatasetError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as exc:
+    except _READ_ERRORS as exc:
         raise DatasetError(f"{path} is corrupted or truncated ({exc}); rebuild it with: "
                            f"{rebuild_hint(meta, path)}") from exc
     if verify:
@@ -169,10 +267,20 @@ def read_dataset(path: str | os.PathLike, verify: bool = True) -> OfflineDataset
         if actual != stored:
             raise DatasetError(f"{path} failed its checksum (stored sha256 {stored[:12]}..., data {actual[:12]}...): "
                                f"the file was altered or damaged. Rebuild it with: {rebuild_hint(meta, path)}")
+        problem = _metadata_problem(meta, meta_ok, stored)
+        if problem:
+            raise DatasetError(f"{path}: {problem}. Rebuild it with: {rebuild_hint(None, path)}")
     try:
-        return OfflineDataset(arrays, episodes, meta, path=str(path))
-    except ValueError as exc:
+        ds = OfflineDataset(arrays, episodes, meta, path=str(path))
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
         raise DatasetError(f"{path} is inconsistent ({exc}); rebuild it with: {rebuild_hint(meta, path)}") from exc
+    if verify:
+        problem = _counts_problem(ds.metadata, ds)
+        if problem:
+            raise DatasetError(f"{path}: {problem}. Rebuild it with: {rebuild_hint(None, path)}")
+    ds.metadata_checksummed = bool(meta_ok)
+    check_identity(ds, task, quality)
+    return ds
 
 
 def verify_dataset(path: str | os.PathLike) -> dict[str, Any]:

@@ -1,0 +1,139 @@
+"""Filesystem helpers shared by the writers: atomic writes (write, fsync, rename), unique temporary
+names, removal of temporaries left by killed processes, and OS errors as one line.
+
+A temporary is named `.<name>.<pid>.<token>.tmp[<suffix>]` beside its target, so two writers never
+share one and a later run can tell whose it was (and whether that process is still alive).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import re
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "describe_os_error", "pid_alive",
+           "remove_stale_temporaries", "temp_path"]
+
+
+def temp_path(path: str | os.PathLike, suffix: str = "") -> Path:
+    """A fresh temporary name beside `path`, unique to this process and call."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp{suffix}")
+
+
+def _named(exc: OSError, path: Path) -> OSError:
+    """The same error (same errno, hence the same OSError subclass) naming `path`, not a temporary."""
+    out = OSError(exc.errno, exc.strerror or str(exc), str(path))
+    out.__cause__ = exc
+    return out
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a rename durable; not every filesystem can fsync a directory, which is then skipped."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+    """Yield a temporary path beside `path`; when the block succeeds the file is fsynced and renamed
+    onto `path`, otherwise it is removed. An `OSError` (full disk, read-only directory) is re-raised
+    naming `path`; `path` itself is untouched unless the rename happens."""
+    path = Path(path)
+    tmp = temp_path(path, suffix) if not suffix else path.with_name(
+        f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp
+        _fsync_file(tmp)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except OSError as exc:
+        raise _named(exc, path) from exc
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically (temporary file, fsync, rename)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write `text` (UTF-8) to `path` atomically (temporary file, fsync, rename)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this machine (a zombie counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+_TMP_RE = re.compile(r"^\.(?P<name>.+?)(?:\.(?P<pid>\d+))?(?:\.[0-9a-f]{8})?\.tmp(?:\.[A-Za-z0-9]+)?$")
+
+
+def remove_stale_temporaries(directory: str | os.PathLike, *, names: tuple[str, ...] | None = None,
+                             only_dead: bool = True) -> list[Path]:
+    """Remove temporaries in `directory` (of the targets `names`, default all) left by killed writers.
+
+    With `only_dead` a temporary is removed only if the process that made it is gone; pass
+    `only_dead=False` when holding the lock of every target concerned (no one else can be writing).
+    Returns the paths removed; files that cannot be removed are left alone.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    stems = None if names is None else {Path(n).name for n in names} | {Path(n).stem for n in names}
+    removed = []
+    for p in directory.iterdir():
+        m = _TMP_RE.match(p.name)
+        if not m or not p.is_file() or p.is_symlink():
+            continue
+        if stems is not None and m.group("name") not in stems:
+            continue
+        pid = int(m.group("pid")) if m.group("pid") else None
+        if only_dead and (pid is None or pid == os.getpid() or pid_alive(pid)):
+            continue
+        if pid == os.getpid():
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    return removed
+
+
+def describe_os_error(exc: OSError) -> str:
+    """`PATH: cause` in one line (the errno's text, e.g. 'No space left on device')."""
+    cause = exc.strerror or (errno.errorcode.get(exc.errno or -1) if exc.errno else None) or str(exc)
+    where = exc.filename if exc.filename is not None else None
+    return f"{where}: {cause}" if where else str(cause)
