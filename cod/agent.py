@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -53,7 +54,7 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from cod.diffusion import GaussianDiffusion
+from cod.diffusion import PREDICTIONS, GaussianDiffusion
 from cod.unet import TemporalUnet
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
@@ -79,6 +80,8 @@ class CoDConfig:
     dim: int = doc_field(128, "U-Net base width and embedding size")
     dim_mults: tuple[int, ...] = doc_field((1, 4, 8), "U-Net width multipliers per level")
     diffusion_steps: int = doc_field(200, "K, the number of diffusion steps (cosine schedule)")
+    prediction: str = doc_field("eps", "what the U-Net predicts: 'eps' (the noise, the paper's) or 'x0' (the "
+                                "clean window, Diffuser's predict_epsilon=False); loss and samplers follow it")
     cond_dropout: float = doc_field(0.25, "probability of dropping the condition in training")
     guidance: float = doc_field(1.2, "classifier-free guidance weight w at sampling")
     sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
@@ -103,6 +106,8 @@ class CoDConfig:
     def validate(self) -> None:
         if self.condition not in ("task", "return"):
             raise ValueError(f"condition must be 'task' or 'return', got {self.condition!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
         if self.multitask and self.lora:
@@ -119,6 +124,20 @@ class CoDConfig:
             raise ValueError(f"rehearsal_where must be random, head or tail, got {self.rehearsal_where!r}")
         if self.lora and self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
+
+
+class NarrowNetworkWarning(UserWarning):
+    """The U-Net's base width is below the window's channel count (a floor on the loss)."""
+
+
+def check_width(dim: int, transition_dim: int) -> None:
+    """Warn when the U-Net is narrower than the transition: its full-resolution path is `dim`
+    channels wide and the first level has no skip around it, so `transition_dim` channels of noise
+    must pass through `dim`, a hard floor on the loss (measured: dim 32 on Meta-World's 43)."""
+    if dim < transition_dim:
+        warnings.warn(f"CoD U-Net width dim={dim} is below the window's {transition_dim} channels "
+                      f"(observation + action): the network cannot fit the data; set dim >= {transition_dim} "
+                      "(e.g. --set dim=64)", NarrowNetworkWarning, stacklevel=3)
 
 
 def _paper() -> CoDConfig:
@@ -153,6 +172,7 @@ class CoD(Algorithm):
         self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
         transition_dim, diffusion_obs, diffusion_act, self.cond_in = self._network_widths()
+        check_width(config.dim, transition_dim)
         s_np, s_train, s_sample, s_init = np.random.SeedSequence(seed).generate_state(4)
         self.rng = np.random.default_rng(int(s_np))
         self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))
@@ -165,10 +185,10 @@ class CoD(Algorithm):
                 net.add_lora(self.num_tasks - 1, config.lora_rank)
         self.net = net.to(self.dev)
         self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
-        self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act,
-                                           config.diffusion_steps).to(self.dev)
+        self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act, config.diffusion_steps,
+                                           config.prediction).to(self.dev)
         self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
-                                               config.diffusion_steps).to(self.dev)
+                                               config.diffusion_steps, config.prediction).to(self.dev)
 
         self.conditions = np.asarray(info.conditions, np.float32)
         self.action_low = np.asarray(info.action_low, np.float32)

@@ -7,6 +7,14 @@ guidance `eps_u + w (eps_c - eps_u)` with the conditional and unconditional pass
 one batched forward, and two samplers: ancestral DDPM over all K steps, and DDIM on a strided
 grid (t = K - stride, ..., stride, 0) with configurable eta (eta = 1 in the authors' code).
 
+Two parameterizations of the network's output (`prediction`): "eps" (the paper's: the network
+predicts the noise, the loss is the MSE on the noise) and "x0" (the network predicts the clean
+window, the loss is the MSE on the window; Diffuser's `predict_epsilon=False`). Both samplers work
+from the pair (x0 estimate, eps estimate), derived from either output by the identity
+`x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) eps`, so the two modes share one sampler. Guidance combines
+the raw outputs, `out_u + w (out_c - out_u)`: the identity is affine in the output with weights
+summing to one, so guiding x0 and guiding eps give the same update.
+
 Written for this project from the paper and the authors' code's description; no code was copied.
 Deviations from the authors' code:
 - No clamping of every channel to the normalized action range after each step (a defect there).
@@ -52,12 +60,20 @@ def inpaint(x: torch.Tensor, first_obs: torch.Tensor) -> torch.Tensor:
     return x
 
 
-class GaussianDiffusion(nn.Module):
-    """Schedule buffers, the training loss and the samplers around a noise-prediction `model`."""
+PREDICTIONS = ("eps", "x0")
 
-    def __init__(self, model: nn.Module, obs_dim: int, act_dim: int, num_steps: int = 200) -> None:
+
+class GaussianDiffusion(nn.Module):
+    """Schedule buffers, the training loss and the samplers around a `model` that predicts the
+    noise (`prediction="eps"`) or the clean window (`prediction="x0"`)."""
+
+    def __init__(self, model: nn.Module, obs_dim: int, act_dim: int, num_steps: int = 200,
+                 prediction: str = "eps") -> None:
         super().__init__()
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.model = model
+        self.prediction = prediction
         self.obs_dim, self.act_dim, self.num_steps = obs_dim, act_dim, num_steps
         betas = cosine_betas(num_steps)
         alphas = 1.0 - betas
@@ -80,31 +96,42 @@ class GaussianDiffusion(nn.Module):
     # ------------------------------------------------------------- training
     def loss(self, x0: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor,
              generator: torch.Generator, slots: torch.Tensor | None = None) -> torch.Tensor:
-        """MSE between the predicted and the true noise of x0 [B, H, D] at random timesteps."""
+        """MSE between the prediction and its target (the noise, or x0 itself) at random timesteps."""
         b = x0.shape[0]
         t = torch.randint(0, self.num_steps, (b,), device=x0.device, generator=generator)
         noise = torch.randn(x0.shape, device=x0.device, generator=generator, dtype=x0.dtype)
         xt = self.sqrt_ab[t][:, None, None] * x0 + self.sqrt_1m_ab[t][:, None, None] * noise
         xt = inpaint(xt, x0[:, 0, : self.obs_dim])
-        eps = self.model(xt, t, cond, cond_mask, slots).float()
+        out = self.model(xt, t, cond, cond_mask, slots).float()
+        target = noise if self.prediction == "eps" else x0
         weight = torch.ones_like(x0[0])
         weight[0, : self.obs_dim] = 0.0
-        return ((eps - noise) ** 2 * weight).sum() / (weight.sum() * b)
+        return ((out - target) ** 2 * weight).sum() / (weight.sum() * b)
 
     # ------------------------------------------------------------- sampling
-    def guided_eps(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, guidance: float,
-                   slots: torch.Tensor | None = None) -> torch.Tensor:
-        """eps_u + w (eps_c - eps_u), both passes in one forward of a 2B batch."""
+    def guided_output(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, guidance: float,
+                      slots: torch.Tensor | None = None) -> torch.Tensor:
+        """out_u + w (out_c - out_u) of the network (eps or x0), both passes in one 2B forward;
+        w = 1 (conditional only) and w = 0 (unconditional only) need one pass and make one."""
         b = x.shape[0]
         ones = torch.ones(b, device=x.device)
+        if guidance in (0.0, 1.0):
+            return self.model(x, t, cond, ones * guidance, slots).float()
         out = self.model(torch.cat([x, x]), torch.cat([t, t]), torch.cat([cond, cond]),
                          torch.cat([ones, torch.zeros_like(ones)]),
                          None if slots is None else torch.cat([slots, slots])).float()
-        eps_c, eps_u = out[:b], out[b:]
-        return eps_u + guidance * (eps_c - eps_u)
+        out_c, out_u = out[:b], out[b:]
+        return out_u + guidance * (out_c - out_u)
 
-    def _x0(self, x: torch.Tensor, t: int, eps: torch.Tensor) -> torch.Tensor:
-        return (x - self.sqrt_1m_ab[t] * eps) / self.sqrt_ab[t]
+    def x0_eps(self, x: torch.Tensor, t: int, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x0 estimate, eps estimate) of x_t at step `t` from the network output `out`."""
+        if self.prediction == "eps":
+            return (x - self.sqrt_1m_ab[t] * out) / self.sqrt_ab[t], out
+        return out, self.eps_from_x0(x, t, out)
+
+    def eps_from_x0(self, x: torch.Tensor, t: int, x0: torch.Tensor) -> torch.Tensor:
+        """The noise that takes `x0` to `x` at step `t` (the forward process solved for eps)."""
+        return (x - self.sqrt_ab[t] * x0) / self.sqrt_1m_ab[t]
 
     @torch.no_grad()
     def sample(self, first_obs: torch.Tensor, cond: torch.Tensor, horizon: int, generator: torch.Generator,
@@ -130,11 +157,11 @@ class GaussianDiffusion(nn.Module):
             t = int(t)
             tt = torch.full((b,), t, device=dev, dtype=torch.long)
             with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=autocast):
-                eps = self.guided_eps(x, tt, cond, guidance, slots)
-            x0 = self._x0(x, t, eps)
+                out = self.guided_output(x, tt, cond, guidance, slots)
+            x0, eps = self.x0_eps(x, t, out)
             if x0_low is not None and x0_high is not None:
                 x0 = torch.maximum(torch.minimum(x0, x0_high[:, None, :]), x0_low[:, None, :])
-                eps = (x - self.sqrt_ab[t] * x0) / self.sqrt_1m_ab[t]
+                eps = self.eps_from_x0(x, t, x0)
             if sampler == "ddpm":
                 mean = self.post_mean_c0[t] * x0 + self.post_mean_ct[t] * x
                 if t > 0:

@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
 import torch
 
-from cod.agent import CoD, CoDConfig
+from cod.agent import CoD, CoDConfig, NarrowNetworkWarning
 from cod.diffusion import GaussianDiffusion, cosine_betas, ddim_grid
 from cod.unet import TemporalUnet
 from corl_bench.algorithms import StreamInfo, get_algorithm
@@ -127,12 +128,46 @@ def test_guidance_is_one_batched_pass_and_weight_one_is_conditional():
         uncond = rec.inner(x, t, c, torch.zeros(3))
         assert not torch.allclose(cond, uncond, atol=1e-4)
         rec.inputs.clear()
-        g1 = diff.guided_eps(x, t, c, 1.0)
-        assert len(rec.inputs) == 1 and rec.inputs[0].shape[0] == 6
+        g12 = diff.guided_output(x, t, c, 1.2)
+        assert len(rec.inputs) == 1 and rec.inputs[0].shape[0] == 6  # both passes in one forward
+        torch.testing.assert_close(g12, uncond + 1.2 * (cond - uncond), atol=1e-5, rtol=1e-5)
+        rec.inputs.clear()
+        g1 = diff.guided_output(x, t, c, 1.0)
+        assert len(rec.inputs) == 1 and rec.inputs[0].shape[0] == 3  # w = 1 needs the conditional pass only
         torch.testing.assert_close(g1, cond, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(diff.guided_eps(x, t, c, 0.0), uncond, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(diff.guided_eps(x, t, c, 1.2), uncond + 1.2 * (cond - uncond),
-                                   atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(diff.guided_output(x, t, c, 0.0), uncond, atol=1e-5, rtol=1e-5)
+
+
+def test_eps_and_x0_modes_agree_on_the_forward_identity():
+    """x_t = sqrt(ab) x0 + sqrt(1 - ab) eps: an eps-model that outputs the true noise and an
+    x0-model that outputs the true window give the same (x0, eps) pair at every step."""
+    torch.manual_seed(0)
+    net = TemporalUnet(OBS + ACT, 2, dim=8, dim_mults=(1, 2))
+    de, dx = GaussianDiffusion(net, OBS, ACT, 20, "eps"), GaussianDiffusion(net, OBS, ACT, 20, "x0")
+    x0, noise = torch.randn(4, 8, OBS + ACT), torch.randn(4, 8, OBS + ACT)
+    for t in (0, 7, 19):
+        xt = de.sqrt_ab[t] * x0 + de.sqrt_1m_ab[t] * noise
+        x0_e, eps_e = de.x0_eps(xt, t, noise)
+        x0_x, eps_x = dx.x0_eps(xt, t, x0)
+        torch.testing.assert_close(x0_e, x0, atol=2e-3, rtol=1e-3)
+        torch.testing.assert_close(eps_x, noise, atol=2e-3, rtol=1e-3)
+        torch.testing.assert_close(x0_e, x0_x, atol=2e-3, rtol=1e-3)
+    with pytest.raises(ValueError, match="prediction"):
+        GaussianDiffusion(net, OBS, ACT, 20, "v")
+
+
+def test_x0_loss_targets_the_window_not_the_noise():
+    """With prediction='x0' a network that outputs the clean window has zero loss; with 'eps' it does not."""
+    x0 = torch.randn(4, 8, OBS + ACT)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t, cond, mask=None, slots=None):
+            return x0
+
+    gen = torch.Generator().manual_seed(0)
+    ones = torch.ones(4)
+    assert float(GaussianDiffusion(Oracle(), OBS, ACT, 20, "x0").loss(x0, torch.zeros(4, 1), ones, gen)) == 0.0
+    assert float(GaussianDiffusion(Oracle(), OBS, ACT, 20, "eps").loss(x0, torch.zeros(4, 1), ones, gen)) > 0.5
 
 
 def test_ddpm_equals_ddim_eta_one_on_the_full_grid():
@@ -163,7 +198,8 @@ def test_no_clamping_of_states_to_the_action_range():
     assert free.abs().max() > 6.0  # without bounds nothing is clipped at all
 
 
-def test_loss_falls_and_samples_reproduce_a_tiny_datasets_windows():
+@pytest.mark.parametrize("prediction,sampler", [("eps", "ddpm"), ("x0", "ddpm"), ("x0", "ddim")])
+def test_loss_falls_and_samples_reproduce_a_tiny_datasets_windows(prediction, sampler):
     horizon, steps = 8, np.arange(8)
     wins = []
     for k in range(2):  # two windows, told apart by their first state
@@ -173,7 +209,8 @@ def test_loss_falls_and_samples_reproduce_a_tiny_datasets_windows():
         wins.append(np.concatenate([obs, act], -1))
     X = torch.tensor(np.stack(wins), dtype=torch.float32)
     torch.manual_seed(0)
-    diff = GaussianDiffusion(TemporalUnet(OBS + ACT, 1, dim=32, dim_mults=(1,)), OBS, ACT, num_steps=20)
+    diff = GaussianDiffusion(TemporalUnet(OBS + ACT, 1, dim=32, dim_mults=(1,)), OBS, ACT, num_steps=20,
+                             prediction=prediction)
     opt = torch.optim.Adam(diff.model.parameters(), 3e-3)
     gen = torch.Generator().manual_seed(0)
     lo = X.reshape(-1, OBS + ACT).min(0).values.expand(16, -1)
@@ -181,8 +218,8 @@ def test_loss_falls_and_samples_reproduce_a_tiny_datasets_windows():
     first, target = X[:, 0, :OBS].repeat(8, 1), X.repeat(8, 1, 1)
 
     def sample_error() -> float:
-        out = diff.sample(first, torch.zeros(16, 1), horizon, gen, guidance=1.0, sampler="ddpm",
-                          x0_low=lo, x0_high=hi)
+        out = diff.sample(first, torch.zeros(16, 1), horizon, gen, guidance=1.0, sampler=sampler, steps=5,
+                          eta=0.0, x0_low=lo, x0_high=hi)
         return float((out - target).abs().mean())
 
     before = sample_error()
@@ -391,6 +428,17 @@ def test_presets_and_registry_variants():
         CoD(make_info(2), tiny(horizon=6, dim_mults=(1, 2, 4)))
     with pytest.raises(ValueError):
         CoD(make_info(2), tiny(multitask=True, lora=True))
+    with pytest.raises(ValueError, match="prediction"):
+        CoD(make_info(2), tiny(prediction="noise"))
+
+
+def test_a_unet_narrower_than_the_transition_warns_and_names_the_fix():
+    info = make_info(2, obs_dim=39, act_dim=4)
+    with pytest.warns(NarrowNetworkWarning, match="dim=32 is below the window's 43 channels.*dim=64"):
+        CoD(info, tiny(dim=32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NarrowNetworkWarning)
+        CoD(info, tiny(dim=48))
 
 
 def test_lora_routes_each_row_through_its_own_adapter():
