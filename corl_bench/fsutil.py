@@ -134,6 +134,7 @@ def remove_stale_temporaries(directory: str | os.PathLike, *, names: tuple[str, 
 
 def describe_os_error(exc: OSError) -> str:
     """`PATH: cause` in one line (the errno's text, e.g. 'No space left on device')."""
-    cause = exc.strerror or (errno.errorcode.get(exc.errno or -1) if exc.errno else None) or str(exc)
-    where = exc.filename if exc.filename is not None else None
-    return f"{where}: {cause}" if where else str(cause)
+    cause = exc.strerror or (errno.errorcode.get(exc.errno or -1) if exc.errno else None)
+    if not cause:
+        cause = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return f"{exc.filename}: {cause}" if exc.filename is not None else str(cause)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import shutil
 import time
@@ -30,6 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from corl_bench.fsutil import atomic_path, atomic_write_text, remove_stale_temporaries
 from corl_bench.tasks import TaskSpec, get_task
 
 log = logging.getLogger(__name__)
@@ -99,9 +99,9 @@ def list_checkpoints(sac_dir: Path) -> list[tuple[int, Path]]:
 
 
 def _atomic_save(save: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    save(tmp)
-    os.replace(tmp, path)
+    """`save(tmp)` (SB3 keeps the suffix it is given), then fsync and rename onto `path`."""
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        save(tmp)
 
 
 def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, progress: bool, info: dict):
@@ -142,7 +142,7 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             _atomic_save(self.model.save, ck)
             if save_buffer:
                 _atomic_save(self.model.save_replay_buffer, sac_dir / "replay_buffer.pkl")
-                (sac_dir / "replay_buffer.step").write_text(str(n))
+                atomic_write_text(sac_dir / "replay_buffer.step", str(n))
             info["steps_done"] = n
             info["wall_seconds"] = info.get("wall_seconds_before", 0.0) + time.time() - self.t0
             _write_json(sac_dir / "train.json", info)
@@ -155,9 +155,8 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    """Write a JSON record atomically (unique temporary, fsync, rename)."""
+    atomic_write_text(path, json.dumps(obj, indent=1))
 
 
 def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEPS, seed: int = 0,
@@ -183,6 +182,8 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             log.info("SAC of %s already trained (%d steps): %s", names, done["steps_done"], final)
             return sac_dir
     sac_dir.mkdir(parents=True, exist_ok=True)
+    for d in (sac_dir, sac_dir / "checkpoints"):  # left by a killed training
+        remove_stale_temporaries(d, only_dead=True)
     torch.set_num_threads(1)
     specs = [get_task(n) for n in names]
     env = specs[0].make_env(seed) if len(specs) == 1 else MultiTaskEnv(specs, seed)

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
-from corl_bench.data.format import read_dataset
+from corl_bench.data.format import DatasetError, read_dataset
+from corl_bench.fsutil import atomic_write_text
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "corl-bench-manifest"
@@ -244,18 +245,23 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
 
 
 def write_manifest(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
+    """Write `manifest.json` (per dataset: file, card, sha256 of data and bytes, counts) atomically."""
     path = Path(out_dir) / MANIFEST_NAME
     doc = {"format": MANIFEST_FORMAT, "version": 1, "datasets": dict(sorted(entries.items()))}
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
     return path
 
 
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
-    doc = json.loads(Path(path).read_text())
-    if doc.get("format") != MANIFEST_FORMAT:
-        raise ValueError(f"{path} is not a corl-bench manifest")
+    """A manifest's JSON; one that is not JSON or not a corl-bench manifest raises `DatasetError`."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path} is not a readable manifest ({type(exc).__name__}: {str(exc)[:120]})") from exc
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT:
+        raise DatasetError(f"{path} is not a corl-bench manifest (no \"format\": \"{MANIFEST_FORMAT}\")")
+    if not isinstance(doc.get("datasets"), dict):
+        raise DatasetError(f"{path} is not a corl-bench manifest (no 'datasets' table)")
     return doc
 
 
@@ -375,7 +381,12 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
                   ""]
     lines += ["## Files", "", "- `<task>/<quality>.hdf5`: the data (on the Hub; not in git)",
               "- `<task>/<quality>.md`, `<task>/<quality>_returns.png`: card and return histogram",
-              "- `manifest.json`: sha256 of the data (as stored in the file) and of the file bytes", ""]
+              "- `manifest.json`: sha256 of the data (as stored in the file) and of the file bytes", "",
+              "`corl-data pull` refuses a manifest whose names are not known `task/quality` pairs with "
+              "files `<task>/<quality>.hdf5` and `.md`. The `.policy.zip` files are provenance: "
+              "stable-baselines3 loads them (and replay buffers) with pickle, which can run code, so never "
+              "load a policy file that came from a pull, and keep a datasets root unwritable by other "
+              "users.", ""]
     path = out_dir / "README.md"
     DatasetCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)).save(path)
     return path

@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 from corl_bench.data.cache import QUALITIES, dataset_path, datasets_dir, list_cached
-from corl_bench.data.format import DatasetError, read_metadata, verify_dataset
+from corl_bench.data.format import DatasetError, read_dataset, read_metadata
 
 EPILOG = """\
 examples:
@@ -111,8 +111,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
     bad = 0
     for p in paths:
         try:
-            meta = verify_dataset(p)
-            print(f"ok   {p}  sha256 {meta['sha256'][:16]}  {meta['episodes']} episodes")
+            ds = read_dataset(p, verify=True)
+            meta = ds.metadata
+            note = "" if ds.metadata_checksummed else "  (metadata without a checksum: written by an older corl-bench)"
+            print(f"ok   {p}  sha256 {meta['sha256'][:16]}  {meta['episodes']} episodes{note}")
         except DatasetError as exc:
             bad += 1
             print(f"FAIL {p}: {exc}", file=sys.stderr)
@@ -233,12 +235,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from corl_bench.fsutil import describe_os_error
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args))
     except KeyError as exc:  # unknown task names (with suggestions)
         print(f"corl-data: {exc}", file=sys.stderr)
         return 2
+    except DatasetError as exc:
+        print(f"corl-data: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # e.g. a source that is not hf://ORG/REPO
+        print(f"corl-data: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a read-only or full disk, a Hub that cannot be reached
+        print(f"corl-data: {describe_os_error(exc)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -104,7 +104,7 @@ def import_cod_pickle(path: str | os.PathLike, *, trusted: bool = False, task: s
     refuses unless `trusted=True` (only for files whose origin you trust)."""
     if not trusted:
         raise PermissionError(f"refusing to unpickle {path}: pickle files can run arbitrary code. "
-                              "Pass trusted=True (CLI: --trusted) only for a file whose origin you trust.")
+                              "Pass trusted=True to import_cod_pickle only for a file whose origin you trust.")
     with open(path, "rb") as f:
         obj = pickle.load(f)  # noqa: S301 - guarded by `trusted`
     if isinstance(obj, dict) and "observations" in obj:

@@ -18,16 +18,17 @@ def load_dataset(task: str, quality: str = "expert", *, root: str | os.PathLike 
 
     `path` reads one file directly; `source="hf://org/repo"` downloads from the Hugging Face Hub
     into the cache first (checksum-verified); otherwise the local cache (`CORL_BENCH_HOME`) is used.
-    A missing dataset raises an error naming the `corl-collect` command that makes it.
+    A missing dataset raises an error naming the `corl-collect` command that makes it; a file whose
+    metadata names another task (or, from the cache or a Hub, quality) is refused (`DatasetError`).
     """
-    if path is not None:
-        return read_dataset(path, verify=verify)
     name = get_task(task).name
+    if path is not None:
+        return read_dataset(path, verify=verify, task=name)  # quality has a default: not checked for a path
     if source is not None:
         from corl_bench.data.hub import pull_dataset
 
         file = pull_dataset(source, name, quality, root=root)
-        return read_dataset(file, verify=verify)
+        return read_dataset(file, verify=verify, task=name, quality=quality)
     file = dataset_path(name, quality, root)
     if not Path(file).exists():
         root_opt = f" --out {root}" if root is not None else ""
@@ -35,4 +36,4 @@ def load_dataset(task: str, quality: str = "expert", *, root: str | os.PathLike 
             f"no {quality} dataset of {name} in {file.parent.parent}. Make it with:\n"
             f"    corl-collect --env {name} --quality {quality}{root_opt}\n"
             f"(or pull a published one: corl-data pull hf://ORG/REPO --env {name} --quality {quality})")
-    return read_dataset(file, verify=verify)
+    return read_dataset(file, verify=verify, task=name, quality=quality)
