@@ -12,9 +12,17 @@ The evaluation matrix
 The matrix is *positional*: a task that appears twice in a stream (CW20 = CW10 twice) is two
 columns, and every metric is per stream position. Nothing here looks at task names.
 
-Row 0 is never needed by the paper's metrics (the t-DGR convention sets p_0(-1) = 0, and
-p_i(i - 1) for i > 0 sits in row i), so it may hold NaN when the "before" evaluation was skipped.
-Rows 1..I must be finite.
+Row 0 (before any training) may hold NaN when that evaluation was skipped. Rows 1..I must be
+finite.
+
+p_i(start)
+----------
+The paper's forward transfer needs p_i at the start of position i's training: evaluated after
+`begin_task(i)` (data attached, normalizer fitted) and before the first update. The harness
+measures it for every position (`start_eval.parquet`) and passes it as `start`. Without it the
+matrix's R[i, i] (evaluated before `begin_task(i)`, i.e. without task i's normalizer) stands in.
+`ft_p0="zero"` applies t-DGR's convention p_0(start) := 0; the default `"measured"` uses the
+measured value, as the paper's text says.
 
 Two forward-transfer definitions
 --------------------------------
@@ -35,6 +43,12 @@ import numpy as np
 AUC_REF = 0.5
 
 METRIC_KINDS = ("success", "return")
+
+#: Conventions for p_0(start) in the paper's FT: the measured value, or t-DGR's p_0 := 0.
+FT_P0 = ("measured", "zero")
+
+#: Continual World's performance and forgetting average the last this many logged evaluations.
+CW_LAST = 5
 
 
 # ----------------------------------------------------------------------------- the matrix
@@ -80,29 +94,49 @@ def forgetting(R: Any) -> float:
     return float(forgetting_per_task(R).mean())
 
 
-def forward_transfer_per_task(R: Any) -> np.ndarray:
-    """The paper's FT_i = (AUC_i - 0.5) / (1 - 0.5), AUC_i = (p_i(i - 1) + p_i(i)) / 2.
+def start_values(R: Any, start: Any = None, ft_p0: str = "measured") -> np.ndarray:
+    """p_i(start) for every position: `start` (the harness's evaluation after `begin_task(i)`,
+    before the first update) or, without it, the matrix's R[i, i]; `ft_p0="zero"` sets p_0 := 0
+    (t-DGR's convention). ValueError when a needed value is missing."""
+    if ft_p0 not in FT_P0:
+        raise ValueError(f"ft_p0 must be one of {FT_P0}; got {ft_p0!r}")
+    M = check_matrix(R)
+    idx = np.arange(M.shape[1])
+    if start is None:
+        s = M[idx, idx].copy()
+    else:
+        s = np.array(start, dtype=np.float64).reshape(-1)
+        if s.shape != (M.shape[1],):
+            raise ValueError(f"start needs one value per position ({M.shape[1]}); got shape {s.shape}")
+    if ft_p0 == "zero":
+        s[0] = 0.0
+    bad = np.flatnonzero(~np.isfinite(s))
+    if bad.size:
+        raise ValueError(f"p_i(start) is missing for positions {bad.tolist()} (pass start=, or ft_p0='zero' "
+                         "when only p_0 is missing)")
+    return s
 
-    t-DGR's convention p_0(-1) = 0: for position 0 the "before" value is 0, whatever R[0, 0] holds.
-    For i > 0, p_i(i - 1) = R[i, i] (evaluated after training the previous position).
+
+def forward_transfer_per_task(R: Any, start: Any = None, ft_p0: str = "measured") -> np.ndarray:
+    """The paper's FT_i = (AUC_i - 0.5) / (1 - 0.5), AUC_i = (p_i(start) + p_i(i)) / 2.
+
+    Equivalently FT_i = p_i(start) + p_i(i) - 1 <= p_i(start): FT near 1 needs near-perfect
+    zero-shot success. `start` and `ft_p0` as in `start_values`.
     """
     M = check_matrix(R)
     idx = np.arange(M.shape[1])
-    before = M[idx, idx].copy()
-    before[0] = 0.0
-    after = M[idx + 1, idx]
-    auc = (before + after) / 2.0
+    auc = (start_values(M, start, ft_p0) + M[idx + 1, idx]) / 2.0
     return (auc - AUC_REF) / (1.0 - AUC_REF)
 
 
-def forward_transfer(R: Any) -> float:
+def forward_transfer(R: Any, start: Any = None, ft_p0: str = "measured") -> float:
     """FT = mean_i FT_i, the paper's forward transfer (reported as `ft`)."""
-    return float(forward_transfer_per_task(R).mean())
+    return float(forward_transfer_per_task(R, start, ft_p0).mean())
 
 
-def total_score(R: Any) -> float:
+def total_score(R: Any, start: Any = None, ft_p0: str = "measured") -> float:
     """The paper's total score P + FT - F."""
-    return final_performance(R) + forward_transfer(R) - forgetting(R)
+    return final_performance(R) + forward_transfer(R, start, ft_p0) - forgetting(R)
 
 
 def backward_transfer_per_task(R: Any) -> np.ndarray:
@@ -158,10 +192,12 @@ def curve_aucs(curves: Mapping[str, Sequence[Any]] | Any, n_tasks: int | None = 
     """Continual World's AUC_i for every position i: the mean of position i's own curve over its
     training window, i.e. of the rows with `train_task == i` and `eval_task == i`.
 
-    With evaluations evenly spaced over the window this is (1 / Delta) * integral of p_i(t) over
-    the window, as in Continual World. NaN for a position without such rows. `curves` is a mapping
-    of columns (`step`, `train_task`, `eval_task`, `value`): a dict of arrays, a `Curves`, a
-    DataFrame.
+    These are the evaluations logged while position i trained (the last one at the window's
+    end); the evaluation before any training is stored with `train_task = -1` and never counts,
+    as Continual World logs no untrained point. With evenly spaced evaluations this is
+    (1 / Delta) * integral of p_i(t) over the window. NaN for a position without such rows.
+    `curves` is a mapping of columns (`step`, `train_task`, `eval_task`, `value`): a dict of
+    arrays, a `Curves`, a DataFrame.
     """
     _, train, ev, val = _curve_columns(curves)
     n = _infer_n(train, ev, n_tasks)
@@ -173,42 +209,47 @@ def curve_aucs(curves: Mapping[str, Sequence[Any]] | Any, n_tasks: int | None = 
     return out
 
 
-def _last_value(step: np.ndarray, val: np.ndarray, sel: np.ndarray) -> float:
-    """The value at the largest step among the selected rows (the last such row on ties)."""
-    if not sel.any():
+def _tail_mean(step: np.ndarray, val: np.ndarray, sel: np.ndarray, last: int) -> float:
+    """Mean value of the `last` selected rows with the largest steps (fewer if fewer exist)."""
+    if last < 1:
+        raise ValueError(f"last must be >= 1; got {last}")
+    rows = np.flatnonzero(sel)
+    if rows.size == 0:
         return float("nan")
-    s = np.where(sel, step, np.iinfo(np.int64).min)
-    last = np.flatnonzero(s == s.max())[-1]
-    return float(val[last])
+    order = rows[np.argsort(step[rows], kind="stable")]
+    return float(val[order[-last:]].mean())
 
 
-def cw_end_of_training(curves: Any, n_tasks: int | None = None) -> np.ndarray:
-    """p_i at the end of position i's own training window (its last own-window evaluation)."""
+def cw_end_of_training(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> np.ndarray:
+    """p_i at the end of position i's own training: the mean of its last `last` (Continual World:
+    5) evaluations logged in its own window."""
     step, train, ev, val = _curve_columns(curves)
     n = _infer_n(train, ev, n_tasks)
-    return np.array([_last_value(step, val, (train == i) & (ev == i)) for i in range(n)])
+    return np.array([_tail_mean(step, val, (train == i) & (ev == i), last) for i in range(n)])
 
 
-def cw_final_per_task(curves: Any, n_tasks: int | None = None) -> np.ndarray:
-    """p_i at the end of the sequence: position i's last evaluation while the last task trained."""
+def cw_final_per_task(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> np.ndarray:
+    """p_i at the end of the sequence: the mean of position i's last `last` (Continual World: 5)
+    logged evaluations of the run, whatever window they fall in (with one evaluation per task
+    they span the last `last` windows, as in Continual World's code)."""
     step, train, ev, val = _curve_columns(curves)
     n = _infer_n(train, ev, n_tasks)
-    return np.array([_last_value(step, val, (train == n - 1) & (ev == i)) for i in range(n)])
+    return np.array([_tail_mean(step, val, (train >= 0) & (ev == i), last) for i in range(n)])
 
 
-def cw_performance(curves: Any, n_tasks: int | None = None) -> float:
-    """Continual World's performance: mean over positions of the last evaluation of the sequence."""
-    return float(np.mean(cw_final_per_task(curves, n_tasks)))
+def cw_performance(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> float:
+    """Continual World's performance: mean over positions of `cw_final_per_task`."""
+    return float(np.mean(cw_final_per_task(curves, n_tasks, last)))
 
 
-def cw_forgetting_per_task(curves: Any, n_tasks: int | None = None) -> np.ndarray:
-    """Continual World's F_i: success at the end of position i's training minus the final success."""
-    return cw_end_of_training(curves, n_tasks) - cw_final_per_task(curves, n_tasks)
+def cw_forgetting_per_task(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> np.ndarray:
+    """Continual World's F_i: `cw_end_of_training` minus `cw_final_per_task` (0 for the last position)."""
+    return cw_end_of_training(curves, n_tasks, last) - cw_final_per_task(curves, n_tasks, last)
 
 
-def cw_forgetting(curves: Any, n_tasks: int | None = None) -> float:
-    """Mean over positions of `cw_forgetting_per_task`."""
-    return float(np.mean(cw_forgetting_per_task(curves, n_tasks)))
+def cw_forgetting(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> float:
+    """Mean over all positions of `cw_forgetting_per_task` (Continual World divides by I, the last included)."""
+    return float(np.mean(cw_forgetting_per_task(curves, n_tasks, last)))
 
 
 def cw_forward_transfer(auc_curve_i: Any, auc_ref_i: Any) -> Any:
@@ -290,6 +331,8 @@ def compute_all(
     R: Any,
     metric_kind: str = "success",
     *,
+    start: Any = None,
+    ft_p0: str = "measured",
     curves: Any = None,
     reference_aucs: Any = None,
     return_range: tuple[Any, Any] | None = None,
@@ -297,8 +340,10 @@ def compute_all(
     """Every metric of one run, JSON-ready (lists and floats; NaN stays NaN, see `results`).
 
     Scalars: `performance` (P), `forgetting` (F), `ft` (the paper's FT), `total_score`
-    (P + FT - F), `bwt`. Per position in `per_task`: `performance`, `forgetting`, `ft`, `bwt`.
-    `matrix`: R as nested lists.
+    (P + FT - F), `bwt`, and `ft_p0`, the p_0(start) convention used. Per position in
+    `per_task`: `performance`, `forgetting`, `ft`, `bwt`, `start` (p_i(start)). `matrix`: R as
+    nested lists. `start` and `ft_p0` as in `start_values`; where p_i(start) is unknown, `ft`
+    and `total_score` are None.
 
     `metric_kind="return"`: `mean_return` (P over raw returns) is added. Without `return_range`
     the metrics are computed on raw returns and `ft` / `total_score` are None (their 0.5 reference
@@ -306,32 +351,43 @@ def compute_all(
     position) the matrix is normalized first and every metric is computed on normalized returns.
 
     `curves` (mapping of columns step/train_task/eval_task/value) adds Continual World's
-    `cw_performance`, `cw_forgetting` and per-task `cw_auc`, `cw_forgetting`; `reference_aucs`
-    (AUC^b per position from single-task runs, NaN where none) adds `cw_ft` and per-task `cw_ft`
-    (success or normalized streams only).
+    `cw_performance`, `cw_forgetting` (last `CW_LAST` logged evaluations) and per-task `cw_auc`,
+    `cw_forgetting`; `reference_aucs` (AUC^b per position from single-task runs, NaN where none)
+    adds `cw_ft` and per-task `cw_ft` (success or normalized streams only).
     """
     if metric_kind not in METRIC_KINDS:
         raise ValueError(f"metric_kind must be one of {METRIC_KINDS}; got {metric_kind!r}")
+    if ft_p0 not in FT_P0:
+        raise ValueError(f"ft_p0 must be one of {FT_P0}; got {ft_p0!r}")
     raw = check_matrix(R)
     I = raw.shape[1]
-    out: dict[str, Any] = {"metric_kind": metric_kind, "n_tasks": I, "normalized": False}
+    out: dict[str, Any] = {"metric_kind": metric_kind, "n_tasks": I, "normalized": False, "ft_p0": ft_p0}
     M = raw
+    st = None if start is None else np.array(start, dtype=np.float64).reshape(-1)
     if metric_kind == "return":
         out["mean_return"] = final_performance(raw)
         if return_range is not None:
             M = normalize_returns(raw, *return_range)
+            if st is not None:
+                st = normalize_returns(st[None, :], *return_range)[0]
             out["normalized"] = True
     scores_01 = metric_kind == "success" or out["normalized"]
+    try:
+        st_used = start_values(M, st, ft_p0)
+    except ValueError:
+        st_used = None
+    has_ft = scores_01 and st_used is not None
     out["performance"] = final_performance(M)
     out["forgetting"] = forgetting(M)
-    out["ft"] = forward_transfer(M) if scores_01 else None
-    out["total_score"] = total_score(M) if scores_01 else None
+    out["ft"] = forward_transfer(M, st_used) if has_ft else None
+    out["total_score"] = total_score(M, st_used) if has_ft else None
     out["bwt"] = backward_transfer(M)
     per: dict[str, Any] = {
         "performance": final_performance_per_task(M).tolist(),
         "forgetting": forgetting_per_task(M).tolist(),
-        "ft": forward_transfer_per_task(M).tolist() if scores_01 else None,
+        "ft": forward_transfer_per_task(M, st_used).tolist() if has_ft else None,
         "bwt": backward_transfer_per_task(M).tolist(),
+        "start": None if st_used is None else st_used.tolist(),
     }
     if curves is not None:
         scale = 1.0

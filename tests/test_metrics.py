@@ -30,33 +30,52 @@ def test_forgetting_hand():
     assert m.forgetting(R3) == pytest.approx(0.5 / 3)
 
 
-def test_forward_transfer_hand_with_p0_before_zero():
-    # AUC_0 = (0 + 0.8) / 2 = 0.4 -> FT_0 = (0.4 - 0.5) / 0.5 = -0.2   (NOT (0.1 + 0.8) / 2)
+def test_forward_transfer_hand_measured_p0_and_tdgr_convention():
+    # without start evaluations p_i(start) is the matrix's R[i, i]: p_0 = R[0, 0] = 0.1 (measured)
+    # AUC_0 = (0.1 + 0.8) / 2 = 0.45 -> FT_0 = (0.45 - 0.5) / 0.5 = -0.1
     # AUC_1 = (R[1,1] + R[2,1]) / 2 = (0.4 + 0.9) / 2 = 0.65 -> FT_1 = 0.3
     # AUC_2 = (R[2,2] + R[3,2]) / 2 = (0.3 + 1.0) / 2 = 0.65 -> FT_2 = 0.3
-    np.testing.assert_allclose(m.forward_transfer_per_task(R3), [-0.2, 0.3, 0.3], atol=1e-12)
-    assert m.forward_transfer(R3) == pytest.approx(0.4 / 3)
-    # R[0, 0] has no influence at all
+    np.testing.assert_allclose(m.forward_transfer_per_task(R3), [-0.1, 0.3, 0.3], atol=1e-12)
+    assert m.forward_transfer(R3) == pytest.approx(0.5 / 3)
+    # t-DGR's convention p_0 := 0: AUC_0 = (0 + 0.8) / 2 = 0.4 -> FT_0 = -0.2 (NOT (0.1 + 0.8) / 2)
+    np.testing.assert_allclose(m.forward_transfer_per_task(R3, ft_p0="zero"), [-0.2, 0.3, 0.3], atol=1e-12)
+    assert m.forward_transfer(R3, ft_p0="zero") == pytest.approx(0.4 / 3)
     R = R3.copy()
-    R[0, 0] = 0.9
-    assert m.forward_transfer(R) == pytest.approx(0.4 / 3)
+    R[0, 0] = 0.9  # under p_0 := 0, R[0, 0] has no influence at all
+    assert m.forward_transfer(R, ft_p0="zero") == pytest.approx(0.4 / 3)
     R[0, :] = np.nan  # the "before" row may be missing altogether
-    assert m.forward_transfer(R) == pytest.approx(0.4 / 3)
+    assert m.forward_transfer(R, ft_p0="zero") == pytest.approx(0.4 / 3)
+    with pytest.raises(ValueError, match=r"missing for positions \[0\]"):
+        m.forward_transfer(R)  # measured p_0 needs a value
+    with pytest.raises(ValueError, match="ft_p0"):
+        m.forward_transfer(R3, ft_p0="none")
 
 
-def test_total_score_and_bwt_hand():
-    # P + FT - F = 2.2/3 + 0.4/3 - 0.5/3 = 2.1/3 = 0.7
-    assert m.total_score(R3) == pytest.approx(0.7)
-    # BWT = ((0.5 - 0.8) + (0.7 - 0.9)) / 2 = -0.25 (over i < I - 1 only)
-    np.testing.assert_allclose(m.backward_transfer_per_task(R3), [-0.3, -0.2], atol=1e-12)
-    assert m.backward_transfer(R3) == pytest.approx(-0.25)
+def test_forward_transfer_from_start_evaluations():
+    # p_i(start) measured after begin_task(i): [0.3, 0.6, 0.0] (not the matrix's [0.1, 0.4, 0.3])
+    # FT_i = p_i(start) + p_i(i) - 1 = [0.3 + 0.8 - 1, 0.6 + 0.9 - 1, 0 + 1 - 1] = [0.1, 0.5, 0.0]
+    start = [0.3, 0.6, 0.0]
+    np.testing.assert_allclose(m.forward_transfer_per_task(R3, start), [0.1, 0.5, 0.0], atol=1e-12)
+    assert m.forward_transfer(R3, start) == pytest.approx(0.2)
+    np.testing.assert_allclose(m.forward_transfer_per_task(R3, start, ft_p0="zero"), [-0.2, 0.5, 0.0], atol=1e-12)
+    # P + FT - F = 2.2/3 + 0.2 - 0.5/3 = 0.7667
+    assert m.total_score(R3, start) == pytest.approx(2.2 / 3 + 0.2 - 0.5 / 3)
+    with pytest.raises(ValueError, match="one value per position"):
+        m.forward_transfer(R3, [0.1, 0.2])
+    # FT_i can never exceed p_i(start): an FT near 1 needs near-perfect zero-shot success
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        R = rng.uniform(size=(5, 4))
+        st = rng.uniform(size=4)
+        assert np.all(m.forward_transfer_per_task(R, st) <= st + 1e-12)
 
 
 def test_one_task_stream():
     R = np.array([[0.3], [0.9]])
     assert m.final_performance(R) == pytest.approx(0.9)
     assert m.forgetting(R) == 0.0
-    assert m.forward_transfer(R) == pytest.approx((0.45 - 0.5) / 0.5)  # (0 + 0.9) / 2 = 0.45
+    assert m.forward_transfer(R) == pytest.approx((0.6 - 0.5) / 0.5)  # (0.3 + 0.9) / 2 = 0.6
+    assert m.forward_transfer(R, ft_p0="zero") == pytest.approx((0.45 - 0.5) / 0.5)  # (0 + 0.9) / 2 = 0.45
     assert math.isnan(m.backward_transfer(R))
 
 
@@ -120,11 +139,18 @@ def test_curve_aucs_hand():
 
 def test_cw_forgetting_and_performance_hand():
     c = _two_task_curves()
-    # end of own training: task 0 at step 100 = 1.0, task 1 at step 200 = 1.0
-    # final: task 0 at step 200 = 0.6, task 1 = 1.0 -> F = [0.4, 0.0], mean 0.2
-    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [0.4, 0.0], atol=1e-12)
-    assert m.cw_forgetting(c) == pytest.approx(0.2)
-    assert m.cw_performance(c) == pytest.approx(0.8)  # (0.6 + 1.0) / 2
+    # Continual World averages the last 5 logged evaluations:
+    # end of own training: task 0 mean(0.2, 0.4, 0.8, 1.0) = 0.6 (its window has only 4),
+    #                      task 1 mean(0.5, 0.5, 1.0, 1.0) = 0.75
+    # final (steps 100..200): task 0 mean(1.0, 0.9, 0.8, 0.7, 0.6) = 0.8, task 1 mean(0.1, 0.5, 0.5, 1, 1) = 0.62
+    np.testing.assert_allclose(m.cw_end_of_training(c), [0.6, 0.75])
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.8, 0.62])
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [-0.2, 0.13], atol=1e-12)
+    assert m.cw_forgetting(c) == pytest.approx(-0.035)
+    assert m.cw_performance(c) == pytest.approx(0.71)  # (0.8 + 0.62) / 2
+    # the last evaluation only: end of own training 1.0 and 1.0, final 0.6 and 1.0
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c, last=1), [0.4, 0.0], atol=1e-12)
+    assert m.cw_performance(c, last=1) == pytest.approx(0.8)
 
 
 def test_cw_forward_transfer_hand():
@@ -141,7 +167,7 @@ def test_cw_forward_transfer_hand():
     # the paper's FT of the same run is a different number under a different name:
     # AUC = [(0 + 1)/2, (0.1 + 1)/2] = [0.5, 0.55] -> FT = [0, 0.1], mean 0.05
     assert out["ft"] == pytest.approx(0.05)
-    assert out["cw_forgetting"] == pytest.approx(0.2)
+    assert out["cw_forgetting"] == pytest.approx(-0.035) and out["cw_performance"] == pytest.approx(0.71)
 
 
 def test_curve_aucs_repeated_task_positions():
@@ -149,9 +175,16 @@ def test_curve_aucs_repeated_task_positions():
     c = {"step": [10, 10, 20, 30, 30], "train_task": [0, 0, 1, 2, 2],
          "eval_task": [0, 2, 1, 2, 0], "value": [0.4, 0.9, 0.5, 0.7, 0.1]}
     np.testing.assert_allclose(m.curve_aucs(c), [0.4, 0.5, 0.7])
-    # final row (train_task 2): task 0 = 0.1, task 1 never evaluated -> NaN, task 2 = 0.7
-    final = m.cw_final_per_task(c)
-    assert final[0] == pytest.approx(0.1) and math.isnan(final[1]) and final[2] == pytest.approx(0.7)
+    # last logged evaluation of each position: task 0 at step 30 = 0.1, task 1 at 20 = 0.5, task 2 at 30 = 0.7
+    np.testing.assert_allclose(m.cw_final_per_task(c, last=1), [0.1, 0.5, 0.7])
+    # last 5: task 0 mean(0.4, 0.1), task 1 0.5, task 2 mean(0.9, 0.7)
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.25, 0.5, 0.8])
+    # an untrained point (train_task -1, the evaluation before any training) is in no window
+    c2 = {k: [*v, x] for k, v, x in zip(c, c.values(), (0, -1, 0, 0.0))}
+    np.testing.assert_allclose(m.curve_aucs(c2), [0.4, 0.5, 0.7])
+    np.testing.assert_allclose(m.cw_final_per_task(c2), [0.25, 0.5, 0.8])
+    assert math.isnan(m.cw_end_of_training({"step": [5], "train_task": [-1], "eval_task": [0], "value": [1.0]},
+                                           1)[0])
 
 
 # ----------------------------------------------------------------------------- seeds
@@ -188,14 +221,25 @@ def test_compute_all_success_names():
     out = m.compute_all(R3, "success")
     assert out["performance"] == pytest.approx(2.2 / 3)
     assert out["forgetting"] == pytest.approx(0.5 / 3)
-    assert out["ft"] == pytest.approx(0.4 / 3)
-    assert out["total_score"] == pytest.approx(0.7)
+    assert out["ft"] == pytest.approx(0.5 / 3) and out["ft_p0"] == "measured"
+    assert out["total_score"] == pytest.approx(2.2 / 3)
     assert out["bwt"] == pytest.approx(-0.25)
     assert "cw_ft" not in out  # no curves/reference: CW's FT is not invented
-    np.testing.assert_allclose(out["per_task"]["ft"], [-0.2, 0.3, 0.3], atol=1e-12)
+    np.testing.assert_allclose(out["per_task"]["ft"], [-0.1, 0.3, 0.3], atol=1e-12)
+    np.testing.assert_allclose(out["per_task"]["start"], [0.1, 0.4, 0.3])
     assert out["matrix"] == R3.tolist()
+    zero = m.compute_all(R3, "success", start=[0.3, 0.6, 0.0], ft_p0="zero")
+    assert zero["ft_p0"] == "zero" and zero["ft"] == pytest.approx((-0.2 + 0.5 + 0.0) / 3)
+    assert zero["per_task"]["start"] == [0.0, 0.6, 0.0]
+    R = R3.copy()
+    R[0] = np.nan
+    unknown = m.compute_all(R, "success")  # p_0(start) unknown: FT undefined, P and F still there
+    assert unknown["ft"] is None and unknown["total_score"] is None
+    assert unknown["performance"] == pytest.approx(2.2 / 3)
     with pytest.raises(ValueError, match="metric_kind"):
         m.compute_all(R3, "accuracy")
+    with pytest.raises(ValueError, match="ft_p0"):
+        m.compute_all(R3, ft_p0="tdgr")
 
 
 def test_compute_all_returns_raw_and_normalized():
@@ -207,11 +251,83 @@ def test_compute_all_returns_raw_and_normalized():
     assert raw["forgetting"] == pytest.approx(50.0)  # (300 - 200 + 0) / 2
     assert raw["ft"] is None and raw["total_score"] is None
     norm = m.compute_all(R, "return", return_range=(0.0, 500.0))
-    # normalized: [[., .], [0.6, 0.1], [0.4, 0.8]]: P = 0.6, F = 0.1,
-    # FT = [((0 + 0.6)/2 - 0.5)/0.5, ((0.1 + 0.8)/2 - 0.5)/0.5] = [-0.4, -0.1], mean -0.25
+    # normalized: [[-0.02, 0], [0.6, 0.1], [0.4, 0.8]]: P = 0.6, F = 0.1,
+    # FT = [((-0.02 + 0.6)/2 - 0.5)/0.5, ((0.1 + 0.8)/2 - 0.5)/0.5] = [-0.42, -0.1], mean -0.26
     assert norm["normalized"] and norm["mean_return"] == pytest.approx(300.0)
     assert norm["performance"] == pytest.approx(0.6)
     assert norm["forgetting"] == pytest.approx(0.1)
-    assert norm["ft"] == pytest.approx(-0.25)
+    assert norm["ft"] == pytest.approx(-0.26)
+    # start evaluations are normalized too: start (50, 100) -> (0.1, 0.2): FT = [-0.3, 0.0]
+    with_start = m.compute_all(R, "return", start=[50.0, 100.0], return_range=(0.0, 500.0))
+    assert with_start["per_task"]["start"] == pytest.approx([0.1, 0.2])
+    assert with_start["ft"] == pytest.approx(-0.15)
     with pytest.raises(ValueError, match="high > low"):
         m.normalize_returns(R, 1.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- Continual World's definitions
+
+def _cw_log(windows, steps=60, every=10, before=None):
+    """Curves in the layout the harness writes: one evaluation of every position every `every`
+    steps of each window (the last at the window's end), train_task = the window; `before`: an
+    evaluation at step 0 with train_task -1 (untrained, in no window)."""
+    rows = []
+    if before is not None:
+        rows += [(0, -1, j, v) for j, v in enumerate(before)]
+    for i, w in enumerate(windows):
+        for k in range(len(w[0])):
+            rows += [(i * steps + (k + 1) * every, i, j, w[j][k]) for j in range(len(w))]
+    step, train, ev, val = (np.array(c) for c in zip(*rows, strict=True))
+    return {"step": step, "train_task": train, "eval_task": ev, "value": val}
+
+
+# three positions, six logged evaluations per window (steps 10..60, 70..120, 130..180)
+CW_WINDOWS = [
+    [[0.0, 0.2, 0.4, 0.6, 0.8, 1.0], [0.0] * 6, [0.0] * 6],
+    [[1.0, 0.9, 0.8, 0.7, 0.6, 0.5], [0.5, 0.5, 0.5, 1.0, 1.0, 1.0], [0.0] * 6],
+    [[0.5, 0.4, 0.4, 0.3, 0.3, 0.2], [1.0, 1.0, 0.9, 0.9, 0.8, 0.8], [0.1, 0.3, 0.5, 0.7, 0.9, 0.9]],
+]
+# single-task reference runs (their own six evaluations, plus an untrained step-0 point that must not count)
+CW_REFERENCES = {0: [[0.0, 0.0, 0.2, 0.4, 0.6, 0.8], [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]],  # two seeds
+                 1: [[0.0, 0.0, 0.0, 0.5, 0.5, 0.5]],
+                 2: [[0.0, 0.2, 0.2, 0.4, 0.4, 0.4]]}
+
+
+def test_cw_metrics_equal_continual_worlds_definitions():
+    """Expected numbers worked out by hand from Continual World's results processing: performance =
+    mean over tasks of the mean of the run's last 5 logged evaluations; forgetting_i = mean of task
+    i's last 5 evaluations in its own window minus that final value, averaged over all tasks;
+    FT_i = (AUC_i - AUC_i^b) / (1 - AUC_i^b) with AUC = the mean of the task's own-window curve
+    (reference: the mean over its seeds), FT = mean_i FT_i."""
+    c = _cw_log(CW_WINDOWS, before=[0.0, 0.0, 0.0])
+    # final: the last 5 logged evaluations are steps 140..180 (window 2):
+    #   task 0 (0.4 + 0.4 + 0.3 + 0.3 + 0.2) / 5 = 0.32; task 1 4.4 / 5 = 0.88; task 2 3.3 / 5 = 0.66
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.32, 0.88, 0.66])
+    assert m.cw_performance(c) == pytest.approx(0.62)  # 1.86 / 3
+    # end of own training (last 5 of the own window): task 0 3.0 / 5 = 0.6; task 1 4.0 / 5 = 0.8; task 2 0.66
+    # forgetting [0.6 - 0.32, 0.8 - 0.88, 0.66 - 0.66] = [0.28, -0.08, 0], mean 0.2 / 3
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [0.28, -0.08, 0.0], atol=1e-12)
+    assert m.cw_forgetting(c) == pytest.approx(0.2 / 3)
+    # AUC: task 0 3.0 / 6 = 0.5; task 1 4.5 / 6 = 0.75; task 2 3.4 / 6 (the step-0 point not included)
+    np.testing.assert_allclose(m.curve_aucs(c), [0.5, 0.75, 3.4 / 6])
+    # references: task 0 seeds 2.0 / 6 and 3.0 / 6 -> 5 / 12; task 1 1.5 / 6 = 0.25; task 2 1.6 / 6
+    ref = [np.mean([m.curve_aucs(_cw_log([[v]], before=[0.0]), 1)[0] for v in CW_REFERENCES[j]]) for j in range(3)]
+    np.testing.assert_allclose(ref, [5 / 12, 0.25, 1.6 / 6])
+    # FT: (0.5 - 5/12) / (7/12) = 1/7; (0.75 - 0.25) / 0.75 = 2/3; (1.8/6) / (4.4/6) = 1.8 / 4.4
+    out = m.compute_all(np.zeros((4, 3)) + 0.5, "success", curves=c, reference_aucs=ref)
+    np.testing.assert_allclose(out["per_task"]["cw_ft"], [1 / 7, 2 / 3, 1.8 / 4.4])
+    assert out["cw_ft"] == pytest.approx((1 / 7 + 2 / 3 + 1.8 / 4.4) / 3)  # 0.40620
+    assert out["cw_performance"] == pytest.approx(0.62) and out["cw_forgetting"] == pytest.approx(0.2 / 3)
+
+
+def test_cw_metrics_with_one_evaluation_per_task():
+    """With one logged evaluation per window (the `cpu` protocol), Continual World's "last 5
+    evaluations" reach back over the last 5 windows: here all three."""
+    c = _cw_log([[[0.8], [0.1], [0.0]], [[0.4], [0.9], [0.2]], [[0.2], [0.5], [1.0]]], before=[0.3, 0.3, 0.3])
+    # final: task 0 (0.8 + 0.4 + 0.2) / 3, task 1 (0.1 + 0.9 + 0.5) / 3 = 0.5, task 2 (0 + 0.2 + 1) / 3 = 0.4
+    np.testing.assert_allclose(m.cw_final_per_task(c), [1.4 / 3, 0.5, 0.4])
+    assert m.cw_performance(c) == pytest.approx((1.4 / 3 + 0.9) / 3)  # 0.45556
+    # end of own training: the single own evaluation [0.8, 0.9, 1.0] -> F = [1/3, 0.4, 0.6], mean 4/9
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [0.8 - 1.4 / 3, 0.4, 0.6])
+    assert m.cw_forgetting(c) == pytest.approx(4 / 9)
+    np.testing.assert_allclose(m.curve_aucs(c), [0.8, 0.9, 1.0])  # the untrained 0.3 is in no window
