@@ -51,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--chunk-size", type=int, default=25, help="episodes per saved chunk (the resume unit)")
     how.add_argument("--out", help="a datasets root directory, or one *.hdf5 file for a single dataset "
                                    "(default: the cache)")
-    how.add_argument("--force", action="store_true", help="rebuild even if a valid dataset exists (and drop "
-                                                          "partial work)")
+    how.add_argument("--force", action="store_true", help="replace an existing dataset; partial work of other "
+                                                          "settings is dropped, of the same settings resumed")
     how.add_argument("--launcher", choices=("local", "ray"), default="local",
                      help="local: datasets one after another here; ray: one Ray task per dataset "
                           '(pip install "corl-bench[ray]")')

@@ -288,7 +288,8 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     `default_episodes(task, quality)`. Episode k is seeded `episode_seed(seed, k)`.
     workers: processes (spawn) rolling out chunks. root: the datasets root (default the cache,
     `$CORL_BENCH_HOME/datasets`); out: a file (*.hdf5) or a root directory instead. An existing
-    valid file is kept unless `force`; if it was collected with other settings (seed, episodes,
+    valid file is kept unless `force` (which also drops partial work of other settings; partial
+    work of the same settings is resumed, being the same data); if it was collected with other settings (seed, episodes,
     policy, ...) `mismatch="warn"` keeps it with a warning naming them, `"error"` raises
     `SettingsMismatchError`. One process at a time writes a dataset (a per-dataset lock; a second
     one gets `DatasetLockedError`). OS errors (full or read-only disk) raise `CollectionError` in
@@ -337,6 +338,16 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
         raise CollectionError(_os_error_message(exc, name, quality, target, partial)) from exc
 
 
+def _other_partial(partial: Path, what: str, force: bool) -> None:
+    """A partial collection of other settings: discarded with `force`, else an error saying how to go on."""
+    if not force:
+        raise CollectionError(f"{partial} holds a partial collection with {what}; rerun with the same options to "
+                              "resume it, or pass --force to discard it")
+    log.info("discarding the partial collection in %s (%s)", partial, what)
+    shutil.rmtree(partial)
+    return None
+
+
 def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, episodes: int, workers: int,
                     chunk_size: int, settings: dict[str, Any], target: Path, base_root: Path, partial: Path,
                     force: bool, progress: bool, opts: dict[str, Any]) -> Path:
@@ -347,23 +358,21 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
     if stale:
         log.info("removed %d temporary files left by an interrupted run: %s", len(stale),
                  ", ".join(p.name for p in stale))
-    if force and partial.exists():
-        shutil.rmtree(partial)
     cfg_path = partial / "config.json"
     resume_settings = {k: v for k, v in settings.items() if k != "episodes"}  # a resume may change the count
     old_cfg = _read_config(cfg_path) if partial.exists() else None
     if partial.exists() and (old_cfg is None or "settings" not in old_cfg):
         n_old = len(list(partial.glob("chunk-*.npz")))
-        why = "no readable config.json" if old_cfg is None else "a config.json of an older corl-bench"
-        log.warning("%s has %s recording what its %d chunks were collected with: discarding them", partial, why,
-                    n_old)
+        if n_old:
+            why = "no readable config.json" if old_cfg is None else "a config.json of an older corl-bench"
+            log.warning("%s has %s recording what its %d chunks were collected with: discarding them", partial,
+                        why, n_old)
         shutil.rmtree(partial)
         old_cfg = None
     if old_cfg is not None and old_cfg["settings"] != resume_settings:
         diffs = [k for k in sorted(set(old_cfg["settings"]) | set(resume_settings))
                  if old_cfg["settings"].get(k) != resume_settings.get(k)]
-        raise CollectionError(f"{partial} holds a partial collection with other settings ({', '.join(diffs)}); "
-                              "rerun with the same options to resume it, or pass --force to discard it")
+        old_cfg = _other_partial(partial, f"other settings ({', '.join(diffs)})", force)
 
     t_start = time.time()
     env = spec_task.make_env(seed)
@@ -375,8 +384,8 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
                                         "seed": seed, "chunk_size": chunk_size, "policy": spec.describe(),
                                         "spec": _spec_json(spec), "settings": resume_settings}))
         if old_cfg is not None and {k: v for k, v in old_cfg.items() if k != "calibration"} != config:
-            raise CollectionError(f"{partial} holds a partial collection with other settings; rerun with the same "
-                                  "options to resume it, or pass --force to discard it")
+            old_cfg = _other_partial(partial, "another configuration (chunk size, policy or collector version)",
+                                     force)
         digest = _settings_digest(config)
         partial.mkdir(parents=True, exist_ok=True)
         if "calibration" in metadata:
@@ -478,7 +487,8 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         if strength is not None:
             cal = {"method": "given", "strength": float(strength)}
             extra["strength"] = strength
-        elif old_cfg is not None and isinstance(old_cfg.get("calibration"), dict):
+        elif old_cfg is not None and isinstance(old_cfg.get("calibration"), dict) and \
+                old_cfg["calibration"].get("episodes") == min(n_cal, episodes):
             cal = old_cfg["calibration"]  # the partial run's (same settings, checked by the caller)
             log.info("reusing the calibration saved with the partial collection of %s", target)
         else:
