@@ -71,7 +71,7 @@ def test_two_metaworld_tasks_and_ant_dir_load_back():
         assert meta["statistics"]["return_mean"] == pytest.approx(float(ep["return"].mean()))
     mw = load_dataset("push-v3")
     assert np.all(mw.episode_index["length"] == 200)  # Meta-World: 200 steps, timeouts only
-    assert mw.episode_index["success"].all()  # the scripted expert solves push (REFERENCE 5)
+    assert mw.episode_index["success"].all()  # the scripted expert solves push
     # success = ever 1 (it may drop back): the episode flag is the OR of the step flags
     starts, lengths = mw.episode_index["start"], mw.episode_index["length"]
     assert [bool(mw.infos["success"][s:s + m].any()) for s, m in zip(starts, lengths)] == \
@@ -132,7 +132,7 @@ def test_perturbation_rate_and_identity():
 
 def test_medium_dataset_is_calibrated_into_its_band():
     """faucet-close: the scripted expert always succeeds and plain noise does not hurt it
-    (REFERENCE 5); the calibrated perturbation brings the dataset into 0.3-0.8."""
+    (success 1.0 at sigma 0.5); the calibrated perturbation brings the dataset into 0.3-0.8."""
     p = collect_dataset("faucet-close-v3", "medium", episodes=10, calibration_episodes=10, progress=False)
     ds = read_dataset(p)
     cal = ds.metadata["calibration"]

@@ -11,8 +11,9 @@ goal-conditioned SAC (`MultiTaskEnv`): each episode runs one of the tasks, drawn
 the task's condition vector (e.g. Ant-dir's (cos g, sin g)) is appended to the observation; the
 policy of task t then acts on `obs + condition(t)`.
 
-Deviation from DESIGN.md practice 6: SB3 saves models as its zip files and the replay buffer with
-pickle; both are SB3's formats, read back only by SB3.
+SB3 saves models as its zip files and the replay buffer with pickle (an exception to storing
+plain arrays and JSON); both are SB3's formats, read back only by SB3 from the training directory
+this collector wrote. Unpickling can run code: never load a policy file that came from a pull.
 """
 
 from __future__ import annotations
