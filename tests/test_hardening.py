@@ -543,3 +543,15 @@ def test_pickle_importer_message_names_the_real_option(tmp_path):
     with pytest.raises(PermissionError) as err:
         import_cod_pickle(tmp_path / "x.pkl")
     assert "--trusted" not in str(err.value) and "trusted=True" in str(err.value)
+
+
+def test_cards_refuse_metadata_that_names_no_known_task(small_root, tmp_path, capsys):
+    """A card's path comes from the file's metadata: '../..' there must not write outside --out."""
+    f = tmp_path / "src" / "reach-v3" / "expert.hdf5"
+    f.parent.mkdir(parents=True)
+    shutil.copy(small_root / "reach-v3" / "expert.hdf5", f)
+    _rewrite_metadata(f, task="../../escaped")
+    rc = data_main(["card", str(f), "--out", str(tmp_path / "cards")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "names task '../../escaped'" in err and _one_line(err)
+    assert not list(tmp_path.rglob("*escaped*"))

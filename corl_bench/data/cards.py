@@ -221,12 +221,26 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
     return f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)
 
 
+def dataset_key(meta: dict[str, Any], path: str | os.PathLike) -> tuple[str, str]:
+    """(task, quality) named by a dataset's metadata, which become paths of cards and Hub files:
+    a known task and quality, else `DatasetError`."""
+    from corl_bench.data.cache import QUALITIES
+    from corl_bench.tasks import list_tasks
+
+    task, quality = meta.get("task"), meta.get("quality")
+    if task not in set(list_tasks()) or quality not in QUALITIES:
+        raise DatasetError(f"{path}: its metadata names task {str(task)[:60]!r} and quality {str(quality)[:20]!r}; "
+                           "cards and Hub files need a known task and quality")
+    return task, quality
+
+
 def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
     """Write the card and histogram of the dataset at `path` into `out_dir`; returns its manifest entry."""
     from huggingface_hub import DatasetCard
 
     path = Path(path)
     ds = read_dataset(path, verify=True)
+    dataset_key(ds.metadata, path)
     summary = dataset_summary(ds, path)
     task, quality = summary["task"], summary["quality"]
     out = Path(out_dir) / task

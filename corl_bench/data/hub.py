@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from corl_bench.data.cache import QUALITIES, dataset_lock, dataset_path, datasets_dir, list_cached
-from corl_bench.data.cards import MANIFEST_FORMAT, MANIFEST_NAME, file_sha256, read_manifest, write_cards
+from corl_bench.data.cards import MANIFEST_FORMAT, MANIFEST_NAME, dataset_key, file_sha256, read_manifest, write_cards
 from corl_bench.data.format import DatasetError, read_dataset
 from corl_bench.fsutil import pid_alive
 
@@ -85,7 +85,8 @@ def push_datasets(repo_id: str, paths: Sequence[str | os.PathLike] | None = None
         staged = []
         for f in files:
             meta = read_dataset(f, verify=True).metadata  # refuse to publish a damaged file
-            rel = Path(meta["task"]) / f"{meta['quality']}.hdf5"
+            task, quality = dataset_key(meta, f)
+            rel = Path(task) / f"{quality}.hdf5"
             _link_or_copy(f, stage / rel)
             staged.append(stage / rel)
             if include_policies:
