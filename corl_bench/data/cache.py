@@ -63,8 +63,9 @@ def dataset_lock(target: str | os.PathLike, doing: str = "writing") -> Iterator[
     try:
         lock.acquire()
     except Timeout:
-        raise DatasetLockedError(f"another process is already {doing} {target} (it holds the lock {path}); wait for "
-                                 "it to finish, then run this again (it will find the dataset or resume the work)") from None
+        msg = (f"another process is already {doing} {target} (it holds the lock {path}); wait for it to finish, "
+               "then run this again (it will find the dataset or resume the work)")
+        raise DatasetLockedError(msg) from None
     except OSError as exc:
         raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
     try:
