@@ -1,21 +1,18 @@
-"""Benchmark of Continual Diffuser (cod/): training steps/s and planning time per action.
+"""Benchmark of Continual Diffuser (cod/): training steps/s and planning speed, against a plain
+reference in the same run.
 
-Prints one JSON object:
-- `train`: optimizer steps/s at batch 32 (one micro-batch per step) for the `paper` and `cpu`
-  configs, in float32 and with bfloat16 autocast;
-- `plan`: time of one `act()` call (a full plan with guidance, i.e. a 2B batch per denoising
-  step) for 200, 100, 50, 25 and 10 sampling steps at batch 1 and 64, per call and per action,
-  with the speed-up against 200 steps. The `cpu` config is timed directly at every count. For
-  the `paper` config the time of one denoising step is measured first; a count whose predicted
-  time exceeds `--paper-plan-budget` seconds is reported as `estimate_s` (per-step time x steps,
-  `measured: false`) instead of being run.
+The reference is the same temporal U-Net trained the plain way: fp32, eager, `torch.optim.Adam`
+with its default (per-tensor loop on CPU), epsilon-prediction, classifier-free guidance as two
+stacked passes. Against it, the CoD agent's own `update()` / `act()` are timed with
+`precision=fp32`, `precision=bf16` and `precision=auto` (the machine's cached choice), and the
+ratio to the reference is printed. Synthetic data with Meta-World's sizes (obs 39, act 4, 4 tasks);
+nothing is downloaded. One torch thread by default (the harness's default).
 
-Synthetic data with Ant-dir's sizes (obs 27, act 8, 4 tasks); nothing is downloaded.
-Default runtime: a few minutes on a 2-core CPU (one torch thread by default: these model sizes
-run fastest so on a shared machine; `--threads 0` keeps torch's default). `--quick` shrinks it,
-`--paper-plan-budget` and the step flags extend it; `--configs cpu` skips the paper config.
+    python benchmarks/bench_cod.py [--configs cpu,paper] [--steps 30] [--paper-steps 3] [--threads 1]
+        [--plan-batches 1,64,200] [--out f.json]
 
-    python benchmarks/bench_cod.py [--quick] [--threads N] [--configs cpu,paper] [--device cpu] [--out f.json]
+Prints one JSON object: `machine` (CPU model, whether it has bf16 instructions, torch, threads,
+load average), and per config `train` and `plan` rows with `*_per_s` and `speedup_vs_reference`.
 """
 
 from __future__ import annotations
@@ -25,17 +22,19 @@ import dataclasses
 import json
 import os
 import platform
-import sys
 import time
 
 import numpy as np
 import torch
 
+from cod import precision
 from cod.agent import CoD, CoDConfig
+from cod.diffusion import GaussianDiffusion
+from cod.unet import TemporalUnet
 from corl_bench.algorithms import StreamInfo
 from corl_bench.data.dataset import OfflineDataset
 
-OBS, ACT, TASKS = 27, 8, 4
+OBS, ACT, TASKS = 39, 4, 4
 
 
 def synthetic_dataset(episodes: int = 8, length: int = 200, seed: int = 0) -> OfflineDataset:
@@ -49,139 +48,101 @@ def synthetic_dataset(episodes: int = 8, length: int = 200, seed: int = 0) -> Of
 
 
 def stream_info() -> StreamInfo:
-    ang = np.deg2rad([311.1, 215.1, 202.1, 19.9])
-    conds = np.stack([np.cos(ang), np.sin(ang)], 1).astype(np.float32)
-    return StreamInfo(OBS, ACT, TASKS, conds, -np.ones(ACT, np.float32), np.ones(ACT, np.float32),
-                      ("ant-dir-10", "ant-dir-15", "ant-dir-19", "ant-dir-25"), "return")
+    return StreamInfo(OBS, ACT, TASKS, np.eye(TASKS, dtype=np.float32), -np.ones(ACT, np.float32),
+                      np.ones(ACT, np.float32), tuple(f"t{i}" for i in range(TASKS)), "success")
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def train_rate(cfg: CoDConfig, steps: int, warmup: int, device: str) -> dict:
-    agent = CoD(stream_info(), cfg, device=device, seed=0)
-    agent.begin_task(0, None, synthetic_dataset())
+def _rate(fn, n: int, warmup: int = 2) -> float:
     for _ in range(warmup):
-        agent.update()
-    _sync(device)
+        fn()
     t = time.perf_counter()
-    for _ in range(steps):
-        agent.update()
-    _sync(device)
-    dt = time.perf_counter() - t
-    return {"steps": steps, "seconds": round(dt, 3), "steps_per_s": round(steps / dt, 3)}
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - t)
 
 
-def _time_act(agent: CoD, obs: np.ndarray, ti: np.ndarray, device: str, min_seconds: float) -> float:
-    """Seconds per act() call: one call, repeated (up to 10 calls) until `min_seconds` have passed."""
-    calls, total = 0, 0.0
-    while calls < 10 and (calls == 0 or total < min_seconds):
-        _sync(device)
-        t = time.perf_counter()
-        agent.act(obs, ti)
-        _sync(device)
-        total += time.perf_counter() - t
-        calls += 1
-    return total / calls
+def reference_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
+    """The plain fp32 eager reference: same U-Net, default Adam, eps loss, two-pass guidance."""
+    torch.manual_seed(0)
+    net = TemporalUnet(OBS + ACT, TASKS, cfg.dim, cfg.dim_mults)
+    diff = GaussianDiffusion(net, OBS, ACT, cfg.diffusion_steps, "eps")
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(cfg.batch_size, cfg.horizon, OBS + ACT)
+    cond, keep = torch.eye(TASKS)[torch.arange(cfg.batch_size) % TASKS], torch.ones(cfg.batch_size)
+
+    def step() -> None:
+        opt.zero_grad()
+        for _ in range(cfg.grad_accum):
+            (diff.loss(x0, cond, keep, g) / cfg.grad_accum).backward()
+        opt.step()
+
+    out = {"train_steps_per_s": _rate(step, steps)}
+    for b in batches:
+        first, c = torch.randn(b, OBS), torch.eye(TASKS)[torch.arange(b) % TASKS]
+        with torch.no_grad():
+            # two stacked passes at every denoising step (guidance != 1), as a plain implementation does
+            rate = _rate(lambda f=first, cc=c: diff.sample(f, cc, cfg.horizon, g, guidance=1.2, sampler="ddim",
+                                                           steps=cfg.sampling_steps, eta=cfg.eta), 3, 1)
+        out[f"plans_per_s_batch_{b}"] = rate * b
+    return out
 
 
-def plan_times(cfg: CoDConfig, counts: list[int], batches: list[int], device: str, min_seconds: float,
-               budget: float | None) -> dict:
-    agent = CoD(stream_info(), cfg, device=device, seed=0)
-    agent.begin_task(0, None, synthetic_dataset(episodes=2))
+def agent_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
+    agent = CoD(stream_info(), cfg, seed=0)
+    agent.begin_task(0, None, synthetic_dataset())
+    out = {"autocast": agent.autocast, "train_steps_per_s": _rate(agent.update, steps)}
     rng = np.random.default_rng(0)
-    out: dict = {}
     for b in batches:
         obs = rng.normal(size=(b, OBS)).astype(np.float32)
         ti = np.arange(b) % TASKS
-        row: dict = {}
-        agent.config = dataclasses.replace(cfg, sampling_steps=1)
-        agent.act(obs, ti)  # warm-up
-        per_step = _time_act(agent, obs, ti, device, min_seconds)  # one denoising step (2B rows)
-        row["per_denoising_step_s"] = round(per_step, 4)
-        for n in counts:
-            agent.config = dataclasses.replace(cfg, sampling_steps=n)
-            if budget is not None and per_step * n > budget:
-                row[str(n)] = {"measured": False, "estimate_s": round(per_step * n, 3),
-                               "estimate_per_action_s": round(per_step * n / b, 5)}
-                continue
-            dt = _time_act(agent, obs, ti, device, min_seconds)
-            row[str(n)] = {"measured": True, "seconds": round(dt, 4), "per_action_s": round(dt / b, 5)}
-        ref = row.get("200", {})
-        ref_t = ref.get("seconds", ref.get("estimate_s"))
-        if ref_t:
-            row["speedup_basis"] = "measured 200-step plan" if ref.get("measured") else \
-                "estimated 200-step plan (per-step time x 200)"
-        for n in counts:
-            cell = row[str(n)]
-            t_n = cell.get("seconds", cell.get("estimate_s"))
-            cell["speedup_vs_200"] = round(ref_t / t_n, 2) if ref_t else None
-        out[f"batch_{b}"] = row
+        out[f"plans_per_s_batch_{b}"] = _rate(lambda o=obs, t=ti: agent.act(o, t), 3, 1) * b
     return out
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (default 1: fastest for these sizes on a shared 2-core machine; 0: torch's)")
-    ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (about a minute)")
-    ap.add_argument("--configs", default="cpu,paper", help="which presets to time (cpu, paper)")
-    ap.add_argument("--cpu-train-steps", type=int, default=20)
-    ap.add_argument("--paper-train-steps", type=int, default=1)
-    ap.add_argument("--warmup", type=int, default=1, help="untimed updates before timing")
-    ap.add_argument("--plan-steps", default="200,100,50,25,10")
-    ap.add_argument("--plan-batches", default="1,64")
-    ap.add_argument("--min-seconds", type=float, default=1.0,
-                    help="a planning cell repeats act() (up to 10 calls) until this much time is timed")
-    ap.add_argument("--paper-bf16", action="store_true",
-                    help="also time the paper config's training under bf16 autocast (one step; slow on CPUs "
-                         "without native bf16)")
-    ap.add_argument("--paper-plan-budget", type=float, default=30.0,
-                    help="seconds a paper-config cell may take before it is estimated instead")
+    ap.add_argument("--configs", default="cpu,paper", help="CoD presets to time (default: cpu,paper)")
+    ap.add_argument("--steps", type=int, default=30, help="timed training steps of the cpu config")
+    ap.add_argument("--paper-steps", type=int, default=3, help="timed training steps of the paper config")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
+    ap.add_argument("--plan-batches", default="1,64,200", help="planning batch sizes (cpu config)")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.quick:
-        args.cpu_train_steps, args.paper_train_steps, args.min_seconds, args.warmup = 10, 1, 0.0, 0
-        args.paper_plan_budget = min(args.paper_plan_budget, 3.0)
-    counts = [int(c) for c in args.plan_steps.split(",")]
-    batches = [int(b) for b in args.plan_batches.split(",")]
     presets = CoD.presets()
-    cfgs = {name: presets[name] for name in args.configs.split(",")}
-    t0 = time.perf_counter()
-    result: dict = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "device": args.device, "load_average_start": [round(x, 2) for x in os.getloadavg()]},
-        "configs": {k: {"dim": c.dim, "dim_mults": list(c.dim_mults), "horizon": c.horizon,
-                        "diffusion_steps": c.diffusion_steps} for k, c in cfgs.items()},
-        "train": {}, "plan": {},
-    }
-    for name, cfg in cfgs.items():
-        steps = args.cpu_train_steps if name == "cpu" else args.paper_train_steps
-        agent_params = CoD(stream_info(), cfg).num_parameters()
-        result["configs"][name]["parameters"] = agent_params
-        for bf16 in (False, True):
-            c = dataclasses.replace(cfg, batch_size=32, grad_accum=1, bf16=bf16)
-            key = f"{name}_{'bf16' if bf16 else 'fp32'}"
-            if name == "paper" and bf16 and not args.paper_bf16 and args.device == "cpu":
-                result["train"][key] = "skipped (pass --paper-bf16: one step takes minutes on a CPU without bf16)"
-                continue
-            n, warm = (steps, args.warmup) if not bf16 else (max(1, steps // 4), 0 if name == "paper" else 1)
-            result["train"][key] = train_rate(c, n, warmup=warm, device=args.device)
-            print(f"train {key}: {result['train'][key]}", file=sys.stderr)
-    for name, cfg in cfgs.items():
-        budget = None if name != "paper" else args.paper_plan_budget
-        result["plan"][name] = plan_times(dataclasses.replace(cfg, sampler="ddim"), counts, batches,
-                                          args.device, args.min_seconds if name != "paper" else 0.0, budget)
-        print(f"plan {name}: done", file=sys.stderr)
+    result: dict = {"machine": {"cpu": precision.cpu_model(), "bf16_instructions": precision.cpu_bf16_instructions(),
+                                "cores": os.cpu_count(), "torch": torch.__version__,
+                                "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
+                                "load_average_start": [round(x, 2) for x in os.getloadavg()]}}
+    for name in args.configs.split(","):
+        base = presets[name]
+        steps = args.steps if name != "paper" else args.paper_steps
+        batches = [int(b) for b in args.plan_batches.split(",")] if name != "paper" else [1]
+        cfg = dataclasses.replace(base, steps_per_task=10**9)
+        ref = reference_rates(cfg, steps, batches)
+        row: dict = {"config": {k: getattr(cfg, k) for k in ("dim", "dim_mults", "horizon", "batch_size",
+                                                             "grad_accum", "prediction", "guidance",
+                                                             "sampling_steps")},
+                     "reference_fp32_eager": ref}
+        for prec in ("fp32", "bf16", "auto"):
+            r = agent_rates(dataclasses.replace(cfg, precision=prec), steps, batches)
+            r["speedup_vs_reference"] = {k: round(v / ref[k], 2) for k, v in r.items() if k in ref}
+            row[f"cod_{prec}"] = r
+        result[name] = row
     result["machine"]["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
-    result["seconds_total"] = round(time.perf_counter() - t0, 1)
-    text = json.dumps(result, indent=1)
+
+    def rounded(o):
+        if isinstance(o, float):
+            return round(o, 3)
+        if isinstance(o, dict):
+            return {k: rounded(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [rounded(v) for v in o]
+        return o
+
+    text = json.dumps(rounded(result), indent=1)
     print(text)
     if args.out:
         with open(args.out, "w") as f:

@@ -1,8 +1,13 @@
-"""Evaluation speed: the harness's batched evaluator (all episodes of all tasks step together,
-one `act` call per step) against one environment at a time (one `act` call per env step).
-Prints JSON. The policy is an untrained algorithm from the registry (its cost per call is real).
+"""Evaluation throughput: the harness's batched evaluator, with its environments in a worker
+process (planning and physics overlap) and in this process, against one environment at a time
+(one `act` call per environment step). Prints JSON with env steps/s and the ratios.
 
-    python benchmarks/bench_eval.py [--algo finetune] [--tasks push-v3,window-close-v3,reach-v3] [--episodes 5]
+The policies are untrained `finetune` (BC) and `cod` at the given preset, so every episode runs
+its full 200 steps (no early success stop): a conservative rate. Their normalizers come from a
+synthetic dataset of Meta-World's sizes; nothing is downloaded.
+
+    python benchmarks/bench_eval.py [--algos finetune,cod] [--envs 20,100,200] [--preset cpu]
+        [--tasks faucet-close-v3,push-wall-v3,hammer-v3,push-back-v3] [--single-episodes 2]
 """
 
 from __future__ import annotations
@@ -16,62 +21,68 @@ import numpy as np
 import torch
 
 import corl_bench
-from corl_bench.algorithms import StreamInfo, get_algorithm
+from corl_bench.algorithms import get_algorithm
+from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.evaluation import BatchedEvaluator
+from corl_bench.streams import Stream
+
+
+def synthetic(obs_dim: int, act_dim: int, seed: int = 0) -> OfflineDataset:
+    rng = np.random.default_rng(seed)
+    n = 8 * 200
+    timeouts = np.zeros(n, bool)
+    timeouts[199::200] = True
+    return OfflineDataset({"observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+                           "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+                           "rewards": np.zeros(n, np.float32), "timeouts": timeouts})
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--algo", default="finetune")
+    ap.add_argument("--algos", default="finetune,cod")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--tasks", default="push-v3,window-close-v3,reach-v3")
-    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--tasks", default="faucet-close-v3,push-wall-v3,hammer-v3,push-back-v3")
+    ap.add_argument("--envs", default="20,100,200", help="environments per evaluation (split over the tasks)")
+    ap.add_argument("--single-episodes", type=int, default=2, help="episodes timed one environment at a time")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tasks = [corl_bench.get_task(t) for t in args.tasks.split(",")]
-    info = StreamInfo(tasks[0].obs_dim, tasks[0].act_dim, len(tasks), np.stack([t.condition_vector for t in tasks]),
-                      -np.ones(tasks[0].act_dim, np.float32), np.ones(tasks[0].act_dim, np.float32),
-                      tuple(t.name for t in tasks), tasks[0].metric)
-    spec = get_algorithm(args.algo)
-    algo = spec.build(info, spec.make_config(args.preset))
-    ev = BatchedEvaluator(tasks, args.episodes, run_seed=0)
-    t = time.perf_counter()
-    ev.envs  # noqa: B018 - build once, as the harness does
-    build_s = time.perf_counter() - t
-    ev.evaluate(algo)  # warm-up
-    res = ev.evaluate(algo)
-    batched = res.env_steps / res.seconds
+    info = Stream("bench", tasks, ["expert"] * len(tasks), "TICORL").info()
+    data = synthetic(tasks[0].obs_dim, tasks[0].act_dim)
+    out: dict = {"cpus": os.cpu_count(), "torch_threads": args.threads, "preset": args.preset, "tasks": args.tasks,
+                 "load_average_start": [round(x, 2) for x in os.getloadavg()], "results": []}
+    for name in args.algos.split(","):
+        spec = get_algorithm(name)
+        algo = spec.build(info, spec.make_config(args.preset), seed=0)
+        for j, t in enumerate(tasks):
+            algo.begin_task(j, t, data)
+            algo.end_task(j, t, data)
 
-    # one environment at a time: same envs, seeds and stopping rule, one act call per env step
-    steps, t = 0, time.perf_counter()
-    for r, env in enumerate(ev.envs):
-        j = r // args.episodes
-        obs, _ = env.reset(seed=ev.seeds[j][r % args.episodes])
-        algo.reset_episodes(np.ones(1, bool))
-        while True:
-            a = algo.act(obs[None], np.array([j]))[0]
-            obs, _, term, trunc, info = env.step(a)
-            steps += 1
-            if term or trunc or (info.get("success", 0) >= 1 and tasks[j].metric == "success"):
-                break
-    single = steps / (time.perf_counter() - t)
-
-    # the environments alone (zero actions), for reference
-    steps, t = 0, time.perf_counter()
-    for r, env in enumerate(ev.envs):
-        env.reset(seed=ev.seeds[r // args.episodes][r % args.episodes])
-        while True:
-            _, _, term, trunc, _ = env.step(np.zeros(tasks[0].act_dim, np.float32))
-            steps += 1
-            if term or trunc:
-                break
-    raw = steps / (time.perf_counter() - t)
-    print(json.dumps({"algo": args.algo, "preset": args.preset, "tasks": args.tasks.split(","),
-                      "episodes_per_task": args.episodes, "envs": len(ev.envs), "torch_threads": args.threads,
-                      "env_build_s": round(build_s, 2), "batched_env_steps_per_s": round(batched),
-                      "one_env_at_a_time_env_steps_per_s": round(single), "speedup": round(batched / single, 2),
-                      "raw_env_steps_per_s_no_policy": round(raw), "cpus": os.cpu_count()}, indent=2))
+        # one environment at a time: one act call per env step
+        ev1 = BatchedEvaluator(tasks[:1], 1, run_seed=0, env_workers=0)
+        ev1.start()
+        steps, t0 = 0, time.perf_counter()
+        for _ in range(args.single_episodes):
+            steps += ev1.evaluate(algo).env_steps
+        single = steps / (time.perf_counter() - t0)
+        ev1.close()
+        row = {"algo": name, "one_env_at_a_time_env_steps_per_s": round(single)}
+        for n_envs in [int(x) for x in args.envs.split(",")]:
+            per_task = max(1, n_envs // len(tasks))
+            for workers in (1, 0):
+                ev = BatchedEvaluator(tasks, per_task, run_seed=0, env_workers=workers)
+                ev.start()  # environments (and the worker) built before the clock starts, as in a run
+                res = ev.evaluate(algo)
+                ev.close()
+                rate = res.env_steps / res.seconds
+                key = f"{per_task * len(tasks)}_envs_{'worker' if workers else 'in_process'}"
+                row[key] = {"env_steps_per_s": round(rate), "seconds": round(res.seconds, 1),
+                            "vs_one_at_a_time": round(rate / single, 2)}
+        out["results"].append(row)
+        print(json.dumps(row), flush=True)
+    out["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -54,7 +54,9 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from cod import precision
 from cod.diffusion import PREDICTIONS, GaussianDiffusion
+from cod.precision import CHOICES as PRECISIONS
 from cod.unet import TemporalUnet
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
@@ -101,13 +103,16 @@ class CoDConfig:
     lora_rank: int = doc_field(64, "rank of each LoRA adapter")
     condition: str = doc_field("task", "'task' (condition vector) or 'return' (CoD-RCR)")
     return_target: float = doc_field(1.0, "CoD-RCR: evaluation target as a fraction of the best return")
-    bf16: bool = doc_field(False, "bfloat16 autocast in training and sampling (CPU or CUDA)")
+    precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
+                               "it faster, per phase; cached), 'fp32' or 'bf16' (training and sampling)")
 
     def validate(self) -> None:
         if self.condition not in ("task", "return"):
             raise ValueError(f"condition must be 'task' or 'return', got {self.condition!r}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
         if self.multitask and self.lora:
@@ -124,6 +129,19 @@ class CoDConfig:
             raise ValueError(f"rehearsal_where must be random, head or tail, got {self.rehearsal_where!r}")
         if self.lora and self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
+
+
+PROBE_SAMPLE_BATCH = 100  # rows of the timed sampling forward: a typical batched evaluation
+
+
+def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel where this torch has it for the parameters' device (one kernel
+    for all tensors; on CPU the default is a Python loop over the ~100 tensors of a U-Net, measured
+    at a fifth of a small U-Net's training step), else the multi-tensor one."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 class NarrowNetworkWarning(UserWarning):
@@ -159,7 +177,7 @@ class CoD(Algorithm):
             # small net, few steps: a higher lr, and an EMA window (~200 steps) shorter than a task
             "cpu": CoDConfig(steps_per_task=1500, batch_size=32, grad_accum=1, lr=1e-3, horizon=16, dim=32,
                              dim_mults=(1, 2, 4), sampling_steps=5, ema_every=1, ema_start=500),
-            "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8,
+            "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),
         }
@@ -190,6 +208,9 @@ class CoD(Algorithm):
         self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
                                                config.diffusion_steps, config.prediction).to(self.dev)
 
+        self.autocast = precision.choose(config.precision, self.dev, self._autocast_key(transition_dim),
+                                         lambda: self._probe_autocast(transition_dim))
+
         self.conditions = np.asarray(info.conditions, np.float32)
         self.action_low = np.asarray(info.action_low, np.float32)
         self.action_high = np.asarray(info.action_high, np.float32)
@@ -216,6 +237,27 @@ class CoD(Algorithm):
         network the constructor builds; planners built on CoD override this one hook."""
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
         return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
+
+    def _autocast_key(self, transition_dim: int) -> str:
+        c = self.config
+        return (f"{type(self).__name__} unet transition {transition_dim} cond {self.cond_in} dim {c.dim} "
+                f"mults {list(c.dim_mults)} horizon {c.horizon} batch {c.batch_size} lora {c.lora} "
+                f"guided {c.guidance not in (0.0, 1.0)} sample-batch {PROBE_SAMPLE_BATCH}")
+
+    def _probe_autocast(self, transition_dim: int) -> dict[str, float]:
+        """Time a training and a sampling forward of a copy of this U-Net, fp32 against bf16."""
+        c, dev = self.config, self.dev
+        g = torch.Generator(device=dev).manual_seed(0)
+        rows = PROBE_SAMPLE_BATCH * (1 if c.guidance in (0.0, 1.0) else 2)
+
+        def inputs(b: int) -> tuple[torch.Tensor, ...]:
+            return (torch.randn(b, c.horizon, transition_dim, device=dev, generator=g),
+                    torch.randint(0, c.diffusion_steps, (b,), device=dev, generator=g),
+                    torch.randn(b, self.cond_in, device=dev, generator=g), torch.ones(b, device=dev))
+
+        train_in, sample_in = inputs(c.batch_size), inputs(rows)
+        return precision.probe_network(self.net, lambda net: net(*train_in).float().square().mean(),
+                                       lambda net: net(*sample_in))
 
     # ------------------------------------------------------------ contract
     @property
@@ -283,7 +325,7 @@ class CoD(Algorithm):
             x0, cond, tasks = self._batch(source, rehearse)
             keep = (torch.rand(x0.shape[0], device=self.dev, generator=self.train_gen)
                     >= cfg.cond_dropout).float()
-            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self.autocast["train"]):
                 loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self._slots(tasks))
             (loss / cfg.grad_accum).backward()
             total += float(loss.detach())
@@ -306,7 +348,8 @@ class CoD(Algorithm):
         cond = self._eval_condition(ti)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
-                                         slots=self._slots(ti), autocast=cfg.bf16, **self._x0_bounds(ti))
+                                         slots=self._slots(ti), autocast=self.autocast["sample"],
+                                         **self._x0_bounds(ti))
         act_n = self._first_action(plan).float().cpu().numpy()
         act = self.normalizers.unnormalize_act(act_n, ti)
         return np.clip(act, self.action_low, self.action_high).astype(np.float32)
@@ -375,7 +418,7 @@ class CoD(Algorithm):
         trainable = {id(p) for p in self._params_of_scope(scope)}
         for p in self.net.parameters():
             p.requires_grad_(id(p) in trainable)
-        return torch.optim.Adam([p for p in self.net.parameters() if id(p) in trainable], lr=self.config.lr)
+        return make_adam([p for p in self.net.parameters() if id(p) in trainable], self.config.lr)
 
     def _set_optimizer_scope(self, scope: str) -> None:
         if scope != self.opt_scope:

@@ -42,7 +42,7 @@ def make_info(num_tasks: int = 3, obs_dim: int = OBS, act_dim: int = ACT) -> Str
 
 def tiny(**kw) -> CoDConfig:
     base = dict(steps_per_task=6, batch_size=4, grad_accum=1, horizon=8, dim=8, dim_mults=(1, 2),
-                diffusion_steps=10, sampling_steps=2, ema_every=1, ema_start=0, lora_rank=2)
+                diffusion_steps=10, sampling_steps=2, ema_every=1, ema_start=0, lora_rank=2, precision="fp32")
     base.update(kw)
     return CoDConfig(**base)
 
@@ -398,7 +398,7 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates(variant, tmp_
 
 def test_bf16_autocast_trains_and_acts_on_cpu():
     info = make_info(2)
-    agent = CoD(info, tiny(bf16=True), seed=0)
+    agent = CoD(info, tiny(precision="bf16"), seed=0)
     dtypes = []
     for net in (agent.net, agent.ema.module):
         net.register_forward_hook(lambda mod, inp, out: dtypes.append(out.dtype))
@@ -408,6 +408,47 @@ def test_bf16_autocast_trains_and_acts_on_cpu():
     a = agent.act(data.observations[:3], np.zeros(3, np.int64))
     assert a.shape == (3, ACT) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
     assert len(dtypes) == 3 + 2 and set(dtypes) == {torch.bfloat16}  # 3 updates, 2 sampling steps
+
+
+def test_auto_precision_measures_once_per_machine_and_size_and_skips_cpus_without_bf16(monkeypatch):
+    from cod import precision
+
+    calls = []
+
+    def probe(train_gain: float, sample_gain: float):
+        def run():
+            calls.append(1)
+            return {"train_fp32_s": train_gain, "train_bf16_s": 1.0, "sample_fp32_s": sample_gain,
+                    "sample_bf16_s": 1.0}
+        return run
+
+    cpu = torch.device("cpu")
+    assert precision.choose("fp32", cpu, "k", probe(9, 9)) == {"train": False, "sample": False}
+    assert precision.choose("bf16", cpu, "k", probe(0, 0)) == {"train": True, "sample": True}
+    monkeypatch.setattr(precision, "cpu_bf16_instructions", lambda: False)
+    assert precision.choose("auto", cpu, "k", probe(9, 9)) == {"train": False, "sample": False}
+    assert not calls  # no bf16 instructions: nothing is timed
+    monkeypatch.setattr(precision, "cpu_bf16_instructions", lambda: True)
+    assert precision.choose("auto", cpu, "net-a", probe(1.0, 1.8)) == {"train": False, "sample": True}
+    assert precision.choose("auto", cpu, "net-a", probe(9, 0)) == {"train": False, "sample": True}  # cached
+    assert len(calls) == 1
+    assert precision.choose("auto", cpu, "net-b", probe(1.5, 0.5)) == {"train": True, "sample": False}
+    assert len(calls) == 2
+    with pytest.raises(ValueError, match="precision"):
+        precision.choose("fp16", cpu, "k", probe(1, 1))
+
+
+def test_auto_precision_probe_leaves_the_agent_untouched(monkeypatch):
+    """The timing runs on a copy: weights and random streams are those of an fp32 agent."""
+    from cod import precision
+
+    monkeypatch.setattr(precision, "cpu_bf16_instructions", lambda: True)
+    monkeypatch.setenv("CORL_BENCH_AUTOCAST_PROBE_S", "0.01")
+    auto, plain = CoD(make_info(2), tiny(precision="auto"), seed=3), CoD(make_info(2), tiny(), seed=3)
+    assert set(auto.autocast) == {"train", "sample"}
+    for a, b in zip(auto.net.state_dict().values(), plain.net.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(auto.train_gen.get_state(), plain.train_gen.get_state())
 
 
 def test_presets_and_registry_variants():

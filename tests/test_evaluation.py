@@ -1,0 +1,81 @@
+"""The batched evaluator: environments stepped in a worker process give the same episodes as
+environments stepped in this process (the `act` schedule does not depend on where they step)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import corl_bench
+from corl_bench.algorithms import get_algorithm
+from corl_bench.data.dataset import OfflineDataset
+from corl_bench.harness.evaluation import BatchedEvaluator, default_env_workers
+from corl_bench.streams import Stream
+
+TASKS = ("reach-v3", "window-close-v3")
+
+
+def _data(obs_dim: int, act_dim: int) -> OfflineDataset:
+    rng = np.random.default_rng(0)
+    n = 4 * 50
+    timeouts = np.zeros(n, bool)
+    timeouts[49::50] = True
+    return OfflineDataset({"observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+                           "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+                           "rewards": np.zeros(n, np.float32), "timeouts": timeouts})
+
+
+def _stochastic_agent():
+    """A smoke-size CoD: its `act` draws from a random stream, so the call schedule shows."""
+    tasks = [corl_bench.get_task(t) for t in TASKS]
+    spec = get_algorithm("cod")
+    agent = spec.build(Stream("t", tasks, ["expert"] * 2, "DICORL").info(), spec.make_config("smoke"), seed=0)
+    data = _data(tasks[0].obs_dim, tasks[0].act_dim)
+    for j, t in enumerate(tasks):
+        agent.begin_task(j, t, data)
+        for _ in range(3):
+            agent.update()
+        agent.end_task(j, t, data)
+    return tasks, agent
+
+
+def test_worker_process_gives_the_same_episodes_as_in_process():
+    tasks, agent = _stochastic_agent()
+    state = agent.state_dict()
+    results = []
+    for workers in (0, 1):
+        agent.load_state_dict(state)  # the same sampler state for both
+        ev = BatchedEvaluator(tasks, 2, run_seed=5, env_workers=workers)
+        try:
+            results.append(ev.evaluate(agent))
+            results.append(ev.evaluate(agent, positions=[1]))  # a second call reuses the environments
+        finally:
+            ev.close()
+    for a, b in ((results[0], results[2]), (results[1], results[3])):
+        assert a.env_steps == b.env_steps > 0
+        np.testing.assert_array_equal(a.lengths, b.lengths)
+        np.testing.assert_array_equal(a.successes, b.successes)
+        np.testing.assert_array_equal(a.returns, b.returns)  # bit-identical: same actions, same envs
+    assert np.isnan(results[1].returns[0]).all() and not np.isnan(results[1].returns[1]).any()
+
+
+def test_a_failing_environment_in_the_worker_is_reported():
+    bad = dataclasses.replace(corl_bench.get_task("reach-v3"), suite="no-such-suite")
+    ev = BatchedEvaluator([bad], 1, run_seed=0, env_workers=1)
+    try:
+        with pytest.raises(RuntimeError, match="worker process(.|\n)*no-such-suite"):
+            ev.start()
+    finally:
+        ev.close()
+
+
+def test_default_env_workers(monkeypatch):
+    monkeypatch.setenv("CORL_BENCH_ENV_WORKERS", "0")
+    assert default_env_workers(100) == 0
+    monkeypatch.setenv("CORL_BENCH_ENV_WORKERS", "two")
+    with pytest.raises(ValueError, match="CORL_BENCH_ENV_WORKERS"):
+        default_env_workers(100)
+    monkeypatch.delenv("CORL_BENCH_ENV_WORKERS")
+    assert default_env_workers(2) == 0  # too few environments to overlap
