@@ -1,37 +1,88 @@
-"""Experience rehearsal shared by CoD and IL-rehearsal: one buffer, one schedule.
+"""Experience rehearsal shared by CoD, IL-rehearsal and A-GEM: one buffer, one schedule, one budget.
 
 After task i, a fraction xi of task i's episodes is kept (memory really bounded: only those
 rows are copied). While training task j > 0, every upsilon-th gradient step draws its batch
 from the buffer of one previous task, chosen uniformly, carrying that task's condition.
+
+`MEMORY_FRACTION` (the paper's xi = 10% of each task's episodes) is the one default memory
+budget of every method that keeps old data, so that methods are compared at equal memory;
+`kept_data_fraction` says what a built algorithm keeps (recorded in every run's config.json).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from corl_bench.data.dataset import EPISODE_KEYS, OfflineDataset
 
+if TYPE_CHECKING:
+    from corl_bench.algorithms import Algorithm
+
+#: The shared memory budget: the fraction of each finished task's episodes a method may keep (xi).
+MEMORY_FRACTION = 0.1
+
+#: Config fields that set the fraction of each finished task's episodes an algorithm keeps.
+MEMORY_FIELDS = ("rehearsal_fraction", "memory_fraction")
+
+
+def kept_data_fraction(algo: Algorithm) -> float:
+    """The fraction of each task's episodes `algo` keeps once the task is over.
+
+    1.0 for joint learners (they hold every task's data throughout); else the algorithm's own
+    `kept_data_fraction` attribute when it has one; else its config's `rehearsal_fraction` or
+    `memory_fraction` (0 when rehearsal is switched off); 0.0 for methods that keep no data
+    (regularizers, generative replay: a generator is not data).
+    """
+    if algo.trains_jointly:
+        return 1.0
+    declared = getattr(algo, "kept_data_fraction", None)
+    if declared is not None:
+        return float(declared)
+    config = getattr(algo, "config", None)
+    if getattr(config, "rehearsal", True) is False or getattr(algo, "uses_rehearsal", True) is False:
+        return 0.0
+    for name in MEMORY_FIELDS:
+        if hasattr(config, name):
+            return float(getattr(config, name))
+    return 0.0
+
 
 class RehearsalBuffer:
     """Per-task subsets of past datasets, each holding a fraction `fraction` of its episodes."""
 
-    def __init__(self, fraction: float = 0.1, where: str = "random", seed: int = 0) -> None:
+    def __init__(self, fraction: float = MEMORY_FRACTION, where: str = "random", seed: int = 0) -> None:
         if not 0 < fraction <= 1:
             raise ValueError(f"rehearsal fraction xi must be in (0, 1], got {fraction}")
         self.fraction = fraction
         self.where = where
         self.seed = seed
         self.buffers: dict[int, OfflineDataset] = {}
+        self._flat: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def add(self, task_index: int, data: OfflineDataset) -> OfflineDataset:
         """Keep `fraction` of `data`'s episodes as the buffer of `task_index` (replacing any)."""
         rng = np.random.default_rng([self.seed, task_index])
         subset = data.select_episodes(fraction=self.fraction, where=self.where, rng=rng)
         self.buffers[task_index] = subset
+        self._flat = None
         return subset
+
+    def sample_uniform(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """`n` transitions drawn uniformly, with replacement, from all buffers pooled (A-GEM's
+        memory batch): `observations`, `actions` and the `task` of each row."""
+        if self._flat is None:
+            tasks = self.tasks
+            if not tasks:
+                raise ValueError("the rehearsal buffer is empty")
+            self._flat = (np.concatenate([self.buffers[t].observations for t in tasks]),
+                          np.concatenate([self.buffers[t].actions for t in tasks]),
+                          np.concatenate([np.full(self.buffers[t].num_transitions, t, np.int64) for t in tasks]))
+        obs, act, task = self._flat
+        idx = rng.integers(0, len(task), size=n)
+        return {"observations": obs[idx], "actions": act[idx], "task": task[idx]}
 
     @property
     def tasks(self) -> list[int]:
@@ -67,6 +118,7 @@ class RehearsalBuffer:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.fraction, self.where, self.seed = state["fraction"], state["where"], state["seed"]
         self.buffers = {int(i): OfflineDataset(t["arrays"], t["episodes"]) for i, t in state["tasks"].items()}
+        self._flat = None
 
 
 @dataclass(frozen=True)

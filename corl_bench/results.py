@@ -9,7 +9,11 @@ A run directory (one algorithm, one stream, one seed) holds:
   -1..I-1), ``eval_task`` (int stream position 0..I-1), ``task_name`` (str), ``value`` (float),
   ``step`` (int, global step), ``episodes`` (int).
 - ``curves.parquet`` (optional): ``step`` (int, global), ``train_task`` (int, the position being
-  trained), ``eval_task`` (int), ``task_name`` (str), ``value`` (float).
+  trained; -1 for the evaluation before any training, which belongs to no window), ``eval_task``
+  (int), ``task_name`` (str), ``value`` (float).
+- ``start_eval.parquet`` (optional): p_i(start), position i evaluated after ``begin_task(i)`` and
+  before its first update: ``eval_task`` (int), ``task_name`` (str), ``value`` (float), ``step``
+  (int, global), ``episodes`` (int); one row per position.
   Global steps count from 0 at the start of the stream: global step = position *
   ``steps_per_task`` + step within the task (the plots draw task changes there).
 - ``metrics.json``: `corl_bench.metrics.compute_all` of the run (written by `write_metrics`).
@@ -18,7 +22,9 @@ A run directory (one algorithm, one stream, one seed) holds:
 Every file is written to a temporary file in the same directory and moved into place with
 `os.replace`, so a reader never sees half a file. The format lives only here: the harness calls
 `write_config`, `write_matrix` / `append_matrix`, `write_curves` / `append_curves`,
-`write_summary` and `write_metrics`; everything else calls `read_run`.
+`write_start` / `append_start`, `write_summary` and `write_metrics`; everything else calls
+`read_run`. `publish_run` copies these small files (no checkpoints, no logs) elsewhere, e.g. into
+the repository's ``results/``.
 
 Dependencies: pyarrow and numpy. pandas is optional (only `Curves.to_pandas`).
 """
@@ -33,6 +39,7 @@ import json
 import math
 import os
 import re
+import shlex
 import subprocess
 import sys
 import uuid
@@ -53,6 +60,9 @@ MATRIX_FILE = "eval_matrix.parquet"
 CURVES_FILE = "curves.parquet"
 METRICS_FILE = "metrics.json"
 SUMMARY_FILE = "summary.json"
+START_FILE = "start_eval.parquet"
+#: The files of a run that `publish_run` copies (the results; no checkpoints, logs or datasets).
+PUBLISHED_FILES = (CONFIG_FILE, MATRIX_FILE, CURVES_FILE, START_FILE, METRICS_FILE, SUMMARY_FILE)
 
 MATRIX_SCHEMA = pa.schema([
     ("after_task", pa.int64()),
@@ -69,6 +79,13 @@ CURVES_SCHEMA = pa.schema([
     ("task_name", pa.string()),
     ("value", pa.float64()),
 ])
+START_SCHEMA = pa.schema([
+    ("eval_task", pa.int64()),
+    ("task_name", pa.string()),
+    ("value", pa.float64()),
+    ("step", pa.int64()),
+    ("episodes", pa.int64()),
+])
 #: Keys `write_config` insists on (with their types); the rest of the config is free.
 CONFIG_REQUIRED: dict[str, type | tuple[type, ...]] = {
     "algo": str,
@@ -81,6 +98,7 @@ CONFIG_REQUIRED: dict[str, type | tuple[type, ...]] = {
 }
 _MATRIX_KEY = ("after_task", "eval_task")
 _CURVES_KEY = ("step", "eval_task")
+_START_KEY = ("eval_task",)
 
 
 class RunFormatError(ValueError):
@@ -212,11 +230,10 @@ def _to_table(rows: Any, schema: pa.Schema, what: str) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def _check_keys_unique(table: pa.Table, key: tuple[str, str], what: str) -> None:
-    a = np.asarray(table.column(key[0]).to_numpy())
-    b = np.asarray(table.column(key[1]).to_numpy())
-    pairs = np.stack([a, b], axis=1) if len(a) else np.zeros((0, 2), dtype=np.int64)
-    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+def _check_keys_unique(table: pa.Table, key: tuple[str, ...], what: str) -> None:
+    cols = [np.asarray(table.column(k).to_numpy()) for k in key]
+    keys = np.stack(cols, axis=1) if table.num_rows else np.zeros((0, len(key)), dtype=np.int64)
+    uniq, counts = np.unique(keys, axis=0, return_counts=True)
     dup = uniq[counts > 1]
     if len(dup):
         raise RunFormatError(f"{what}: duplicate rows for {key}: {[tuple(map(int, d)) for d in dup[:5]]}")
@@ -231,7 +248,7 @@ def _check_against_config(table: pa.Table, config: Mapping[str, Any] | None, wha
     I = len(tasks)
     for col in position_cols:
         v = table.column(col).to_numpy()
-        low = -1 if col == "after_task" else 0
+        low = -1 if col in ("after_task", "train_task") else 0
         bad = np.flatnonzero((v < low) | (v >= I))
         if len(bad):
             raise RunFormatError(f"{what}: {col} must lie in {low}..{I - 1}; got {sorted(set(v[bad].tolist()))}")
@@ -265,13 +282,12 @@ def _read_table(path: Path, schema: pa.Schema) -> pa.Table:
     return table.select(schema.names).cast(schema)
 
 
-def _merge(old: pa.Table, new: pa.Table, key: tuple[str, str]) -> pa.Table:
+def _merge(old: pa.Table, new: pa.Table, key: tuple[str, ...]) -> pa.Table:
     """`old` rows whose key is not in `new`, then `new` (new rows replace old ones, e.g. on resume)."""
     if old.num_rows == 0:
         return new
-    new_keys = set(zip(new.column(key[0]).to_pylist(), new.column(key[1]).to_pylist(), strict=True))
-    keep = [(a, b) not in new_keys for a, b in
-            zip(old.column(key[0]).to_pylist(), old.column(key[1]).to_pylist(), strict=True)]
+    new_keys = set(zip(*(new.column(k).to_pylist() for k in key), strict=True))
+    keep = [k not in new_keys for k in zip(*(old.column(c).to_pylist() for c in key), strict=True)]
     return pa.concat_tables([old.filter(pa.array(keep, type=pa.bool_())), new])
 
 
@@ -377,6 +393,26 @@ def append_curves(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     return write_curves(run_dir, _merge(old, new, _CURVES_KEY))
 
 
+def write_start(run_dir: str | os.PathLike[str], rows: Any) -> Path:
+    """Write ``run_dir/start_eval.parquet`` (columns eval_task, task_name, value, step, episodes),
+    replacing the file: p_i(start) of each position. At most one row per eval_task."""
+    run_dir = Path(run_dir)
+    table = _to_table(rows, START_SCHEMA, "start_eval rows")
+    _check_keys_unique(table, _START_KEY, "start_eval rows")
+    _check_against_config(table, _config_if_any(run_dir), "start_eval rows", ("eval_task",))
+    return _write_table(run_dir, START_FILE, table)
+
+
+def append_start(run_dir: str | os.PathLike[str], rows: Any) -> Path:
+    """Add `rows` to the start-evaluation file (created if absent); the same eval_task replaces."""
+    run_dir = Path(run_dir)
+    new = _to_table(rows, START_SCHEMA, "start_eval rows")
+    _check_keys_unique(new, _START_KEY, "start_eval rows")
+    path = run_dir / START_FILE
+    old = _read_table(path, START_SCHEMA) if path.exists() else START_SCHEMA.empty_table()
+    return write_start(run_dir, _merge(old, new, _START_KEY))
+
+
 def write_summary(run_dir: str | os.PathLike[str], summary: Mapping[str, Any]) -> Path:
     """Write ``run_dir/summary.json`` (e.g. wall_time_s, peak_memory_mb; any JSON-able keys)."""
     for key in ("wall_time_s", "peak_memory_mb"):
@@ -390,15 +426,17 @@ def write_metrics(
     *,
     reference_aucs: Sequence[float] | None = None,
     return_range: tuple[Any, Any] | None = None,
+    ft_p0: str | None = None,
 ) -> dict[str, Any]:
     """Compute `compute_all` of the run and write ``run_dir/metrics.json``; returns the dict.
 
     Raises RunFormatError when the matrix is incomplete (rows after_task 0..I-1 are all needed).
     `reference_aucs` (AUC^b per stream position) adds Continual World's `cw_ft`; `return_range`
-    normalizes a return-metric run (see `metrics.compute_all`).
+    normalizes a return-metric run; `ft_p0` (default: the run's config, else "measured") is the
+    p_0(start) convention of the paper's FT (see `metrics.compute_all`).
     """
     run = read_run(run_dir)
-    out = run_metrics(run, reference_aucs=reference_aucs, return_range=return_range)
+    out = run_metrics(run, reference_aucs=reference_aucs, return_range=return_range, ft_p0=ft_p0)
     _write_json(run.path / METRICS_FILE, out)
     return out
 
@@ -450,6 +488,7 @@ class RunResult:
     curves: Curves | None
     summary: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] | None = None  # metrics.json as written, if present
+    start: np.ndarray | None = None  # (I,) p_i(start) from start_eval.parquet, NaN where missing; None without it
 
     @property
     def algo(self) -> str:
@@ -488,6 +527,27 @@ class RunResult:
     def complete(self) -> bool:
         """Every evaluation after every task is recorded (the "before" row is optional)."""
         return not self.missing_cells
+
+    @property
+    def steps_per_task(self) -> int:
+        return int(self.config["steps_per_task"])
+
+    @property
+    def eval_episodes(self) -> list[int]:
+        """The distinct numbers of evaluation episodes per task in the matrix (one value normally)."""
+        return sorted({int(e) for e in self.matrix_table["episodes"].tolist()})
+
+    @property
+    def kept_data_fraction(self) -> float | None:
+        """The fraction of each finished task's episodes the algorithm kept (None when not recorded)."""
+        v = self.config.get("kept_data_fraction")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    @property
+    def ft_p0(self) -> str:
+        """The run's p_0(start) convention for the paper's FT ("measured" when not recorded)."""
+        v = self.config.get("ft_p0")
+        return v if v in M.FT_P0 else "measured"
 
 
 def read_config(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -532,9 +592,18 @@ def read_run(run_dir: str | os.PathLike[str]) -> RunResult:
         ctable = _read_table(cpath, CURVES_SCHEMA)
         _check_against_config(ctable, config, str(cpath), ("train_task", "eval_task"))
         curves = Curves.from_table(ctable)
+    start = None
+    spath = run_dir / START_FILE
+    if spath.exists():
+        stable = _read_table(spath, START_SCHEMA)
+        _check_keys_unique(stable, _START_KEY, str(spath))
+        _check_against_config(stable, config, str(spath), ("eval_task",))
+        start = np.full(I, np.nan)
+        start[np.asarray(stable.column("eval_task").to_numpy(), dtype=np.int64)] = \
+            np.asarray(stable.column("value").to_numpy(), dtype=np.float64)
     summary = _read_json(run_dir / SUMMARY_FILE) if (run_dir / SUMMARY_FILE).exists() else {}
     metrics = _read_json(run_dir / METRICS_FILE) if (run_dir / METRICS_FILE).exists() else None
-    return RunResult(run_dir, config, matrix_from_table(cols, I), cols, curves, summary, metrics)
+    return RunResult(run_dir, config, matrix_from_table(cols, I), cols, curves, summary, metrics, start)
 
 
 def run_metrics(
@@ -542,8 +611,12 @@ def run_metrics(
     *,
     reference_aucs: Sequence[float] | None = None,
     return_range: tuple[Any, Any] | None = None,
+    ft_p0: str | None = None,
 ) -> dict[str, Any]:
-    """`compute_all` of a complete run, with algo/stream/seed/preset/tasks for context."""
+    """`compute_all` of a complete run, with algo/stream/seed/preset/tasks for context.
+
+    The paper's FT uses the run's p_i(start) (start_eval.parquet; a run without it falls back to
+    the matrix's R[i, i]) and `ft_p0`, by default the convention recorded in the run's config."""
     if not run.complete:
         raise RunFormatError(
             f"{run.path}: incomplete evaluation matrix, missing (after_task, eval_task) cells "
@@ -554,8 +627,8 @@ def run_metrics(
         "tasks": run.tasks,
     }
     curves = run.curves if run.curves is not None and len(run.curves) else None
-    out.update(M.compute_all(run.matrix, run.metric_kind, curves=curves,
-                             reference_aucs=reference_aucs if curves is not None else None,
+    out.update(M.compute_all(run.matrix, run.metric_kind, start=run.start, ft_p0=ft_p0 or run.ft_p0,
+                             curves=curves, reference_aucs=reference_aucs if curves is not None else None,
                              return_range=return_range))
     return out
 
@@ -627,11 +700,38 @@ def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     return sorted(found)
 
 
+# ----------------------------------------------------------------------------- publishing
+
+def publish_run(run_dir: str | os.PathLike[str], dest: str | os.PathLike[str]) -> Path:
+    """Copy the small result files of a finished run (config, matrix, curves, start evaluations,
+    metrics, summary; never checkpoints, logs or datasets) into the run directory `dest`,
+    replacing what an earlier copy left there. RunFormatError for an unreadable or incomplete run."""
+    src, dest = Path(run_dir), Path(dest)
+    run = read_run(src)
+    if not run.complete:
+        raise RunFormatError(f"{src}: not finished (missing (after_task, eval_task) cells {run.missing_cells[:6]}); "
+                             "only finished runs are published")
+    if src.resolve() == dest.resolve():
+        return dest
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in PUBLISHED_FILES:
+        if (src / name).exists():
+            data = (src / name).read_bytes()
+            _atomic_write(dest / name, lambda tmp, d=data: Path(tmp).write_bytes(d))
+        elif (dest / name).exists():
+            (dest / name).unlink()
+    return dest
+
+
 # ----------------------------------------------------------------------------- report
+
+#: Folder name under which single-task reference runs live (`corl-run --reference` writes <out>/reference/).
+REFERENCE_DIR = "reference"
+
 
 @dataclass
 class Group:
-    """The seeds of one (algo, stream, preset)."""
+    """The seeds of one (algo, stream, preset, budget, evaluation episodes, overrides)."""
 
     algo: str
     stream: str
@@ -640,50 +740,86 @@ class Group:
     tasks: list[str]
     steps_per_task: int
     runs: list[RunResult] = field(default_factory=list)
-    label: str = ""  # the algorithm as shown (algo, plus the preset when one algo has several)
+    label: str = ""  # the algorithm as shown (algo, plus what tells apart its groups on one stream)
     per_run: list[dict[str, Any]] = field(default_factory=list)  # run_metrics of each run
+    eval_episodes: tuple[int, ...] = ()
+    overrides: tuple[str, ...] = ()
+    qualities: list[str | None] = field(default_factory=list)
 
     @property
     def seeds(self) -> list[int]:
         return [r.seed for r in self.runs]
+
+    @property
+    def kept_data_fractions(self) -> list[float | None]:
+        return sorted({r.kept_data_fraction for r in self.runs}, key=lambda v: (v is None, v or 0.0))
 
 
 def _warn(msg: str) -> None:
     print(f"corl-report: warning: {msg}", file=sys.stderr)
 
 
+def _overrides_of(r: RunResult) -> tuple[str, ...]:
+    rc = r.config.get("run_config")
+    ov = rc.get("overrides") if isinstance(rc, Mapping) else None
+    return tuple(sorted(str(o) for o in ov)) if isinstance(ov, (list, tuple)) else ()
+
+
+def _qualities_of(r: RunResult) -> list[str | None]:
+    q = r.config.get("qualities")
+    if isinstance(q, list) and len(q) == r.n_tasks:
+        return [str(v) for v in q]
+    return [None] * r.n_tasks
+
+
 def group_runs(runs: Sequence[RunResult]) -> list[Group]:
-    """Runs grouped by (algo, stream, preset), sorted; tasks must agree within a group."""
-    groups: dict[tuple[str, str, str], Group] = {}
+    """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides),
+    sorted; tasks must agree within a group. Groups of one algorithm on one stream get labels
+    that say what tells them apart (e.g. `alpha (paper)`, `alpha (500 steps)`)."""
+    groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
-        key = (r.algo, r.stream, r.preset)
+        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), _overrides_of(r))
         g = groups.get(key)
         if g is None:
-            g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks,
-                                    int(r.config["steps_per_task"]))
+            g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
+                                    eval_episodes=tuple(r.eval_episodes), overrides=key[-1],
+                                    qualities=_qualities_of(r))
         elif r.tasks != g.tasks or r.metric_kind != g.metric_kind:
             raise RunFormatError(
                 f"runs of {r.algo} on {r.stream} ({r.preset}) disagree on the task list or metric: "
                 f"{g.runs[0].path} vs {r.path}; report them separately"
             )
         g.runs.append(r)
-    presets: dict[tuple[str, str], set[str]] = {}
-    for a, s, p in groups:
-        presets.setdefault((a, s), set()).add(p)
-    for (a, s, p), g in groups.items():
+    siblings: dict[tuple[str, str], list[tuple[Any, ...]]] = {}
+    for k in groups:
+        siblings.setdefault((k[0], k[1]), []).append(k)
+    for k, g in groups.items():
         g.runs.sort(key=lambda r: (r.seed, str(r.path)))
-        g.label = f"{a} ({p})" if len(presets[(a, s)]) > 1 else a
+        others = siblings[(k[0], k[1])]
+        parts = []
+        if len({o[2] for o in others}) > 1:
+            parts.append(g.preset)
+        if len({o[3] for o in others}) > 1:
+            parts.append(f"{g.steps_per_task} steps")
+        if len({o[4] for o in others}) > 1:
+            parts.append(f"{'/'.join(map(str, g.eval_episodes))} episodes")
+        if len({o[5] for o in others}) > 1:
+            parts.append(" ".join(g.overrides) or "defaults")
+        g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
         seeds = g.seeds
         if len(set(seeds)) != len(seeds):
-            _warn(f"{g.label} on {s}: the same seed appears more than once ({seeds}); all are counted")
-    return [groups[k] for k in sorted(groups)]
+            _warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5]))]
 
 
-def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
-    """AUC^b of every task with a single-task reference run: the mean over the reference seeds of
-    its curve AUC (Continual World averages over seeds before normalizing)."""
-    per_task: dict[str, list[float]] = {}
-    algos: dict[str, set[str]] = {}
+RefKey = tuple[str, str | None, int, str]
+
+
+def reference_aucs(ref_runs: Sequence[RunResult]) -> dict[RefKey, float]:
+    """AUC^b of every (task, quality, steps per task, algorithm) with single-task reference runs:
+    the mean over the reference seeds of the curve AUC (Continual World averages over seeds
+    before normalizing). The quality is None where a run does not record it."""
+    per_key: dict[RefKey, list[float]] = {}
     for r in ref_runs:
         if r.n_tasks != 1:
             _warn(f"reference {r.path} has {r.n_tasks} tasks, not 1; ignored")
@@ -693,16 +829,51 @@ def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
             continue
         auc = float(M.curve_aucs(r.curves, 1)[0])
         if math.isfinite(auc):
-            per_task.setdefault(r.tasks[0], []).append(auc)
-            algos.setdefault(r.tasks[0], set()).add(r.algo)
-    for task, a in algos.items():
-        if len(a) > 1:
-            _warn(f"reference runs of {task} come from several algorithms {sorted(a)}; all are averaged")
-    return {t: float(np.mean(v)) for t, v in per_task.items()}
+            per_key.setdefault((r.tasks[0], _qualities_of(r)[0], r.steps_per_task, r.algo), []).append(auc)
+    return {k: float(np.mean(v)) for k, v in per_key.items()}
+
+
+def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
+    """AUC^b by task name alone (every quality, budget and algorithm pooled); see `reference_aucs`."""
+    pooled: dict[str, list[float]] = {}
+    for (task, *_), auc in reference_aucs(ref_runs).items():
+        pooled.setdefault(task, []).append(auc)
+    return {t: float(np.mean(v)) for t, v in pooled.items()}
+
+
+def group_reference(g: Group, refs: Mapping[RefKey, float]) -> tuple[list[float], set[str]]:
+    """AUC^b per position of `g` and the algorithms it came from: reference runs of the same task,
+    quality (where both record one) and steps per task (Continual World compares curves on the
+    same steps), of `g`'s own algorithm when there are such, else of every algorithm (averaged).
+    NaN where none."""
+    out, used = [], set()
+    for task, q in zip(g.tasks, g.qualities or [None] * len(g.tasks)):
+        cands = {k: v for k, v in refs.items()
+                 if k[0] == task and k[2] == g.steps_per_task and (k[1] == q or k[1] is None or q is None)}
+        own = {k: v for k, v in cands.items() if k[3] == g.algo}
+        pick = own or cands
+        out.append(float(np.mean(list(pick.values()))) if pick else math.nan)
+        used |= {k[3] for k in pick}
+    return out, used
+
+
+def split_reference_runs(paths: Sequence[str | os.PathLike[str]]) -> tuple[list[Path], list[Path]]:
+    """(run directories, reference run directories) below `paths`: a run below a folder named
+    `reference` directly inside a given path (where `corl-run --reference` puts them) is a
+    single-task reference run, not a leaderboard entry."""
+    runs: list[Path] = []
+    refs: list[Path] = []
+    for p in paths:
+        root = Path(p).resolve()
+        for d in find_runs([p]):
+            rel = d.relative_to(root).parts if d != root and root in d.parents else ()
+            (refs if rel and rel[0] == REFERENCE_DIR else runs).append(d)
+    return sorted(dict.fromkeys(runs)), sorted(dict.fromkeys(refs))
 
 
 #: (key in the metrics dict, column title) of the leaderboard, success streams and return streams.
 SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("forgetting", "F"), ("total_score", "P+FT-F")]
+CW_COLUMNS = [("cw_performance", "CW P"), ("cw_forgetting", "CW F")]
 RETURN_COLUMNS = [("mean_return", "mean return")]
 NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
 CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
@@ -713,7 +884,7 @@ def _aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int) -
     out = {}
     for key in CSV_METRICS:
         vals = [d.get(key) for d in g.per_run]
-        vals = [v for v in vals if v is not None and math.isfinite(v)]
+        vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
         if vals:
             out[key] = M.aggregate(vals, confidence, n_resamples, np.random.default_rng(seed))
     return out
@@ -725,12 +896,19 @@ def _fmt(x: float, decimals: int) -> str:
 
 
 def format_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
-    """'mean ± std' (just the mean for one seed; an em dash when undefined)."""
+    """'mean [CI low, CI high]' (the bootstrap CI of the mean over seeds; the mean alone for one
+    seed; an em dash when undefined)."""
     if agg is None:
         return "—"
     if n_seeds < 2:
         return _fmt(agg.mean, decimals)
-    return f"{_fmt(agg.mean, decimals)} ± {_fmt(agg.std, decimals)}"
+    return f"{_fmt(agg.mean, decimals)} [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]"
+
+
+def _fraction_cell(values: Sequence[float | None]) -> str:
+    def pct(v: float | None) -> str:
+        return "—" if v is None else f"{100 * v:.3g}%"
+    return " / ".join(pct(v) for v in values) if values else "—"
 
 
 def _normalized(g: Group) -> bool:
@@ -741,24 +919,73 @@ def _primary(g: Group) -> str:
     return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
 
 
+def _legend(confidence: float, show_cw: bool) -> str:
+    return (
+        f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]; one seed: "
+        "the mean. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
+        "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
+        "joint learners). P: final average performance; FT: forward transfer (paper definition, "
+        "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
+        "update); F: forgetting; P+FT-F: total score. CW P / CW F: Continual World's performance and "
+        "forgetting (means of the last 5 logged evaluations)."
+        + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else "")
+        + " Wall: minutes per run (summary.json). Return-metric streams report the final mean return, "
+        "or with --normalize-returns P/FT/F on returns divided by the mean episode return of each task's "
+        "training data."
+    )
+
+
+def _ft_note(members: Sequence[Group]) -> str:
+    conv = sorted({d.get("ft_p0", "measured") for g in members for d in g.per_run} - {None})
+    if conv == ["zero"]:
+        return "FT with p_0(start) := 0 (t-DGR's convention)."
+    if conv == ["measured"] or not conv:
+        return "FT with p_0(start) measured."
+    return "FT: runs mix the p_0(start) conventions " + " and ".join(conv) + "."
+
+
+def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
+                  show_cw: bool = False) -> dict[str, str]:
+    """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
+    out: dict[str, str] = {}
+    for s in sorted({g.stream for g in groups}):
+        members = [i for i, g in enumerate(groups) if g.stream == s]
+        kind = groups[members[0]].metric_kind
+        normalized = kind == "return" and all(_normalized(groups[i]) for i in members)
+        cols = list(NORMALIZED_RETURN_COLUMNS if normalized else
+                    RETURN_COLUMNS if kind == "return" else SUCCESS_COLUMNS)
+        if kind == "success" or normalized:
+            if any(k in aggs[i] for i in members for k, _ in CW_COLUMNS):
+                cols += CW_COLUMNS
+            if show_cw and kind == "success":
+                cols.append(("cw_ft", "CW FT"))
+        members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
+                                      if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
+        g0 = groups[members[0]]
+        what = "return normalized by the training data's mean return" if normalized else kind
+        lines = [f"**{s}** ({what}, {len(g0.tasks)} tasks). {_ft_note([groups[i] for i in members])}", ""]
+        lines.append("| algorithm | seeds | episodes | steps/task | kept data | " + " | ".join(t for _, t in cols)
+                     + " | wall (min) |")
+        lines.append("|---|---|---|---|---|" + "---|" * (len(cols) + 1))
+        for i in members:
+            g = groups[i]
+            cells = [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
+                     _fraction_cell(g.kept_data_fractions)]
+            cells += [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in cols]
+            wall = aggs[i].get("wall_time_s")
+            cells.append("—" if wall is None else _fmt(wall.mean / 60, 1))
+            lines.append(f"| {g.label} | " + " | ".join(cells) + " |")
+        out[s] = "\n".join(lines) + "\n"
+    return out
+
+
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
-                         decimals: int = 2, show_cw: bool = False) -> str:
+                         decimals: int = 2, show_cw: bool = False, confidence: float = 0.9) -> str:
     """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
-    lines = [
-        "# corl-bench leaderboard",
-        "",
-        "Mean ± std over seeds (std with ddof = 1). P: final average performance; FT: forward "
-        "transfer (paper definition, p_0(-1) = 0); F: forgetting; P+FT-F: total score. "
-        "Wall: minutes per run (summary.json). "
-        "Return-metric streams report the final mean return, or with --normalize-returns P/FT/F "
-        "on returns divided by the mean episode return of each task's training data."
-        + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else ""),
-        "",
-    ]
+    lines = ["# corl-bench leaderboard", "", _legend(confidence, show_cw), ""]
     streams = sorted({g.stream for g in groups})
     labels = sorted({g.label for g in groups})
     by = {(g.label, g.stream): i for i, g in enumerate(groups)}
-    kind = {g.stream: g.metric_kind for g in groups}
     lines += ["## Overview (P+FT-F; mean return for return-metric streams)", ""]
     lines.append("| algorithm | " + " | ".join(streams) + " |")
     lines.append("|---|" + "---|" * len(streams))
@@ -769,41 +996,26 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
             cells.append("" if i is None else format_cell(aggs[i].get(_primary(groups[i])),
                                                           len(groups[i].runs), decimals))
         lines.append(f"| {lab} | " + " | ".join(cells) + " |")
-    for s in streams:
-        members = [i for i, g in enumerate(groups) if g.stream == s]
-        normalized = kind[s] == "return" and all(_normalized(groups[i]) for i in members)
-        cols = list(NORMALIZED_RETURN_COLUMNS if normalized else
-                    RETURN_COLUMNS if kind[s] == "return" else SUCCESS_COLUMNS)
-        if show_cw and kind[s] == "success":
-            cols.append(("cw_ft", "CW FT"))
-        members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
-                                      if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
-        g0 = groups[members[0]]
-        what = "return normalized by the training data's mean return" if normalized else kind[s]
-        lines += ["", f"## {s} ({what}, {len(g0.tasks)} tasks)", ""]
-        lines.append("| algorithm | seeds | " + " | ".join(t for _, t in cols) + " | wall (min) |")
-        lines.append("|---|---|" + "---|" * (len(cols) + 1))
-        for i in members:
-            g = groups[i]
-            cells = [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in cols]
-            wall = aggs[i].get("wall_time_s")
-            cells.append("—" if wall is None else format_cell(
-                M.Aggregate(wall.mean / 60, wall.std / 60, (wall.ci[0] / 60, wall.ci[1] / 60)), len(g.runs), 1))
-            lines.append(f"| {g.label} | {len(g.runs)} | " + " | ".join(cells) + " |")
+    for s, table in stream_tables(groups, aggs, decimals, show_cw).items():
+        lines += ["", f"## {s}", "", table.rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
 def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]]) -> str:
-    """One row per (algo, stream, preset): mean, std, CI bounds of every metric (empty: undefined)."""
+    """One row per group: mean, std, CI bounds of every metric (empty: undefined), and the protocol."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    head = ["algo", "label", "stream", "preset", "metric_kind", "n_tasks", "n_seeds", "seeds"]
+    head = ["algo", "label", "stream", "preset", "metric_kind", "n_tasks", "n_seeds", "seeds", "steps_per_task",
+            "eval_episodes", "kept_data_fraction", "ft_p0", "overrides"]
     for k in CSV_METRICS:
         head += [f"{k}_mean", f"{k}_std", f"{k}_ci_low", f"{k}_ci_high"]
     w.writerow(head)
     for i, g in enumerate(groups):
+        kept = ";".join("" if v is None else repr(v) for v in g.kept_data_fractions)
+        conv = ";".join(sorted({str(d.get("ft_p0")) for d in g.per_run}))
         row: list[Any] = [g.algo, g.label, g.stream, g.preset, g.metric_kind, len(g.tasks), len(g.runs),
-                          ";".join(map(str, g.seeds))]
+                          ";".join(map(str, g.seeds)), g.steps_per_task, ";".join(map(str, g.eval_episodes)),
+                          kept, conv, " ".join(g.overrides)]
         for k in CSV_METRICS:
             a = aggs[i].get(k)
             row += ["", "", "", ""] if a is None else [repr(a.mean), repr(a.std), repr(a.ci[0]), repr(a.ci[1])]
@@ -813,14 +1025,14 @@ def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggr
 
 def per_task_csv(groups: Sequence[Group]) -> str:
     """One row per (group, stream position): mean and std over seeds of each per-task metric."""
-    keys = ["performance", "forgetting", "ft", "cw_auc", "cw_forgetting", "cw_ft"]
+    keys = ["performance", "forgetting", "ft", "start", "cw_auc", "cw_forgetting", "cw_ft"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["algo", "stream", "preset", "position", "task_name", "n_seeds"]
+    w.writerow(["algo", "label", "stream", "preset", "position", "task_name", "n_seeds"]
                + [f"{k}_{s}" for k in keys for s in ("mean", "std")])
     for g in groups:
         for j, name in enumerate(g.tasks):
-            row: list[Any] = [g.algo, g.stream, g.preset, j, name, len(g.runs)]
+            row: list[Any] = [g.algo, g.label, g.stream, g.preset, j, name, len(g.runs)]
             for k in keys:
                 vals = [d["per_task"].get(k) for d in g.per_run]
                 vals = [v[j] for v in vals if v is not None and v[j] is not None and math.isfinite(v[j])]
@@ -926,24 +1138,33 @@ def build_parser() -> argparse.ArgumentParser:
         prog="corl-report",
         description=(
             "Leaderboard and plots from corl-bench run directories. Runs are grouped by "
-            "(algorithm, stream, preset); each group's seeds are aggregated as mean ± std (ddof=1) "
-            "with a bootstrap confidence interval (in the CSV). Success streams report P, FT (paper), "
-            "F and P+FT-F; return streams report the final mean return."
+            "(algorithm, stream, preset, steps per task, evaluation episodes, overrides); each group's "
+            "seeds are aggregated as the mean with a percentile-bootstrap confidence interval (std and CI "
+            "in the CSV). Success streams report P, FT (paper), F and P+FT-F, and Continual World's "
+            "performance, forgetting and (with reference runs) forward transfer; return streams report the "
+            "final mean return."
         ),
         epilog=(
-            "A run directory holds config.json and eval_matrix.parquet (curves.parquet optional), "
-            "as written by the harness. Example: corl-report runs/ --out report/ "
-            "--reference runs-single-task/"
+            "A run directory holds config.json and eval_matrix.parquet (curves.parquet and "
+            "start_eval.parquet optional), as written by the harness. Runs below a folder named "
+            f"'{REFERENCE_DIR}' directly inside a given folder are single-task reference runs (corl-run "
+            "--reference puts them there) and serve for CW FT unless --reference is given. Examples: "
+            "corl-report runs/ --out report/ ; corl-report results/ --out docs/leaderboard/ ; "
+            "corl-report --check-docs docs/*.md (tables marked <!-- corl-report: ARGS --> ... "
+            "<!-- /corl-report --> must equal what corl-report ARGS computes)"
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR",
+    p.add_argument("runs", nargs="*", metavar="RUN_DIR",
                    help="run directories, or folders searched recursively for them (by config.json)")
     p.add_argument("--out", metavar="DIR", type=Path, default=None,
                    help="write leaderboard.md, leaderboard.csv, per_task.csv and PNG plots here")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
-                        "transfer, matched by task name; repeatable")
+                        "transfer, matched by task, quality and steps per task; repeatable")
+    p.add_argument("--ft-p0", choices=M.FT_P0, default=None,
+                   help="p_0(start) in the paper's FT: measured, or zero (t-DGR's convention); default: each "
+                        "run's recorded choice (measured when none)")
     p.add_argument("--decimals", type=int, default=2, help="decimals in the markdown table")
     p.add_argument("--confidence", type=float, default=0.9, help="bootstrap confidence level")
     p.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
@@ -956,19 +1177,134 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-root", metavar="DIR", default=None,
                    help="with --normalize-returns: look for datasets under DIR/<task>/<quality>.hdf5 instead "
                         "of the paths the runs recorded")
+    p.add_argument("--check-docs", metavar="MD", nargs="+", default=None,
+                   help="check that the tables marked <!-- corl-report: ARGS --> in these markdown files equal "
+                        "what corl-report computes (paths in ARGS relative to the current directory); "
+                        "exit 1 naming the stale ones")
+    p.add_argument("--update-docs", metavar="MD", nargs="+", default=None,
+                   help="rewrite the marked tables of these markdown files from the runs")
     return p
 
 
-def _load(paths: Sequence[str], what: str) -> list[RunResult]:
+def _load(paths: Sequence[str | os.PathLike[str]], what: str) -> list[RunResult]:
+    """Complete runs among `paths`; an incomplete or unreadable run is skipped with a one-line warning."""
     runs = []
     for d in find_runs(paths):
-        r = read_run(d)
-        if not r.complete:
-            _warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
-                  f"{' ...' if len(r.missing_cells) > 6 else ''}")
-            continue
-        runs.append(r)
+        runs += _read_or_warn(d, what)
     return runs
+
+
+def _read_or_warn(d: Path, what: str) -> list[RunResult]:
+    try:
+        r = read_run(d)
+    except RunFormatError as exc:
+        _warn(f"skipping {what} {d}: " + " ".join(str(exc).split()))
+        return []
+    if not r.complete:
+        _warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
+              f"{' ...' if len(r.missing_cells) > 6 else ''}")
+        return []
+    return [r]
+
+
+def _wall_time(r: RunResult) -> float | None:
+    """summary.json's wall_time_s; a value that is not a finite number is left out with a warning."""
+    w = r.summary.get("wall_time_s")
+    if w is None:
+        return None
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w):
+        _warn(f"{r.path / SUMMARY_FILE}: wall_time_s {w!r} is not a number; this run's wall time is left out")
+        return None
+    return float(w)
+
+
+@dataclass
+class Report:
+    """What `corl-report` computed: the groups with their per-run metrics and aggregates."""
+
+    groups: list[Group]
+    aggs: dict[int, dict[str, M.Aggregate]]
+    show_cw: bool
+
+
+def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
+    """Read, group and aggregate the runs named by parsed `corl-report` arguments (paths relative
+    to `root` when given). RunFormatError / FileNotFoundError when nothing usable is found."""
+    def at(p: str) -> Path:
+        return Path(p) if root is None or Path(p).is_absolute() else root / p
+
+    if not args.runs:
+        raise RunFormatError("no run directories given")
+    run_dirs, auto_refs = split_reference_runs([at(p) for p in args.runs])
+    runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    if not runs:
+        raise RunFormatError(f"no complete runs in {', '.join(args.runs)} (every run was incomplete or unreadable)")
+    groups = group_runs(runs)
+    refs: dict[RefKey, float] = {}
+    if args.reference:
+        refs = reference_aucs(_load([at(p) for p in args.reference], "reference run"))
+        if not refs:
+            raise RunFormatError(f"no usable single-task reference runs in {', '.join(args.reference)}")
+    elif auto_refs:
+        refs = reference_aucs([r for d in auto_refs for r in _read_or_warn(d, "reference run")])
+    for g in groups:
+        ref = None
+        if refs and g.metric_kind == "success":
+            ref, used = group_reference(g, refs)
+            if used - {g.algo}:
+                _warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)")
+            missing = sorted({t for t, v in zip(g.tasks, ref) if not math.isfinite(v)})
+            if missing:
+                _warn(f"no reference run with {g.steps_per_task} steps per task for {missing}: CW FT of {g.label} "
+                      f"on {g.stream} is undefined")
+        norm = args.normalize_returns and g.metric_kind == "return"
+        g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=args.ft_p0,
+                                 return_range=data_return_range(r, args.data_root) if norm else None)
+                     for r in g.runs]
+        for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
+            d["wall_time_s"] = _wall_time(r)
+    aggs = {i: _aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed)
+            for i, g in enumerate(groups)}
+    return Report(groups, aggs, bool(refs))
+
+
+MARKER = re.compile(r"(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S)
+
+
+def marked_table(marker_args: str, root: Path | None = None) -> str:
+    """The content `corl-report` puts between `<!-- corl-report: ARGS -->` and `<!-- /corl-report -->`:
+    the per-stream tables of `corl-report ARGS` (paths relative to `root`)."""
+    args = build_parser().parse_args(shlex.split(marker_args))
+    rep = build_report(args, root)
+    tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
+    return "\n".join(tables.values())
+
+
+def update_marked_tables(text: str, root: Path | None = None) -> str:
+    """`text` (markdown) with every marked table regenerated from the runs it names."""
+    return MARKER.sub(lambda m: m.group(1) + marked_table(m.group("args"), root) + m.group(4), text)
+
+
+def marked_args(text: str) -> list[str]:
+    """The ARGS of every `<!-- corl-report: ARGS -->` marker in `text`."""
+    return [m.group("args") for m in MARKER.finditer(text)]
+
+
+def _docs(paths: Sequence[str], update: bool) -> int:
+    stale = []
+    for p in paths:
+        text = Path(p).read_text(encoding="utf-8")
+        new = update_marked_tables(text)
+        if new != text:
+            if update:
+                _atomic_write(Path(p), lambda tmp, t=new: Path(tmp).write_text(t, encoding="utf-8"))
+                print(f"updated {p}", file=sys.stderr)
+            else:
+                stale.append(p)
+    for p in stale:
+        print(f"corl-report: {p}: a marked table differs from what corl-report computes "
+              f"(refresh it with: corl-report --update-docs {p})", file=sys.stderr)
+    return 1 if stale else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -978,34 +1314,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0.0 < args.confidence < 1.0:
         parser.error("--confidence must be in (0, 1)")
     try:
-        runs = _load(args.runs, "run")
-        if not runs:
-            raise RunFormatError(f"no complete runs in {', '.join(args.runs)} (every run was incomplete)")
-        groups = group_runs(runs)
-        reference: dict[str, float] = {}
-        if args.reference:
-            reference = reference_aucs_by_task(_load(args.reference, "reference run"))
-            if not reference:
-                raise RunFormatError(f"no usable single-task reference runs in {', '.join(args.reference)}")
-        for g in groups:
-            ref = None
-            if reference and g.metric_kind == "success":
-                ref = [reference.get(t, math.nan) for t in g.tasks]
-                missing = sorted({t for t in g.tasks if t not in reference})
-                if missing:
-                    _warn(f"no reference run for {missing}: CW FT of {g.label} on {g.stream} is undefined")
-            norm = args.normalize_returns and g.metric_kind == "return"
-            g.per_run = [run_metrics(r, reference_aucs=ref,
-                                     return_range=data_return_range(r, args.data_root) if norm else None)
-                         for r in g.runs]
-            for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
-                d["wall_time_s"] = r.summary.get("wall_time_s")
+        if args.check_docs or args.update_docs:
+            return _docs(args.update_docs or args.check_docs, update=bool(args.update_docs))
+        if not args.runs:
+            parser.error("give run directories (or --check-docs / --update-docs)")
+        rep = build_report(args)
     except (RunFormatError, FileNotFoundError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
-    aggs = {i: _aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed)
-            for i, g in enumerate(groups)}
-    md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=bool(reference))
+    groups, aggs = rep.groups, rep.aggs
+    md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
     sys.stdout.write(md)
     if args.out is not None:
         out: Path = args.out

@@ -145,22 +145,24 @@ def list_streams() -> list[str]:
 def make_stream(spec: str | Sequence[str], *, quality: str | Sequence[str] | None = None,
                 setting: str | None = None, order_seed: int | None = None, name: str | None = None,
                 root: str | os.PathLike | None = None, source: str | None = None) -> Stream:
-    """A named stream (`"cw10"`) or one built from task names; `quality` (one or per task)
-    overrides the stream's, `order_seed` shuffles the order reproducibly."""
-    if isinstance(spec, str):
-        if spec not in NAMED_STREAMS:
-            raise unknown_name_error("stream", spec, NAMED_STREAMS)
+    """A named stream (`"cw10"`), one task (`"faucet-close-v3"`: a one-task stream, e.g. a single-task
+    reference run), task names joined by commas, or a list of task names; `quality` (one or per
+    task) overrides the stream's, `order_seed` shuffles the order reproducibly."""
+    named = isinstance(spec, str) and spec in NAMED_STREAMS
+    if named:
         names, q0, s0, desc = NAMED_STREAMS[spec]
         stream_name = name or spec
     else:
-        names, q0, s0, desc = tuple(spec), "expert", "mixed", "custom stream"
-        stream_name = name or "custom"
+        names = _task_names(spec)
+        q0, s0 = "expert", "mixed"
+        desc = "single task" if len(names) == 1 else "custom stream"
+        stream_name = name or (spec if isinstance(spec, str) else "custom")
     tasks = [get_task(n) for n in names]
     q = quality if quality is not None else q0
     qualities = [q] * len(tasks) if isinstance(q, str) else list(q)
     if len(qualities) != len(tasks):
         raise ValueError(f"{len(qualities)} qualities given for {len(tasks)} tasks")
-    if isinstance(spec, str) or setting is not None:
+    if named or setting is not None:
         s = setting or s0
     else:
         s = _guess_setting(tasks)
@@ -170,6 +172,26 @@ def make_stream(spec: str | Sequence[str], *, quality: str | Sequence[str] | Non
         qualities = [qualities[i] for i in perm]
         stream_name = f"{stream_name}-seed{order_seed}"
     return Stream(stream_name, tasks, qualities, s, desc, root, source)
+
+
+def _task_names(spec: str | Sequence[str]) -> tuple[str, ...]:
+    """Task names of a stream given as task names: a list, or one string of comma-joined names.
+    A string naming neither a stream nor tasks raises the unknown-stream error (with suggestions
+    among stream and task names)."""
+    from corl_bench.tasks import list_tasks
+
+    if not isinstance(spec, str):
+        return tuple(spec)
+    names = tuple(n.strip() for n in spec.split(",") if n.strip())
+    for n in names:
+        try:
+            get_task(n)
+        except KeyError:
+            raise unknown_name_error("stream", spec if len(names) == 1 else n,
+                                     [*NAMED_STREAMS, *list_tasks()]) from None
+    if not names:
+        raise unknown_name_error("stream", spec, NAMED_STREAMS)
+    return names
 
 
 def _guess_setting(tasks: Sequence[TaskSpec]) -> str:

@@ -4,16 +4,19 @@ Paper: Chaudhry, Ranzato, Rohrbach, Elhoseiny, "Efficient Lifelong Learning with
 ICLR 2019; recipe as in Wolczyk et al., "Continual World", NeurIPS 2021.
 Reference implementation: github.com/awarelab/continual_world, `continualworld/methods/agem.py`.
 
-At the end of every task, `memory_per_task` of its transitions (drawn uniformly without
-replacement) join the episodic memory, with their task index (so they are normalized with their
-own task's normalizer and carry their own condition). On every step of a later task, the
+At the end of every task, a fraction `memory_fraction` of its episodes (default: the shared
+budget `corl_bench.rehearsal.MEMORY_FRACTION`, 10%, the same as IL-rehearsal's and CoD's) joins
+the episodic memory, kept by the shared `RehearsalBuffer`, with its task index (so its rows are
+normalized with their own task's normalizer and carry their own condition). On every step of a later task, the
 reference gradient g_ref is the BC-loss gradient on `memory_batch_size` rows drawn uniformly from
 the whole memory; if the current gradient g has g . g_ref < 0 it is replaced by
 g - (g . g_ref / |g_ref|^2) g_ref (all parameters flattened into one vector), which removes the
 component that would increase the memory loss to first order.
 
 Deliberate deviations from Continual World: a BC learner instead of SAC (the memory holds
-observations and actions only, and only the policy gradient is projected).
+observations and actions only, and only the policy gradient is projected); the memory keeps 10%
+of each task's episodes instead of 10,000 transitions per task (all of a 50-episode dataset), so
+that every method that keeps old data has the same memory budget.
 """
 
 from __future__ import annotations
@@ -21,11 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
 
 from .bc import Batch, BCConfig, BCLearner
 
@@ -40,7 +43,8 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor
 
 @dataclass(frozen=True)
 class AGEMConfig(BCConfig):
-    memory_per_task: int = doc_field(10_000, "Transitions of each finished task kept in episodic memory (CW: 10k).")
+    memory_fraction: float = doc_field(MEMORY_FRACTION, "Fraction of each finished task's episodes kept in "
+                                                        "episodic memory (the shared budget xi).")
     memory_batch_size: int = doc_field(128, "Memory rows for each reference gradient (CW: 128).")
 
 
@@ -51,31 +55,28 @@ class AGEM(BCLearner):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        o, a = self.info.obs_dim, self.info.act_dim
-        self.memory_obs = np.zeros((0, o), np.float32)
-        self.memory_act = np.zeros((0, a), np.float32)
-        self.memory_task = np.zeros(0, np.int64)
+        self.memory = RehearsalBuffer(self.config.memory_fraction, "random", seed=self.seed)
         self.last_memory_batch: Batch | None = None
+
+    @property
+    def kept_data_fraction(self) -> float:
+        return float(self.config.memory_fraction)
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
         out = super().preset_overrides()
-        out["smoke"] = {**out["smoke"], "memory_per_task": 200, "memory_batch_size": 16}
+        out["smoke"] = {**out["smoke"], "memory_batch_size": 16}
         return out
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
-        n = min(self.config.memory_per_task, data.num_transitions)
-        rows = np.sort(self.np_rng.choice(data.num_transitions, size=n, replace=False))
-        self.memory_obs = np.concatenate([self.memory_obs, data.observations[rows]])
-        self.memory_act = np.concatenate([self.memory_act, data.actions[rows]])
-        self.memory_task = np.concatenate([self.memory_task, np.full(n, i, np.int64)])
+        self.memory.add(i, data)
 
     def memory_batch(self) -> Batch:
-        idx = self.np_rng.integers(0, len(self.memory_task), size=self.config.memory_batch_size)
-        return self.make_batch(self.memory_obs[idx], self.memory_act[idx], self.memory_task[idx])
+        s = self.memory.sample_uniform(self.config.memory_batch_size, self.np_rng)
+        return self.make_batch(s["observations"], s["actions"], s["task"])
 
     def after_backward(self, batch: Batch) -> dict[str, float]:
-        if len(self.memory_task) == 0:
+        if not self.memory.tasks:
             return {}
         params = [p for p in self.policy.parameters() if p.grad is not None]
         g = torch.cat([p.grad.reshape(-1) for p in params])
@@ -94,10 +95,7 @@ class AGEM(BCLearner):
         return {"agem_dot": dot, "agem_projected": float(projected)}
 
     def extra_state(self) -> dict[str, Any]:
-        return {"memory_obs": self.memory_obs.copy(), "memory_act": self.memory_act.copy(),
-                "memory_task": self.memory_task.copy()}
+        return {"memory": self.memory.state_dict()}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
-        self.memory_obs = np.asarray(state["memory_obs"], np.float32).copy()
-        self.memory_act = np.asarray(state["memory_act"], np.float32).copy()
-        self.memory_task = np.asarray(state["memory_task"], np.int64).copy()
+        self.memory.load_state_dict(state["memory"])

@@ -374,6 +374,12 @@ class BCLearner(Algorithm):
     def num_parameters(self) -> int:
         return int(sum(p.numel() for p in self.policy.parameters() if p.requires_grad))
 
+    @property
+    def kept_data_fraction(self) -> float:
+        """Fraction of each finished task's episodes kept for later tasks (the memory budget):
+        none for plain BC and the regularizers; 1.0 for a joint learner, which holds all data."""
+        return 1.0 if self.trains_jointly else 0.0
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         return {

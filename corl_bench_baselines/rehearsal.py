@@ -23,7 +23,7 @@ from typing import Any
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
-from corl_bench.rehearsal import RehearsalBuffer, RehearsalSchedule
+from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
 
 from .bc import Batch, BCConfig, BCLearner
 
@@ -31,7 +31,8 @@ from .bc import Batch, BCConfig, BCLearner
 @dataclass(frozen=True)
 class ILRehearsalConfig(BCConfig):
     rehearsal_every: int = doc_field(2, "upsilon: every upsilon-th step of a task after the first rehearses.")
-    rehearsal_fraction: float = doc_field(0.1, "xi: fraction of each finished task's episodes kept.")
+    rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each finished task's episodes kept "
+                                                           "(the shared memory budget).")
     rehearsal_where: str = doc_field("random", "Which episodes are kept: random, head or tail of the list.")
 
 
@@ -46,6 +47,10 @@ class ILRehearsal(BCLearner):
         self.buffer = RehearsalBuffer(c.rehearsal_fraction, c.rehearsal_where, seed=self.seed)
         self.schedule = RehearsalSchedule(c.rehearsal_every)
         self.last_rehearsal_task = -1   # task of this step's rehearsal batch, -1 when not rehearsing
+
+    @property
+    def kept_data_fraction(self) -> float:
+        return float(self.config.rehearsal_fraction)
 
     def replay_rows(self) -> int:
         self.last_rehearsal_task = -1

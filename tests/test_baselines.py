@@ -275,12 +275,14 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
     np.testing.assert_array_equal(algo.act(probe, np.zeros(20, int)), act0)
     for n in algo.prunable:
         assert float((algo.owner[n] == 1).float().mean()) == pytest.approx(1 / 3, abs=0.02)
-    # rows of different tasks in one call get their own task's network
+    # rows of different tasks in one call get their own task's network; a batch of another size may
+    # round differently (vectorized float sums, e.g. AVX-512 on Intel), so these compare within 1e-6
     mixed_obs = np.concatenate([probe[:5], d1.observations[:5]])
     mixed = algo.act(mixed_obs, np.array([0] * 5 + [1] * 5))
-    np.testing.assert_array_equal(mixed[:5], act0[:5])
-    np.testing.assert_array_equal(mixed[5:], algo.act(d1.observations[:5], np.ones(5, int)))
-    assert not np.array_equal(algo.act(probe[:5], np.ones(5, int)), act0[:5])
+    np.testing.assert_allclose(mixed[:5], act0[:5], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(mixed[5:], algo.act(d1.observations[:5], np.ones(5, int)), rtol=0, atol=1e-6)
+    other = algo.act(probe[:5], np.ones(5, int))
+    assert np.abs(other - act0[:5]).max() > 1e-3  # task 1's network is another function
 
 
 def test_packnet_last_task_keeps_everything():
@@ -311,9 +313,13 @@ def test_agem_projection_function():
 
 def test_agem_learner_gradient_never_conflicts_with_memory():
     info = make_info(num_tasks=2)
-    algo = tiny(AGEM, info, steps_per_task=20, memory_per_task=100, memory_batch_size=32)
-    run_task(algo, 0, make_task_data(0, sign=1.0))
-    assert len(algo.memory_task) == 100 and set(algo.memory_task) == {0}
+    algo = tiny(AGEM, info, steps_per_task=20, memory_fraction=0.5, memory_batch_size=32)
+    d0 = make_task_data(0, sign=1.0)
+    run_task(algo, 0, d0)
+    # half of the 6 episodes (50 steps each), whole episodes from task 0's data
+    assert algo.memory.tasks == [0] and algo.memory[0].num_episodes == 3 and algo.memory.num_transitions == 150
+    kept = algo.memory[0].observations
+    assert np.abs(kept[:, None, :] - d0.observations[None, :, :]).max(-1).min(1).max() == 0.0
     step = algo.optimizer.step
     seen = []
 
@@ -332,6 +338,29 @@ def test_agem_learner_gradient_never_conflicts_with_memory():
     assert len(seen) == 20 and min(seen) >= -1e-5
     assert sum(log["agem_projected"] for log in logs) >= 1            # conflicts happened and were removed
     assert any(log["agem_dot"] < 0 for log in logs)
+
+
+def test_every_method_that_keeps_old_data_shares_one_memory_budget():
+    """A-GEM and IL-rehearsal keep the same default fraction of each task's episodes (the paper's
+    xi = 10%); methods that keep no data say 0, joint learners 1."""
+    from corl_bench.rehearsal import MEMORY_FRACTION, kept_data_fraction
+
+    assert MEMORY_FRACTION == 0.1
+    expected = {"agem": 0.1, "il-rehearsal": 0.1, "multitask": 1.0}
+    info = make_info(num_tasks=2)
+    for name in NAMES:
+        algo = get_algorithm(name).build(info, get_algorithm(name).make_config("cpu"), seed=0)
+        assert kept_data_fraction(algo) == expected.get(name, 0.0), name
+    agem = tiny(AGEM, info, memory_fraction=0.25)
+    assert kept_data_fraction(agem) == 0.25
+    d = make_task_data(0, episodes=20)
+    agem.begin_task(0, None, d)
+    agem.end_task(0, None, d)
+    assert agem.memory.num_transitions == 5 * 50  # 25% of 20 episodes
+    reh = tiny(ILRehearsal, info, rehearsal_fraction=0.25)
+    reh.begin_task(0, None, d)
+    reh.end_task(0, None, d)
+    assert reh.buffer.num_transitions == agem.memory.num_transitions  # the same budget, the same rule
 
 
 # ------------------------------------------------------------------------------------------ VCL

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -60,6 +61,13 @@ def test_every_registered_algorithm_runs(algo, data_root, tmp_path):
     assert s["wall_time_s"] > 0 and s["peak_memory_mb"] > 0 and s["global_steps"] == 12
     curves = r.curves
     assert sorted(set(curves["step"].tolist())) == [0, 3, 6, 9, 12]
+    # the evaluation before any training is in no task's window
+    assert set(curves["train_task"][curves["step"] == 0].tolist()) == {-1}
+    assert set(curves["train_task"][curves["step"] > 0].tolist()) == {0, 1}
+    assert r.start is not None and np.isfinite(r.start).all()  # p_i(start) of both positions
+    assert cfg["steps_per_task"] == 6 and cfg["eval_episodes"] == 1 and cfg["ft_p0"] == "measured"
+    assert 0.0 <= cfg["kept_data_fraction"] <= 1.0 and cfg["machine"]["cpus"] >= 1
+    assert m["ft_p0"] == "measured" and len(m["per_task"]["start"]) == 2
     log = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines()]
     assert any(e["event"] == "update" for e in log) and log[-1]["event"] == "done"
     assert (d / "checkpoints" / "task00.pt").exists() and (d / "checkpoints" / "task01.pt").exists()
@@ -231,6 +239,11 @@ def test_cli_help_list_and_bad_input(tmp_path):
     assert missing.returncode == 2 and "corl-collect --env reach-v3 --quality expert" in missing.stderr
     cfg = subprocess.run([*exe, "--algo", "finetune", "--show-config"], capture_output=True, text=True)
     assert cfg.returncode == 0 and "steps_per_task" in cfg.stdout
+    bad = subprocess.run([*exe, "--algo", "finetune", "--set", "lr=notanumber", "--out", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--set lr=notanumber: field 'lr'" in bad.stderr
+    bad = subprocess.run([*exe, "--seeds", "abc", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--seeds 'abc'" in bad.stderr
 
 
 def test_sweep_grid_expands():
@@ -241,3 +254,172 @@ def test_sweep_grid_expands():
     assert len(cfgs) == 12
     assert len({c.run_dir() for c in cfgs}) == 12
     assert ("rehearsal_every=10", "rehearsal_fraction=0.01") in {c.overrides for c in cfgs}
+
+
+# ----------------------------------------------------------------------------- protocol
+
+@dataclasses.dataclass(frozen=True)
+class _SpyConfig:
+    steps_per_task: int = doc_field(10, "the algorithm preset's budget, which a harness run must ignore")
+    batch_size: int = doc_field(1, "unused")
+    joint: bool = doc_field(False, "train jointly")
+
+
+class _SpyAlgo(Algorithm):
+    """Records the order of the harness's calls (a stand-in learner for testing the protocol)."""
+
+    Config = _SpyConfig
+
+    def __init__(self, info, config, *, device="cpu", seed=0):
+        super().__init__(info, config, device=device, seed=seed)
+        self.events: list[tuple] = []
+        self.updates = 0
+
+    @property
+    def trains_jointly(self):
+        return self.config.joint
+
+    def begin_task(self, i, task, data):
+        assert data.num_episodes > 0
+        self.events.append(("begin", i))
+
+    def update(self):
+        self.updates += 1
+        if not self.events or self.events[-1][0] != "update":
+            self.events.append(("update", self.updates))
+        return {"loss": 1.0}
+
+    def end_task(self, i, task, data):
+        self.events.append(("end", i))
+
+    def act(self, obs, task_index):
+        """One ("act", tasks seen, updates so far) event per evaluation (consecutive calls merge)."""
+        tasks = set(np.asarray(task_index).tolist())
+        if self.events and self.events[-1][0] == "act" and self.events[-1][2] == self.updates:
+            tasks |= set(self.events.pop()[1])
+        self.events.append(("act", tuple(sorted(tasks)), self.updates))
+        return np.zeros((len(obs), self.info.act_dim), np.float32)
+
+    def state_dict(self):
+        return {"updates": self.updates}
+
+    def load_state_dict(self, state):
+        self.updates = state["updates"]
+
+
+@pytest.fixture
+def spy():
+    seen = []
+
+    class Recorded(_SpyAlgo):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            seen.append(self)
+
+    registry.register_algorithm("test-spy", Recorded, replace=True)
+    try:
+        yield seen
+    finally:
+        registry._REGISTRY.pop("test-spy", None)
+
+
+def test_start_evaluation_after_begin_task_before_first_update(spy, data_root, tmp_path):
+    """p_i(start): task i alone, after begin_task(i) and before its first update; the budget is
+    the protocol's (smoke: 20 steps), not the algorithm preset's 10."""
+    d = run(_cfg(data_root, tmp_path, algo="test-spy", steps_per_task=None, evals_per_task=1), progress=False)
+    ev = spy[-1].events
+    both = (0, 1)
+    assert ev == [("act", both, 0), ("begin", 0), ("act", (0,), 0), ("update", 1), ("end", 0), ("act", both, 20),
+                  ("begin", 1), ("act", (1,), 20), ("update", 21), ("end", 1), ("act", both, 40)]
+    r = results.read_run(d)
+    assert r.steps_per_task == 20 and r.config["algo_config"]["steps_per_task"] == 20
+    start = results._read_table(d / results.START_FILE, results.START_SCHEMA).to_pylist()
+    assert [(x["eval_task"], x["step"], x["episodes"]) for x in start] == [(0, 0, 1), (1, 20, 1)]
+    assert r.config["kept_data_fraction"] == 0.0
+
+
+def test_joint_learner_start_is_the_shared_clock(spy, data_root, tmp_path):
+    """A joint learner has every task's data from step 0: p_0(start) is evaluated after all
+    begin_task calls, p_1(start) is the evaluation at the start of window 1 (step 20)."""
+    d = run(_cfg(data_root, tmp_path, algo="test-spy", steps_per_task=None, evals_per_task=1,
+                 overrides=("joint=true",)), progress=False)
+    ev = spy[-1].events
+    assert ev[:5] == [("act", (0, 1), 0), ("begin", 0), ("begin", 1), ("act", (0,), 0), ("update", 1)]
+    assert [e for e in ev if e[0] == "act"] == [("act", (0, 1), 0), ("act", (0,), 0), ("act", (0, 1), 20),
+                                               ("act", (0, 1), 40)]
+    r = results.read_run(d)
+    assert r.start[1] == r.matrix[1, 1]  # the end-of-window-0 evaluation: same weights, same step
+    assert r.config["kept_data_fraction"] == 1.0
+
+
+def test_budget_belongs_to_the_protocol(data_root, tmp_path):
+    from corl_bench.harness.runner import CPU_STEPS_PER_TASK, PROTOCOLS, Run
+
+    assert PROTOCOLS["cpu"].steps_per_task == CPU_STEPS_PER_TASK and PROTOCOLS["cpu"].eval_episodes >= 20
+    assert PROTOCOLS["smoke"].steps_per_task <= 20
+    for algo in ("finetune", "il-rehearsal"):  # algorithm presets disagree; the protocol decides
+        r = Run(RunConfig(algo=algo, stream=STREAM, preset="cpu", data_root=data_root, out=str(tmp_path)))
+        assert r.steps_per_task == CPU_STEPS_PER_TASK == r.algo_config.steps_per_task
+        r.close()
+    r = Run(RunConfig(algo="finetune", stream=STREAM, preset="cpu", steps_per_task=77, data_root=data_root))
+    assert r.steps_per_task == 77 == r.algo_config.steps_per_task and r.protocol.steps_per_task == 77
+    r.close()
+    with pytest.raises(ValueError, match="--steps-per-task"):
+        Run(RunConfig(algo="finetune", stream=STREAM, overrides=("steps_per_task=5",), data_root=data_root))
+    with pytest.raises(ValueError, match=r"--set lr=notanumber: field 'lr' of BCConfig takes float"):
+        Run(RunConfig(algo="finetune", stream=STREAM, overrides=("lr=notanumber",), data_root=data_root))
+
+
+def test_resume_does_not_repeat_log_records_and_a_finished_run_is_left_alone(data_root, tmp_path):
+    kw = dict(steps_per_task=20, checkpoint_every=5, evals_per_task=2)
+    full = run(_cfg(data_root, tmp_path / "full", **kw), progress=False)
+    cfg = _cfg(data_root, tmp_path / "broken", stop_after_steps=27, **kw)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, progress=False)
+    d = cfg.run_dir()
+    resume(d, progress=False)
+
+    def events(path):
+        return [(e["event"], e["step"]) for e in map(json.loads, (path / "log.jsonl").read_text().splitlines())]
+
+    resumed = events(d)
+    assert resumed.count(("resume", 25)) == 1
+    assert [e for e in resumed if e[0] != "resume"] == events(full)  # steps 26, 27 logged once
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in d.iterdir() if p.is_file()}
+    assert resume(d, progress=False) == d
+    r = subprocess.run([sys.executable, "-m", "corl_bench.harness.cli", "--resume", str(d), "--no-progress"],
+                       capture_output=True, text=True, env=dict(os.environ, CORL_BENCH_THREADS="1"))
+    assert r.returncode == 0 and "already finished, nothing to do" in r.stdout
+    after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in d.iterdir() if p.is_file()}
+    assert after == before  # summary.json not rewritten, no second "done" in the log
+
+
+def test_cli_reference_runs_give_cw_forward_transfer(data_root, tmp_path, capsys):
+    """`corl-run --reference` end to end at the smoke preset, then corl-report on the output,
+    and `--publish` copying the small files."""
+    from corl_bench.harness import cli
+
+    out, pub = tmp_path / "runs", tmp_path / "results"
+    args = ["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--steps-per-task", "4",
+            "--eval-episodes", "1", "--evals-per-task", "2", "--data-root", data_root, "--out", str(out),
+            "--reference", "--no-progress", "--publish", str(pub)]
+    assert cli.main(args) == 0
+    refs = sorted(p.parent.relative_to(out).as_posix() for p in (out / "reference").rglob("config.json"))
+    assert refs == ["reference/push-v3-expert/finetune/smoke-seed0",
+                    "reference/window-close-v3-expert/finetune/smoke-seed0"]
+    cfg = json.loads((out / refs[0] / "config.json").read_text())
+    assert cfg["tasks"] == ["push-v3"] and cfg["steps_per_task"] == 4
+    capsys.readouterr()
+    assert results.main([str(out), "--no-plots"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| finetune |")]
+    assert len(rows) == 2 and rows[-1].count("|") == 14  # overview row, then the table with CW P, CW F, CW FT
+    m = results.run_metrics(results.read_run(out / "push-v3+window-close-v3/finetune/smoke-seed0"),
+                            reference_aucs=[0.0, 0.0])
+    assert math.isfinite(m["cw_ft"])
+    published = sorted(p.name for p in (pub / "push-v3+window-close-v3/finetune/smoke-seed0").iterdir())
+    assert published == sorted(["config.json", "eval_matrix.parquet", "curves.parquet", "start_eval.parquet",
+                                "metrics.json", "summary.json"])
+    assert (pub / refs[1] / "curves.parquet").exists() and not (pub / refs[1] / "checkpoints").exists()
+    # the published tree regenerates the same leaderboard as the runs
+    assert results.main([str(pub), "--no-plots"]) == 0
+    assert [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| finetune |")] == rows

@@ -17,9 +17,12 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STEPS = 100  # steps per task; curves evaluate at mid-window and end of window
 
 
-def _config(algo, stream, seed, tasks, metric="success", preset="smoke"):
-    return {"algo": algo, "stream": stream, "seed": seed, "preset": preset, "tasks": list(tasks),
-            "metric": metric, "steps_per_task": STEPS, "algo_config": {"lr": 3e-4}}
+def _config(algo, stream, seed, tasks, metric="success", preset="smoke", steps=STEPS, kept=None):
+    cfg = {"algo": algo, "stream": stream, "seed": seed, "preset": preset, "tasks": list(tasks),
+           "metric": metric, "steps_per_task": steps, "algo_config": {"lr": 3e-4}}
+    if kept is not None:
+        cfg["kept_data_fraction"] = kept
+    return cfg
 
 
 def _matrix_rows(R, tasks):
@@ -42,9 +45,9 @@ def _curve_rows(R, tasks, mids):
     return rows
 
 
-def make_run(root, algo, stream, seed, tasks, R, mids=None, metric="success", summary=True):
+def make_run(root, algo, stream, seed, tasks, R, mids=None, metric="success", summary=True, kept=None):
     d = Path(root) / f"{algo}_{stream}_s{seed}"
-    res.write_config(d, _config(algo, stream, seed, tasks, metric))
+    res.write_config(d, _config(algo, stream, seed, tasks, metric, kept=kept))
     res.write_matrix(d, _matrix_rows(R, tasks))
     if mids is not None:
         res.write_curves(d, _curve_rows(R, tasks, mids))
@@ -69,7 +72,7 @@ def runs(tmp_path):
     root = tmp_path / "runs"
     for algo, table in (("alpha", ALPHA), ("beta", BETA)):
         for seed, (R, mids) in table.items():
-            make_run(root / algo, algo, "toy2", seed, TOY, R, mids)
+            make_run(root / algo, algo, "toy2", seed, TOY, R, mids, kept=0.1 if algo == "alpha" else 0.0)
     # a return-metric stream: final returns (100, 300) and (200, 400) -> mean return 200 and 300
     for seed, final in ((0, (100.0, 300.0)), (1, (200.0, 400.0))):
         make_run(root / "ret", "alpha", "toy-dir-2", seed, ["dir-a", "dir-b"],
@@ -83,41 +86,60 @@ def runs(tmp_path):
 
 
 def _table_rows(md, heading):
-    """The rows (lists of cells) of the markdown table under `## heading`."""
-    block = md.split(f"## {heading}", 1)[1].split("\n## ", 1)[0]
+    """The rows (lists of cells) and the header line of the markdown table under `## heading`."""
+    block = md.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
     lines = [ln for ln in block.splitlines() if ln.startswith("|")]
     return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]], lines[0]
+
+
+def _cells(md, heading):
+    """Each row of the table under `## heading` as {column title: cell}."""
+    rows, header = _table_rows(md, heading)
+    titles = [c.strip() for c in header.strip("|").split("|")]
+    return [dict(zip(titles, r, strict=True)) for r in rows]
 
 
 def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     root, ref = runs
     out = tmp_path / "report"
     assert res.main([str(root), "--out", str(out), "--decimals", "3", "--reference", str(ref)]) == 0
-    md = capsys.readouterr().out
+    captured = capsys.readouterr()
+    md = captured.out
     assert (out / "leaderboard.md").read_text() == md
+    assert "90% percentile-bootstrap CI" in md
+    assert "reference runs of ['base']" in captured.err  # no reference of alpha's own algorithm
 
-    rows, header = _table_rows(md, "toy2 (success, 2 tasks)")
-    assert header.replace(" ", "") == "|algorithm|seeds|P|FT|F|P+FT-F|CWFT|wall(min)|"
-    assert rows[0][-1] == "0.2 ± 0.0"  # every toy run's summary says 12.5 s
-    # alpha: P mean(0.9, 0.8) = 0.85, std (ddof 1) = 0.1 / sqrt(2) = 0.0707
-    #        FT mean(0, 0.1) = 0.05 ± 0.071; F mean(0.1, 0.2) = 0.15 ± 0.071; total mean(0.8, 0.7) = 0.75
+    rows, header = _table_rows(md, "toy2")
+    assert header.replace(" ", "") == ("|algorithm|seeds|episodes|steps/task|keptdata|P|FT|F|P+FT-F|CWP|CWF|CWFT"
+                                       "|wall(min)|")
+    assert "**toy2** (success, 2 tasks). FT with p_0(start) measured." in md
+    assert rows[0][-1] == "0.2"  # every toy run's summary says 12.5 s
+    # cells: mean [90% bootstrap CI]; with two seeds a and b the resampled means are a, (a + b) / 2
+    # and b with probabilities 1/4, 1/2, 1/4, so the 5% and 95% quantiles are min and max.
+    # alpha: P mean(0.9, 0.8) = 0.85; FT mean(0, 0.1) = 0.05; F mean(0.1, 0.2) = 0.15; total mean(0.8, 0.7)
     #        CW FT: seed 0 AUCs (0.8, 0.7) vs refs (0.5, 0.8): ((0.3/0.5) + (-0.1/0.2)) / 2 = 0.05
-    #               seed 1 AUCs (0.7, 0.8): ((0.2/0.5) + 0) / 2 = 0.2 -> 0.125 ± 0.15/sqrt(2) = 0.106
-    # beta:  P mean(0.65, 0.55) = 0.6 ± 0.071; FT 0 ± 0; F 0.15 ± 0.071; total mean(0.55, 0.35) = 0.45 ± 0.141
+    #               seed 1 AUCs (0.7, 0.8): ((0.2/0.5) + 0) / 2 = 0.2 -> 0.125
+    #        CW P: all four evaluations of each task are among the last 5: seed 0 task 0 mean(0.6, 1, 1, 0.8)
+    #              = 0.85, task 1 mean(0, 0, 0.4, 1) = 0.35 -> 0.6; seed 1 (0.75 + 0.45) / 2 = 0.6
+    #        CW F: seed 0 own-window means (0.8, 0.7) - (0.85, 0.35) = (-0.05, 0.35) -> 0.15; seed 1 the same
+    # beta:  P mean(0.65, 0.55) = 0.6; FT 0; F 0.15; total mean(0.55, 0.35) = 0.45
     # sorted by total score: alpha first
-    assert rows[0][:6] == ["alpha", "2", "0.850 ± 0.071", "0.050 ± 0.071", "0.150 ± 0.071", "0.750 ± 0.071"]
-    assert rows[0][6] == "0.125 ± 0.106"
-    assert rows[1][:6] == ["beta", "2", "0.600 ± 0.071", "0.000 ± 0.000", "0.150 ± 0.071", "0.450 ± 0.141"]
+    assert rows[0][:9] == ["alpha", "2", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
+                           "0.150 [0.100, 0.200]", "0.750 [0.700, 0.800]"]
+    assert rows[0][9:12] == ["0.600 [0.600, 0.600]", "0.150 [0.150, 0.150]", "0.125 [0.050, 0.200]"]
+    assert rows[1][:9] == ["beta", "2", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
+                           "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
     assert len(rows) == 2
 
-    rows, header = _table_rows(md, "toy-dir-2 (return, 2 tasks)")
-    assert "mean return" in header
-    # mean return: seed 0 (100 + 300) / 2 = 200, seed 1 300 -> 250 ± 100 / sqrt(2) = 70.711
-    assert rows == [["alpha", "2", "250.000 ± 70.711", "0.2 ± 0.0"]]
+    rows, header = _table_rows(md, "toy-dir-2")
+    assert "mean return" in header and "**toy-dir-2** (return, 2 tasks)" in md
+    # mean return: seed 0 (100 + 300) / 2 = 200, seed 1 300 -> 250 [200, 300]
+    assert rows == [["alpha", "2", "10", "100", "—", "250.000 [200.000, 300.000]", "0.2"]]
 
-    rows, header = _table_rows(md, "Overview")
+    rows, header = _table_rows(md, "Overview (P+FT-F; mean return for return-metric streams)")
     assert header.replace(" ", "") == "|algorithm|toy-dir-2|toy2|"
-    assert rows == [["alpha", "250.000 ± 70.711", "0.750 ± 0.071"], ["beta", "", "0.450 ± 0.141"]]
+    assert rows == [["alpha", "250.000 [200.000, 300.000]", "0.750 [0.700, 0.800]"],
+                    ["beta", "", "0.450 [0.350, 0.550]"]]
 
     with open(out / "leaderboard.csv", newline="") as fh:
         table = list(csv.DictReader(fh))
@@ -125,12 +147,15 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     assert set(by) == {("alpha", "toy2"), ("beta", "toy2"), ("alpha", "toy-dir-2")}
     a = by[("alpha", "toy2")]
     assert a["n_seeds"] == "2" and a["seeds"] == "0;1" and a["metric_kind"] == "success"
+    assert a["steps_per_task"] == "100" and a["eval_episodes"] == "10" and a["kept_data_fraction"] == "0.1"
+    assert a["ft_p0"] == "measured"
     assert float(a["performance_mean"]) == pytest.approx(0.85)
     assert float(a["performance_std"]) == pytest.approx(0.1 / math.sqrt(2))
     assert float(a["total_score_mean"]) == pytest.approx(0.75)
     assert float(a["bwt_mean"]) == pytest.approx(-0.3)  # (-0.2, -0.4): only position 0 counts
     assert float(a["cw_ft_mean"]) == pytest.approx(0.125)
-    assert float(a["performance_ci_low"]) <= 0.85 <= float(a["performance_ci_high"])
+    assert float(a["performance_ci_low"]) == pytest.approx(0.8)
+    assert float(a["performance_ci_high"]) == pytest.approx(0.9)
     assert by[("beta", "toy2")]["seeds"] == "0;2"
     r = by[("alpha", "toy-dir-2")]
     assert float(r["mean_return_mean"]) == pytest.approx(250.0)
@@ -158,11 +183,12 @@ def test_report_without_reference_or_out(runs, capsys):
     root, _ = runs
     assert res.main([str(root / "alpha" / "alpha_toy2_s0"), str(root / "beta")]) == 0
     md = capsys.readouterr().out
-    rows, header = _table_rows(md, "toy2 (success, 2 tasks)")
-    assert "CW FT" not in header
+    rows = _cells(md, "toy2")
+    assert "CW FT" not in rows[0]
     # one alpha seed: the mean alone (P 0.9, total 0.8); default 2 decimals
-    assert rows[0][:3] == ["alpha", "1", "0.90"] and rows[0][5] == "0.80"
-    assert rows[1][:3] == ["beta", "2", "0.60 ± 0.07"]
+    assert rows[0]["algorithm"] == "alpha" and rows[0]["seeds"] == "1" and rows[0]["P"] == "0.90"
+    assert rows[0]["P+FT-F"] == "0.80"
+    assert rows[1]["algorithm"] == "beta" and rows[1]["seeds"] == "2" and rows[1]["P"] == "0.60 [0.55, 0.65]"
 
 
 def test_report_errors(tmp_path, capsys):
@@ -322,9 +348,10 @@ def test_presets_are_not_mixed(tmp_path, capsys):
         res.write_config(d, _config("alpha", "toy2", 0, TOY, preset=preset))
         res.write_matrix(d, _matrix_rows([[0, 0], [1.0, 0.0], [final, 1.0]], TOY))
     assert res.main([str(tmp_path)]) == 0
-    rows, _ = _table_rows(capsys.readouterr().out, "toy2 (success, 2 tasks)")
+    rows = _cells(capsys.readouterr().out, "toy2")
     # P = (0.9 + 1) / 2 = 0.95 and (0.2 + 1) / 2 = 0.6
-    assert [r[:3] for r in rows] == [["alpha (paper)", "1", "0.95"], ["alpha (smoke)", "1", "0.60"]]
+    assert [(r["algorithm"], r["seeds"], r["P"]) for r in rows] == [("alpha (paper)", "1", "0.95"),
+                                                                    ("alpha (smoke)", "1", "0.60")]
 
 
 def _return_run_with_data(tmp_path):
@@ -352,7 +379,8 @@ def test_normalize_returns_by_training_data(tmp_path, capsys):
     assert low == [0.0, 0.0] and high == pytest.approx([6.0, 7.5])  # episode returns (4, 8) and (5, 10)
     assert res.main([str(d), "--normalize-returns"]) == 0
     md = capsys.readouterr().out
-    rows, header = _table_rows(md, "toy-dir-2 (return normalized by the training data's mean return, 2 tasks)")
+    assert "**toy-dir-2** (return normalized by the training data's mean return, 2 tasks)" in md
+    rows, header = _table_rows(md, "toy-dir-2")
     assert "P" in header and "F" in header and "mean return" in header
     # normalized matrix [[0, 0], [0.5, 0], [1, 1]]: P 1, F_0 = 0.5 - 1 = -0.5 (F = mean over positions)
     cells = dict(zip([c.strip() for c in header.strip("|").split("|")], rows[0]))
@@ -373,3 +401,145 @@ def test_normalize_returns_refuses_other_or_missing_data(tmp_path, capsys):
     Path(entries[1]["path"]).unlink()
     assert res.main([str(d), "--normalize-returns"]) == 2
     assert "needs the training data of dir-b" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- protocol columns, references
+
+def test_start_evaluations_round_trip_and_drive_the_paper_ft(tmp_path):
+    d = make_run(tmp_path, "alpha", "toy2", 0, TOY, [[0.0, 0.0], [1.0, 0.0], [0.8, 1.0]])
+    assert res.read_run(d).start is None
+    res.append_start(d, [{"eval_task": 0, "task_name": "hammer-v3", "value": 0.3, "step": 0, "episodes": 10}])
+    res.append_start(d, [{"eval_task": 1, "task_name": "push-v3", "value": 0.5, "step": 100, "episodes": 10}])
+    run = res.read_run(d)
+    np.testing.assert_allclose(run.start, [0.3, 0.5])
+    # FT_i = p_i(start) + p_i(i) - 1 = [0.3 + 1 - 1, 0.5 + 1 - 1] = [0.3, 0.5]
+    m = res.write_metrics(d)
+    assert m["ft"] == pytest.approx(0.4) and m["ft_p0"] == "measured"
+    assert json.loads((d / res.METRICS_FILE).read_text())["per_task"]["start"] == [0.3, 0.5]
+    assert res.write_metrics(d, ft_p0="zero")["ft"] == pytest.approx(0.25)  # [0 + 1 - 1, 0.5]
+    with pytest.raises(res.RunFormatError, match="config.json says position 1 is 'push-v3'"):
+        res.append_start(d, [{"eval_task": 1, "task_name": "hammer-v3", "value": 0.5, "step": 100, "episodes": 10}])
+    with pytest.raises(res.RunFormatError, match="duplicate"):
+        res.write_start(d, [{"eval_task": 1, "task_name": "push-v3", "value": 0.5, "step": 100, "episodes": 10}] * 2)
+
+
+def test_groups_split_by_budget_and_episodes(tmp_path, capsys):
+    R = [[0, 0], [1.0, 0.0], [0.5, 1.0]]
+    for steps in (100, 500):
+        d = tmp_path / f"s{steps}"
+        res.write_config(d, _config("alpha", "toy2", 0, TOY, steps=steps))
+        res.write_matrix(d, _matrix_rows(R, TOY))
+    assert res.main([str(tmp_path)]) == 0
+    rows = _cells(capsys.readouterr().out, "toy2")
+    assert sorted((r["algorithm"], r["steps/task"]) for r in rows) == [("alpha (100 steps)", "100"),
+                                                                      ("alpha (500 steps)", "500")]
+
+
+def _ref_run(root, task, seed, mid, end, steps=STEPS, algo="alpha"):
+    d = Path(root) / f"{task}-expert" / algo / f"smoke-seed{seed}"
+    cfg = _config(algo, task, seed, [task], steps=steps)
+    cfg["qualities"] = ["expert"]
+    res.write_config(d, cfg)
+    res.write_matrix(d, _matrix_rows([[0.0], [end]], [task]))
+    rows = _curve_rows([[0.0], [end]], [task], [mid])
+    rows.insert(0, {"step": 0, "train_task": -1, "eval_task": 0, "task_name": task, "value": 0.9})  # untrained
+    res.write_curves(d, rows)
+    return d
+
+
+def test_reference_folder_is_found_and_matched_by_steps(runs, tmp_path, capsys):
+    """Runs under <folder>/reference/ are CW FT references, not leaderboard rows; a reference with
+    another budget does not count (Continual World compares curves on the same steps)."""
+    root, _ = runs
+    for seed in (0, 1):
+        d = root / "alpha" / f"alpha_toy2_s{seed}"
+        cfg = json.loads((d / res.CONFIG_FILE).read_text())
+        cfg["qualities"] = ["expert", "expert"]
+        (d / res.CONFIG_FILE).write_text(json.dumps(cfg))
+    # hammer AUC^b mean(0.2, 0.6) = 0.4 (the untrained 0.9 at step 0 is in no window), push 0.8
+    _ref_run(root / "reference", "hammer-v3", 0, 0.2, 0.6)
+    _ref_run(root / "reference", "push-v3", 0, 0.6, 1.0)
+    _ref_run(root / "reference", "push-v3", 1, 0.0, 0.0, steps=5 * STEPS)  # another budget: ignored
+    assert res.main([str(root)]) == 0
+    out = capsys.readouterr()
+    assert "## hammer-v3" not in out.out and "## push-v3" not in out.out  # no rows for the single-task runs
+    rows = _cells(out.out, "toy2")
+    assert [r["algorithm"] for r in rows] == ["alpha", "beta"]
+    # alpha's AUCs: seed 0 (0.8, 0.7), seed 1 (0.7, 0.8) against (0.4, 0.8):
+    # seed 0 ((0.4 / 0.6) + (-0.1 / 0.2)) / 2 = 1/12; seed 1 ((0.3 / 0.6) + 0) / 2 = 0.25 -> mean 1/6
+    assert rows[0]["CW FT"] == "0.17 [0.08, 0.25]"
+    # alpha's own references, found without --reference; beta has none of its own and says so
+    assert "CW FT of alpha" not in out.err and "CW FT of beta on toy2: reference runs of ['alpha']" in out.err
+
+
+def test_bad_wall_time_and_malformed_metrics_are_skipped_with_one_line(runs, capsys):
+    root, _ = runs
+    (root / "alpha" / "alpha_toy2_s1" / res.SUMMARY_FILE).write_text(json.dumps({"wall_time_s": "12 s"}))
+    (root / "beta" / "beta_toy2_s2" / res.METRICS_FILE).write_text("{not json")
+    assert res.main([str(root / "alpha"), str(root / "beta")]) == 0
+    out = capsys.readouterr()
+    lines = [ln for ln in out.err.splitlines() if "warning" in ln]
+    assert any("alpha_toy2_s1/summary.json: wall_time_s '12 s' is not a number" in ln for ln in lines)
+    assert any("skipping run" in ln and "beta_toy2_s2/metrics.json is not valid JSON" in ln for ln in lines)
+    rows = {r["algorithm"]: r for r in _cells(out.out, "toy2")}
+    assert rows["beta"]["seeds"] == "1" and rows["alpha"]["seeds"] == "2"
+    assert rows["alpha"]["wall (min)"] == "0.2"  # the other seed's wall time
+
+
+def test_publish_run_copies_the_small_files_only(runs, tmp_path):
+    root, _ = runs
+    src = root / "alpha" / "alpha_toy2_s0"
+    (src / "checkpoints").mkdir()
+    (src / "checkpoints" / "latest.pt").write_bytes(b"x" * 100)
+    (src / "log.jsonl").write_text("{}\n")
+    dest = res.publish_run(src, tmp_path / "results" / "toy2" / "alpha" / "smoke-seed0")
+    assert sorted(p.name for p in dest.iterdir()) == sorted(
+        [res.CONFIG_FILE, res.MATRIX_FILE, res.CURVES_FILE, res.SUMMARY_FILE])
+    np.testing.assert_array_equal(res.read_run(dest).matrix, res.read_run(src).matrix)
+    partial = tmp_path / "partial"
+    res.write_config(partial, _config("gamma", "toy2", 0, TOY))
+    with pytest.raises(res.RunFormatError, match="not finished"):
+        res.publish_run(partial, tmp_path / "results" / "p")
+
+
+# ----------------------------------------------------------------------------- tables in the docs
+
+def test_marked_tables_are_regenerated_and_checked(runs, tmp_path, capsys, monkeypatch):
+    root, ref = runs
+    monkeypatch.chdir(tmp_path)
+    doc = tmp_path / "doc.md"
+    doc.write_text("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n"
+                   "old table\n<!-- /corl-report -->\n\nMore text.\n")
+    assert res.main(["--check-docs", str(doc)]) == 1
+    assert "differs" in capsys.readouterr().err
+    assert res.main(["--update-docs", str(doc)]) == 0
+    text = doc.read_text()
+    assert text.startswith("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n")
+    assert text.endswith("<!-- /corl-report -->\n\nMore text.\n") and "old table" not in text
+    assert "| alpha | 2 | 10 | 100 | 10% | 0.85 [0.80, 0.90] |" in text and "CW FT" in text
+    assert res.main(["--check-docs", str(doc)]) == 0
+    doc.write_text(text.replace("0.85 [0.80, 0.90]", "0.86 [0.80, 0.90]"))  # a hand-edited number
+    assert res.main(["--check-docs", str(doc)]) == 1
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _doc_files():
+    return sorted([*REPO.glob("docs/**/*.md"), *REPO.glob("*.md")])
+
+
+def test_every_leaderboard_table_in_the_docs_matches_results():
+    """Every table marked `<!-- corl-report: ARGS -->` in the docs equals what corl-report computes
+    from results/, and every stream with runs in results/ has such a table somewhere."""
+    marked = []
+    for p in _doc_files():
+        text = p.read_text(encoding="utf-8")
+        assert res.update_marked_tables(text, REPO) == text, f"{p.relative_to(REPO)}: stale marked table"
+        marked += res.marked_args(text)
+    results_dir = REPO / "results"
+    streams = sorted(d.name for d in results_dir.iterdir() if d.is_dir() and d.name != res.REFERENCE_DIR
+                     and any(d.rglob(res.CONFIG_FILE))) if results_dir.is_dir() else []
+    named = " ".join(marked)
+    missing = [s for s in streams if f"results/{s}" not in named]
+    assert not missing, f"results/ streams without a marked table in the docs: {missing}"

@@ -56,3 +56,17 @@ def test_lazy_loading(isolated_cache):
     with pytest.raises(FileNotFoundError, match="corl-collect --env reach-v3"):
         s[1].dataset()
     assert np.array_equal([e.index for e in s], [0, 1])
+
+
+def test_one_task_and_comma_joined_names_are_streams():
+    one = corl_bench.make_stream("faucet-close-v3")
+    assert one.task_names == ["faucet-close-v3"] and one.name == "faucet-close-v3" and len(one) == 1
+    assert one.qualities == ["expert"] and one.setting == "mixed"
+    assert corl_bench.make_stream("faucet-close-v3", quality="medium").qualities == ["medium"]
+    two = corl_bench.make_stream("push-v3,window-close-v3")
+    assert two.task_names == ["push-v3", "window-close-v3"] and two.name == "push-v3,window-close-v3"
+    assert corl_bench.make_stream("ant-dir-10").setting == "CICORL"
+    with pytest.raises(UnknownNameError, match="faucet-close-v3"):
+        corl_bench.make_stream("faucet-clos-v3")
+    with pytest.raises(UnknownNameError, match="unknown stream .rech-v3."):
+        corl_bench.make_stream("push-v3,rech-v3")

@@ -5,23 +5,31 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from corl_bench.config import describe
+
+if TYPE_CHECKING:
+    from corl_bench.harness.runner import RunConfig
 
 EXAMPLES = """\
 examples:
   corl-run --algo finetune,multitask --stream cw10 --seeds 0,1,2 --preset cpu
   corl-run --algo cod --stream ant-dir-4 --preset cpu --set rehearsal_every=2 --set rehearsal_fraction=0.1
   corl-run --algo cod --stream ant-dir-4 --sweep rehearsal_every=2,10,14 --sweep rehearsal_fraction=0.01,0.1
-  corl-run --algo finetune --stream cw10 --reference      # single-task reference runs for CW forward transfer
+  corl-run --algo finetune --stream cw10 --seeds 0,1,2 --reference   # + single-task reference runs (CW FT)
+  corl-run --algo finetune --stream faucet-close-v3       # one task is a stream too
+  corl-run --algo finetune,agem --stream cw10 --seeds 0,1,2 --publish results/   # copy results into results/
   corl-run --resume runs/cw10/finetune/cpu-seed0           # continue a killed run
   corl-run --list                                          # algorithms, streams, presets
   corl-run --algo cod --show-config                        # every config field of an algorithm
 
 Datasets come from the local cache ($CORL_BENCH_HOME); a missing one names the corl-collect
 command that makes it (or pass --collect to make small ones on the fly).
-Then: corl-report runs/ --out report/
+The protocol preset owns the budget (steps per task, evaluation episodes) for every algorithm.
+Then: corl-report runs/ --out report/   (runs under runs/reference/ serve as CW FT references)
 """
 
 
@@ -30,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", default="finetune", help="algorithm name(s), comma-separated (see --list)")
     p.add_argument("--stream", default="cw10", help="stream name(s), comma-separated with ';' between streams, "
-                   "or task names joined by commas for a custom stream (default: cw10)")
+                   "one task name (a one-task stream), or task names joined by commas for a custom stream "
+                   "(default: cw10)")
     p.add_argument("--seeds", default="0", help="comma-separated seeds, or a range like 0-4 (default: 0)")
     p.add_argument("--preset", default="cpu",
                    help="budget preset of the algorithm and of the protocol: smoke, cpu or paper (default: cpu); "
@@ -45,12 +54,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--quality", default=None, help="dataset quality for every task (default: the stream's)")
     p.add_argument("--data-root", default=None, help="dataset directory (default: $CORL_BENCH_HOME/datasets)")
-    p.add_argument("--steps-per-task", type=int, default=None, help="override the preset's steps per task")
+    p.add_argument("--steps-per-task", type=int, default=None,
+                   help="gradient steps per task for every algorithm (default: the protocol preset's)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task")
     p.add_argument("--evals-per-task", type=int, default=None, help="evaluations per task (curve resolution)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between periodic checkpoints")
     p.add_argument("--reference", action="store_true",
-                   help="also make single-task reference runs of every task of the stream (for CW forward transfer)")
+                   help="also make single-task reference runs of every task of the stream (for CW forward "
+                   "transfer), under <out>/reference/<task>-<quality>/<algo>/<preset>-seed<k>")
+    p.add_argument("--ft-p0", default="measured", choices=["measured", "zero"],
+                   help="p_0(start) in the paper's FT: measured (default), or zero (t-DGR's convention); "
+                   "recorded in config.json and metrics.json")
+    p.add_argument("--publish", default=None, metavar="DIR",
+                   help="copy each finished run's small result files (config, matrix, curves, start evaluations, "
+                   "metrics, summary; no checkpoints or logs) to DIR/<same relative path as under --out>, "
+                   "e.g. --publish results/; finished runs are not retrained, so rerunning a command with "
+                   "--publish publishes its runs")
     p.add_argument("--collect", type=int, default=0, metavar="EPISODES",
                    help="collect missing datasets first with this many episodes each (default policy)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run")
@@ -62,16 +81,24 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _seeds(text: str) -> list[int]:
+    """`0,1,2` or `0-4` (or both mixed) as a list of seeds; a bad part names --seeds."""
     out: list[int] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part[1:]:
-            a, b = part.split("-", 1)
-            out.extend(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
+        try:
+            if "-" in part[1:]:
+                a, b = part[0] + part[1:].split("-", 1)[0], part[1:].split("-", 1)[1]
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ValueError(f"--seeds {text!r}: {part!r} is not a seed or a range of seeds "
+                             "(use e.g. 0,1,2 or 0-4)") from None
     if not out:
         raise ValueError(f"--seeds {text!r} names no seed")
     return out
@@ -92,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     from corl_bench.algorithms import get_algorithm, list_algorithms
     from corl_bench.data.format import DatasetError
     from corl_bench.harness.launch import expand, launch
-    from corl_bench.harness.runner import RunConfig, TrainingDiverged, resume
+    from corl_bench.harness.runner import RunConfig, TrainingDiverged, algorithm_config, is_finished, resume
     from corl_bench.naming import UnknownNameError
     from corl_bench.streams import NAMED_STREAMS
 
@@ -116,12 +143,16 @@ def main(argv: list[str] | None = None) -> int:
             for algo in args.algo.split(","):
                 spec = get_algorithm(algo)
                 cls = spec.load()
-                resolved = spec.make_config(args.preset, args.overrides)
+                protocol = RunConfig(preset=args.preset, steps_per_task=args.steps_per_task).protocol()
+                resolved = algorithm_config(spec, args.preset, args.overrides, protocol.steps_per_task)
                 print(f"{algo}: {cls.__name__}, config {cls.Config.__name__}, preset {args.preset!r}"
                       f"{', variant overrides ' + str(spec.overrides) if spec.overrides else ''}")
                 print(describe(cls.Config, resolved))
             return 0
         if args.resume:
+            if is_finished(args.resume):
+                print(f"already finished, nothing to do: {args.resume}")
+                return 0
             d = resume(args.resume, progress=not args.no_progress)
             print(f"run finished: {d}")
             return 0
@@ -135,16 +166,20 @@ def main(argv: list[str] | None = None) -> int:
                          steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
                          evals_per_task=args.evals_per_task,
                          checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
-                         out=args.out, tensorboard=args.tensorboard)
+                         out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
         if args.collect:
             _collect_missing(streams, args.quality, args.collect, args.data_root)
-        configs = expand(base, algos, streams, _seeds(args.seeds), args.sweep)
+        seeds = _seeds(args.seeds)
+        configs = expand(base, algos, streams, seeds, args.sweep)
         if args.reference:
-            configs += reference_configs(base, algos, streams, _seeds(args.seeds))
+            configs += reference_configs(base, algos, streams, seeds)
         dirs = launch(configs, args.launcher, progress=not args.no_progress)
         print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
         for d in dirs:
             print(f"  {d}")
+        if args.publish:
+            for d in publish(dirs, args.out, args.publish):
+                print(f"  published {d}")
         print(f"leaderboard and plots: corl-report {args.out} --out {Path(args.out) / 'report'}")
         return 0
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
@@ -155,8 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
-def reference_configs(base, algos, streams, seeds):
-    """Single-task runs of every distinct task of the streams, stored under <out>/reference/."""
+def reference_configs(base: RunConfig, algos: Sequence[str], streams: Sequence[str],
+                      seeds: Sequence[int]) -> list[RunConfig]:
+    """Single-task runs of every distinct (task, quality) of the streams, stored under
+    <out>/reference/<task>-<quality>/<algo>/<preset>-seed<k>: Continual World's AUC^b, with the same
+    protocol (steps per task, evaluation schedule) as the continual runs."""
     from corl_bench.harness.runner import build_stream
 
     out = []
@@ -168,6 +206,19 @@ def reference_configs(base, algos, streams, seeds):
                     out.append(dataclasses.replace(base, algo=algo, stream=task, seed=seed, quality=quality,
                                                    name=f"reference/{task}-{quality}/{algo}/{base.preset}-seed{seed}"))
     return out
+
+
+def publish(dirs: Sequence[Path], out: str | Path, dest: str | Path) -> list[Path]:
+    """Copy the small files of each finished run in `dirs` (run directories under `out`) to the
+    same relative path under `dest` (`corl_bench.results.publish_run`)."""
+    from corl_bench.results import publish_run
+
+    root = Path(out).resolve()
+    done = []
+    for d in dirs:
+        rel = Path(d).resolve().relative_to(root)
+        done.append(publish_run(d, Path(dest) / rel))
+    return done
 
 
 if __name__ == "__main__":

@@ -1,12 +1,14 @@
 """The continual protocol every algorithm goes through.
 
 For each task of the stream: `begin_task`, `steps_per_task` calls of `update()`, `end_task`.
-Every task of the stream (future ones too) is evaluated before any training (row k = -1 of the
-matrix), every `eval_every` steps (curves) and at the end of each task (matrix rows). Joint
-learners (`trains_jointly`) get every task's data before step 0 and run the same clock.
-Checkpoints at every task boundary and every `checkpoint_every` steps; `resume(run_dir)`
-continues a killed run to the same results. The harness owns the clock; algorithms never
-evaluate themselves or write results.
+The protocol preset owns the budget: one `steps_per_task` for every algorithm (overridable with
+`--steps-per-task`), never an algorithm preset's. Every task of the stream (future ones too) is
+evaluated before any training (row k = -1 of the matrix), every `eval_every` steps (curves) and
+at the end of each task (matrix rows); task i alone also right after `begin_task(i)`, before its
+first update (p_i(start), for the paper's forward transfer). Joint learners (`trains_jointly`)
+get every task's data before step 0 and run the same clock. Checkpoints at every task boundary
+and every `checkpoint_every` steps; `resume(run_dir)` continues a killed run to the same
+results. The harness owns the clock; algorithms never evaluate themselves or write results.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import platform
 import resource
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,32 +30,45 @@ import numpy as np
 import torch
 
 from corl_bench import results
-from corl_bench.algorithms import Algorithm, get_algorithm
-from corl_bench.config import doc_field, from_dict, to_dict
+from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
+from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
 from corl_bench.harness.evaluation import BatchedEvaluator
-from corl_bench.streams import NAMED_STREAMS, Stream, make_stream
+from corl_bench.metrics import FT_P0
+from corl_bench.naming import UnknownNameError
+from corl_bench.rehearsal import kept_data_fraction
+from corl_bench.streams import Stream, make_stream
+
+LOG_FILE = "log.jsonl"
 
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
+#: Gradient steps per task of the `cpu` protocol, the same for every algorithm.
+CPU_STEPS_PER_TASK = 2000
+#: Gradient steps per task of the `paper` protocol (and of algorithm-only presets such as cod's `authors`).
+PAPER_STEPS_PER_TASK = 100_000
+
+
 @dataclass(frozen=True)
 class Protocol:
-    """Evaluation and checkpoint schedule (the part of a run that is the same for every algorithm)."""
+    """Budget, evaluation and checkpoint schedule: the part of a run that is the same for every algorithm."""
 
-    eval_episodes: int = doc_field(5, "evaluation episodes per task at each evaluation")
+    steps_per_task: int = doc_field(CPU_STEPS_PER_TASK, "gradient steps per task, for every algorithm")
+    eval_episodes: int = doc_field(20, "evaluation episodes per task at each evaluation")
     evals_per_task: int = doc_field(2, "evaluations during each task's training (curves); the last is the task end")
     checkpoint_every: int = doc_field(0, "steps between periodic checkpoints (0: half a task)")
     log_every: int = doc_field(100, "steps between JSON-lines log records")
 
 
 PROTOCOLS: dict[str, Protocol] = {
-    "smoke": Protocol(eval_episodes=2, evals_per_task=1, log_every=10),
-    # one evaluation per task (at its end): on 2 cores evaluation otherwise dominates a cw10 run
-    "cpu": Protocol(eval_episodes=5, evals_per_task=1, log_every=100),
-    "paper": Protocol(eval_episodes=10, evals_per_task=10, log_every=1000),
+    "smoke": Protocol(steps_per_task=20, eval_episodes=2, evals_per_task=1, log_every=10),
+    # one evaluation per task (at its end): on 2 cores evaluation otherwise dominates a cw10 run;
+    # 20 episodes per task make a cell a multiple of 0.05, not of 0.2
+    "cpu": Protocol(steps_per_task=CPU_STEPS_PER_TASK, eval_episodes=20, evals_per_task=1, log_every=100),
+    "paper": Protocol(steps_per_task=PAPER_STEPS_PER_TASK, eval_episodes=10, evals_per_task=10, log_every=1000),
 }
 
 
@@ -61,15 +77,16 @@ class RunConfig:
     """Everything that defines one run (one algorithm, one stream, one seed)."""
 
     algo: str = doc_field("finetune", "registered algorithm name (corl-run --list)")
-    stream: str = doc_field("cw10", "named stream, or comma-separated task names")
+    stream: str = doc_field("cw10", "named stream, one task name, or comma-separated task names")
     seed: int = doc_field(0, "run seed: model init, batches, evaluation episodes")
     preset: str = doc_field("cpu", "smoke | cpu | paper: the algorithm's and the protocol's preset")
     overrides: tuple[str, ...] = doc_field((), "algorithm config overrides key=value")
     quality: str | None = doc_field(None, "dataset quality for every task (default: the stream's)")
-    steps_per_task: int | None = doc_field(None, "gradient steps per task (default: the algorithm preset's)")
+    steps_per_task: int | None = doc_field(None, "gradient steps per task (default: the protocol preset's)")
     eval_episodes: int | None = doc_field(None, "evaluation episodes per task (default: the protocol preset's)")
     evals_per_task: int | None = doc_field(None, "evaluations per task for the curves (default: protocol preset)")
     checkpoint_every: int | None = doc_field(None, "steps between periodic checkpoints")
+    ft_p0: str = doc_field("measured", "p_0(start) in the paper's FT: measured, or zero (t-DGR's convention)")
     device: str = doc_field("cpu", "torch device: cpu, cuda, cuda:1, ...")
     data_root: str | None = doc_field(None, "dataset directory (default: $CORL_BENCH_HOME/datasets)")
     out: str = doc_field("runs", "directory under which the run directory is created")
@@ -85,24 +102,60 @@ class RunConfig:
         """The protocol preset of the same name; an algorithm-only preset (e.g. cod's `authors`)
         is evaluated with the `paper` protocol."""
         p = PROTOCOLS.get(self.preset, PROTOCOLS["paper"])
-        changes = {k: getattr(self, k) for k in ("eval_episodes", "evals_per_task", "checkpoint_every")
+        changes = {k: getattr(self, k) for k in ("steps_per_task", "eval_episodes", "evals_per_task",
+                                                 "checkpoint_every")
                    if getattr(self, k) is not None}
         return dataclasses.replace(p, **changes)
 
 
 def build_stream(cfg: RunConfig) -> Stream:
-    """The run's stream: a named one, or a comma-separated list of tasks."""
-    if cfg.stream in NAMED_STREAMS:
-        return make_stream(cfg.stream, quality=cfg.quality, root=cfg.data_root)
-    names = [n for n in cfg.stream.split(",") if n]
-    if len(names) == 1:
-        make_stream(names[0])  # raises the unknown-stream error with suggestions
-    return make_stream(names, quality=cfg.quality, root=cfg.data_root, name=cfg.stream)
+    """The run's stream: a named one, one task, or a comma-separated list of tasks."""
+    return make_stream(cfg.stream, quality=cfg.quality, root=cfg.data_root)
+
+
+def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str], steps_per_task: int) -> Any:
+    """The algorithm's config for a harness run: its preset, the variant's and the user's
+    `key=value` overrides (a bad value names its option and field), and the protocol's
+    `steps_per_task` (an algorithm preset never decides a run's budget)."""
+    config = spec.make_config(preset)
+    types = {f.name: f.type for f in dataclasses.fields(config)}
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if key == "steps_per_task":
+            raise ValueError(f"--set {item}: the protocol owns the budget; use --steps-per-task N instead")
+        try:
+            config = apply_overrides(config, [item])
+        except UnknownNameError:
+            raise
+        except (ValueError, TypeError) as exc:
+            kind = types.get(key)
+            kind = getattr(kind, "__name__", kind)
+            raise ValueError(f"--set {item}: field {key!r} of {type(config).__name__} takes {kind}: {exc}") from None
+    if "steps_per_task" in types:
+        config = dataclasses.replace(config, steps_per_task=steps_per_task)
+    return config
 
 
 def _peak_memory_mb() -> float:
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return kb / 1024 if sys.platform != "darwin" else kb / 2**20
+
+
+def _machine(device: str) -> dict[str, Any]:
+    """Where the run ran (for the leaderboard's machine column): OS, CPU model and count, GPU."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    out: dict[str, Any] = {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(),
+                           "torch_threads": torch.get_num_threads()}
+    if device.startswith("cuda") and torch.cuda.is_available():
+        out["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return out
 
 
 def _set_threads() -> None:
@@ -121,14 +174,16 @@ class Run:
     """One run in one directory: build, train, evaluate, checkpoint, resume."""
 
     def __init__(self, cfg: RunConfig) -> None:
+        if cfg.ft_p0 not in FT_P0:
+            raise ValueError(f"ft_p0 must be one of {', '.join(FT_P0)}; got {cfg.ft_p0!r}")
         self.cfg = cfg
         self.dir = cfg.run_dir()
         self.spec = get_algorithm(cfg.algo)
-        self.algo_config = self.spec.make_config(cfg.preset, list(cfg.overrides))
-        if cfg.steps_per_task is not None:
-            self.algo_config = dataclasses.replace(self.algo_config, steps_per_task=cfg.steps_per_task)
-        self.steps_per_task = int(self.algo_config.steps_per_task)
         self.protocol = cfg.protocol()
+        if self.protocol.steps_per_task < 1:
+            raise ValueError(f"steps per task must be >= 1; got {self.protocol.steps_per_task}")
+        self.steps_per_task = int(self.protocol.steps_per_task)
+        self.algo_config = algorithm_config(self.spec, cfg.preset, cfg.overrides, self.steps_per_task)
         self.stream = build_stream(cfg)
         self.n = len(self.stream)
         ev = max(1, self.protocol.evals_per_task)
@@ -137,19 +192,23 @@ class Run:
         self.evaluator = BatchedEvaluator(self.stream.tasks, self.protocol.eval_episodes, cfg.seed)
         self.algo: Algorithm | None = None
         self.state: dict[str, Any] = {"task": 0, "step_in_task": 0, "global_step": 0, "phase": "start",
-                                      "matrix": [], "curves": [], "wall_time_s": 0.0, "began": []}
+                                      "matrix": [], "curves": [], "start": [], "wall_time_s": 0.0, "began": [],
+                                      "log_bytes": 0}
         self._log_file = None
         self._tb = None
 
     # ----------------------------------------------------------------- setup
     def config_record(self) -> dict[str, Any]:
+        assert self.algo is not None
         return {"algo": self.cfg.algo, "stream": self.cfg.stream, "seed": self.cfg.seed, "preset": self.cfg.preset,
                 "tasks": self.stream.task_names, "qualities": self.stream.qualities, "setting": self.stream.setting,
                 "metric": self.stream.metric, "steps_per_task": self.steps_per_task,
-                "algo_config": to_dict(self.algo_config), "protocol": to_dict(self.protocol),
+                "eval_episodes": self.protocol.eval_episodes, "kept_data_fraction": kept_data_fraction(self.algo),
+                "ft_p0": self.cfg.ft_p0, "algo_config": to_dict(self.algo_config), "protocol": to_dict(self.protocol),
                 "run_config": to_dict(self.cfg), "eval_steps_in_task": self.eval_steps,
                 "eval_seeds": {"base": int(self.evaluator.run_seed), "per_position": self.evaluator.seeds},
-                "train_data": [], "device": self.cfg.device, "python": platform.python_version(),
+                "train_data": [], "device": self.cfg.device, "machine": _machine(self.cfg.device),
+                "python": platform.python_version(),
                 "torch": torch.__version__, "command": " ".join(sys.argv)}
 
     def _check_seeds_disjoint(self, record: dict[str, Any]) -> None:
@@ -170,15 +229,36 @@ class Run:
         return self.spec.build(self.stream.info(), self.algo_config, device=self.cfg.device, seed=self.cfg.seed)
 
     # --------------------------------------------------------------- logging
+    @property
+    def log_path(self) -> Path:
+        return self.dir / LOG_FILE
+
     def _log(self, record: dict[str, Any]) -> None:
         if self._log_file is None:
-            self._log_file = open(self.dir / "log.jsonl", "a")  # noqa: SIM115 - closed in close()
+            self._log_file = open(self.log_path, "a")  # noqa: SIM115 - closed in close()
         self._log_file.write(json.dumps(record) + "\n")
         self._log_file.flush()
         if self._tb is not None and record.get("event") == "update":
             for k, v in record.items():
                 if isinstance(v, (int, float)) and k not in ("step", "task"):
                     self._tb.add_scalar(f"train/{k}", v, record["step"])
+
+    def _truncate_log(self) -> None:
+        """Cut log.jsonl back to what it held at the checkpoint, so that the steps redone after a
+        resume are logged once (checkpoints older than this rule: drop records past its step)."""
+        path = self.log_path
+        if not path.exists():
+            return
+        size = self.state.get("log_bytes")
+        if size is not None:
+            if path.stat().st_size > size:
+                with open(path, "r+b") as fh:
+                    fh.truncate(size)
+            return
+        g = self.state["global_step"]
+        keep = [ln for ln in path.read_text().splitlines(keepends=True)
+                if ln.strip() and json.loads(ln).get("step", 0) <= g]
+        path.write_text("".join(keep))
 
     def close(self) -> None:
         if self._log_file is not None:
@@ -190,11 +270,13 @@ class Run:
 
     # ------------------------------------------------------------ evaluation
     def _evaluate(self, after_task: int | None, train_task: int) -> np.ndarray:
+        """Evaluate every position; a curve point of window `train_task` (-1: before any training,
+        never part of a window) and, with `after_task`, a matrix row."""
         assert self.algo is not None
         res = self.evaluator.evaluate(self.algo)
         g = self.state["global_step"]
         names = self.stream.task_names
-        curve = [{"step": g, "train_task": max(train_task, 0), "eval_task": j, "task_name": names[j],
+        curve = [{"step": g, "train_task": train_task, "eval_task": j, "task_name": names[j],
                   "value": float(res.values[j])} for j in range(self.n)]
         self.state["curves"] = [r for r in self.state["curves"] if r["step"] != g] + curve
         results.append_curves(self.dir, curve)
@@ -208,16 +290,41 @@ class Run:
                    "env_steps_per_s": res.env_steps / max(res.seconds, 1e-9), "seconds": res.seconds})
         return res.values
 
+    def _evaluate_start(self, i: int) -> float:
+        """p_i(start): position i after `begin_task(i)` (data attached, normalizer fitted), before
+        its first update. A joint learner has had every task's data since step 0, so for i > 0 its
+        start is the end-of-window evaluation of position i - 1 (the same weights, same step)."""
+        assert self.algo is not None
+        g = self.state["global_step"]
+        reused = self.algo.trains_jointly and i > 0
+        if reused:
+            value = next(r["value"] for r in self.state["matrix"] if r["after_task"] == i - 1 and r["eval_task"] == i)
+            seconds, env_steps = 0.0, 0
+        else:
+            res = self.evaluator.evaluate(self.algo, positions=[i])
+            value, seconds, env_steps = float(res.values[i]), res.seconds, res.env_steps
+        row = {"eval_task": i, "task_name": self.stream.task_names[i], "value": value, "step": g,
+               "episodes": self.evaluator.episodes}
+        self.state["start"] = [r for r in self.state["start"] if r["eval_task"] != i] + [row]
+        results.append_start(self.dir, [row])
+        self._log({"event": "eval_start", "step": g, "task": i, "value": value, "reused": reused,
+                   "env_steps": env_steps, "seconds": seconds})
+        return value
+
     # ----------------------------------------------------------- checkpoints
     def _checkpoint(self, tag: str) -> Path:
         assert self.algo is not None
+        self.state["log_bytes"] = self.log_path.stat().st_size if self.log_path.exists() else 0
         payload = {"harness": self.state, "algo": self.algo.state_dict(), "run_config": to_dict(self.cfg)}
         path = save_checkpoint(self.dir / "checkpoints" / "latest.pt", payload)
         if tag.startswith("task"):
             save_checkpoint(self.dir / "checkpoints" / f"{tag}.pt", payload)
-        (self.dir / "checkpoints" / "latest.json").write_text(json.dumps(
+        marker = self.dir / "checkpoints" / "latest.json"
+        tmp = marker.with_name(f".{marker.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(
             {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
-             "global_step": self.state["global_step"], "phase": self.state["phase"]}))
+             "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n}))
+        os.replace(tmp, marker)  # a reader (or a kill) never sees half of it
         return path
 
     # ------------------------------------------------------------------ main
@@ -226,10 +333,10 @@ class Run:
         if (self.dir / "checkpoints" / "latest.pt").exists():
             raise FileExistsError(f"{self.dir} already holds a run; continue it with: corl-run --resume {self.dir} "
                                   "(or pick another --out/--name)")
+        self.algo = self._build_algo()
         record = self.config_record()
         self._check_seeds_disjoint(record)
         results.write_config(self.dir, record)
-        self.algo = self._build_algo()
         self._begin_tb()
 
     def _begin_tb(self) -> None:
@@ -241,15 +348,20 @@ class Run:
             self._tb = SummaryWriter(str(self.dir / "tensorboard"))
 
     def load(self) -> None:
-        """Restore from `checkpoints/latest.pt` (the caller then calls `train`)."""
+        """Restore from `checkpoints/latest.pt` (the caller then calls `train`); the log is cut
+        back to the checkpoint."""
         ckpt = load_checkpoint(self.dir / "checkpoints" / "latest.pt")
         self.state = ckpt["harness"]
+        self.state.setdefault("start", [])
+        self._truncate_log()
         self.algo = self._build_algo()
         # the algorithm's data references are re-established by begin_task, then its state is loaded
         for i in self.state["began"]:
             self.algo.begin_task(i, self.stream[i].task, self.stream[i].dataset())
         self.algo.load_state_dict(ckpt["algo"])
         self._begin_tb()
+        self._log({"event": "resume", "step": self.state["global_step"], "task": self.state["task"],
+                   "step_in_task": self.state["step_in_task"]})
 
     def train(self, progress: bool = True) -> Path:
         assert self.algo is not None
@@ -274,9 +386,12 @@ class Run:
             while st["task"] < self.n:
                 i = st["task"]
                 entry = self.stream[i]
-                if st["step_in_task"] == 0 and not algo.trains_jointly and i not in st["began"]:
-                    algo.begin_task(i, entry.task, entry.dataset())
-                    st["began"] = [i]
+                if st["step_in_task"] == 0:
+                    if not algo.trains_jointly and i not in st["began"]:
+                        algo.begin_task(i, entry.task, entry.dataset())
+                        st["began"] = [i]
+                    if all(r["eval_task"] != i for r in st["start"]):
+                        self._evaluate_start(i)
                 while st["step_in_task"] < self.steps_per_task:
                     logs = algo.update()
                     loss = float(logs.get("loss", 0.0))
@@ -322,7 +437,7 @@ class Run:
             bar.close()
         st["phase"] = "done"
         wall = time.perf_counter() - t_start
-        metrics = results.write_metrics(self.dir)
+        metrics = results.write_metrics(self.dir, ft_p0=self.cfg.ft_p0)
         results.write_summary(self.dir, {"wall_time_s": round(wall, 2), "peak_memory_mb": round(_peak_memory_mb(), 1),
                                          "global_steps": st["global_step"], "parameters": algo.num_parameters(),
                                          "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
@@ -351,18 +466,34 @@ def read_run_config(run_dir: str | os.PathLike) -> RunConfig:
                                stop_after_steps=None)
 
 
+def is_finished(run_dir: str | os.PathLike) -> bool:
+    """True when the run trained every task and wrote its metrics and summary."""
+    run_dir = Path(run_dir)
+    marker = run_dir / "checkpoints" / "latest.json"
+    if not ((run_dir / results.SUMMARY_FILE).exists() and (run_dir / results.METRICS_FILE).exists()
+            and marker.exists() and (run_dir / results.CONFIG_FILE).exists()):
+        return False
+    try:
+        latest = json.loads(marker.read_text())
+        n = len(json.loads((run_dir / results.CONFIG_FILE).read_text())["tasks"])
+    except (OSError, ValueError, KeyError):
+        return False
+    return int(latest.get("task", -1)) >= n
+
+
 def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: int | None = None) -> Path:
-    """Continue a killed run from its latest checkpoint; ends with the results of an unbroken run."""
+    """Continue a killed run from its latest checkpoint; ends with the results of an unbroken run.
+    A finished run is left as it is (nothing is rewritten or logged)."""
     run_dir = Path(run_dir)
     if not (run_dir / "checkpoints" / "latest.pt").exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint to resume from (expected checkpoints/latest.pt)")
+    if is_finished(run_dir):
+        return run_dir
     _set_threads()
     cfg = dataclasses.replace(read_run_config(run_dir), stop_after_steps=stop_after_steps)
     r = Run(cfg)
     try:
         r.load()
-        if r.state.get("phase") == "done":
-            return r.dir
         return r.train(progress=progress)
     finally:
         r.close()
