@@ -944,6 +944,20 @@ def _ft_note(members: Sequence[Group]) -> str:
     return "FT: runs mix the p_0(start) conventions " + " and ".join(conv) + "."
 
 
+def _machine_note(members: Sequence[Group]) -> str:
+    """'Machine: <CPU> (<n> CPUs[, GPU])' from the runs' config.json (several: joined by '; ')."""
+    seen: dict[str, None] = {}
+    for g in members:
+        for r in g.runs:
+            m = r.config.get("machine")
+            if isinstance(m, Mapping) and m.get("cpu"):
+                desc = f"{m['cpu']} ({m.get('cpus', '?')} CPUs" + (f", {m['gpu']}" if m.get("gpu") else "") + ")"
+                seen[desc] = None
+    if not seen:
+        return ""
+    return (" Machine: " if len(seen) == 1 else " Machines: ") + "; ".join(seen) + "."
+
+
 def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
                   show_cw: bool = False) -> dict[str, str]:
     """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
@@ -963,7 +977,8 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
                                       if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
         g0 = groups[members[0]]
         what = "return normalized by the training data's mean return" if normalized else kind
-        lines = [f"**{s}** ({what}, {len(g0.tasks)} tasks). {_ft_note([groups[i] for i in members])}", ""]
+        mem = [groups[i] for i in members]
+        lines = [f"**{s}** ({what}, {len(g0.tasks)} tasks). {_ft_note(mem)}{_machine_note(mem)}", ""]
         lines.append("| algorithm | seeds | episodes | steps/task | kept data | " + " | ".join(t for _, t in cols)
                      + " | wall (min) |")
         lines.append("|---|---|---|---|---|" + "---|" * (len(cols) + 1))
@@ -1268,7 +1283,14 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
     return Report(groups, aggs, bool(refs))
 
 
-MARKER = re.compile(r"(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S)
+MARKER = re.compile(r"^(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S | re.M)
+_FENCE = re.compile(r"^```.*?^```", re.S | re.M)
+
+
+def _markers(text: str) -> list[re.Match[str]]:
+    """The marked regions of `text`, except those inside fenced code blocks (examples)."""
+    fences = [m.span() for m in _FENCE.finditer(text)]
+    return [m for m in MARKER.finditer(text) if not any(a <= m.start() < b for a, b in fences)]
 
 
 def marked_table(marker_args: str, root: Path | None = None) -> str:
@@ -1282,12 +1304,16 @@ def marked_table(marker_args: str, root: Path | None = None) -> str:
 
 def update_marked_tables(text: str, root: Path | None = None) -> str:
     """`text` (markdown) with every marked table regenerated from the runs it names."""
-    return MARKER.sub(lambda m: m.group(1) + marked_table(m.group("args"), root) + m.group(4), text)
+    out, pos = [], 0
+    for m in _markers(text):
+        out += [text[pos:m.start()], m.group(1), marked_table(m.group("args"), root), m.group(4)]
+        pos = m.end()
+    return "".join(out) + text[pos:]
 
 
 def marked_args(text: str) -> list[str]:
     """The ARGS of every `<!-- corl-report: ARGS -->` marker in `text`."""
-    return [m.group("args") for m in MARKER.finditer(text)]
+    return [m.group("args") for m in _markers(text)]
 
 
 def _docs(paths: Sequence[str], update: bool) -> int:

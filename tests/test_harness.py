@@ -411,7 +411,9 @@ def test_cli_reference_runs_give_cw_forward_transfer(data_root, tmp_path, capsys
     assert cfg["tasks"] == ["push-v3"] and cfg["steps_per_task"] == 4
     capsys.readouterr()
     assert results.main([str(out), "--no-plots"]) == 0
-    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| finetune |")]
+    md = capsys.readouterr().out
+    assert "Machine: " in md and "CPUs" in md
+    rows = [ln for ln in md.splitlines() if ln.startswith("| finetune |")]
     assert len(rows) == 2 and rows[-1].count("|") == 14  # overview row, then the table with CW P, CW F, CW FT
     m = results.run_metrics(results.read_run(out / "push-v3+window-close-v3/finetune/smoke-seed0"),
                             reference_aucs=[0.0, 0.0])

@@ -508,14 +508,16 @@ def test_marked_tables_are_regenerated_and_checked(runs, tmp_path, capsys, monke
     root, ref = runs
     monkeypatch.chdir(tmp_path)
     doc = tmp_path / "doc.md"
+    example = "```\n<!-- corl-report: no/such/runs -->\nan example, not a table\n<!-- /corl-report -->\n```\n"
     doc.write_text("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n"
-                   "old table\n<!-- /corl-report -->\n\nMore text.\n")
+                   "old table\n<!-- /corl-report -->\n\nMore text.\n" + example)
     assert res.main(["--check-docs", str(doc)]) == 1
     assert "differs" in capsys.readouterr().err
     assert res.main(["--update-docs", str(doc)]) == 0
     text = doc.read_text()
     assert text.startswith("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n")
-    assert text.endswith("<!-- /corl-report -->\n\nMore text.\n") and "old table" not in text
+    assert text.endswith("<!-- /corl-report -->\n\nMore text.\n" + example) and "old table" not in text
+    assert res.marked_args(text) == ["runs/alpha runs/beta --reference ref"]  # fenced examples are skipped
     assert "| alpha | 2 | 10 | 100 | 10% | 0.85 [0.80, 0.90] |" in text and "CW FT" in text
     assert res.main(["--check-docs", str(doc)]) == 0
     doc.write_text(text.replace("0.85 [0.80, 0.90]", "0.86 [0.80, 0.90]"))  # a hand-edited number
