@@ -102,8 +102,13 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     pred = algo.act(obs, np.zeros(len(rows), np.int64))
     plan_s = time.perf_counter() - t0
     ev = BatchedEvaluator([entry.task], job["eval_episodes"], run_seed=job["seed"])
-    res = ev.evaluate(algo)
+    evals = {}
+    for label, changes in [("", {})] + [(v, dict(_parse_set(v.split(";")))) for v in job["eval_variants"]]:
+        algo.config = dataclasses.replace(cfg, **{k: type(getattr(cfg, k))(v) for k, v in changes.items()})
+        evals[label] = ev.evaluate(algo)
+    algo.config = cfg
     ev.close()
+    res = evals.pop("")
     out = {"config": job["name"], "task": job["task"], "quality": job["quality"], "seed": job["seed"],
            "steps": cfg.steps_per_task, "train_s": round(train_s, 1),
            "steps_per_s": round(cfg.steps_per_task / train_s, 2),
@@ -122,6 +127,9 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         out["return"] = float(res.values[0])
         out["data_return"] = data_ret
         out["return_ratio"] = float(res.values[0]) / data_ret
+    if evals:
+        out["eval_variants"] = {k: {"value": float(r.values[0]), "eval_s": round(r.seconds, 1)}
+                                for k, r in evals.items()}
     return out
 
 
@@ -146,6 +154,9 @@ def main() -> None:
                     help="override a CoDConfig field of the preset (repeatable)")
     ap.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
     ap.add_argument("--ablation", action="store_true", help="also revert each changed knob one at a time")
+    ap.add_argument("--eval-variant", dest="eval_variants", action="append", default=[], metavar="K=V[;K=V]",
+                    help="also evaluate the trained planner with these evaluation-time settings, e.g. "
+                         "'actions_per_plan=4' or 'guidance=1.2;sampling_steps=10' (repeatable)")
     ap.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes per task (default: 20)")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
     ap.add_argument("--data-root", default=None, help="datasets root (default: $CORL_BENCH_HOME/datasets)")
@@ -165,7 +176,8 @@ def main() -> None:
         done = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
     seen = {(r["config"], r["task"], r["seed"]) for r in done}
     jobs = [{"name": name, "preset": args.preset, "overrides": ov, "task": task, "quality": args.quality,
-             "seed": seed, "steps": args.steps, "eval_episodes": args.eval_episodes, "data_root": args.data_root}
+             "seed": seed, "steps": args.steps, "eval_episodes": args.eval_episodes, "data_root": args.data_root,
+             "eval_variants": args.eval_variants}
             for name, ov in configs for task in args.tasks.split(",") if task for seed in seeds
             if (name, task, seed) not in seen]
     os.environ.setdefault("OMP_NUM_THREADS", "1")

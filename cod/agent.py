@@ -89,6 +89,8 @@ class CoDConfig:
     sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
     sampling_steps: int = doc_field(10, "DDIM steps per plan (stride K // sampling_steps)")
     eta: float = doc_field(1.0, "DDIM eta (0 deterministic, 1 as in the authors' code)")
+    actions_per_plan: int = doc_field(1, "actions of each plan executed before replanning in evaluation (1: the "
+                                      "paper's replanning at every step; more is a deviation, and faster)")
     clip_denoised: bool = doc_field(True, "clip each channel of the x0 estimate to its own range in the "
                                     "task's normalized data (never states to the action range)")
     ema_decay: float = doc_field(0.995, "EMA decay of the evaluated weights")
@@ -119,6 +121,8 @@ class CoDConfig:
             raise ValueError("multitask and lora are exclusive variants")
         if self.horizon % (2 ** (len(self.dim_mults) - 1)):
             raise ValueError(f"horizon {self.horizon} must be divisible by {2 ** (len(self.dim_mults) - 1)}")
+        if not 1 <= self.actions_per_plan <= self.horizon:
+            raise ValueError(f"actions_per_plan must be in [1, horizon={self.horizon}], got {self.actions_per_plan}")
         if not 1 <= self.sampling_steps <= self.diffusion_steps:
             raise ValueError("sampling_steps must be in [1, diffusion_steps]")
         if self.batch_size < 1 or self.grad_accum < 1 or self.ema_every < 1:
@@ -230,6 +234,8 @@ class CoD(Algorithm):
         self.step_in_task = 0
         self.global_step = 0
         self.opt_scope = "all"  # "all", "base" or "slot:<s>"
+        self._queue: np.ndarray | None = None  # per evaluation episode: queued plan actions (actions_per_plan > 1)
+        self._queue_pos = np.zeros(0, np.int64)
         self.optimizer = self._make_optimizer(self.opt_scope)
 
     def _network_widths(self) -> tuple[int, int, int, int]:
@@ -337,8 +343,14 @@ class CoD(Algorithm):
                 "batch_task": float(-1 if cfg.multitask else source),
                 "rehearsal_transitions": float(self.buffer.num_transitions)}
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
+        """The first action of a fresh plan for every row (the paper's replanning at every step)."""
+        return self.plan(obs, task_index, 1)[:, 0]
+
+    @torch.no_grad()
+    def plan(self, obs: np.ndarray, task_index: np.ndarray, k: int) -> np.ndarray:
+        """The first `k` actions [B, k, act] of a plan made from each row's observation,
+        unnormalized and clipped to the action box."""
         obs = np.asarray(obs, np.float32)
         ti = np.asarray(task_index, np.int64).reshape(-1)
         if obs.ndim != 2 or obs.shape != (len(ti), self.obs_dim):
@@ -350,17 +362,39 @@ class CoD(Algorithm):
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
                                          slots=self._slots(ti), autocast=self.autocast["sample"],
                                          **self._x0_bounds(ti))
-        act_n = self._first_action(plan).float().cpu().numpy()
-        act = self.normalizers.unnormalize_act(act_n, ti)
-        return np.clip(act, self.action_low, self.action_high).astype(np.float32)
+        act_n = self._plan_actions(plan, k).float().cpu().numpy()
+        act = self.normalizers.unnormalize_act(act_n.reshape(-1, self.act_dim), np.repeat(ti, k))
+        return np.clip(act, self.action_low, self.action_high).astype(np.float32).reshape(len(ti), k, -1)
 
-    def _first_action(self, plan: torch.Tensor) -> torch.Tensor:
-        """The normalized action to execute from a plan [B, H, D]: the first action of the window
+    def act_episodes(self, obs: np.ndarray, task_index: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        """With `actions_per_plan` k > 1, each evaluation episode executes k actions of a plan
+        before it replans (a deviation from the paper, which replans every step)."""
+        k = self.config.actions_per_plan
+        if k == 1:
+            return self.act(obs, task_index)
+        episodes = np.asarray(episodes, np.int64)
+        if self._queue is None or episodes.max(initial=-1) >= len(self._queue_pos):
+            self.reset_episodes(np.ones(int(episodes.max(initial=-1)) + 1, bool))
+        need = self._queue_pos[episodes] >= k
+        if need.any():
+            self._queue[episodes[need]] = self.plan(obs[need], np.asarray(task_index)[need], k)
+            self._queue_pos[episodes[need]] = 0
+        out = self._queue[episodes, self._queue_pos[episodes]]
+        self._queue_pos[episodes] += 1
+        return out
+
+    def _plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
+        """The normalized actions [B, k, act] to execute from a plan [B, H, D]: its first k actions
         (planners that diffuse states only override this, e.g. with inverse dynamics)."""
-        return plan[:, 0, self.obs_dim:]
+        return plan[:, :k, self.obs_dim:]
 
     def reset_episodes(self, mask: np.ndarray) -> None:
-        """The planner keeps no per-episode state (it replans from the observation each step)."""
+        """Episodes in `mask` start afresh: their queued plan actions (if any) are dropped."""
+        mask = np.asarray(mask, bool)
+        if self._queue is None or len(self._queue_pos) != len(mask):
+            self._queue = np.zeros((len(mask), self.config.actions_per_plan, self.act_dim), np.float32)
+            self._queue_pos = np.full(len(mask), self.config.actions_per_plan, np.int64)
+        self._queue_pos[mask] = self.config.actions_per_plan
 
     # ------------------------------------------------------------- helpers
     def _batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:

@@ -90,6 +90,12 @@ class Algorithm(ABC):
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         """Actions `[B, act_dim]` for observations `[B, obs_dim]` of tasks `task_index[B]`."""
 
+    def act_episodes(self, obs: np.ndarray, task_index: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        """`act` for the evaluation episodes `episodes` (positions in the mask of the last
+        `reset_episodes`); algorithms that keep per-episode state, such as a plan being executed,
+        override it. The evaluator calls this one."""
+        return self.act(obs, task_index)
+
     def reset_episodes(self, mask: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Called by the evaluator when the environments in `mask` start a new episode."""
 

@@ -106,6 +106,9 @@ class DecisionDiffuserConfig(CoDConfig):
             raise ValueError("dd-norehearsal has no multitask or LoRA variant")
         if self.horizon < 2:
             raise ValueError("the inverse dynamics model needs windows of at least 2 states (horizon >= 2)")
+        if self.actions_per_plan >= self.horizon:
+            raise ValueError(f"actions_per_plan must be below horizon={self.horizon}: action j needs planned "
+                             "states j and j+1")
 
 
 class DecisionDiffuser(CoD):
@@ -174,9 +177,12 @@ class DecisionDiffuser(CoD):
         """Inverse dynamics on normalized states [B, obs] -> normalized actions [B, act]."""
         return self.inverse_dynamics(torch.cat([s, s_next], dim=-1))
 
-    def _first_action(self, plan: torch.Tensor) -> torch.Tensor:
-        """The plan holds states only: the action comes from inverse dynamics on (s_0, s_1)."""
-        return self.predict_actions_normalized(plan[:, 0].float(), plan[:, 1].float())
+    def _plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
+        """The plan holds states only: action j comes from inverse dynamics on (s_j, s_j+1)."""
+        s = plan.float()
+        b = s.shape[0]
+        acts = self.predict_actions_normalized(s[:, :k].reshape(b * k, -1), s[:, 1:k + 1].reshape(b * k, -1))
+        return acts.reshape(b, k, -1)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:

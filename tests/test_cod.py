@@ -473,6 +473,41 @@ def test_presets_and_registry_variants():
         CoD(make_info(2), tiny(prediction="noise"))
 
 
+def test_actions_per_plan_executes_queued_plan_actions_per_episode():
+    info = make_info(2)
+    agent = CoD(info, tiny(actions_per_plan=3), seed=0)
+    data = make_dataset()
+    _run_task(agent, 0, data, 2)
+    planned = []
+    real_plan = agent.plan
+
+    def spy(obs, ti, k):
+        out = real_plan(obs, ti, k)
+        planned.append((len(obs), out))
+        return out
+
+    agent.plan = spy  # type: ignore[method-assign]
+    obs, ti = data.observations[:4], np.zeros(4, np.int64)
+    agent.reset_episodes(np.ones(4, bool))
+    a0 = agent.act_episodes(obs, ti, np.arange(4))
+    assert len(planned) == 1 and planned[0][0] == 4
+    np.testing.assert_array_equal(a0, planned[0][1][:, 0])
+    a1 = agent.act_episodes(obs[[1, 3]], ti[[1, 3]], np.array([1, 3]))  # a subset: no new plan
+    np.testing.assert_array_equal(a1, planned[0][1][[1, 3], 1])
+    agent.reset_episodes(np.array([False, True, False, False]))  # episode 1 starts again
+    a2 = agent.act_episodes(obs, ti, np.arange(4))
+    assert len(planned) == 2 and planned[1][0] == 1  # only episode 1 replans
+    np.testing.assert_array_equal(a2[[0, 2]], planned[0][1][[0, 2], 1])
+    np.testing.assert_array_equal(a2[1], planned[1][1][0, 0])
+    np.testing.assert_array_equal(a2[3], planned[0][1][3, 2])
+    a3 = agent.act_episodes(obs, ti, np.arange(4))
+    assert len(planned) == 3 and planned[2][0] == 1  # only episode 3 has used up its 3 actions
+    np.testing.assert_array_equal(a3[0], planned[0][1][0, 2])
+    np.testing.assert_array_equal(a3[3], planned[2][1][0, 0])
+    with pytest.raises(ValueError, match="actions_per_plan"):
+        CoD(info, tiny(actions_per_plan=9))
+
+
 def test_a_unet_narrower_than_the_transition_warns_and_names_the_fix():
     info = make_info(2, obs_dim=39, act_dim=4)
     with pytest.warns(NarrowNetworkWarning, match="dim=32 is below the window's 43 channels.*dim=64"):

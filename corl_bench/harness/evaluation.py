@@ -278,6 +278,7 @@ class BatchedEvaluator:
             succ[idx] |= s
             active[idx] &= ~(done | (succ[idx] & stop_early[idx]))
 
+        act = getattr(algo, "act_episodes", None) or (lambda o, t, _e: algo.act(o, t))
         g = 0
         while active.any() or pending:
             if g in pending:  # this group's environments stepped while the other groups planned
@@ -285,7 +286,7 @@ class BatchedEvaluator:
                 record(idx, *self._workers.receive_step(parts, len(idx)))  # type: ignore[union-attr]
             idx = np.flatnonzero(active & (group_of == g))
             if idx.size:
-                actions = np.asarray(algo.act(obs[idx], task_index[idx]), np.float32)
+                actions = np.asarray(act(obs[idx], task_index[idx], idx), np.float32)
                 if actions.shape != (idx.size, act_dim):
                     raise ValueError(f"act() returned shape {actions.shape}, expected {(idx.size, act_dim)}")
                 if self._workers is not None:
