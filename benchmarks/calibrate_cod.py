@@ -105,7 +105,12 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     evals = {}
     for label, changes in [("", {})] + [(v, dict(_parse_set(v.split(";")))) for v in job["eval_variants"]]:
         algo.config = dataclasses.replace(cfg, **{k: type(getattr(cfg, k))(v) for k, v in changes.items()})
-        evals[label] = ev.evaluate(algo)
+        try:
+            evals[label] = ev.evaluate(algo)
+        except Exception as exc:  # noqa: BLE001 - a bad variant must not lose the trained planner's numbers
+            if not label:
+                raise
+            evals[label] = exc
     algo.config = cfg
     ev.close()
     res = evals.pop("")
@@ -128,8 +133,9 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         out["data_return"] = data_ret
         out["return_ratio"] = float(res.values[0]) / data_ret
     if evals:
-        out["eval_variants"] = {k: {"value": float(r.values[0]), "eval_s": round(r.seconds, 1)}
-                                for k, r in evals.items()}
+        out["eval_variants"] = {k: {"error": str(r)} if isinstance(r, Exception) else
+                                {"value": float(r.values[0]), "eval_s": round(r.seconds, 1),
+                                 "eval_env_steps_per_s": round(r.env_steps / r.seconds)} for k, r in evals.items()}
     return out
 
 

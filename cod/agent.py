@@ -373,7 +373,7 @@ class CoD(Algorithm):
         if k == 1:
             return self.act(obs, task_index)
         episodes = np.asarray(episodes, np.int64)
-        if self._queue is None or episodes.max(initial=-1) >= len(self._queue_pos):
+        if self._queue is None or self._queue.shape[1] != k or episodes.max(initial=-1) >= len(self._queue_pos):
             self.reset_episodes(np.ones(int(episodes.max(initial=-1)) + 1, bool))
         need = self._queue_pos[episodes] >= k
         if need.any():
@@ -391,10 +391,11 @@ class CoD(Algorithm):
     def reset_episodes(self, mask: np.ndarray) -> None:
         """Episodes in `mask` start afresh: their queued plan actions (if any) are dropped."""
         mask = np.asarray(mask, bool)
-        if self._queue is None or len(self._queue_pos) != len(mask):
-            self._queue = np.zeros((len(mask), self.config.actions_per_plan, self.act_dim), np.float32)
-            self._queue_pos = np.full(len(mask), self.config.actions_per_plan, np.int64)
-        self._queue_pos[mask] = self.config.actions_per_plan
+        k = self.config.actions_per_plan
+        if self._queue is None or self._queue.shape[:2] != (len(mask), k):
+            self._queue = np.zeros((len(mask), k, self.act_dim), np.float32)
+            self._queue_pos = np.full(len(mask), k, np.int64)
+        self._queue_pos[mask] = k
 
     # ------------------------------------------------------------- helpers
     def _batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:

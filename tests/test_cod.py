@@ -504,6 +504,11 @@ def test_actions_per_plan_executes_queued_plan_actions_per_episode():
     assert len(planned) == 3 and planned[2][0] == 1  # only episode 3 has used up its 3 actions
     np.testing.assert_array_equal(a3[0], planned[0][1][0, 2])
     np.testing.assert_array_equal(a3[3], planned[2][1][0, 0])
+    agent.config = dataclasses.replace(agent.config, actions_per_plan=2)  # a changed k starts afresh
+    agent.reset_episodes(np.ones(4, bool))
+    a4 = agent.act_episodes(obs, ti, np.arange(4))
+    assert len(planned) == 4 and planned[3][0] == 4 and planned[3][1].shape == (4, 2, ACT)
+    np.testing.assert_array_equal(a4, planned[3][1][:, 0])
     with pytest.raises(ValueError, match="actions_per_plan"):
         CoD(info, tiny(actions_per_plan=9))
 
