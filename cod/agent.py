@@ -4,7 +4,7 @@ Paper: Jifeng Hu, Li Shen, Sili Huang, Zhejian Yang, Hechang Chen, Lichao Sun, Y
 Dacheng Tao, "Continual Diffuser (CoD): Mastering Continual Offline Reinforcement Learning with
 Experience Rehearsal", 2024 (arXiv:2409.02512). Reference implementation: the authors' public
 code (a Diffuser/Decision-Diffuser derived code base with one training script per variant).
-Written for this project from the paper and REFERENCE.md §1; no code was copied.
+Written for this project from the paper and the description of the authors' code; no code was copied.
 
 What it does: a task-conditioned diffusion planner (`cod.unet.TemporalUnet`, `cod.diffusion`)
 over `[obs | act]` windows, trained on each task's offline data in turn, with experience

@@ -4,7 +4,9 @@ Meta-World: one `metaworld.MT1(name, seed=seed)` benchmark gives 50 goal/initial
 variations; each episode picks one from its episode seed, so the goal and start are a pure
 function of (seed, episode). The goal is observable and `info["success"]` passes through.
 Ant-dir / Cheetah-dir: Gymnasium's `Ant-v5` / `HalfCheetah-v5` with the reward recomputed for
-the task's direction (REFERENCE section 6). Every env stops at the task's 200-step limit.
+the task's direction (Ant-dir: the torso velocity projected on the goal direction plus the
+healthy, control and contact terms; Cheetah-dir: direction times forward velocity plus the
+control term). Every env stops at the task's 200-step limit.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ def episode_seed(base_seed: int, episode: int) -> int:
 
 @contextlib.contextmanager
 def quiet_metaworld() -> Iterator[None]:
-    """Silence Meta-World's per-step and stale-space-bound warnings (harmless, REFERENCE 5)."""
+    """Silence Meta-World's warnings: its scripted policies warn at almost every step, and its
+    observation space keeps a stale goal bound that Gymnasium's checker reports; both harmless."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", module=r"metaworld.*")
         warnings.filterwarnings("ignore", message=r".*not within the observation space.*")
