@@ -236,7 +236,8 @@ def test_cli_help_list_and_bad_input(tmp_path):
     assert bad.returncode == 2 and "cw10" in bad.stderr
     missing = subprocess.run([*exe, "--stream", "reach-v3,push-v3", "--out", str(tmp_path),
                               "--data-root", str(tmp_path / "none")], capture_output=True, text=True)
-    assert missing.returncode == 2 and "corl-collect --env reach-v3 --quality expert" in missing.stderr
+    assert missing.returncode == 2 and "corl-collect --env reach-v3,push-v3 --quality expert --out" in missing.stderr
+    assert not any(tmp_path.iterdir())  # nothing written before the inputs are known good
     cfg = subprocess.run([*exe, "--algo", "finetune", "--show-config"], capture_output=True, text=True)
     assert cfg.returncode == 0 and "steps_per_task" in cfg.stdout
     bad = subprocess.run([*exe, "--algo", "finetune", "--set", "lr=notanumber", "--out", str(tmp_path)],

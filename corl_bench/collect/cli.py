@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
+import re
 import sys
+import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench.data.cache import QUALITIES
+
+#: A chunk (the unit an interrupt can lose) is sized to about this many seconds of rollouts.
+CHUNK_SECONDS = 10.0
 
 EPILOG = """\
 examples:
@@ -20,11 +28,14 @@ examples:
   corl-collect --env ant-dir-10 --quality medium             # SAC checkpoints from mid to end of training
 
 defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir, Cheetah-dir), medium 2000, random 1000,
-200 steps each. Policy: Meta-World's scripted expert (metaworld.policies) where one exists, SAC
+200 steps each (an expert Meta-World dataset: 1,000,000 transitions, about 180 MB). Before it
+starts, corl-collect says each dataset's size and the estimated time (from one episode rolled out
+here first). Policy: Meta-World's scripted expert (metaworld.policies) where one exists, SAC
 (stable-baselines3) otherwise; medium Meta-World data perturbs the scripted expert with a strength
 calibrated so the dataset's mean success lies in 0.3-0.8. Files go to
 $CORL_BENCH_HOME/datasets/<task>/<quality>.hdf5 (default ~/.cache/corl-bench). A killed run resumes
-from its saved chunks when started again with the same options. An existing dataset collected
+from its saved chunks when started again with the same options; a chunk holds about 10 s of
+rollouts (at most 25 episodes), so an interrupt loses about that much per worker. An existing dataset collected
 with other settings (--seed, --episodes, ...) is an error that names them; --force replaces it.
 """
 
@@ -45,25 +56,28 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--policy", choices=("scripted", "sac", "random"),
                      help="behaviour policy (default: scripted for Meta-World, sac for locomotion, random for "
                           "--quality random)")
-    how.add_argument("--seed", type=int, default=0, help="base seed; episode k is seeded episode_seed(seed, k)")
-    how.add_argument("--workers", type=int, default=1, help="worker processes per dataset (results do not "
-                                                             "depend on it)")
-    how.add_argument("--chunk-size", type=int, default=25, help="episodes per saved chunk (the resume unit)")
+    how.add_argument("--seed", type=int, default=0,
+                     help="base seed; episode k is seeded episode_seed(seed, k) (default: 0)")
+    how.add_argument("--workers", type=int, default=1,
+                     help="worker processes per dataset; the data does not depend on it (default: 1)")
+    how.add_argument("--chunk-size", type=int, default=None,
+                     help="episodes per saved chunk, the unit of resuming (default: a partial collection's own "
+                          "when resuming, else about 10 s of rollouts at the rate measured here, 1-25 episodes)")
     how.add_argument("--out", help="a datasets root directory, or one *.hdf5 file for a single dataset "
                                    "(default: the cache)")
     how.add_argument("--force", action="store_true", help="replace an existing dataset; partial work of other "
                                                           "settings is dropped, of the same settings resumed")
     how.add_argument("--launcher", choices=("local", "ray"), default="local",
-                     help="local: datasets one after another here; ray: one Ray task per dataset "
+                     help="local (default): datasets one after another here; ray: one Ray task per dataset "
                           '(pip install "corl-bench[ray]")')
     how.add_argument("--ray-address", help="Ray cluster address (default: start a local cluster)")
     how.add_argument("--no-progress", action="store_true", help="no progress bars")
     med = p.add_argument_group("medium data from the scripted expert")
     med.add_argument("--calibration-episodes", type=int, default=40,
-                     help="episodes per bisection step of the perturbation calibration")
+                     help="episodes per bisection step of the perturbation calibration (default: 40)")
     med.add_argument("--strength", type=float, help="use this perturbation strength in [0, 1] (no calibration)")
     sac = p.add_argument_group("SAC (stable-baselines3)")
-    sac.add_argument("--sac-steps", type=int, default=1_000_000, help="training env steps")
+    sac.add_argument("--sac-steps", type=int, default=1_000_000, help="training env steps (default: 1000000)")
     sac.add_argument("--sac-checkpoint-every", type=int, help="checkpoint period in steps (default steps/20)")
     sac.add_argument("--sac-learning-starts", type=int, help="random steps before learning (default "
                                                              "min(10000, steps/10))")
@@ -143,6 +157,171 @@ def _parse_hp(items: list[str]) -> dict:
     return out
 
 
+def dataset_size(task: str, quality: str, episodes: int | None = None) -> tuple[int, int, float]:
+    """(episodes, transitions, MB) of a dataset as collected: every episode runs to the task's time
+    limit at most (the transitions are an upper bound), at the format's bytes per transition
+    (float32 observation, action and reward, three flags) and per episode (index, final observation)."""
+    from corl_bench.collect.collector import default_episodes
+    from corl_bench.tasks import get_task
+
+    spec = get_task(task)
+    n = int(episodes if episodes is not None else default_episodes(spec, quality))
+    transitions = n * spec.max_episode_steps
+    size = transitions * (4 * (spec.obs_dim + spec.act_dim + 1) + 3) + n * (4 * spec.obs_dim + 33)
+    return n, transitions, size / 1e6
+
+
+def measure_rate(task: str, policy: str, seed: int = 0) -> float:
+    """Env steps per second of one episode of `policy` (scripted or random; a random-action
+    episode stands in for SAC, whose network costs more) rolled out here, the environment built first."""
+    from corl_bench.collect.policies import PolicySpec, make_policy
+    from corl_bench.collect.rollout import run_episode
+    from corl_bench.envs import episode_seed
+    from corl_bench.tasks import get_task
+
+    env = get_task(task).make_env(seed)
+    try:
+        pol = make_policy(PolicySpec("scripted" if policy == "scripted" else "random", task),
+                          env.action_space.low, env.action_space.high)
+        t0 = time.perf_counter()
+        ep = run_episode(env, pol, episode_seed(seed, 0))
+        return ep.length / max(time.perf_counter() - t0, 1e-6)
+    finally:
+        env.close()
+
+
+def _fmt_time(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _partial_state(target: Path) -> tuple[int | None, int]:
+    """(chunk size, episodes saved) of the partial collection beside `target` (None, 0 when none)."""
+    partial = target.parent / f".partial-{target.stem}"
+    if not partial.is_dir():
+        return None, 0
+    try:
+        size = json.loads((partial / "config.json").read_text()).get("chunk_size")
+    except (OSError, ValueError, AttributeError):
+        size = None
+    saved = 0
+    for c in partial.glob("chunk-*.npz"):
+        m = re.fullmatch(r"chunk-(\d+)-(\d+)\.npz", c.name)
+        saved += int(m.group(2)) - int(m.group(1)) if m else 0
+    return (int(size) if isinstance(size, int) and size > 0 else None), saved
+
+
+@dataclass
+class _Plan:
+    task: str
+    quality: str
+    policy: str
+    target: Path
+    episodes: int
+    transitions: int
+    mb: float
+    saved: int
+    chunk_size: int | None
+
+
+def _plan(tasks: list[str], qualities: list[str], args: argparse.Namespace, before: dict) -> list[_Plan]:
+    """What will be collected: every dataset that is absent (or replaced with --force)."""
+    from corl_bench.collect.collector import _resolve_target, default_policy
+
+    plans = []
+    for t, q in zip(tasks, qualities):
+        target = _resolve_target(t, q, None, args.out)[0]
+        if before.get(target) is not None and not args.force:
+            continue  # kept as it is, or refused for other settings: the collector says which
+        n, transitions, mb = dataset_size(t, q, args.episodes)
+        chunk, saved = _partial_state(target)
+        plans.append(_Plan(t, q, args.policy or default_policy(t, q), target, n, transitions, mb, min(saved, n),
+                           chunk))
+    return plans
+
+
+def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
+    """Print the size and estimated time of the collection before it starts; returns the chunk size
+    of each planned dataset: --chunk-size, else its partial collection's (a resume keeps its chunks),
+    else about `CHUNK_SECONDS` of rollouts at the measured rate (SAC: the collector's default)."""
+    from corl_bench.collect.collector import DEFAULT_CHUNK_SIZE
+    from corl_bench.tasks import get_task
+
+    if not plans:
+        return {}
+    rates: dict[tuple[str, str], float] = {}
+    for pl in plans:
+        key = (get_task(pl.task).suite, pl.policy)
+        if key not in rates:
+            rates[key] = measure_rate(pl.task, pl.policy, args.seed)
+    parallel = max(1, min(args.workers, os.cpu_count() or 1))
+    total_s, total_mb, chunks, lost = 0.0, 0.0, {}, 0.0
+    print(f"corl-collect: {len(plans)} dataset(s) to collect:")
+    for pl in plans:
+        rate = rates[(get_task(pl.task).suite, pl.policy)]
+        steps_per_ep = get_task(pl.task).max_episode_steps
+        secs = (pl.episodes - pl.saved) * steps_per_ep / rate / parallel
+        total_s += secs
+        total_mb += pl.mb
+        chunk = args.chunk_size or pl.chunk_size
+        if chunk is None:
+            chunk = DEFAULT_CHUNK_SIZE if pl.policy == "sac" else \
+                max(1, min(DEFAULT_CHUNK_SIZE, int(CHUNK_SECONDS * rate / steps_per_ep)))
+        chunks[pl.target] = chunk
+        lost = max(lost, chunk * steps_per_ep / rate)
+        notes = []
+        if pl.saved:
+            notes.append(f"{pl.saved} episodes already saved by an interrupted run: resuming")
+        if pl.policy == "sac":
+            notes.append(f"after training SAC for {args.sac_steps:,} steps, the longest part (its own bar shows "
+                         "its rate); SAC rollouts take longer than this random-action estimate")
+        elif pl.quality == "medium" and args.strength is None:
+            notes.append(f"after calibrating the perturbation (a few rounds of {args.calibration_episodes} episodes)")
+        print(f"  {pl.task}/{pl.quality}: {pl.episodes:,} episodes, {pl.transitions:,} transitions (at most), about "
+              f"{pl.mb:,.0f} MB, about {_fmt_time(secs)} ({pl.policy} policy, chunks of {chunk} episodes)"
+              + "".join(f"; {n}" for n in notes) + f" -> {pl.target}")
+    measured = ", ".join(f"{r:,.0f} env steps/s ({suite}, {pol})" for (suite, pol), r in rates.items())
+    print(f"in all about {total_mb:,.0f} MB and {_fmt_time(total_s)} at {measured} measured here, {parallel} "
+          f"worker(s). An interrupt (Ctrl-C) loses at most the chunk in progress per worker (about "
+          f"{_fmt_time(lost)}); the same command resumes.", flush=True)
+    return chunks
+
+
+def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]) -> None:
+    """Every argument checked before any work (SystemExit with one line naming the option)."""
+    from corl_bench.collect.policies import has_scripted_policy
+
+    def bad(msg: str) -> None:
+        raise SystemExit(f"corl-collect: {msg}")
+
+    for opt, value, low in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
+                            ("--chunk-size", args.chunk_size, 1), ("--sac-steps", args.sac_steps, 1),
+                            ("--calibration-episodes", args.calibration_episodes, 1),
+                            ("--sac-checkpoint-every", args.sac_checkpoint_every, 1),
+                            ("--sac-learning-starts", args.sac_learning_starts, 0)):
+        if value is not None and value < low:
+            bad(f"{opt} must be >= {low}, got {value}")
+    if args.strength is not None and not 0.0 <= args.strength <= 1.0:
+        bad(f"--strength must be in [0, 1], got {args.strength}")
+    for t, q in zip(tasks, qualities):
+        if args.policy and (q == "random") != (args.policy == "random"):
+            bad(f"random data comes from the random policy and only from it: {t}/{q} with --policy {args.policy} "
+                "(use --quality random with --policy random)")
+        if args.policy == "scripted" and not has_scripted_policy(t):
+            bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
+    _parse_hp(args.sac_hp)
+    if args.launcher == "ray":
+        from corl_bench.collect.launchers import RAY_MISSING
+
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            bad(RAY_MISSING)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -156,20 +335,33 @@ def main(argv: list[str] | None = None) -> int:
     if args.out and Path(args.out).suffix in (".hdf5", ".h5") and len(tasks) > 1:
         print("corl-collect: --out FILE.hdf5 names one dataset; give a directory for several", file=sys.stderr)
         return 2
+    try:
+        _check_args(args, tasks, qualities)
+    except SystemExit as exc:  # exit status 1, as when the collector refused them (unknown names: 2)
+        print(exc, file=sys.stderr)
+        return 1
+    from corl_bench.collect.collector import DEFAULT_CHUNK_SIZE, _identity, _resolve_target, default_policy
     from corl_bench.collect.launchers import Job, collect_many
-
-    opts: dict = {"episodes": args.episodes, "policy": args.policy, "seed": args.seed, "workers": args.workers,
-                  "out": args.out, "force": args.force, "progress": not args.no_progress,
-                  "chunk_size": args.chunk_size, "mismatch": "error"}
-    from corl_bench.collect.collector import _identity, _resolve_target, default_policy
+    from corl_bench.data.cache import datasets_dir
     from corl_bench.fsutil import describe_os_error
     from corl_bench.tasks import get_task
+
+    out = args.out
+    if out is None and args.launcher == "ray":
+        out = str(datasets_dir().resolve())  # Ray workers keep the environment Ray started with: name the place
+    opts: dict = {"episodes": args.episodes, "policy": args.policy, "seed": args.seed, "workers": args.workers,
+                  "out": out, "force": args.force, "progress": not args.no_progress, "mismatch": "error"}
 
     # what is there before: a dataset returned unchanged was kept, not written
     before = {}
     for t, q in zip(tasks, qualities):
         target = _resolve_target(t, q, None, args.out)[0]
         before[target] = _identity(target)
+    try:
+        chunks = _announce(_plan(tasks, qualities, args, before), args)
+    except OSError as exc:
+        print(f"corl-collect: {describe_os_error(exc)}", file=sys.stderr)
+        return 1
 
     # group the datasets by policy and quality (and suite: a shared SAC spans one suite)
     jobs_by_kind: dict[tuple, list[Job]] = {}
@@ -191,7 +383,13 @@ def main(argv: list[str] | None = None) -> int:
                     kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
                 if args.sac_shared and len(jobs) > 1:
                     kw["sac_tasks"] = [j.task for j in jobs]
-            paths += collect_many(jobs, launcher=args.launcher, ray_address=args.ray_address, **kw)
+            by_chunk: dict[int, list[Job]] = {}
+            for j in jobs:
+                target = _resolve_target(j.task, j.quality, None, args.out)[0]
+                by_chunk.setdefault(chunks.get(target, args.chunk_size or DEFAULT_CHUNK_SIZE), []).append(j)
+            for chunk, group in by_chunk.items():
+                paths += collect_many(group, launcher=args.launcher, ray_address=args.ray_address,
+                                      **dict(kw, chunk_size=chunk))
     except (RuntimeError, ValueError) as exc:
         print(f"corl-collect: {exc}", file=sys.stderr)
         return 1

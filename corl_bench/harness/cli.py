@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 from corl_bench.config import describe
 
 if TYPE_CHECKING:
+    from corl_bench.harness.launch import MissingData
     from corl_bench.harness.runner import RunConfig
 
 EXAMPLES = """\
@@ -26,8 +27,10 @@ examples:
   corl-run --list                                          # algorithms, streams, presets
   corl-run --algo cod --show-config                        # every config field of an algorithm
 
-Datasets come from the local cache ($CORL_BENCH_HOME); a missing one names the corl-collect
-command that makes it (or pass --collect to make small ones on the fly).
+Datasets come from the local cache ($CORL_BENCH_HOME/datasets, default ~/.cache/corl-bench/datasets).
+Before anything is written corl-run says what it will run (streams, preset, budget) and checks every
+input; missing datasets are listed together with the one corl-collect command that makes them all
+(or pass --collect EPISODES to make small ones on the fly).
 The protocol preset owns the budget (steps per task, evaluation episodes) for every algorithm.
 Then: corl-report runs/ --out report/   (runs under runs/reference/ serve as CW FT references)
 """
@@ -36,12 +39,13 @@ Then: corl-report runs/ --out report/   (runs under runs/reference/ serve as CW 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-run", description=__doc__, epilog=EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", default="finetune", help="algorithm name(s), comma-separated (see --list)")
-    p.add_argument("--stream", default="cw10", help="stream name(s), comma-separated with ';' between streams, "
+    p.add_argument("--algo", default=None, help="algorithm name(s), comma-separated (see --list; default: finetune)")
+    p.add_argument("--stream", default=None, help="stream name(s), comma-separated with ';' between streams, "
                    "one task name (a one-task stream), or task names joined by commas for a custom stream "
                    "(default: cw10)")
-    p.add_argument("--seeds", default="0", help="comma-separated seeds, or a range like 0-4 (default: 0)")
-    p.add_argument("--preset", default="cpu",
+    p.add_argument("--seeds", default="0", help="comma-separated seeds, or a range like 0-4 (default: 0); a seed "
+                   "named twice runs once")
+    p.add_argument("--preset", default=None,
                    help="budget preset of the algorithm and of the protocol: smoke, cpu or paper (default: cpu); "
                    "an algorithm may have more, e.g. cod's 'authors' (evaluated with the paper protocol)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -49,7 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="run every value of a config field (repeatable: the grid is the product)")
     p.add_argument("--launcher", default="local", choices=["local", "ray"],
-                   help="local: runs one after another in this process; ray: spread over a Ray cluster")
+                   help="local (default): runs one after another in this process; ray: one Ray task per run, on "
+                   "the Ray instance this process is connected to or a local one it starts")
     p.add_argument("--out", default="runs", help="where run directories go (default: ./runs)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--quality", default=None, help="dataset quality for every task (default: the stream's)")
@@ -71,7 +76,8 @@ def _parser() -> argparse.ArgumentParser:
                    "e.g. --publish results/; finished runs are not retrained, so rerunning a command with "
                    "--publish publishes its runs")
     p.add_argument("--collect", type=int, default=0, metavar="EPISODES",
-                   help="collect missing datasets first with this many episodes each (default policy)")
+                   help="collect the missing datasets first, this many episodes each (the default policy); "
+                   "without it a missing dataset stops the command before anything is written")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -80,8 +86,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _seeds(text: str) -> list[int]:
-    """`0,1,2` or `0-4` (or both mixed) as a list of seeds; a bad part names --seeds."""
+def parse_seeds(text: str) -> list[int]:
+    """`0,1,2` or `0-4` (or both mixed) as a list of distinct seeds; a bad part names --seeds."""
     out: list[int] = []
     for part in text.split(","):
         part = part.strip()
@@ -101,28 +107,84 @@ def _seeds(text: str) -> list[int]:
                              "(use e.g. 0,1,2 or 0-4)") from None
     if not out:
         raise ValueError(f"--seeds {text!r} names no seed")
-    return out
+    return list(dict.fromkeys(out))  # a seed named twice is one run
 
 
-def _collect_missing(streams: list[str], quality: str | None, episodes: int, root: str | None) -> None:
+def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launcher: str) -> str:
+    """What corl-run is about to do, in a few lines: runs, streams, preset and its budget, seeds."""
+    from corl_bench.harness.runner import build_stream
+
+    c0 = configs[0]
+    p = c0.protocol()
+    algos = list(dict.fromkeys(c.algo for c in configs))
+    seeds = list(dict.fromkeys(c.seed for c in configs))
+    streams = []
+    for s in dict.fromkeys(c.stream for c in configs if not (c.name or "").startswith("reference/")):
+        st = build_stream(dataclasses.replace(c0, stream=s))
+        qual = "/".join(dict.fromkeys(st.qualities))
+        streams.append(f"{st.name} ({len(st)} task{'s' if len(st) > 1 else ''}, {qual} data)")
+    refs = sum(1 for c in configs if (c.name or "").startswith("reference/"))
+    note = f" (default{'s' if len(defaulted) > 1 else ''}: {', '.join(defaulted)})" if defaulted else ""
+    lines = [f"corl-run: {len(configs)} run(s){f', {refs} of them single-task references' if refs else ''}: "
+             f"{', '.join(algos)} on {'; '.join(streams)}, seeds {','.join(map(str, seeds))}, "
+             f"launcher {launcher}{note}",
+             f"  preset {c0.preset}: {p.steps_per_task:,} gradient steps per task, {p.eval_episodes} evaluation "
+             f"episodes per task, {p.evals_per_task} evaluation(s) per task; runs under {Path(c0.out)}"]
+    return "\n".join(lines)
+
+
+def _missing_message(missing: Sequence[MissingData], root: str | None, n_needed: int) -> str:
+    """Every missing or unreadable dataset, and the commands that make them all."""
+    from corl_bench.collect.cli import dataset_size
+    from corl_bench.data.cache import datasets_dir
+    from corl_bench.harness.launch import collect_commands
+
+    absent = [m for m in missing if m.problem is None]
+    bad = [m for m in missing if m.problem is not None]
+    lines = [f"corl-run: error: {len(missing)} of the {n_needed} datasets these runs need "
+             f"{'are' if len(missing) > 1 else 'is'} not usable in {datasets_dir(root)}; nothing was written."]
+    if absent:
+        lines.append(f"  missing ({len(absent)}): " + ", ".join(f"{m.task}/{m.quality}" for m in absent))
+    for m in bad:
+        lines.append(f"  unreadable: {m.task}/{m.quality}: {m.problem}")
+    n, _t, mb = dataset_size(missing[0].task, missing[0].quality)
+    total = sum(dataset_size(m.task, m.quality)[2] for m in missing)
+    cmds = collect_commands(missing, root)
+    lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with (the paper's size: {n:,} episodes per "
+                 f"dataset, about {mb:,.0f} MB each, {total:,.0f} MB in all; it prints its time estimate first):")
+    lines += [f"    {c}" for c in cmds]
+    lines.append("For a quick try, small datasets: add --episodes 50 to that, or run this corl-run again with "
+                 "--collect 50.")
+    return "\n".join(lines)
+
+
+def _collect(missing: Sequence[MissingData], episodes: int, root: str | None, progress: bool) -> None:
+    """Collect the missing datasets with `episodes` episodes each (an unreadable one is replaced)."""
     from corl_bench.collect import collect_dataset
-    from corl_bench.harness.runner import RunConfig, build_stream
+    from corl_bench.collect.cli import dataset_size
 
-    for s in streams:
-        stream = build_stream(RunConfig(stream=s, quality=quality, data_root=root))
-        for e in stream:
-            collect_dataset(e.name, e.quality, episodes=episodes, root=root)
+    mb = sum(dataset_size(m.task, m.quality, episodes)[2] for m in missing)
+    print(f"collecting {len(missing)} dataset(s) first, {episodes} episodes each (about {mb:,.0f} MB in all)")
+    for m in missing:
+        path = collect_dataset(m.task, m.quality, episodes=episodes, root=root, force=m.problem is not None,
+                               progress=progress)
+        print(f"  {m.task}/{m.quality}: {path}")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from corl_bench.algorithms import get_algorithm, list_algorithms
     from corl_bench.data.format import DatasetError
-    from corl_bench.harness.launch import expand, launch
+    from corl_bench.harness.launch import check_configs, expand, launch, needed_datasets, unique_configs
     from corl_bench.harness.runner import RunConfig, TrainingDiverged, algorithm_config, is_finished, resume
     from corl_bench.naming import UnknownNameError
     from corl_bench.streams import NAMED_STREAMS
 
+    defaulted = [f"{k} {v}" for k, v, given in (("stream", "cw10", args.stream), ("preset", "cpu", args.preset),
+                                                ("algo", "finetune", args.algo)) if given is None]
+    args.stream = args.stream or "cw10"
+    args.preset = args.preset or "cpu"
+    args.algo = args.algo or "finetune"
     try:
         if args.list:
             print("algorithms:")
@@ -156,23 +218,39 @@ def main(argv: list[str] | None = None) -> int:
             d = resume(args.resume, progress=not args.no_progress)
             print(f"run finished: {d}")
             return 0
-        algos = [a.strip() for a in args.algo.split(",") if a.strip()]
+        algos = list(dict.fromkeys(a.strip() for a in args.algo.split(",") if a.strip()))
         for a in algos:
             get_algorithm(a)  # unknown names fail before any work
         streams = [s.strip() for s in args.stream.split(";") if s.strip()]
         if len(streams) == 1 and all(s in NAMED_STREAMS for s in streams[0].split(",")) and "," in streams[0]:
             streams = streams[0].split(",")  # "cw10,cw4" means two named streams
+        streams = list(dict.fromkeys(streams))
+        if args.collect < 0:
+            raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
+        if args.launcher == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                raise ImportError('--launcher ray needs Ray: pip install "corl-bench[ray]" '
+                                  "(or use --launcher local)") from None
         base = RunConfig(preset=args.preset, overrides=tuple(args.overrides), quality=args.quality,
                          steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
                          evals_per_task=args.evals_per_task,
                          checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
                          out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
-        if args.collect:
-            _collect_missing(streams, args.quality, args.collect, args.data_root)
-        seeds = _seeds(args.seeds)
+        seeds = parse_seeds(args.seeds)
         configs = expand(base, algos, streams, seeds, args.sweep)
         if args.reference:
             configs += reference_configs(base, algos, streams, seeds)
+        configs = unique_configs(configs)
+        missing = check_configs(configs)  # every input checked; nothing is written before this passes
+        print(describe_plan(configs, defaulted, args.launcher), flush=True)
+        if missing:
+            if not args.collect:
+                n_needed = len(needed_datasets(configs))
+                print(_missing_message(missing, args.data_root, n_needed), file=sys.stderr)
+                return 2
+            _collect(missing, args.collect, args.data_root, not args.no_progress)
         dirs = launch(configs, args.launcher, progress=not args.no_progress)
         print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
         for d in dirs:
@@ -183,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"leaderboard and plots: corl-report {args.out} --out {Path(args.out) / 'report'}")
         return 0
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
-        print(f"corl-run: error: {exc}", file=sys.stderr)
+        print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except TrainingDiverged as exc:
         print(f"corl-run: training diverged: {exc}", file=sys.stderr)

@@ -1,10 +1,12 @@
 """Launching many runs: the cartesian product of algorithms x streams x seeds x sweep values,
-run one after another locally (the default, no Ray needed) or spread over a Ray cluster."""
+checked before anything is written (`check_configs`), then run one after another locally (the
+default, no Ray needed) or spread over a Ray cluster (one Ray task per run)."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -43,9 +45,95 @@ def expand(base: RunConfig, algos: Sequence[str], streams: Sequence[str], seeds:
     return configs
 
 
+def unique_configs(configs: Sequence[RunConfig]) -> list[RunConfig]:
+    """`configs` without repeats of a run directory (e.g. `--seeds 1,1`): one directory, one run."""
+    seen: dict[Path, RunConfig] = {}
+    for c in configs:
+        seen.setdefault(c.run_dir(), c)
+    return list(seen.values())
+
+
+@dataclasses.dataclass(frozen=True)
+class MissingData:
+    """A dataset a run needs that is not usable: absent (`problem` None) or unreadable (why)."""
+
+    task: str
+    quality: str
+    path: Path
+    problem: str | None = None
+
+
+def needed_datasets(configs: Sequence[RunConfig]) -> dict[Path, tuple[str, str]]:
+    """The dataset files the runs of `configs` read, in stream order, each once: path -> (task, quality)."""
+    from corl_bench.data.cache import dataset_path
+    from corl_bench.harness.runner import build_stream
+
+    needed: dict[Path, tuple[str, str]] = {}
+    for cfg in configs:
+        for e in build_stream(cfg):
+            needed.setdefault(dataset_path(e.name, e.quality, cfg.data_root), (e.name, e.quality))
+    return needed
+
+
+def check_configs(configs: Sequence[RunConfig]) -> list[MissingData]:
+    """Check every config before anything is written: algorithm (and that it loads), its preset,
+    every `--set` override, the protocol budget, the stream; returns the datasets that are
+    missing or unreadable (their headers read, not their data), in stream order, each once.
+    Bad input raises the error the run would raise (UnknownNameError, ValueError, ImportError)."""
+    from corl_bench.algorithms import get_algorithm
+    from corl_bench.data.format import DatasetError, read_metadata
+    from corl_bench.harness.runner import algorithm_config
+    from corl_bench.metrics import FT_P0
+
+    for cfg in configs:
+        if cfg.ft_p0 not in FT_P0:
+            raise ValueError(f"ft_p0 must be one of {', '.join(FT_P0)}; got {cfg.ft_p0!r}")
+        spec = get_algorithm(cfg.algo)
+        spec.load()
+        protocol = cfg.protocol()
+        if protocol.steps_per_task < 1:
+            raise ValueError(f"steps per task must be >= 1; got {protocol.steps_per_task}")
+        if protocol.eval_episodes < 1:
+            raise ValueError(f"evaluation episodes must be >= 1; got {protocol.eval_episodes}")
+        algorithm_config(spec, cfg.preset, cfg.overrides, protocol.steps_per_task)
+    out = []
+    for path, (task, quality) in needed_datasets(configs).items():
+        if not path.exists():
+            out.append(MissingData(task, quality, path))
+            continue
+        try:
+            read_metadata(path)
+        except DatasetError as exc:
+            out.append(MissingData(task, quality, path, " ".join(str(exc).split())))
+    return out
+
+
+def collect_commands(missing: Sequence[MissingData], root: str | None = None) -> list[str]:
+    """The fewest `corl-collect` commands that make every dataset of `missing`: `--stream NAME` when
+    they are exactly a named stream's datasets, else one `--env a,b,...` per quality."""
+    from corl_bench.streams import NAMED_STREAMS
+
+    wanted = {(m.task, m.quality) for m in missing}
+    extra = (f" --out {root}" if root is not None else "") + (" --force" if any(m.problem for m in missing) else "")
+    qualities = {m.quality for m in missing}
+    for name, (tasks, quality, _setting, _desc) in NAMED_STREAMS.items():
+        if len(qualities) == 1 and {t for t, _ in wanted} == set(tasks):
+            q = qualities.pop()
+            return [f"corl-collect --stream {name}{'' if q == quality else f' --quality {q}'}{extra}"]
+    by_quality: dict[str, list[str]] = {}
+    for m in missing:
+        by_quality.setdefault(m.quality, []).append(m.task)
+    return [f"corl-collect --env {','.join(dict.fromkeys(tasks))} --quality {q}{extra}"
+            for q, tasks in by_quality.items()]
+
+
 def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool = True,
            skip_done: bool = True) -> list[Path]:
-    """Run every config; returns their run directories. Finished runs are skipped; killed ones resume."""
+    """Run every config (a repeated run directory once); returns their run directories. Finished
+    runs are skipped; killed ones resume. With Ray each run is one task of one CPU, run in this
+    process's working directory with its `CORL_BENCH_HOME` (the paths must be on a filesystem every
+    node sees); a local Ray instance is started unless one is already initialized."""
+    configs = unique_configs(configs)
     if launcher == "local":
         return [_run_or_resume(c, progress, skip_done) for c in configs]
     if launcher == "ray":
@@ -56,9 +144,24 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
                               "(or use --launcher local)") from exc
         if not ray.is_initialized():
             ray.init(ignore_reinit_error=True)
-        remote = ray.remote(num_cpus=1)(_run_or_resume)
-        return [Path(p) for p in ray.get([remote.remote(c, False, skip_done) for c in configs])]
+        remote = ray.remote(num_cpus=1)(_run_in)
+        env = {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
+        refs = [remote.remote(c, skip_done, os.getcwd(), env) for c in configs]
+        return [Path(p) for p in ray.get(refs)]
     raise ValueError(f"unknown launcher {launcher!r}: use local or ray")
+
+
+def _run_in(cfg: RunConfig, skip_done: bool, cwd: str, env: dict[str, str | None]) -> str:
+    """A Ray task: `_run_or_resume` in the driver's working directory and cache (a Ray worker
+    starts elsewhere and with the environment Ray itself was started with)."""
+    if os.path.isdir(cwd):
+        os.chdir(cwd)
+    for k, v in env.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    return str(_run_or_resume(cfg, False, skip_done))
 
 
 def _run_or_resume(cfg: RunConfig, progress: bool, skip_done: bool) -> Path:

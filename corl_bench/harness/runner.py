@@ -329,13 +329,13 @@ class Run:
 
     # ------------------------------------------------------------------ main
     def start(self) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
         if (self.dir / "checkpoints" / "latest.pt").exists():
             raise FileExistsError(f"{self.dir} already holds a run; continue it with: corl-run --resume {self.dir} "
                                   "(or pick another --out/--name)")
         self.algo = self._build_algo()
         record = self.config_record()
-        self._check_seeds_disjoint(record)
+        self._check_seeds_disjoint(record)  # loads every dataset: nothing is written before they are good
+        self.dir.mkdir(parents=True, exist_ok=True)
         results.write_config(self.dir, record)
         self._begin_tb()
 
