@@ -76,6 +76,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     warnings.filterwarnings("ignore", category=UserWarning)
     torch.set_num_threads(1)
     from corl_bench.algorithms import get_algorithm
+    from corl_bench.config import apply_overrides
     from corl_bench.harness.evaluation import BatchedEvaluator
     from corl_bench.streams import make_stream
 
@@ -103,8 +104,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     plan_s = time.perf_counter() - t0
     ev = BatchedEvaluator([entry.task], job["eval_episodes"], run_seed=job["seed"])
     evals = {}
-    for label, changes in [("", {})] + [(v, dict(_parse_set(v.split(";")))) for v in job["eval_variants"]]:
-        algo.config = dataclasses.replace(cfg, **{k: type(getattr(cfg, k))(v) for k, v in changes.items()})
+    for label, changes in [("", [])] + [(v, v.split(";")) for v in job["eval_variants"]]:
+        algo.config = apply_overrides(cfg, changes)
         try:
             evals[label] = ev.evaluate(algo)
         except Exception as exc:  # noqa: BLE001 - a bad variant must not lose the trained planner's numbers

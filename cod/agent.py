@@ -55,13 +55,13 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from cod import precision
-from cod.diffusion import PREDICTIONS, GaussianDiffusion
+from cod.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
 from cod.precision import CHOICES as PRECISIONS
 from cod.unet import TemporalUnet
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
 from corl_bench.data.dataset import TaskNormalizers
-from corl_bench.rehearsal import RehearsalBuffer, RehearsalSchedule
+from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
@@ -88,6 +88,8 @@ class CoDConfig:
     guidance: float = doc_field(1.2, "classifier-free guidance weight w at sampling")
     sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
     sampling_steps: int = doc_field(10, "DDIM steps per plan (stride K // sampling_steps)")
+    sampling_grid: str = doc_field("leading", "DDIM timesteps: 'leading' ((n-1)*stride down to 0, the paper's) or "
+                                   "'trailing' (K-1 down by the stride: the first step at the trained noise level)")
     eta: float = doc_field(1.0, "DDIM eta (0 deterministic, 1 as in the authors' code)")
     actions_per_plan: int = doc_field(1, "actions of each plan executed before replanning in evaluation (1: the "
                                       "paper's replanning at every step; more is a deviation, and faster)")
@@ -98,7 +100,8 @@ class CoDConfig:
     ema_start: int = doc_field(2000, "global step before which the EMA copies the live weights")
     rehearsal: bool = doc_field(True, "experience rehearsal (ignored with multitask or lora)")
     rehearsal_every: int = doc_field(2, "upsilon: every upsilon-th step of task j > 0 rehearses")
-    rehearsal_fraction: float = doc_field(0.1, "xi: fraction of each task's episodes kept")
+    rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each task's episodes kept (the "
+                                          "benchmark's one memory budget by default, 10%)")
     rehearsal_where: str = doc_field("random", "which episodes are kept: random, head or tail")
     multitask: bool = doc_field(False, "train on every task's data at once (Multitask CoD)")
     lora: bool = doc_field(False, "freeze the base after task 0; per-task LoRA adapters (CoD-LoRA)")
@@ -115,6 +118,8 @@ class CoDConfig:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.sampling_grid not in GRIDS:
+            raise ValueError(f"sampling_grid must be one of {GRIDS}, got {self.sampling_grid!r}")
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
         if self.multitask and self.lora:
@@ -360,8 +365,8 @@ class CoD(Algorithm):
         cond = self._eval_condition(ti)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
-                                         slots=self._slots(ti), autocast=self.autocast["sample"],
-                                         **self._x0_bounds(ti))
+                                         grid=cfg.sampling_grid, slots=self._slots(ti),
+                                         autocast=self.autocast["sample"], **self._x0_bounds(ti))
         act_n = self._plan_actions(plan, k).float().cpu().numpy()
         act = self.normalizers.unnormalize_act(act_n.reshape(-1, self.act_dim), np.repeat(ti, k))
         return np.clip(act, self.action_low, self.action_high).astype(np.float32).reshape(len(ti), k, -1)

@@ -45,11 +45,26 @@ def cosine_betas(num_steps: int, s: float = 0.008, max_beta: float = 0.999) -> n
     return np.clip(1 - ab[1:] / ab[:-1], 0, max_beta)
 
 
-def ddim_grid(num_steps: int, sampling_steps: int) -> np.ndarray:
-    """Descending timesteps of a strided grid: stride K // n, from (n - 1) * stride down to 0."""
+GRIDS = ("leading", "trailing")
+
+
+def ddim_grid(num_steps: int, sampling_steps: int, spacing: str = "leading") -> np.ndarray:
+    """Descending timesteps of a strided grid of `sampling_steps` points, stride K // n.
+
+    "leading" (the paper's and the authors' code): (n - 1) * stride down to 0, e.g. 180, 160, ..., 0
+    for K = 200, n = 10; its first step is not the last timestep, so sampling starts from pure
+    noise at a step whose input still carries signal (sqrt(alpha_bar) = 0.28 at t = 160 of 200).
+    "trailing": K - 1 down by the stride, e.g. 199, 179, ..., 19: the first step sees the noise
+    level it was trained on (Lin et al. 2024, "Common diffusion noise schedules and sample steps
+    are flawed"), which matters most when n is small.
+    """
     if not 1 <= sampling_steps <= num_steps:
         raise ValueError(f"sampling steps must be in [1, {num_steps}], got {sampling_steps}")
+    if spacing not in GRIDS:
+        raise ValueError(f"grid spacing must be one of {GRIDS}, got {spacing!r}")
     stride = num_steps // sampling_steps
+    if spacing == "trailing":
+        return np.arange(num_steps - 1, -1, -stride)[:sampling_steps].copy()
     return np.arange(0, stride * sampling_steps, stride)[::-1].copy()
 
 
@@ -136,7 +151,7 @@ class GaussianDiffusion(nn.Module):
     @torch.no_grad()
     def sample(self, first_obs: torch.Tensor, cond: torch.Tensor, horizon: int, generator: torch.Generator,
                *, guidance: float = 1.2, sampler: str = "ddim", steps: int = 10, eta: float = 1.0,
-               slots: torch.Tensor | None = None, autocast: bool = False,
+               slots: torch.Tensor | None = None, autocast: bool = False, grid: str = "leading",
                x0_low: torch.Tensor | None = None, x0_high: torch.Tensor | None = None) -> torch.Tensor:
         """Windows [B, H, obs+act] whose first state is `first_obs` (normalized).
 
@@ -145,10 +160,11 @@ class GaussianDiffusion(nn.Module):
         b = first_obs.shape[0]
         dev = first_obs.device
         shape = (b, horizon, self.obs_dim + self.act_dim)
+        spacing = grid
         if sampler == "ddpm":
             grid = np.arange(self.num_steps)[::-1]
         elif sampler == "ddim":
-            grid = ddim_grid(self.num_steps, steps)
+            grid = ddim_grid(self.num_steps, steps, spacing)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         x = inpaint(torch.randn(shape, device=dev, generator=generator), first_obs)

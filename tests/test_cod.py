@@ -82,6 +82,11 @@ def test_cosine_schedule_and_ddim_grid():
     assert b.shape == (200,) and b.max() == pytest.approx(0.999) and np.all(np.diff(ab) < 0)
     assert list(ddim_grid(200, 10)) == list(range(180, -1, -20))
     assert list(ddim_grid(200, 200)) == list(range(199, -1, -1))
+    assert list(ddim_grid(200, 10, "trailing")) == list(range(199, 0, -20))
+    assert list(ddim_grid(100, 1, "trailing")) == [99] and list(ddim_grid(100, 1)) == [0]
+    assert list(ddim_grid(200, 200, "trailing")) == list(range(199, -1, -1))
+    with pytest.raises(ValueError, match="spacing"):
+        ddim_grid(200, 10, "middle")
     with pytest.raises(ValueError):
         ddim_grid(200, 201)
 
