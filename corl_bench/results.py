@@ -731,7 +731,7 @@ REFERENCE_DIR = "reference"
 
 @dataclass
 class Group:
-    """The seeds of one (algo, stream, preset, budget, evaluation episodes, overrides)."""
+    """The seeds of one (algo, stream, preset, budget, evaluation episodes, overrides, training data size)."""
 
     algo: str
     stream: str
@@ -745,6 +745,7 @@ class Group:
     eval_episodes: tuple[int, ...] = ()
     overrides: tuple[str, ...] = ()
     qualities: list[str | None] = field(default_factory=list)
+    data_episodes: tuple[int, ...] = ()  # training episodes per position (empty: not recorded)
 
     @property
     def seeds(self) -> list[int]:
@@ -772,18 +773,31 @@ def _qualities_of(r: RunResult) -> list[str | None]:
     return [None] * r.n_tasks
 
 
+def _data_episodes_of(r: RunResult) -> tuple[int, ...]:
+    """Training episodes per stream position, from config.json's `train_data` (empty when not recorded)."""
+    td = r.config.get("train_data")
+    if not isinstance(td, list) or not td:
+        return ()
+    try:
+        return tuple(int(t["episodes"]) for t in td)
+    except (KeyError, TypeError, ValueError):
+        return ()
+
+
 def group_runs(runs: Sequence[RunResult]) -> list[Group]:
-    """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides),
-    sorted; tasks must agree within a group. Groups of one algorithm on one stream get labels
-    that say what tells them apart (e.g. `alpha (paper)`, `alpha (500 steps)`)."""
+    """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides,
+    training episodes per task), sorted; tasks must agree within a group. Groups of one algorithm
+    on one stream get labels that say what tells them apart (e.g. `alpha (paper)`, `alpha (500
+    steps)`, `alpha (data 50 ep/task)`)."""
     groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
-        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), _overrides_of(r))
+        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), _overrides_of(r),
+               _data_episodes_of(r))
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
-                                    eval_episodes=tuple(r.eval_episodes), overrides=key[-1],
-                                    qualities=_qualities_of(r))
+                                    eval_episodes=tuple(r.eval_episodes), overrides=key[5],
+                                    qualities=_qualities_of(r), data_episodes=key[6])
         elif r.tasks != g.tasks or r.metric_kind != g.metric_kind:
             raise RunFormatError(
                 f"runs of {r.algo} on {r.stream} ({r.preset}) disagree on the task list or metric: "
@@ -805,11 +819,14 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
             parts.append(f"{'/'.join(map(str, g.eval_episodes))} episodes")
         if len({o[5] for o in others}) > 1:
             parts.append(" ".join(g.overrides) or "defaults")
+        if len({o[6] for o in others}) > 1:
+            eps = sorted(set(g.data_episodes))
+            parts.append(f"data {'/'.join(map(str, eps))} ep/task" if eps else "data not recorded")
         g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
         seeds = g.seeds
         if len(set(seeds)) != len(seeds):
             _warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
-    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5]))]
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6]))]
 
 
 RefKey = tuple[str, str | None, int, str]
@@ -958,10 +975,22 @@ def _machine_note(members: Sequence[Group]) -> str:
     return (" Machine: " if len(seen) == 1 else " Machines: ") + "; ".join(seen) + "."
 
 
-def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
-                  show_cw: bool = False) -> dict[str, str]:
-    """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
-    out: dict[str, str] = {}
+@dataclass
+class StreamTable:
+    """One stream's leaderboard table, before it is rendered (markdown or LaTeX)."""
+
+    stream: str
+    what: str  # "success", "return", or the normalized-return phrase
+    n_tasks: int
+    notes: str  # FT convention and machine
+    columns: list[tuple[str, str]]  # (metrics key, title)
+    members: list[int]  # group indices, best first
+
+
+def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
+                       show_cw: bool = False) -> list[StreamTable]:
+    """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric."""
+    out = []
     for s in sorted({g.stream for g in groups}):
         members = [i for i, g in enumerate(groups) if g.stream == s]
         kind = groups[members[0]].metric_kind
@@ -975,23 +1004,84 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
                 cols.append(("cw_ft", "CW FT"))
         members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
                                       if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
-        g0 = groups[members[0]]
         what = "return normalized by the training data's mean return" if normalized else kind
         mem = [groups[i] for i in members]
-        lines = [f"**{s}** ({what}, {len(g0.tasks)} tasks). {_ft_note(mem)}{_machine_note(mem)}", ""]
-        lines.append("| algorithm | seeds | episodes | steps/task | kept data | " + " | ".join(t for _, t in cols)
-                     + " | wall (min) |")
-        lines.append("|---|---|---|---|---|" + "---|" * (len(cols) + 1))
-        for i in members:
-            g = groups[i]
-            cells = [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
-                     _fraction_cell(g.kept_data_fractions)]
-            cells += [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in cols]
-            wall = aggs[i].get("wall_time_s")
-            cells.append("—" if wall is None else _fmt(wall.mean / 60, 1))
-            lines.append(f"| {g.label} | " + " | ".join(cells) + " |")
-        out[s] = "\n".join(lines) + "\n"
+        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{_machine_note(mem)}", cols, members))
     return out
+
+
+def _protocol_cells(g: Group) -> list[str]:
+    return [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
+            _fraction_cell(g.kept_data_fractions)]
+
+
+def _wall_cell(aggs: Mapping[str, M.Aggregate]) -> str:
+    wall = aggs.get("wall_time_s")
+    return "—" if wall is None else _fmt(wall.mean / 60, 1)
+
+
+TABLE_HEAD = ["algorithm", "seeds", "episodes", "steps/task", "kept data"]
+
+
+def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
+                  show_cw: bool = False) -> dict[str, str]:
+    """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
+    out: dict[str, str] = {}
+    for t in _stream_table_data(groups, aggs, show_cw):
+        lines = [f"**{t.stream}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
+        lines.append("| " + " | ".join(TABLE_HEAD) + " | " + " | ".join(title for _, title in t.columns)
+                     + " | wall (min) |")
+        lines.append("|---|---|---|---|---|" + "---|" * (len(t.columns) + 1))
+        for i in t.members:
+            g = groups[i]
+            cells = _protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
+            cells.append(_wall_cell(aggs[i]))
+            lines.append(f"| {g.label} | " + " | ".join(cells) + " |")
+        out[t.stream] = "\n".join(lines) + "\n"
+    return out
+
+
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+                  "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "—": "--",
+                  "±": r"$\pm$"}
+
+
+def latex_escape(text: str) -> str:
+    """`text` with LaTeX's special characters escaped (and an em dash as `--`)."""
+    return "".join(_LATEX_SPECIAL.get(c, c) for c in text)
+
+
+def _latex_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
+    """The mean and its CI in `\\scriptsize` (one seed: the mean alone)."""
+    if agg is None:
+        return "--"
+    if n_seeds < 2:
+        return _fmt(agg.mean, decimals)
+    return f"{_fmt(agg.mean, decimals)} {{\\scriptsize [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]}}"
+
+
+def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
+                      show_cw: bool = False, confidence: float = 0.9) -> str:
+    """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
+    markdown: mean [CI] over seeds; the caption says what the cells are."""
+    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). {latex_escape(_legend(confidence, show_cw))}"]
+    for t in _stream_table_data(groups, aggs, show_cw):
+        head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
+        lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
+                 rf"\caption{{{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks): mean over seeds "
+                 rf"[{round(100 * confidence)}\% bootstrap CI]. {latex_escape(t.notes.strip())}}}",
+                 rf"\label{{tab:corl-bench-{_slug(t.stream)}}}",
+                 r"\begin{tabular}{l" + "r" * (len(head) - 1) + "}", r"\toprule",
+                 " & ".join(latex_escape(h) for h in head) + r" \\", r"\midrule"]
+        for i in t.members:
+            g = groups[i]
+            cells = [latex_escape(c) for c in [g.label] + _protocol_cells(g)]
+            cells += [_latex_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
+            cells.append(latex_escape(_wall_cell(aggs[i])))
+            lines.append(" & ".join(cells) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+        parts.append("\n".join(lines))
+    return "\n".join(parts) + "\n"
 
 
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
@@ -1021,7 +1111,7 @@ def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggr
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     head = ["algo", "label", "stream", "preset", "metric_kind", "n_tasks", "n_seeds", "seeds", "steps_per_task",
-            "eval_episodes", "kept_data_fraction", "ft_p0", "overrides"]
+            "eval_episodes", "kept_data_fraction", "ft_p0", "overrides", "train_episodes"]
     for k in CSV_METRICS:
         head += [f"{k}_mean", f"{k}_std", f"{k}_ci_low", f"{k}_ci_high"]
     w.writerow(head)
@@ -1030,7 +1120,7 @@ def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggr
         conv = ";".join(sorted({str(d.get("ft_p0")) for d in g.per_run}))
         row: list[Any] = [g.algo, g.label, g.stream, g.preset, g.metric_kind, len(g.tasks), len(g.runs),
                           ";".join(map(str, g.seeds)), g.steps_per_task, ";".join(map(str, g.eval_episodes)),
-                          kept, conv, " ".join(g.overrides)]
+                          kept, conv, " ".join(g.overrides), ";".join(map(str, g.data_episodes))]
         for k in CSV_METRICS:
             a = aggs[i].get(k)
             row += ["", "", "", ""] if a is None else [repr(a.mean), repr(a.std), repr(a.ci[0]), repr(a.ci[1])]
@@ -1070,9 +1160,14 @@ def _task_boundaries(g: Group) -> list[float]:
     return [float(i * g.steps_per_task) for i in range(1, len(g.tasks))]
 
 
-def plot_curves(g: Group, path: Path) -> Path | None:
-    """Success (or return) curves of every eval task over training, mean over seeds (± std band),
-    dashed lines at task changes. None when no run of the group has curves."""
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
+
+
+def curves_figure(g: Group) -> Any | None:
+    """The curve figure of `g`: per eval task, the mean over seeds with a marker at every evaluation
+    (open markers, one shape per task, so that overlapping curves stay visible), with more than one
+    seed also each seed as a thin line and a ± std band; dashed lines at task changes. None when no
+    run of the group has curves."""
     import matplotlib
     from matplotlib.figure import Figure
 
@@ -1095,18 +1190,34 @@ def plot_curves(g: Group, path: Path) -> Path | None:
         mean = np.bincount(inv, weights=val[sel]) / cnt
         var = np.maximum(np.bincount(inv, weights=val[sel] ** 2) / cnt - mean ** 2, 0.0)
         color = cmap(j % cmap.N)
-        ax.plot(s_u, mean, color=color, lw=1.5, label=f"{j}: {g.tasks[j]}")
+        marker = MARKERS[j % len(MARKERS)]
         if len(runs) > 1:
+            for r in runs:
+                mine = r.curves.eval_task == j
+                order = np.argsort(r.curves.step[mine], kind="stable")
+                ax.plot(r.curves.step[mine][order], r.curves.value[mine][order], color=color, lw=0.6, alpha=0.45,
+                        gid=f"seed-{r.seed}-task-{j}")
             sd = np.sqrt(var)
-            ax.fill_between(s_u, mean - sd, mean + sd, color=color, alpha=0.15, lw=0)
+            ax.fill_between(s_u, mean - sd, mean + sd, color=color, alpha=0.12, lw=0)
+        ax.plot(s_u, mean, color=color, lw=1.5, marker=marker, ms=5, mfc="none", mew=1.2, alpha=0.9,
+                label=f"{j}: {g.tasks[j]}", gid=f"mean-task-{j}")
     for b in _task_boundaries(g):
         ax.axvline(b, color="0.4", ls="--", lw=0.8)
     ax.set_xlabel("global training step")
     ax.set_ylabel("success rate" if g.metric_kind == "success" else "return")
     if g.metric_kind == "success":
         ax.set_ylim(-0.03, 1.03)
-    ax.set_title(f"{g.label} on {g.stream}: mean over {len(runs)} seed(s)")
+    what = "mean (markers), each seed (thin) and ± std" if len(runs) > 1 else "one seed"
+    ax.set_title(f"{g.label} on {g.stream}: {what}, {len(runs)} seed(s)")
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
+    return fig
+
+
+def plot_curves(g: Group, path: Path) -> Path | None:
+    """`curves_figure(g)` saved as a PNG at `path`; None when no run of the group has curves."""
+    fig = curves_figure(g)
+    if fig is None:
+        return None
     fig.savefig(path, dpi=110)
     return path
 
@@ -1148,12 +1259,22 @@ def plot_matrix(g: Group, path: Path) -> Path:
     return path
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has one (not for flags and options without a default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="corl-report",
         description=(
             "Leaderboard and plots from corl-bench run directories. Runs are grouped by "
-            "(algorithm, stream, preset, steps per task, evaluation episodes, overrides); each group's "
+            "(algorithm, stream, preset, steps per task, evaluation episodes, overrides, training episodes per "
+            "task): runs of different presets or budgets are never averaged together; each group's "
             "seeds are aggregated as the mean with a percentile-bootstrap confidence interval (std and CI "
             "in the CSV). Success streams report P, FT (paper), F and P+FT-F, and Continual World's "
             "performance, forgetting and (with reference runs) forward transfer; return streams report the "
@@ -1168,12 +1289,15 @@ def build_parser() -> argparse.ArgumentParser:
             "corl-report --check-docs docs/*.md (tables marked <!-- corl-report: ARGS --> ... "
             "<!-- /corl-report --> must equal what corl-report ARGS computes)"
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("runs", nargs="*", metavar="RUN_DIR",
                    help="run directories, or folders searched recursively for them (by config.json)")
     p.add_argument("--out", metavar="DIR", type=Path, default=None,
-                   help="write leaderboard.md, leaderboard.csv, per_task.csv and PNG plots here")
+                   help="write leaderboard.md, leaderboard.csv, leaderboard.tex, per_task.csv and PNG plots here")
+    p.add_argument("--format", choices=["markdown", "csv", "latex"], default="markdown",
+                   help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric) or LaTeX "
+                        "tables (booktabs)")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
                         "transfer, matched by task, quality and steps per task; repeatable")
@@ -1350,11 +1474,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     groups, aggs = rep.groups, rep.aggs
     md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
-    sys.stdout.write(md)
+    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
+    table = leaderboard_csv(groups, aggs)
+    sys.stdout.write({"markdown": md, "csv": table, "latex": tex}[args.format])
     if args.out is not None:
         out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
-        for name, text in (("leaderboard.md", md), ("leaderboard.csv", leaderboard_csv(groups, aggs)),
+        for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
                            ("per_task.csv", per_task_csv(groups))):
             _atomic_write(out / name, lambda tmp, t=text: Path(tmp).write_text(t, encoding="utf-8"))
         if not args.no_plots:

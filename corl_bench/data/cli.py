@@ -1,4 +1,4 @@
-"""`corl-data`: list, inspect, verify, describe (cards), publish and download datasets."""
+"""`corl-data`: list, inspect, verify, describe (cards), publish, download, export and import datasets."""
 
 from __future__ import annotations
 
@@ -17,11 +17,16 @@ examples:
   corl-data info push-wall-v3 --quality expert
   corl-data verify --all                      # non-zero exit if any file fails its checksum
   corl-data card --all --out data_cards       # cards, histograms, manifest and summary README
-  corl-data push my-org/corl-bench            # datasets + cards + manifest, one commit
-  corl-data pull hf://my-org/corl-bench --env push-wall-v3 --quality expert
-  corl-data pull hf://my-org/corl-bench --all
+  corl-data push YOUR-ORG/YOUR-REPO           # datasets + cards + manifest, one commit, to your Hub repo
+  corl-data pull hf://YOUR-ORG/YOUR-REPO --env push-wall-v3 --quality expert
+  corl-data export push-wall-v3 --quality expert --format minari   # -> Minari corl-bench/push-wall-v3/expert-v0
+  corl-data import corl-bench/push-wall-v3/expert-v0 --format minari --out /tmp/back.hdf5
+  corl-data import D4RL/door/human-v2 --format minari --task my-door --quality expert --out door.hdf5
 
-Datasets are read from the cache ($CORL_BENCH_HOME/datasets, default ~/.cache/corl-bench) or --root.
+Datasets are read from the cache ($CORL_BENCH_HOME/datasets, default ~/.cache/corl-bench/datasets)
+or --root. No public corl-bench repository on the Hugging Face Hub exists yet: push and pull take
+your own. Minari datasets live under $MINARI_DATASETS_PATH (default ~/.minari/datasets) or
+--minari-root; Minari is optional: pip install "corl-bench[minari]".
 Hub commands take --endpoint (default $CORL_BENCH_HF_ENDPOINT, else huggingface_hub's $HF_ENDPOINT)
 and --token (default: the token of `hf auth login`).
 """
@@ -61,23 +66,33 @@ def _targets(args: argparse.Namespace) -> list[Path]:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    """The cached datasets with their statistics, each checked against its checksums (headers only with
+    --quick); exit 1 naming the fix when any fails."""
     rows = list_cached(args.root)
     if not rows:
         print(f"no datasets in {datasets_dir(args.root)} (make one: corl-collect --env TASK --quality QUALITY)")
         return 0
     print(f"{'task':32} {'quality':8} {'episodes':>8} {'transitions':>11} {'success':>7} {'return':>16} "
-          f"{'MB':>7}  policy")
+          f"{'MB':>7}  {'policy':8} check")
+    failed = []
     for task, quality, path in rows:
         try:
-            m = read_metadata(path)
+            m = read_metadata(path) if args.quick else read_dataset(path, verify=True).metadata
         except DatasetError as exc:
-            print(f"{task:32} {quality:8} unreadable: {exc}")
+            failed.append((path, " ".join(str(exc).split())))
+            print(f"{task:32} {quality:8} {'FAILED: see below':>64}")
             continue
         s = m.get("statistics", {})
         succ = f"{s.get('mean_success', 0):.3f}" if m.get("suite") == "metaworld" else "-"
         ret = f"{s.get('return_mean', 0):.1f}±{s.get('return_std', 0):.1f}"
         print(f"{task:32} {quality:8} {m.get('episodes', '?'):>8} {m.get('transitions', '?'):>11} {succ:>7} "
-              f"{ret:>16} {path.stat().st_size / 1e6:7.1f}  {m.get('policy', {}).get('kind', '?')}")
+              f"{ret:>16} {path.stat().st_size / 1e6:7.1f}  {m.get('policy', {}).get('kind', '?'):8} "
+              f"{'header ok' if args.quick else 'ok'}")
+    for path, why in failed:
+        print(f"FAILED {path}: {why}", file=sys.stderr)
+    if failed:
+        print(f"corl-data list: {len(failed)} of {len(rows)} datasets failed their checks", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -187,6 +202,65 @@ def cmd_pull(args: argparse.Namespace) -> int:
     return 0
 
 
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Write datasets in another library's format (Minari)."""
+    from corl_bench.data.minari_io import export_minari
+
+    paths = _targets(args)
+    if not paths:
+        print("corl-data export: name tasks or files, or pass --all", file=sys.stderr)
+        return 2
+    if args.dataset_id and len(paths) > 1:
+        print("corl-data export: --dataset-id names one dataset; export several without it", file=sys.stderr)
+        return 2
+    for p in paths:
+        d = export_minari(p, args.dataset_id, root=args.minari_root, author=args.author)
+        print(f"exported {p} -> Minari dataset {d.relative_to(d.parents[2]) if len(d.parents) > 2 else d} at {d}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Read a dataset of another format into a verified corl-bench file (the cache, or --out)."""
+    from corl_bench.data.cache import dataset_lock
+    from corl_bench.data.format import write_dataset
+    from corl_bench.tasks import get_task
+
+    if args.format == "minari":
+        from corl_bench.data.minari_io import import_minari
+
+        ds = import_minari(args.source, task=args.task, quality=args.quality, root=args.minari_root)
+    else:
+        from corl_bench.data.importers import import_d4rl_hdf5
+
+        ds = import_d4rl_hdf5(args.source, task=args.task, quality=args.quality)
+    task, quality = ds.metadata.get("task"), ds.metadata.get("quality")
+    if args.out:
+        target = Path(args.out)
+    else:
+        if not task or not quality:
+            print(f"corl-data import: {args.source} does not say its task and quality: give --task and --quality "
+                  "(or --out FILE)", file=sys.stderr)
+            return 2
+        spec = get_task(task)
+        task = ds.metadata["task"] = spec.name
+        if (spec.obs_dim, spec.act_dim) != (ds.obs_dim, ds.act_dim):
+            print(f"corl-data import: {args.source} has observations of {ds.obs_dim} and actions of {ds.act_dim}, "
+                  f"{task} has {spec.obs_dim} and {spec.act_dim}: not this task's data (write it elsewhere with "
+                  "--out FILE)", file=sys.stderr)
+            return 1
+        target = dataset_path(task, quality, args.root)
+    if target.exists() and not args.force:
+        print(f"corl-data import: {target} exists; pass --force to replace it", file=sys.stderr)
+        return 1
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with dataset_lock(target, "importing"):
+        write_dataset(ds, target)
+    read_dataset(target, verify=True)
+    print(f"imported {args.source} -> {target} ({ds.num_episodes} episodes, {ds.num_transitions} transitions)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-data", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -199,7 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--quality", choices=QUALITIES, help="quality of the named tasks (default: all cached)")
         sp.add_argument("--all", action="store_true", help="every cached dataset")
 
-    sub.add_parser("list", parents=[common], help="cached datasets and their statistics").set_defaults(fn=cmd_list)
+    sp = sub.add_parser("list", parents=[common], help="cached datasets, their statistics and checksum check; exit 1 "
+                        "if any fails")
+    sp.add_argument("--quick", action="store_true",
+                    help="check headers and metadata only, not the data checksum (fast for many large files)")
+    sp.set_defaults(fn=cmd_list)
     sp = sub.add_parser("info", parents=[common], help="a dataset's metadata (provenance, statistics, policy)")
     selection(sp)
     sp.add_argument("--json", action="store_true", help="the full metadata as JSON")
@@ -231,6 +309,26 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--endpoint", help="Hub endpoint URL")
     sp.add_argument("--token", help="Hub token")
     sp.set_defaults(fn=cmd_pull)
+    sp = sub.add_parser("export", parents=[common], help="write datasets as Minari datasets (optional extra minari)")
+    selection(sp)
+    sp.add_argument("--format", choices=["minari"], default="minari", help="target format (default: minari)")
+    sp.add_argument("--dataset-id", help="Minari dataset id (default: corl-bench/<task>/<quality>-v0)")
+    sp.add_argument("--minari-root", help="Minari datasets directory (default: $MINARI_DATASETS_PATH, else "
+                                          "~/.minari/datasets)")
+    sp.add_argument("--author", help="author recorded in the Minari metadata (default: corl-bench)")
+    sp.set_defaults(fn=cmd_export)
+    sp = sub.add_parser("import", parents=[common], help="read a Minari dataset or a D4RL-style HDF5 file into a "
+                        "corl-bench dataset (the cache, or --out)")
+    sp.add_argument("source", help="a Minari dataset id or directory (--format minari), or a D4RL-style HDF5 file "
+                                   "(--format d4rl)")
+    sp.add_argument("--format", choices=["minari", "d4rl"], required=True, help="the source's format")
+    sp.add_argument("--task", help="what the data is (default: what the source's metadata says)")
+    sp.add_argument("--quality", help="its quality (default: what the source's metadata says)")
+    sp.add_argument("--out", help="write this *.hdf5 file instead of the cache's <task>/<quality>.hdf5")
+    sp.add_argument("--minari-root", help="Minari datasets directory (default: $MINARI_DATASETS_PATH, else "
+                                          "~/.minari/datasets)")
+    sp.add_argument("--force", action="store_true", help="replace an existing file")
+    sp.set_defaults(fn=cmd_import)
     return p
 
 
@@ -247,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"corl-data: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:  # e.g. a source that is not hf://ORG/REPO
+        print(f"corl-data: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:  # an optional extra that is not installed
         print(f"corl-data: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a read-only or full disk, a Hub that cannot be reached
