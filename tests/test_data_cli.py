@@ -299,3 +299,23 @@ def test_parse_source():
     assert parse_source("hf://org/repo@v1.0") == ("org/repo", "v1.0")
     with pytest.raises(ValueError):
         parse_source("hf://justone")
+
+
+def test_list_flags_a_checksum_corrupted_file(root, tmp_path, capsys):
+    """`list` checks every file's checksums (only the header with --quick) and exits 1 naming the fix."""
+    bad_root = tmp_path / "copy"
+    for task, quality in (("reach-v3", "expert"), ("push-v3", "medium")):
+        (bad_root / task).mkdir(parents=True)
+        (bad_root / task / f"{quality}.hdf5").write_bytes((root / task / f"{quality}.hdf5").read_bytes())
+    assert data_main(["list", "--root", str(bad_root)]) == 0
+    out = capsys.readouterr().out
+    assert out.count(" ok\n") == 2
+    _flip_byte(bad_root / "reach-v3" / "expert.hdf5")
+    assert data_main(["list", "--root", str(bad_root)]) == 1
+    captured = capsys.readouterr()
+    rows = {ln.split()[0]: ln for ln in captured.out.splitlines()[1:]}
+    assert "FAILED" in rows["reach-v3"] and rows["push-v3"].endswith(" ok")
+    assert "failed its checksum" in captured.err and "corl-collect --env reach-v3" in captured.err
+    assert "1 of 2 datasets failed" in captured.err
+    assert data_main(["list", "--quick", "--root", str(bad_root)]) == 0  # headers only: the flip is in the data
+    assert "header ok" in capsys.readouterr().out

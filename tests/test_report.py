@@ -545,3 +545,91 @@ def test_every_leaderboard_table_in_the_docs_matches_results():
     named = " ".join(marked)
     missing = [s for s in streams if f"results/{s}" not in named]
     assert not missing, f"results/ streams without a marked table in the docs: {missing}"
+
+
+# ----------------------------------------------------------------------------- paper-ready output
+def _latex_rows(tex, stream):
+    """The body rows (lists of cells) of the LaTeX table whose label is tab:corl-bench-<stream>."""
+    block = tex.split(f"\\label{{tab:corl-bench-{stream}}}", 1)[1].split("\\end{table}", 1)[0]
+    body = block.split("\\midrule\n", 1)[1].split("\\bottomrule", 1)[0]
+    return [[c.strip() for c in ln.removesuffix("\\\\").split(" & ")] for ln in body.strip().splitlines()]
+
+
+def test_latex_tables_hold_the_markdown_numbers(runs, tmp_path, capsys):
+    root, _ref = runs
+    make_run(root / "odd", "my_algo", "toy2", 0, TOY, ALPHA[0][0], ALPHA[0][1], kept=0.1)
+    out = tmp_path / "report"
+    assert res.main([str(root), "--out", str(out), "--format", "latex", "--no-plots"]) == 0
+    tex = capsys.readouterr().out
+    assert (out / "leaderboard.tex").read_text() == tex
+    assert tex.count("\\begin{table}") == tex.count("\\end{table}") == 2  # one table per stream
+    assert tex.count("\\begin{tabular}") == 2 and "\\toprule" in tex and "booktabs" in tex
+    md = (out / "leaderboard.md").read_text()
+    for stream in ("toy2", "toy-dir-2"):
+        md_rows, _ = _table_rows(md, stream)
+        tex_rows = _latex_rows(tex, stream)
+        assert len(tex_rows) == len(md_rows) >= 1
+        for t_row, m_row in zip(tex_rows, md_rows):
+            assert len(t_row) == len(m_row)
+            plain = [c.replace("{\\scriptsize ", "").replace("]}", "]").replace("\\_", "_").replace("\\%", "%")
+                     .replace("--", "—") for c in t_row]
+            assert plain == m_row
+    labels = [r[0] for r in _latex_rows(tex, "toy2")]
+    assert "my\\_algo" in labels and "alpha" in labels  # underscores escaped
+    alpha = next(r for r in _latex_rows(tex, "toy2") if r[0] == "alpha")
+    assert alpha[1] == "2" and "{\\scriptsize [" in alpha[5]  # two seeds: the CI in small type
+    assert "10\\%" in next(r for r in _latex_rows(tex, "toy2") if r[0] == "my\\_algo")[4]
+    # --format csv prints the CSV table
+    assert res.main([str(root), "--format", "csv", "--no-plots"]) == 0
+    assert capsys.readouterr().out == (out / "leaderboard.csv").read_text()
+    assert latex_escape_roundtrip()
+
+
+def latex_escape_roundtrip() -> bool:
+    return res.latex_escape("a_b & 50% #1 {x} ~ ^ \\ —") == (
+        "a\\_b \\& 50\\% \\#1 \\{x\\} \\textasciitilde{} \\textasciicircum{} \\textbackslash{} --")
+
+
+def test_curve_plots_have_markers_and_per_seed_lines(runs, tmp_path):
+    root, _ref = runs
+    single = make_run(tmp_path / "one", "gamma", "toy2", 0, TOY, ALPHA[0][0], ALPHA[0][1])
+    groups = res.group_runs([res.read_run(d) for d in res.find_runs([root, single.parent])])
+    by = {(g.algo, g.stream): g for g in groups}
+    fig = res.curves_figure(by[("alpha", "toy2")])
+    ax = fig.axes[0]
+    means = [ln for ln in ax.get_lines() if (ln.get_gid() or "").startswith("mean-task-")]
+    seeds = [ln for ln in ax.get_lines() if (ln.get_gid() or "").startswith("seed-")]
+    assert len(means) == 2 and len(seeds) == 2 * 2  # two tasks; each seed's own line per task
+    assert all(ln.get_marker() not in (None, "None", "") for ln in means)
+    assert len({ln.get_marker() for ln in means}) == 2 and all(ln.get_markerfacecolor() == "none" for ln in means)
+    assert list(means[0].get_xdata()) == [50, 100, 150, 200]  # every evaluation a marked point (2 mids, 2 ends)
+    assert len(ax.collections) == 2  # a std band per task
+    one = res.curves_figure(by[("gamma", "toy2")]).axes[0]
+    assert not [ln for ln in one.get_lines() if (ln.get_gid() or "").startswith("seed-")]
+    assert all(ln.get_marker() not in (None, "None", "") for ln in one.get_lines()
+               if (ln.get_gid() or "").startswith("mean-task-"))
+    assert res.plot_curves(by[("alpha", "toy2")], tmp_path / "c.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_groups_split_by_training_data_size(tmp_path, capsys):
+    """A quickstart run on 50 episodes per task and a run on the paper's 5000 are two rows, never one mean."""
+    R = [[0, 0], [1.0, 0.0], [0.5, 1.0]]
+    for n in (50, 5000):
+        d = tmp_path / f"data{n}"
+        cfg = _config("alpha", "toy2", 0, TOY)
+        cfg["train_data"] = [{"position": j, "task": t, "episodes": n} for j, t in enumerate(TOY)]
+        res.write_config(d, cfg)
+        res.write_matrix(d, _matrix_rows(R, TOY))
+    out = tmp_path / "report"
+    assert res.main([str(tmp_path / "data50"), str(tmp_path / "data5000"), "--out", str(out), "--no-plots"]) == 0
+    rows = _cells(capsys.readouterr().out, "toy2")
+    assert sorted((r["algorithm"], r["seeds"]) for r in rows) == [("alpha (data 50 ep/task)", "1"),
+                                                                  ("alpha (data 5000 ep/task)", "1")]
+    with open(out / "leaderboard.csv", newline="") as fh:
+        assert sorted(r["train_episodes"] for r in csv.DictReader(fh)) == ["5000;5000", "50;50"]
+
+
+def test_report_help_shows_real_defaults_only():
+    text = res.build_parser().format_help()
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "(default: 0.9)" in text and "(default: markdown)" in text and "latex" in text
