@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from corl_bench.collect import collect_dataset
 from corl_bench.collect.cli import _partial_state, dataset_size
 from corl_bench.collect.cli import build_parser as collect_parser
 from corl_bench.collect.cli import main as collect_main
@@ -58,10 +59,13 @@ def test_an_unreadable_dataset_is_named_before_anything_is_written(tmp_path, cap
     data = tmp_path / "data"
     (data / "push-v3").mkdir(parents=True)
     (data / "push-v3" / "expert.hdf5").write_bytes(b"not an hdf5 file")
+    collect_dataset("window-close-v3", "expert", episodes=2, root=data, progress=False)
     out = tmp_path / "runs"
-    rc = cli.main(["--stream", "push-v3,reach-v3", "--preset", "smoke", "--data-root", str(data), "--out", str(out)])
+    rc = cli.main(["--stream", "push-v3,reach-v3,window-close-v3", "--preset", "smoke", "--data-root", str(data),
+                   "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "missing (1): reach-v3/expert" in err and "unreadable: push-v3/expert" in err
+    assert "2 of the 3 datasets" in err and "present (1): window-close-v3/expert (2 episodes)" in err
     assert f"corl-collect --env push-v3,reach-v3 --quality expert --out {data} --force" in err
     assert not out.exists()
 

@@ -133,20 +133,31 @@ def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launch
     return "\n".join(lines)
 
 
-def _missing_message(missing: Sequence[MissingData], root: str | None, n_needed: int) -> str:
-    """Every missing or unreadable dataset, and the commands that make them all."""
+def _missing_message(missing: Sequence[MissingData], root: str | None, needed: dict[Path, tuple[str, str]]) -> str:
+    """Every missing or unreadable dataset (and the sizes of those present), and the commands that
+    make them all."""
     from corl_bench.collect.cli import dataset_size
     from corl_bench.data.cache import datasets_dir
+    from corl_bench.data.format import DatasetError, read_metadata
     from corl_bench.harness.launch import collect_commands
 
     absent = [m for m in missing if m.problem is None]
     bad = [m for m in missing if m.problem is not None]
-    lines = [f"corl-run: error: {len(missing)} of the {n_needed} datasets these runs need "
+    lines = [f"corl-run: error: {len(missing)} of the {len(needed)} datasets these runs need "
              f"{'are' if len(missing) > 1 else 'is'} not usable in {datasets_dir(root)}; nothing was written."]
     if absent:
         lines.append(f"  missing ({len(absent)}): " + ", ".join(f"{m.task}/{m.quality}" for m in absent))
     for m in bad:
         lines.append(f"  unreadable: {m.task}/{m.quality}: {m.problem}")
+    present = []
+    for path, (task, quality) in needed.items():
+        if all(m.path != path for m in missing):
+            try:
+                present.append(f"{task}/{quality} ({read_metadata(path).get('episodes', '?')} episodes)")
+            except DatasetError:
+                present.append(f"{task}/{quality}")
+    if present:
+        lines.append(f"  present ({len(present)}): " + ", ".join(present))
     n, _t, mb = dataset_size(missing[0].task, missing[0].quality)
     total = sum(dataset_size(m.task, m.quality)[2] for m in missing)
     cmds = collect_commands(missing, root)
@@ -247,8 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         print(describe_plan(configs, defaulted, args.launcher), flush=True)
         if missing:
             if not args.collect:
-                n_needed = len(needed_datasets(configs))
-                print(_missing_message(missing, args.data_root, n_needed), file=sys.stderr)
+                print(_missing_message(missing, args.data_root, needed_datasets(configs)), file=sys.stderr)
                 return 2
             _collect(missing, args.collect, args.data_root, not args.no_progress)
         dirs = launch(configs, args.launcher, progress=not args.no_progress)
