@@ -1207,8 +1207,8 @@ def curves_figure(g: Group) -> Any | None:
     ax.set_ylabel("success rate" if g.metric_kind == "success" else "return")
     if g.metric_kind == "success":
         ax.set_ylim(-0.03, 1.03)
-    what = "mean (markers), each seed (thin) and ± std" if len(runs) > 1 else "one seed"
-    ax.set_title(f"{g.label} on {g.stream}: {what}, {len(runs)} seed(s)")
+    what = f"mean of {len(runs)} seeds (markers), each seed (thin), ± std" if len(runs) > 1 else "one seed"
+    ax.set_title(f"{g.label} on {g.stream}: {what}")
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
     return fig
 

@@ -166,6 +166,11 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
     lines += [f"    {c}" for c in cmds]
     lines.append("For a quick try, small datasets: add --episodes 50 to that, or run this corl-run again with "
                  "--collect 50.")
+    from corl_bench.collect import default_policy
+
+    if any(default_policy(m.task, m.quality) == "sac" for m in missing):
+        lines.append("These tasks have no scripted expert: each dataset comes from a SAC policy trained first "
+                     "(--sac-steps, 1,000,000 by default: hours on a CPU; --sac-shared trains one for a stream).")
     return "\n".join(lines)
 
 
