@@ -84,6 +84,8 @@ class CoDConfig:
     diffusion_steps: int = doc_field(200, "K, the number of diffusion steps (cosine schedule)")
     prediction: str = doc_field("eps", "what the U-Net predicts: 'eps' (the noise, the paper's) or 'x0' (the "
                                 "clean window, Diffuser's predict_epsilon=False); loss and samplers follow it")
+    action_weight: float = doc_field(1.0, "loss weight of the first action's entries, relative to the rest of the "
+                                     "window (1: plain MSE, the paper's; Diffuser's action_weight)")
     cond_dropout: float = doc_field(0.25, "probability of dropping the condition in training")
     guidance: float = doc_field(1.2, "classifier-free guidance weight w at sampling")
     sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
@@ -91,6 +93,8 @@ class CoDConfig:
     sampling_grid: str = doc_field("leading", "DDIM timesteps: 'leading' ((n-1)*stride down to 0, the paper's) or "
                                    "'trailing' (K-1 down by the stride: the first step at the trained noise level)")
     eta: float = doc_field(1.0, "DDIM eta (0 deterministic, 1 as in the authors' code)")
+    temperature: float = doc_field(1.0, "scale of the sampling noise at evaluation (1: sample the model; "
+                                   "below 1: nearer its mode; 0: deterministic plans)")
     actions_per_plan: int = doc_field(1, "actions of each plan executed before replanning in evaluation (1: the "
                                       "paper's replanning at every step; more is a deviation, and faster)")
     clip_denoised: bool = doc_field(True, "clip each channel of the x0 estimate to its own range in the "
@@ -183,9 +187,13 @@ class CoD(Algorithm):
             "paper": paper,
             "authors": dataclasses.replace(paper, rehearsal_every=14, rehearsal_fraction=0.01,
                                            rehearsal_where="tail"),
-            # small net, few steps: a higher lr, and an EMA window (~200 steps) shorter than a task
-            "cpu": CoDConfig(steps_per_task=1500, batch_size=32, grad_accum=1, lr=1e-3, horizon=16, dim=32,
-                             dim_mults=(1, 2, 4), sampling_steps=5, ema_every=1, ema_start=500),
+            # calibrated on one 2-core CPU (docs/cod.md, benchmarks/calibrate_cod.py): x0-prediction,
+            # a U-Net wider than Meta-World's 43-channel transition, two levels, deterministic DDIM
+            # (eta 0) without guidance (w = 1: one pass), a higher lr, and an EMA window (~200 steps)
+            # shorter than a task, so the evaluated weights are the task's own
+            "cpu": CoDConfig(steps_per_task=3000, batch_size=32, grad_accum=1, lr=1e-3, horizon=16, dim=64,
+                             dim_mults=(1, 2), prediction="x0", guidance=1.0, eta=0.0, sampling_steps=5,
+                             ema_every=1, ema_start=500),
             "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),
@@ -213,9 +221,10 @@ class CoD(Algorithm):
         self.net = net.to(self.dev)
         self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
         self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act, config.diffusion_steps,
-                                           config.prediction).to(self.dev)
+                                           config.prediction, config.action_weight).to(self.dev)
         self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
-                                               config.diffusion_steps, config.prediction).to(self.dev)
+                                               config.diffusion_steps, config.prediction,
+                                               config.action_weight).to(self.dev)
 
         self.autocast = precision.choose(config.precision, self.dev, self._autocast_key(transition_dim),
                                          lambda: self._probe_autocast(transition_dim))
@@ -365,7 +374,8 @@ class CoD(Algorithm):
         cond = self._eval_condition(ti)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
-                                         grid=cfg.sampling_grid, slots=self._slots(ti),
+                                         grid=cfg.sampling_grid, temperature=cfg.temperature,
+                                         slots=self._slots(ti),
                                          autocast=self.autocast["sample"], **self._x0_bounds(ti))
         act_n = self._plan_actions(plan, k).float().cpu().numpy()
         act = self.normalizers.unnormalize_act(act_n.reshape(-1, self.act_dim), np.repeat(ti, k))

@@ -25,7 +25,9 @@ Deviations from the authors' code:
   estimate and by ~30 in the DDPM mean; after clipping, eps is recomputed from the clipped x0 so
   DDPM and DDIM stay the same update. The action is clipped to the action box after unnormalizing.
 - The loss averages over the entries that carry noise: the inpainted first-state entries (no
-  noise in the input, so no target) are left out of the mean. Everything else is plain MSE.
+  noise in the input, so no target) are left out of the mean. Everything else is plain MSE,
+  with the entries of the first action (the one executed) weighted `action_weight` times (1 in
+  the paper; Diffuser's `action_weight` option).
 """
 
 from __future__ import annotations
@@ -83,12 +85,13 @@ class GaussianDiffusion(nn.Module):
     noise (`prediction="eps"`) or the clean window (`prediction="x0"`)."""
 
     def __init__(self, model: nn.Module, obs_dim: int, act_dim: int, num_steps: int = 200,
-                 prediction: str = "eps") -> None:
+                 prediction: str = "eps", action_weight: float = 1.0) -> None:
         super().__init__()
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.model = model
         self.prediction = prediction
+        self.action_weight = float(action_weight)
         self.obs_dim, self.act_dim, self.num_steps = obs_dim, act_dim, num_steps
         betas = cosine_betas(num_steps)
         alphas = 1.0 - betas
@@ -121,6 +124,7 @@ class GaussianDiffusion(nn.Module):
         target = noise if self.prediction == "eps" else x0
         weight = torch.ones_like(x0[0])
         weight[0, : self.obs_dim] = 0.0
+        weight[0, self.obs_dim:] = self.action_weight
         return ((out - target) ** 2 * weight).sum() / (weight.sum() * b)
 
     # ------------------------------------------------------------- sampling
@@ -152,10 +156,13 @@ class GaussianDiffusion(nn.Module):
     def sample(self, first_obs: torch.Tensor, cond: torch.Tensor, horizon: int, generator: torch.Generator,
                *, guidance: float = 1.2, sampler: str = "ddim", steps: int = 10, eta: float = 1.0,
                slots: torch.Tensor | None = None, autocast: bool = False, grid: str = "leading",
+               temperature: float = 1.0,
                x0_low: torch.Tensor | None = None, x0_high: torch.Tensor | None = None) -> torch.Tensor:
         """Windows [B, H, obs+act] whose first state is `first_obs` (normalized).
 
         `x0_low`/`x0_high` ([B, obs+act], optional) bound each channel of the x0 estimates.
+        `temperature` scales every noise draw (1: the model's distribution; below 1 samples nearer
+        its mode, 0: deterministic from the mean).
         """
         b = first_obs.shape[0]
         dev = first_obs.device
@@ -167,7 +174,7 @@ class GaussianDiffusion(nn.Module):
             grid = ddim_grid(self.num_steps, steps, spacing)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
-        x = inpaint(torch.randn(shape, device=dev, generator=generator), first_obs)
+        x = inpaint(temperature * torch.randn(shape, device=dev, generator=generator), first_obs)
         dev_type = torch.device(dev).type
         for k, t in enumerate(grid):
             t = int(t)
@@ -182,7 +189,7 @@ class GaussianDiffusion(nn.Module):
                 mean = self.post_mean_c0[t] * x0 + self.post_mean_ct[t] * x
                 if t > 0:
                     z = torch.randn(shape, device=dev, generator=generator)
-                    x = mean + torch.exp(0.5 * self.post_log_var[t]) * z
+                    x = mean + temperature * torch.exp(0.5 * self.post_log_var[t]) * z
                 else:
                     x = mean
             else:
@@ -193,6 +200,6 @@ class GaussianDiffusion(nn.Module):
                 dir_coef = torch.sqrt(torch.clamp(1 - ab_prev - sigma ** 2, min=0.0))
                 x = torch.sqrt(ab_prev) * x0 + dir_coef * eps
                 if t_prev >= 0 and eta > 0:
-                    x = x + sigma * torch.randn(shape, device=dev, generator=generator)
+                    x = x + temperature * sigma * torch.randn(shape, device=dev, generator=generator)
             x = inpaint(x, first_obs)
         return x

@@ -46,8 +46,9 @@ class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
-#: Gradient steps per task of the `cpu` protocol, the same for every algorithm.
-CPU_STEPS_PER_TASK = 2000
+#: Gradient steps per task of the `cpu` protocol, the same for every algorithm: what CoD's `cpu`
+#: preset trains in about 2.5 minutes per task on one core (docs/cod.md, "Calibration").
+CPU_STEPS_PER_TASK = 3000
 #: Gradient steps per task of the `paper` protocol (and of algorithm-only presets such as cod's `authors`).
 PAPER_STEPS_PER_TASK = 100_000
 
