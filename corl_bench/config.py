@@ -1,7 +1,7 @@
 """Dataclass configs: presets, `--set key=value` overrides, JSON round trips.
 
 Every algorithm (and the harness) has one config dataclass with a docstring per field; the CLI
-and `--help` are built from it, and presets are named instances of it (DESIGN, practice 1).
+and `--help` are built from it, and presets are named instances of it, not scattered branches.
 """
 
 from __future__ import annotations

@@ -21,6 +21,7 @@ from corl_bench.collect.collector import default_episodes
 from corl_bench.data.format import read_metadata
 from corl_bench.harness import cli
 from corl_bench.harness.launch import MissingData, collect_commands
+from corl_bench.harness.runner import CPU_STEPS_PER_TASK
 from corl_bench.quickstart import main as quickstart_main
 from corl_bench.streams import NAMED_STREAMS
 
@@ -33,7 +34,8 @@ def test_corl_run_alone_says_what_it_will_do_lists_every_missing_dataset_and_wri
     assert cli.main(["--algo", "finetune", "--out", str(out)]) == 2
     captured = capsys.readouterr()
     assert "cw10 (10 tasks, expert data)" in captured.out and "defaults: stream cw10, preset cpu" in captured.out
-    assert "preset cpu: 2,000 gradient steps per task, 20 evaluation episodes per task" in captured.out
+    budget = f"preset cpu: {CPU_STEPS_PER_TASK:,} gradient steps per task, 20 evaluation episodes per task"
+    assert budget in captured.out
     cw10 = NAMED_STREAMS["cw10"][0]
     missing_line = next(ln for ln in captured.err.splitlines() if ln.strip().startswith("missing (10)"))
     assert all(f"{t}/expert" in missing_line for t in cw10)  # every one, not only the first
@@ -196,9 +198,6 @@ def test_collect_doc_sample_output_matches_the_default_size():
     assert int(sample.group(2).replace(",", "")) == transitions
 
 
-OWNED_ELSEWHERE = {"docs/cod.md", "corl_bench/config.py"}  # being rewritten by their owners
-
-
 def _project_texts():
     files = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
     for pkg in ("corl_bench", "corl_bench_baselines", "cod", "benchmarks"):
@@ -206,10 +205,7 @@ def _project_texts():
     return [f for f in files if f.exists()]
 
 
-@pytest.mark.parametrize("path", [
-    pytest.param(f, marks=pytest.mark.xfail(reason="owned elsewhere, being rewritten", strict=False))
-    if f.relative_to(REPO).as_posix() in OWNED_ELSEWHERE else f
-    for f in _project_texts()], ids=lambda f: f.relative_to(REPO).as_posix())
+@pytest.mark.parametrize("path", _project_texts(), ids=lambda f: f.relative_to(REPO).as_posix())
 def test_docs_and_code_state_facts_instead_of_citing_outside_files(path):
     text = path.read_text(encoding="utf-8")
     for pattern in (r"REFERENCE\.md", r"DESIGN\.md", r"\bDESIGN\b,", r"\.\./shared"):
