@@ -35,5 +35,6 @@ def load_dataset(task: str, quality: str = "expert", *, root: str | os.PathLike 
         raise DatasetNotFoundError(
             f"no {quality} dataset of {name} in {file.parent.parent}. Make it with:\n"
             f"    corl-collect --env {name} --quality {quality}{root_opt}\n"
-            f"(or pull a published one: corl-data pull hf://ORG/REPO --env {name} --quality {quality})")
+            f"(or, if you published it to a Hub repository: corl-data pull hf://YOUR-ORG/YOUR-REPO "
+            f"--env {name} --quality {quality})")
     return read_dataset(file, verify=verify, task=name, quality=quality)
