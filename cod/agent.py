@@ -86,6 +86,8 @@ class CoDConfig:
                                 "clean window, Diffuser's predict_epsilon=False); loss and samplers follow it")
     action_weight: float = doc_field(1.0, "loss weight of the first action's entries, relative to the rest of the "
                                      "window (1: plain MSE, the paper's; Diffuser's action_weight)")
+    state_condition: bool = doc_field(False, "also feed the window's observed first state (normalized) to the "
+                                      "condition embedding, beside inpainting it (a deviation; off in the paper)")
     cond_dropout: float = doc_field(0.25, "probability of dropping the condition in training")
     guidance: float = doc_field(1.2, "classifier-free guidance weight w at sampling")
     sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
@@ -207,6 +209,8 @@ class CoD(Algorithm):
         self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
         transition_dim, diffusion_obs, diffusion_act, self.cond_in = self._network_widths()
+        if config.state_condition:
+            self.cond_in += self.obs_dim
         check_width(config.dim, transition_dim)
         s_np, s_train, s_sample, s_init = np.random.SeedSequence(seed).generate_state(4)
         self.rng = np.random.default_rng(int(s_np))
@@ -343,6 +347,8 @@ class CoD(Algorithm):
         total = 0.0
         for _ in range(cfg.grad_accum):
             x0, cond, tasks = self._batch(source, rehearse)
+            if cfg.state_condition:
+                cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
             keep = (torch.rand(x0.shape[0], device=self.dev, generator=self.train_gen)
                     >= cfg.cond_dropout).float()
             with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self.autocast["train"]):
@@ -372,6 +378,8 @@ class CoD(Algorithm):
         cfg = self.config
         first = torch.from_numpy(self.normalizers.normalize_obs(obs, ti)).to(self.dev)
         cond = self._eval_condition(ti)
+        if cfg.state_condition:
+            cond = torch.cat([cond, first], dim=-1)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
                                          grid=cfg.sampling_grid, temperature=cfg.temperature,
@@ -524,7 +532,8 @@ class CoD(Algorithm):
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"unknown CoD state format {state.get('format')!r}")
         saved = from_dict(CoDConfig, state["config"])
-        arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition")
+        arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition", "state_condition",
+                "prediction")
         diff = [k for k in arch if getattr(saved, k) != getattr(self.config, k)]
         if diff:
             raise ValueError(f"checkpoint config differs from this agent's in {diff}")

@@ -518,6 +518,26 @@ def test_actions_per_plan_executes_queued_plan_actions_per_episode():
         CoD(info, tiny(actions_per_plan=9))
 
 
+def test_state_condition_feeds_the_first_state_to_the_condition_in_training_and_acting():
+    info = make_info(2)
+    agent = CoD(info, tiny(state_condition=True), seed=0)
+    assert agent.cond_in == info.cond_dim + OBS
+    seen = []
+    agent.net.register_forward_hook(lambda mod, inp, out: seen.append((inp[0].detach(), inp[2].detach())))
+    data = make_dataset()
+    _run_task(agent, 0, data, 1)
+    x, cond = seen[-1]
+    torch.testing.assert_close(cond[:, -OBS:], x[:, 0, :OBS])  # the inpainted first state, in the condition
+    seen.clear()
+    agent.ema.module.register_forward_hook(lambda mod, inp, out: seen.append((inp[0].detach(), inp[2].detach())))
+    obs = data.observations[:3]
+    agent.act(obs, np.zeros(3, np.int64))
+    x, cond = seen[-1]
+    torch.testing.assert_close(cond[:, -OBS:], x[:, 0, :OBS])
+    first = torch.from_numpy(agent.normalizers.normalize_obs(obs, np.zeros(3, int)))
+    torch.testing.assert_close(cond[:3, -OBS:], first)  # rows 3-5: the unconditional half of guidance
+
+
 def test_a_unet_narrower_than_the_transition_warns_and_names_the_fix():
     info = make_info(2, obs_dim=39, act_dim=4)
     with pytest.warns(NarrowNetworkWarning, match="dim=32 is below the window's 43 channels.*dim=64"):
