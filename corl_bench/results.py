@@ -347,6 +347,37 @@ def write_config(run_dir: str | os.PathLike[str], config: Mapping[str, Any]) -> 
     return _write_json(Path(run_dir) / CONFIG_FILE, cfg)
 
 
+@dataclass(frozen=True)
+class _RowFile:
+    """One Parquet file of a run: its name, schema, unique key and the columns that name tasks."""
+
+    file: str
+    schema: pa.Schema
+    key: tuple[str, ...]
+    what: str
+    position_columns: tuple[str, ...]
+
+    def write(self, run_dir: str | os.PathLike[str], rows: Any) -> Path:
+        run_dir = Path(run_dir)
+        table = _to_table(rows, self.schema, self.what)
+        _check_keys_unique(table, self.key, self.what)
+        _check_against_config(table, _config_if_any(run_dir), self.what, self.position_columns)
+        return _write_table(run_dir, self.file, table)
+
+    def append(self, run_dir: str | os.PathLike[str], rows: Any) -> Path:
+        run_dir = Path(run_dir)
+        new = _to_table(rows, self.schema, self.what)
+        _check_keys_unique(new, self.key, self.what)
+        path = run_dir / self.file
+        old = _read_table(path, self.schema) if path.exists() else self.schema.empty_table()
+        return self.write(run_dir, _merge(old, new, self.key))
+
+
+_MATRIX_FILE = _RowFile(MATRIX_FILE, MATRIX_SCHEMA, _MATRIX_KEY, "eval_matrix rows", ("after_task", "eval_task"))
+_CURVES_FILE = _RowFile(CURVES_FILE, CURVES_SCHEMA, _CURVES_KEY, "curves rows", ("train_task", "eval_task"))
+_START_FILE = _RowFile(START_FILE, START_SCHEMA, _START_KEY, "start_eval rows", ("eval_task",))
+
+
 def write_matrix(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Write ``run_dir/eval_matrix.parquet`` from `rows`, replacing the file.
 
@@ -355,62 +386,35 @@ def write_matrix(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     (after_task, eval_task). When config.json is already there, positions and task names are
     checked against its `tasks`.
     """
-    run_dir = Path(run_dir)
-    table = _to_table(rows, MATRIX_SCHEMA, "eval_matrix rows")
-    _check_keys_unique(table, _MATRIX_KEY, "eval_matrix rows")
-    _check_against_config(table, _config_if_any(run_dir), "eval_matrix rows", ("after_task", "eval_task"))
-    return _write_table(run_dir, MATRIX_FILE, table)
+    return _MATRIX_FILE.write(run_dir, rows)
 
 
 def append_matrix(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Add `rows` to the matrix file (created if absent); a row with the (after_task, eval_task)
     of an existing one replaces it, so re-evaluating after a resume is harmless."""
-    run_dir = Path(run_dir)
-    new = _to_table(rows, MATRIX_SCHEMA, "eval_matrix rows")
-    _check_keys_unique(new, _MATRIX_KEY, "eval_matrix rows")
-    path = run_dir / MATRIX_FILE
-    old = _read_table(path, MATRIX_SCHEMA) if path.exists() else MATRIX_SCHEMA.empty_table()
-    return write_matrix(run_dir, _merge(old, new, _MATRIX_KEY))
+    return _MATRIX_FILE.append(run_dir, rows)
 
 
 def write_curves(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Write ``run_dir/curves.parquet`` from `rows` (columns step, train_task, eval_task,
     task_name, value), replacing the file. At most one row per (step, eval_task)."""
-    run_dir = Path(run_dir)
-    table = _to_table(rows, CURVES_SCHEMA, "curves rows")
-    _check_keys_unique(table, _CURVES_KEY, "curves rows")
-    _check_against_config(table, _config_if_any(run_dir), "curves rows", ("train_task", "eval_task"))
-    return _write_table(run_dir, CURVES_FILE, table)
+    return _CURVES_FILE.write(run_dir, rows)
 
 
 def append_curves(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Add `rows` to the curves file (created if absent); same (step, eval_task) replaces."""
-    run_dir = Path(run_dir)
-    new = _to_table(rows, CURVES_SCHEMA, "curves rows")
-    _check_keys_unique(new, _CURVES_KEY, "curves rows")
-    path = run_dir / CURVES_FILE
-    old = _read_table(path, CURVES_SCHEMA) if path.exists() else CURVES_SCHEMA.empty_table()
-    return write_curves(run_dir, _merge(old, new, _CURVES_KEY))
+    return _CURVES_FILE.append(run_dir, rows)
 
 
 def write_start(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Write ``run_dir/start_eval.parquet`` (columns eval_task, task_name, value, step, episodes),
     replacing the file: p_i(start) of each position. At most one row per eval_task."""
-    run_dir = Path(run_dir)
-    table = _to_table(rows, START_SCHEMA, "start_eval rows")
-    _check_keys_unique(table, _START_KEY, "start_eval rows")
-    _check_against_config(table, _config_if_any(run_dir), "start_eval rows", ("eval_task",))
-    return _write_table(run_dir, START_FILE, table)
+    return _START_FILE.write(run_dir, rows)
 
 
 def append_start(run_dir: str | os.PathLike[str], rows: Any) -> Path:
     """Add `rows` to the start-evaluation file (created if absent); the same eval_task replaces."""
-    run_dir = Path(run_dir)
-    new = _to_table(rows, START_SCHEMA, "start_eval rows")
-    _check_keys_unique(new, _START_KEY, "start_eval rows")
-    path = run_dir / START_FILE
-    old = _read_table(path, START_SCHEMA) if path.exists() else START_SCHEMA.empty_table()
-    return write_start(run_dir, _merge(old, new, _START_KEY))
+    return _START_FILE.append(run_dir, rows)
 
 
 def write_summary(run_dir: str | os.PathLike[str], summary: Mapping[str, Any]) -> Path:
