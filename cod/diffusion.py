@@ -167,16 +167,15 @@ class GaussianDiffusion(nn.Module):
         b = first_obs.shape[0]
         dev = first_obs.device
         shape = (b, horizon, self.obs_dim + self.act_dim)
-        spacing = grid
         if sampler == "ddpm":
-            grid = np.arange(self.num_steps)[::-1]
+            timesteps = np.arange(self.num_steps)[::-1]
         elif sampler == "ddim":
-            grid = ddim_grid(self.num_steps, steps, spacing)
+            timesteps = ddim_grid(self.num_steps, steps, grid)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         x = inpaint(temperature * torch.randn(shape, device=dev, generator=generator), first_obs)
         dev_type = torch.device(dev).type
-        for k, t in enumerate(grid):
+        for k, t in enumerate(timesteps):
             t = int(t)
             tt = torch.full((b,), t, device=dev, dtype=torch.long)
             with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=autocast):
@@ -193,7 +192,7 @@ class GaussianDiffusion(nn.Module):
                 else:
                     x = mean
             else:
-                t_prev = int(grid[k + 1]) if k + 1 < len(grid) else -1
+                t_prev = int(timesteps[k + 1]) if k + 1 < len(timesteps) else -1
                 ab = self.alphas_cumprod[t]
                 ab_prev = self.alphas_cumprod[t_prev] if t_prev >= 0 else torch.ones((), device=dev)
                 sigma = eta * torch.sqrt((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev))

@@ -18,39 +18,16 @@ from __future__ import annotations
 import copy
 import json
 import os
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
+from corl_bench.machine import cpu_bf16_instructions, cpu_model
+
 MIN_GAIN = 1.1  # bf16 must be this much faster to be chosen (timing noise on a shared CPU)
 CHOICES = ("auto", "fp32", "bf16")
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo; else `platform.processor()`)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def cpu_bf16_instructions() -> bool | None:
-    """True/False if the Linux CPU flags say whether bf16 instructions exist; None if unknown."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return None
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            return bool(flags & {"avx512_bf16", "amx_bf16"})
-    return None
 
 
 def _cache_file() -> Path:

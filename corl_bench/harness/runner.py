@@ -34,6 +34,7 @@ from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
 from corl_bench.harness.evaluation import BatchedEvaluator
+from corl_bench.machine import cpu_model
 from corl_bench.metrics import FT_P0
 from corl_bench.naming import UnknownNameError
 from corl_bench.rehearsal import kept_data_fraction
@@ -144,14 +145,7 @@ def _peak_memory_mb() -> float:
 
 def _machine(device: str) -> dict[str, Any]:
     """Where the run ran (for the leaderboard's machine column): OS, CPU model and count, GPU."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     out: dict[str, Any] = {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(),
                            "torch_threads": torch.get_num_threads()}
     if device.startswith("cuda") and torch.cuda.is_available():

@@ -1,0 +1,30 @@
+"""What machine this is: the CPU's model name and whether it has bf16 instructions (read from
+Linux's /proc/cpuinfo; elsewhere the model falls back to `platform` and bf16 is unknown)."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+
+def _cpuinfo_line(prefix: str) -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(prefix):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; else `platform.processor()`)."""
+    return _cpuinfo_line("model name") or platform.processor() or platform.machine()
+
+
+def cpu_bf16_instructions() -> bool | None:
+    """True/False if the Linux CPU flags say whether bf16 instructions exist; None if unknown."""
+    flags = _cpuinfo_line("flags")
+    if flags is None:
+        return None
+    return bool(set(flags.split()) & {"avx512_bf16", "amx_bf16"})
