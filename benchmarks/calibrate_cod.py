@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -95,6 +96,11 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         losses.append(algo.update()["loss"])
     train_s = time.perf_counter() - t0
     algo.end_task(0, entry.task, data)
+    if job.get("save"):
+        tag = hashlib.sha256(job["name"].encode()).hexdigest()[:10]
+        path = Path(job["save"]) / f"{job['task']}-seed{job['seed']}-{cfg.steps_per_task}-{tag}.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"config": dataclasses.asdict(cfg), "name": job["name"], "state": algo.state_dict()}, path)
 
     rng = np.random.default_rng(job["seed"] + 12345)
     rows = rng.choice(len(data.observations), size=min(256, len(data.observations)), replace=False)
@@ -121,6 +127,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
            "final_loss": float(np.mean(losses[-100:])),
            "plan_action_mse": float(np.mean((pred - acts) ** 2)),
            "data_action_var": float(np.mean(acts.var(0))),
+           "plan_action_mse_per_dim": [round(float(v), 5) for v in np.mean((pred - acts) ** 2, axis=0)],
            "plans_per_s_batch256": round(len(rows) / plan_s, 1),
            "metric": entry.task.metric, "eval_episodes": job["eval_episodes"],
            "eval_s": round(res.seconds, 1), "eval_env_steps_per_s": round(res.env_steps / res.seconds),
@@ -167,6 +174,8 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes per task (default: 20)")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
     ap.add_argument("--data-root", default=None, help="datasets root (default: $CORL_BENCH_HOME/datasets)")
+    ap.add_argument("--save", default=None, metavar="DIR",
+                    help="also save each trained planner (config and state) under DIR, for later analysis")
     ap.add_argument("--jobs", type=int, default=2, help="processes at once (default: 2)")
     ap.add_argument("--out", default="calibration.jsonl", help="results file, appended (default: calibration.jsonl)")
     args = ap.parse_args()
@@ -181,12 +190,18 @@ def main() -> None:
     done = []
     if out.exists():
         done = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
-    seen = {(r["config"], r["task"], r["seed"]) for r in done}
+    from corl_bench.algorithms import get_algorithm
+
+    preset_steps = get_algorithm("cod-norehearsal").make_config(args.preset, []).steps_per_task
+    steps = args.steps if args.steps is not None else preset_steps
+    # a record stands for (configuration, task, seed, steps): the same configuration at another
+    # budget is another measurement
+    seen = {(r["config"], r["task"], r["seed"], r["steps"]) for r in done}
     jobs = [{"name": name, "preset": args.preset, "overrides": ov, "task": task, "quality": args.quality,
              "seed": seed, "steps": args.steps, "eval_episodes": args.eval_episodes, "data_root": args.data_root,
-             "eval_variants": args.eval_variants}
+             "eval_variants": args.eval_variants, "save": args.save}
             for name, ov in configs for task in args.tasks.split(",") if task for seed in seeds
-            if (name, task, seed) not in seen]
+            if (name, task, seed, steps) not in seen]
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     rows = [r for r in done if r["config"] in {n for n, _ in configs}]
     with mp.get_context("spawn").Pool(max(1, args.jobs)) as pool:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -78,6 +79,10 @@ class CoDConfig:
     batch_size: int = doc_field(32, "windows per micro-batch")
     grad_accum: int = doc_field(2, "micro-batches accumulated into one optimizer step")
     lr: float = doc_field(3e-4, "Adam learning rate (one optimizer across tasks)")
+    lr_warmup: int = doc_field(0, "steps of linear learning-rate warm-up at the start of every task (0: none)")
+    lr_decay: str = doc_field("constant", "learning rate over each task's steps: 'constant' (the paper's) or "
+                              "'cosine' (from lr down to lr_final * lr at the task's last step)")
+    lr_final: float = doc_field(0.1, "with lr_decay 'cosine': the last step's learning rate, as a fraction of lr")
     horizon: int = doc_field(48, "window length T_e; divisible by 2**(len(dim_mults)-1)")
     dim: int = doc_field(128, "U-Net base width and embedding size")
     dim_mults: tuple[int, ...] = doc_field((1, 4, 8), "U-Net width multipliers per level")
@@ -126,6 +131,10 @@ class CoDConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.sampling_grid not in GRIDS:
             raise ValueError(f"sampling_grid must be one of {GRIDS}, got {self.sampling_grid!r}")
+        if self.lr_decay not in LR_DECAYS:
+            raise ValueError(f"lr_decay must be one of {LR_DECAYS}, got {self.lr_decay!r}")
+        if self.lr_warmup < 0 or not 0 <= self.lr_final <= 1:
+            raise ValueError("lr_warmup must be >= 0 and lr_final in [0, 1]")
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
         if self.multitask and self.lora:
@@ -144,6 +153,21 @@ class CoDConfig:
             raise ValueError(f"rehearsal_where must be random, head or tail, got {self.rehearsal_where!r}")
         if self.lora and self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
+
+
+LR_DECAYS = ("constant", "cosine")
+
+
+def lr_at(cfg: CoDConfig, step: int) -> float:
+    """The learning rate of a task's `step`-th update (0-based): warm-up, then constant or cosine.
+
+    A pure function of the step within the task, so a resumed run continues the same schedule
+    without any scheduler state; every task restarts it (each task has its own budget)."""
+    scale = min(1.0, (step + 1) / cfg.lr_warmup) if cfg.lr_warmup else 1.0
+    if cfg.lr_decay == "cosine":
+        frac = min(step, cfg.steps_per_task - 1) / max(cfg.steps_per_task - 1, 1)
+        scale *= cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+    return cfg.lr * scale
 
 
 PROBE_SAMPLE_BATCH = 100  # rows of the timed sampling forward: a typical batched evaluation
@@ -355,6 +379,8 @@ class CoD(Algorithm):
                 loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self._slots(tasks))
             (loss / cfg.grad_accum).backward()
             total += float(loss.detach())
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr_at(cfg, self.step_in_task)
         self.optimizer.step()
         self.step_in_task += 1
         self.global_step += 1
