@@ -286,6 +286,14 @@ class CoD(Algorithm):
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
         return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
 
+    def _bf16(self, phase: str) -> bool:
+        """bf16 autocast for `phase` under the current config: 'fp32'/'bf16' force it either way (so a
+        planner can be evaluated at another precision than it was built with), 'auto' uses the
+        machine's measured choice."""
+        if self.config.precision == "auto":
+            return bool(self.autocast[phase])
+        return self.config.precision == "bf16"
+
     def _autocast_key(self, transition_dim: int) -> str:
         c = self.config
         return (f"{type(self).__name__} unet transition {transition_dim} cond {self.cond_in} dim {c.dim} "
@@ -375,7 +383,7 @@ class CoD(Algorithm):
                 cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
             keep = (torch.rand(x0.shape[0], device=self.dev, generator=self.train_gen)
                     >= cfg.cond_dropout).float()
-            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self.autocast["train"]):
+            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
                 loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self._slots(tasks))
             (loss / cfg.grad_accum).backward()
             total += float(loss.detach())
@@ -410,7 +418,7 @@ class CoD(Algorithm):
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
                                          grid=cfg.sampling_grid, temperature=cfg.temperature,
                                          slots=self._slots(ti),
-                                         autocast=self.autocast["sample"], **self._x0_bounds(ti))
+                                         autocast=self._bf16("sample"), **self._x0_bounds(ti))
         act_n = self._plan_actions(plan, k).float().cpu().numpy()
         act = self.normalizers.unnormalize_act(act_n.reshape(-1, self.act_dim), np.repeat(ti, k))
         return np.clip(act, self.action_low, self.action_high).astype(np.float32).reshape(len(ti), k, -1)
