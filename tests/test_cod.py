@@ -583,3 +583,24 @@ def test_resume_with_load_state_dict_before_begin_task(variant):
         b.begin_task(i, None, datas[i])
     assert (b.step_in_task, b.global_step) == (a.step_in_task, a.global_step) == (3, 3)
     assert [a.update() for _ in range(3)] == [b.update() for _ in range(3)]
+
+
+def test_lr_schedule_warms_up_decays_per_task_and_reaches_the_optimizer():
+    from cod.agent import lr_at
+
+    cfg = CoDConfig(steps_per_task=101, lr=1e-3, lr_warmup=10, lr_decay="cosine", lr_final=0.1)
+    lrs = [lr_at(cfg, s) for s in range(101)]
+    cosine_at_9 = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.09))
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3 * cosine_at_9)
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))  # monotone after the warm-up
+    assert lrs[-1] == pytest.approx(1e-4) and lr_at(cfg, 500) == pytest.approx(1e-4)  # floor, never below
+    assert lr_at(CoDConfig(lr=3e-4), 12345) == 3e-4  # the paper's constant rate
+    with pytest.raises(ValueError, match="lr_decay"):
+        CoDConfig(lr_decay="linear").validate()
+    agent = CoD(make_info(1), tiny(steps_per_task=4, lr_decay="cosine", lr_final=0.5), seed=0)
+    agent.begin_task(0, None, make_dataset())
+    seen = []
+    for _ in range(4):
+        agent.update()
+        seen.append(agent.optimizer.param_groups[0]["lr"])
+    assert seen == pytest.approx([lr_at(agent.config, s) for s in range(4)])
