@@ -35,7 +35,7 @@ from typing import Any
 OLD_CPU = {"prediction": "eps", "dim": 32, "dim_mults": (1, 2, 4), "lr": 1e-3, "sampling_steps": 5,
            "guidance": 1.2, "eta": 1.0, "diffusion_steps": 200, "horizon": 16, "ema_start": 500,
            "ema_decay": 0.995, "ema_every": 1, "batch_size": 32, "grad_accum": 1, "steps_per_task": 1500,
-           "cond_dropout": 0.25}
+           "cond_dropout": 0.25, "lr_decay": "constant", "lr_warmup": 0, "state_condition": False}
 
 DEFAULT_TASKS = "hammer-v3,push-wall-v3,faucet-close-v3,push-back-v3,ant-dir-10,ant-dir-25"
 

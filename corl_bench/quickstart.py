@@ -9,6 +9,7 @@ Every argument is checked before anything is collected or written.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs",
                    help="where runs go, as corl-run lays them out: <out>/<stream>/<algo>/<preset>-seed<k>; the "
                         "report goes to <out>/<stream>/report (default: runs)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at once, one core each (default: 2 where the machine has 2 or more cores, else 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -49,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         algos = list(dict.fromkeys(a.strip() for a in args.algos.split(",") if a.strip()))
         if not algos:
             raise ValueError(f"--algos {args.algos!r} names no algorithm")
+        if args.jobs is not None and args.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+        jobs = args.jobs if args.jobs is not None else min(2, os.cpu_count() or 1)
         seeds = parse_seeds(args.seeds)
         stream = build_stream(RunConfig(stream=args.stream))
         configs = unique_configs(expand(RunConfig(preset=args.preset, out=args.out), algos, [args.stream], seeds))
@@ -62,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             path = collect_dataset(e.name, e.quality, episodes=args.episodes, progress=not args.no_progress)
             print(f"      {e.name} ({e.quality}): {path}")
         print("[2/3] " + describe_plan(configs, [], "local").removeprefix("corl-run: "))
-        launch(configs, "local", progress=not args.no_progress)
+        launch(configs, "local", progress=not args.no_progress, jobs=jobs)
     except (DatasetError, RuntimeError, OSError) as exc:
         what = "training diverged" if isinstance(exc, TrainingDiverged) else "error"
         print(f"corl-quickstart: {what}: {' '.join(str(exc).split())}", file=sys.stderr)

@@ -426,3 +426,22 @@ def test_cli_reference_runs_give_cw_forward_transfer(data_root, tmp_path, capsys
     # the published tree regenerates the same leaderboard as the runs
     assert results.main([str(pub), "--no-plots"]) == 0
     assert [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| finetune |")] == rows
+
+
+def test_local_launcher_runs_in_parallel_with_the_results_of_one_at_a_time(data_root, tmp_path, capsys):
+    from corl_bench.harness.launch import launch
+
+    def configs(out):
+        return [_cfg(data_root, out, algo=a, steps_per_task=10) for a in ("finetune", "cod-norehearsal")]
+
+    serial = launch(configs(tmp_path / "serial"), "local", progress=False)
+    parallel = launch(configs(tmp_path / "parallel"), "local", progress=True, jobs=2)
+    assert "2 runs, 2 at once" in capsys.readouterr().out
+    assert [p.relative_to(tmp_path / "parallel") for p in parallel] == \
+        [p.relative_to(tmp_path / "serial") for p in serial]
+    for a, b in zip(serial, parallel, strict=True):
+        ra, rb = results.read_run(a), results.read_run(b)
+        assert np.array_equal(ra.matrix, rb.matrix)
+        _equal_states(_weights(a), _weights(b))
+    with pytest.raises(ValueError, match="jobs"):
+        launch(configs(tmp_path / "x"), "local", jobs=0)

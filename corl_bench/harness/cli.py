@@ -55,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--launcher", default="local", choices=["local", "ray"],
                    help="local (default): runs one after another in this process; ray: one Ray task per run, on "
                    "the Ray instance this process is connected to or a local one it starts")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="with the local launcher: runs at once, each in its own process on one core (default: 1)")
     p.add_argument("--out", default="runs", help="where run directories go (default: ./runs)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--quality", default=None, help="dataset quality for every task (default: the stream's)")
@@ -241,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         if len(streams) == 1 and all(s in NAMED_STREAMS for s in streams[0].split(",")) and "," in streams[0]:
             streams = streams[0].split(",")  # "cw10,cw4" means two named streams
         streams = list(dict.fromkeys(streams))
+        if args.jobs < 1:
+            raise ValueError(f"--jobs {args.jobs}: give a number of runs at once >= 1")
         if args.collect < 0:
             raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
         if args.launcher == "ray":
@@ -266,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(_missing_message(missing, args.data_root, needed_datasets(configs)), file=sys.stderr)
                 return 2
             _collect(missing, args.collect, args.data_root, not args.no_progress)
-        dirs = launch(configs, args.launcher, progress=not args.no_progress)
+        dirs = launch(configs, args.launcher, progress=not args.no_progress, jobs=args.jobs)
         print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
         for d in dirs:
             print(f"  {d}")

@@ -128,14 +128,31 @@ def collect_commands(missing: Sequence[MissingData], root: str | None = None) ->
 
 
 def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool = True,
-           skip_done: bool = True) -> list[Path]:
+           skip_done: bool = True, jobs: int = 1) -> list[Path]:
     """Run every config (a repeated run directory once); returns their run directories. Finished
-    runs are skipped; killed ones resume. With Ray each run is one task of one CPU, run in this
-    process's working directory with its `CORL_BENCH_HOME` (the paths must be on a filesystem every
-    node sees); a local Ray instance is started unless one is already initialized."""
+    runs are skipped; killed ones resume. Locally, `jobs` > 1 runs that many at once, each in its
+    own process (one core each: their environments are stepped in-process). With Ray each run is
+    one task of one CPU, run in this process's working directory with its `CORL_BENCH_HOME` (the
+    paths must be on a filesystem every node sees); a local Ray instance is started unless one is
+    already initialized."""
     configs = unique_configs(configs)
-    if launcher == "local":
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if launcher == "local" and (jobs == 1 or len(configs) == 1):
         return [_run_or_resume(c, progress, skip_done) for c in configs]
+    if launcher == "local":
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        env = {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
+        env["CORL_BENCH_ENV_WORKERS"] = "0"
+        with ProcessPoolExecutor(min(jobs, len(configs)), mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_run_in, c, skip_done, os.getcwd(), env) for c in configs]
+            if progress:  # one line per finished run: bars of parallel runs would interleave
+                print(f"{len(configs)} runs, {min(jobs, len(configs))} at once", flush=True)
+                for k, f in enumerate(as_completed(futures), 1):
+                    print(f"  [{k}/{len(configs)}] done: {f.result()}", flush=True)
+            return [Path(f.result()) for f in futures]
     if launcher == "ray":
         try:
             import ray
