@@ -4,7 +4,9 @@ For every (configuration, task) it trains `cod-norehearsal` on that one task's d
 prints one JSON line with: optimizer steps, training wall time, the final loss (mean of the last
 100 updates), the plan-action error (MSE between the first action of plans made from dataset
 states and the dataset's actions, beside the data's own action variance: the error of predicting
-the mean), and the success rate (Meta-World) or mean return and its ratio to the data's mean
+the mean; also per action dimension), the start-action spread (standard deviation of the first
+action over 32 plans from each episode's first state, mean over states and dimensions: 0 for a
+planner as deterministic as the scripted expert), and the success rate (Meta-World) or mean return and its ratio to the data's mean
 return (Ant-dir, Cheetah-dir) over `--eval-episodes` evaluation episodes whose goals and starts
 are disjoint from the training data's. With `--ablation` it also runs, for each knob of the chosen
 preset that differs from the old CPU configuration, the chosen preset with that one knob reverted.
@@ -108,6 +110,13 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     pred = algo.act(obs, np.zeros(len(rows), np.int64))
     plan_s = time.perf_counter() - t0
+    # spread of the first action over 32 plans from each episode's first state: the scripted experts
+    # are deterministic, so any spread is the planner's own uncertainty (a bimodal first action,
+    # e.g. "descend now" against "align first", shows up here before it shows up as failures)
+    starts = np.asarray(data.episode_index["start"])[:50]
+    reps = 32
+    first = algo.act(np.repeat(data.observations[starts], reps, axis=0), np.zeros(len(starts) * reps, np.int64))
+    spread = float(first.reshape(len(starts), reps, -1).std(axis=1).mean())
     ev = BatchedEvaluator([entry.task], job["eval_episodes"], run_seed=job["seed"])
     evals = {}
     for label, changes in [("", [])] + [(v, v.split(";")) for v in job["eval_variants"]]:
@@ -128,6 +137,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
            "plan_action_mse": float(np.mean((pred - acts) ** 2)),
            "data_action_var": float(np.mean(acts.var(0))),
            "plan_action_mse_per_dim": [round(float(v), 5) for v in np.mean((pred - acts) ** 2, axis=0)],
+           "start_action_spread": round(spread, 5),
            "plans_per_s_batch256": round(len(rows) / plan_s, 1),
            "metric": entry.task.metric, "eval_episodes": job["eval_episodes"],
            "eval_s": round(res.seconds, 1), "eval_env_steps_per_s": round(res.env_steps / res.seconds),

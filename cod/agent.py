@@ -214,12 +214,15 @@ class CoD(Algorithm):
             "authors": dataclasses.replace(paper, rehearsal_every=14, rehearsal_fraction=0.01,
                                            rehearsal_where="tail"),
             # calibrated on one 2-core CPU (docs/cod.md, benchmarks/calibrate_cod.py): x0-prediction,
-            # a U-Net wider than Meta-World's 43-channel transition, two levels, deterministic DDIM
-            # (eta 0) without guidance (w = 1: one pass), a higher lr, and an EMA window (~200 steps)
-            # shorter than a task, so the evaluated weights are the task's own
-            "cpu": CoDConfig(steps_per_task=3000, batch_size=32, grad_accum=1, lr=1e-3, horizon=16, dim=64,
-                             dim_mults=(1, 2), prediction="x0", guidance=1.0, eta=0.0, sampling_steps=5,
-                             ema_every=1, ema_start=500),
+            # a U-Net wider than Meta-World's 43-channel transition, two levels, short windows in
+            # large batches (more first-action targets per step), the first state in the condition
+            # and no condition dropout (w = 1 never uses an unconditional model; inpainting alone
+            # left the first action bimodal), a cosine-decayed lr, deterministic DDIM (eta 0), and
+            # an EMA window (~200 steps) shorter than a task, so the evaluated weights are its own
+            "cpu": CoDConfig(steps_per_task=3000, batch_size=256, grad_accum=1, lr=2e-3, lr_warmup=100,
+                             lr_decay="cosine", lr_final=0.05, horizon=8, dim=64, dim_mults=(1, 2),
+                             prediction="x0", state_condition=True, cond_dropout=0.0, guidance=1.0, eta=0.0,
+                             sampling_steps=5, ema_every=1, ema_start=500),
             "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),
