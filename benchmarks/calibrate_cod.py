@@ -6,16 +6,17 @@ prints one JSON line with: optimizer steps, training wall time, the final loss (
 states and the dataset's actions, beside the data's own action variance: the error of predicting
 the mean; also per action dimension), the start-action spread (standard deviation of the first
 action over 32 plans from each episode's first state, mean over states and dimensions: 0 for a
-planner as deterministic as the scripted expert), and the success rate (Meta-World) or mean return and its ratio to the data's mean
-return (Ant-dir, Cheetah-dir) over `--eval-episodes` evaluation episodes whose goals and starts
-are disjoint from the training data's. With `--ablation` it also runs, for each knob of the chosen
-preset that differs from the old CPU configuration, the chosen preset with that one knob reverted.
+planner as deterministic as the scripted expert), and the success rate (Meta-World) or mean
+return and its ratio to the data's mean return (Ant-dir, Cheetah-dir) over `--eval-episodes`
+evaluation episodes whose goals and starts are disjoint from the training data's. With
+`--ablation` it also runs, for each knob of the chosen preset that differs from the old CPU
+configuration, the chosen preset with that one knob reverted.
 
     python benchmarks/calibrate_cod.py --data-root DIR [--tasks hammer-v3,...] [--preset cpu]
         [--set key=value ...] [--ablation] [--jobs 2] [--out calib.jsonl] [--eval-episodes 20]
 
-Results are appended to `--out` as they finish, and (configuration, task, seed) pairs already
-there are skipped, so an interrupted calibration resumes. The summary table is printed as markdown
+Results are appended to `--out` as they finish, and (configuration, task, seed, steps) records
+already there are skipped, so an interrupted calibration resumes. The summary table is printed as markdown
 at the end. Each job is its own process with one torch thread; `--jobs 2` fills two cores.
 """
 
