@@ -1,8 +1,9 @@
 """`corl-quickstart`: the whole pipeline on a laptop CPU in minutes.
 
 Collects small scripted-expert datasets for the two-task `quickstart` stream (push, then
-window-close) into the local cache, trains a few algorithms through the harness at the `cpu`
-preset, prints the leaderboard and writes the plots. Every step is the real one, only smaller.
+window-close) into the local cache, trains Continual Diffuser and three BC baselines through the
+harness at the `cpu` preset (two at a time on a machine with two or more cores), prints the
+leaderboard and writes the plots. Every step is the real one, only smaller.
 Every argument is checked before anything is collected or written.
 """
 
@@ -14,13 +15,16 @@ import sys
 import time
 from pathlib import Path
 
+DEFAULT_ALGOS = "cod,finetune,il-rehearsal,multitask"
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-quickstart", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--stream", default="quickstart", help="stream to run (default: quickstart, 2 Meta-World tasks)")
-    p.add_argument("--algos", default="finetune,il-rehearsal,multitask",
-                   help="comma-separated algorithms (default: finetune,il-rehearsal,multitask)")
+    p.add_argument("--algos", default=DEFAULT_ALGOS,
+                   help=f"comma-separated algorithms (default: {DEFAULT_ALGOS}; the longest first, so that with "
+                   "two jobs the BC baselines run beside CoD)")
     p.add_argument("--episodes", type=int, default=50, help="episodes collected per task (default: 50)")
     p.add_argument("--seeds", default="0", help="comma-separated seeds, or a range like 0-2 (default: 0)")
     p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="budget preset (default: cpu)")

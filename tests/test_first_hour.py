@@ -90,6 +90,7 @@ def test_collect_flag_makes_the_missing_datasets_then_runs_once_per_seed(tmp_pat
     (["--algos", "codd"], "unknown algorithm 'codd'. Did you mean: cod"),
     (["--algos", "finetune", "--seeds", "0,x"], "--seeds '0,x': 'x' is not a seed"),
     (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--jobs", "0"], "--jobs must be >= 1"),
     (["--stream", "cw11"], "unknown stream 'cw11'. Did you mean: cw10"),
 ])
 def test_quickstart_bad_arguments_fail_in_one_line_before_collecting(argv, expected, tmp_path, isolated_cache,
