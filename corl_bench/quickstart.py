@@ -16,6 +16,9 @@ import time
 from pathlib import Path
 
 DEFAULT_ALGOS = "cod,finetune,il-rehearsal,multitask"
+#: The quickstart's budget at the `cpu` preset: a third of the protocol's 3,000 steps per task, so the
+#: whole command (CoD included) ends in minutes on two cores. Other presets keep their own.
+QUICK_STEPS = 1000
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs",
                    help="where runs go, as corl-run lays them out: <out>/<stream>/<algo>/<preset>-seed<k>; the "
                         "report goes to <out>/<stream>/report (default: runs)")
+    p.add_argument("--steps-per-task", type=int, default=None,
+                   help=f"gradient steps per task for every algorithm (default: {QUICK_STEPS:,} with the cpu preset, a "
+                   "third of its protocol's budget, so the quickstart ends in minutes; the preset's own otherwise)")
     p.add_argument("--jobs", type=int, default=None,
                    help="runs at once, one core each (default: 2 where the machine has 2 or more cores, else 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -61,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         jobs = args.jobs if args.jobs is not None else min(2, os.cpu_count() or 1)
         seeds = parse_seeds(args.seeds)
         stream = build_stream(RunConfig(stream=args.stream))
-        configs = unique_configs(expand(RunConfig(preset=args.preset, out=args.out), algos, [args.stream], seeds))
+        steps = args.steps_per_task if args.steps_per_task is not None else (
+            QUICK_STEPS if args.preset == "cpu" else None)
+        configs = unique_configs(expand(RunConfig(preset=args.preset, out=args.out, steps_per_task=steps), algos,
+                                        [args.stream], seeds))
         check_configs(configs)  # the datasets it reports missing are collected below
     except (UnknownNameError, ValueError, ImportError) as exc:
         print(f"corl-quickstart: error: {' '.join(str(exc).split())}", file=sys.stderr)

@@ -445,3 +445,16 @@ def test_local_launcher_runs_in_parallel_with_the_results_of_one_at_a_time(data_
         _equal_states(_weights(a), _weights(b))
     with pytest.raises(ValueError, match="jobs"):
         launch(configs(tmp_path / "x"), "local", jobs=0)
+
+
+def test_a_finished_run_of_another_budget_is_refused_not_taken_for_this_one(data_root, tmp_path):
+    from corl_bench.harness.launch import check_configs, stored_run_differs
+
+    done = run(_cfg(data_root, tmp_path, steps_per_task=6), progress=False)
+    assert stored_run_differs(_cfg(data_root, tmp_path, steps_per_task=6)) == []
+    assert check_configs([_cfg(data_root, tmp_path, steps_per_task=6)]) == []  # the same run: resumable/skipped
+    with pytest.raises(ValueError, match=r"already holds a run with other settings \(steps_per_task 6, asked 7\)"):
+        check_configs([_cfg(data_root, tmp_path, steps_per_task=7)])
+    with pytest.raises(ValueError, match="overrides"):
+        check_configs([_cfg(data_root, tmp_path, steps_per_task=6, overrides=("lr=0.01",))])
+    assert (done / "metrics.json").exists()  # nothing was touched

@@ -10,7 +10,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from corl_bench.harness.runner import RunConfig, run
+from corl_bench.harness.runner import RunConfig, read_run_config, run
 
 
 def parse_sweep(items: Sequence[str]) -> list[dict[str, str]]:
@@ -96,6 +96,10 @@ def check_configs(configs: Sequence[RunConfig]) -> list[MissingData]:
         if protocol.eval_episodes < 1:
             raise ValueError(f"evaluation episodes must be >= 1; got {protocol.eval_episodes}")
         algorithm_config(spec, cfg.preset, cfg.overrides, protocol.steps_per_task)
+        diff = stored_run_differs(cfg)
+        if diff:
+            raise ValueError(f"{cfg.run_dir()} already holds a run with other settings ({'; '.join(diff)}): "
+                             "give --out another directory, or delete that one to run again")
     out = []
     for path, (task, quality) in needed_datasets(configs).items():
         if not path.exists():
@@ -106,6 +110,28 @@ def check_configs(configs: Sequence[RunConfig]) -> list[MissingData]:
         except DatasetError as exc:
             out.append(MissingData(task, quality, path, " ".join(str(exc).split())))
     return out
+
+
+def stored_run_differs(cfg: RunConfig) -> list[str]:
+    """How the run already in `cfg`'s directory differs from `cfg` (empty: none there, or the same
+    run). The directory's name does not carry the budget, so without this check a finished run of
+    another budget would be taken for this one and skipped."""
+    d = cfg.run_dir()
+    if not (d / "config.json").exists():
+        return []
+    try:
+        stored = read_run_config(d)
+    except (OSError, ValueError, KeyError, TypeError):
+        return []  # unreadable: the runner's own checks report it
+    diff = [f"{k} {getattr(stored, k)!r}, asked {getattr(cfg, k)!r}"
+            for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0")
+            if getattr(stored, k) != getattr(cfg, k)]
+    if tuple(stored.overrides) != tuple(cfg.overrides):
+        diff.append(f"overrides {list(stored.overrides)}, asked {list(cfg.overrides)}")
+    ps, pc = stored.protocol(), cfg.protocol()
+    diff += [f"{k} {getattr(ps, k)}, asked {getattr(pc, k)}"
+             for k in ("steps_per_task", "eval_episodes", "evals_per_task") if getattr(ps, k) != getattr(pc, k)]
+    return diff
 
 
 def collect_commands(missing: Sequence[MissingData], root: str | None = None) -> list[str]:
