@@ -131,13 +131,14 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     algo.config = cfg
     ev.close()
     res = evals.pop("")
+    sq_err = (pred - acts) ** 2
     out = {"config": job["name"], "task": job["task"], "quality": job["quality"], "seed": job["seed"],
            "steps": cfg.steps_per_task, "train_s": round(train_s, 1),
            "steps_per_s": round(cfg.steps_per_task / train_s, 2),
            "final_loss": float(np.mean(losses[-100:])),
-           "plan_action_mse": float(np.mean((pred - acts) ** 2)),
+           "plan_action_mse": float(np.mean(sq_err)),
            "data_action_var": float(np.mean(acts.var(0))),
-           "plan_action_mse_per_dim": [round(float(v), 5) for v in np.mean((pred - acts) ** 2, axis=0)],
+           "plan_action_mse_per_dim": [round(float(v), 5) for v in sq_err.mean(axis=0)],
            "start_action_spread": round(spread, 5),
            "plans_per_s_batch256": round(len(rows) / plan_s, 1),
            "metric": entry.task.metric, "eval_episodes": job["eval_episodes"],
@@ -203,8 +204,8 @@ def main() -> None:
         done = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
     from corl_bench.algorithms import get_algorithm
 
-    preset_steps = get_algorithm("cod-norehearsal").make_config(args.preset, []).steps_per_task
-    steps = args.steps if args.steps is not None else preset_steps
+    chosen = get_algorithm("cod-norehearsal").make_config(args.preset, [f"{k}={v}" for k, v in sets.items()])
+    steps = args.steps if args.steps is not None else chosen.steps_per_task
     # a record stands for (configuration, task, seed, steps): the same configuration at another
     # budget is another measurement
     seen = {(r["config"], r["task"], r["seed"], r["steps"]) for r in done}

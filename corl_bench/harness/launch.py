@@ -170,8 +170,7 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        env = {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
-        env["CORL_BENCH_ENV_WORKERS"] = "0"
+        env = {**_worker_env(), "CORL_BENCH_ENV_WORKERS": "0"}
         with ProcessPoolExecutor(min(jobs, len(configs)), mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(_run_in, c, skip_done, os.getcwd(), env) for c in configs]
             if progress:  # one line per finished run: bars of parallel runs would interleave
@@ -188,10 +187,15 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
         if not ray.is_initialized():
             ray.init(ignore_reinit_error=True)
         remote = ray.remote(num_cpus=1)(_run_in)
-        env = {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
+        env = _worker_env()
         refs = [remote.remote(c, skip_done, os.getcwd(), env) for c in configs]
         return [Path(p) for p in ray.get(refs)]
     raise ValueError(f"unknown launcher {launcher!r}: use local or ray")
+
+
+def _worker_env() -> dict[str, str | None]:
+    """The settings a run in another process (local pool or Ray worker) takes from this one."""
+    return {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
 
 
 def _run_in(cfg: RunConfig, skip_done: bool, cwd: str, env: dict[str, str | None]) -> str:
