@@ -965,6 +965,17 @@ def _ft_note(members: Sequence[Group]) -> str:
     return "FT: runs mix the p_0(start) conventions " + " and ".join(conv) + "."
 
 
+def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
+    """Where CW FT is undefined for some tasks (a reference run that ends at 1.0), how many it averages."""
+    counts = sorted({d["cw_ft_tasks"] for g in members for d in g.per_run
+                     if isinstance(d.get("cw_ft_tasks"), int)})
+    if not counts or counts == [n_tasks]:
+        return ""
+    k = "/".join(str(c) for c in counts)
+    return (f" CW FT averages the {k} of {n_tasks} tasks whose reference run ends below 1.0"
+            " (undefined where the reference is already perfect).")
+
+
 def _machine_note(members: Sequence[Group]) -> str:
     """'Machine: <CPU> (<n> CPUs[, GPU])' from the runs' config.json (several: joined by '; ')."""
     seen: dict[str, None] = {}
@@ -1010,7 +1021,9 @@ def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.A
                                       if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
         what = "return normalized by the training data's mean return" if normalized else kind
         mem = [groups[i] for i in members]
-        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{_machine_note(mem)}", cols, members))
+        cw_note = _cw_ft_note(mem, len(mem[0].tasks)) if ("cw_ft", "CW FT") in cols else ""
+        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{_machine_note(mem)}",
+                               cols, members))
     return out
 
 

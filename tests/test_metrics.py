@@ -162,8 +162,16 @@ def test_cw_forward_transfer_hand():
     assert math.isnan(m.cw_forward_transfer(0.6, 1.0))  # a perfect reference: undefined
     out = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
                         curves=_two_task_curves(), reference_aucs=[0.2, 0.9])
-    assert out["cw_ft"] == pytest.approx(-0.5)
+    assert out["cw_ft"] == pytest.approx(-0.5) and out["cw_ft_tasks"] == 2
     np.testing.assert_allclose(out["per_task"]["cw_ft"], [0.5, -1.5])
+    # a perfect reference for position 1: its FT_1 is undefined, the mean is over position 0 alone
+    part = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
+                         curves=_two_task_curves(), reference_aucs=[0.2, 1.0])
+    assert part["cw_ft"] == pytest.approx(0.5) and part["cw_ft_tasks"] == 1
+    assert math.isnan(part["per_task"]["cw_ft"][1])
+    none = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
+                         curves=_two_task_curves(), reference_aucs=[1.0, 1.0])
+    assert math.isnan(none["cw_ft"]) and none["cw_ft_tasks"] == 0
     # the paper's FT of the same run is a different number under a different name:
     # AUC = [(0 + 1)/2, (0.1 + 1)/2] = [0.5, 0.55] -> FT = [0, 0.1], mean 0.05
     assert out["ft"] == pytest.approx(0.05)

@@ -131,6 +131,7 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
                            "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
     assert len(rows) == 2
 
+    assert "CW FT averages" not in md  # every reference is below 1.0: no task left out
     rows, header = _table_rows(md, "toy-dir-2")
     assert "mean return" in header and "**toy-dir-2** (return, 2 tasks)" in md
     # mean return: seed 0 (100 + 300) / 2 = 200, seed 1 300 -> 250 [200, 300]
@@ -633,3 +634,18 @@ def test_report_help_shows_real_defaults_only():
     text = res.build_parser().format_help()
     assert "(default: None)" not in text and "(default: False)" not in text
     assert "(default: 0.9)" in text and "(default: markdown)" in text and "latex" in text
+
+
+def test_report_cw_ft_over_defined_tasks_when_a_reference_is_perfect(runs, tmp_path, capsys):
+    """A reference run that ends at 1.0 (one evaluation per task) leaves that task's CW FT
+    undefined: the table averages the other task and its caption says so."""
+    root, _ = runs
+    ref = tmp_path / "perfect"
+    make_run(ref, "base", "single-hammer-v3", 0, ["hammer-v3"], [[0.0], [0.5]], [0.5])  # AUC 0.5
+    make_run(ref, "base", "single-push-v3", 0, ["push-v3"], [[0.0], [1.0]], [1.0])  # AUC 1.0
+    assert res.main([str(root / "alpha"), "--out", str(tmp_path / "rep"), "--reference", str(ref)]) == 0
+    md = capsys.readouterr().out
+    assert "CW FT averages the 1 of 2 tasks whose reference run ends below 1.0" in md
+    # alpha's hammer AUCs 0.8 (seed 0) and 0.7 (seed 1) against 0.5: FT 0.6 and 0.4 -> 0.5
+    cells = _cells(md, "toy2")
+    assert cells[0]["CW FT"].startswith("0.50 ")
