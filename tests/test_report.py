@@ -548,6 +548,21 @@ def test_every_leaderboard_table_in_the_docs_matches_results():
     assert not missing, f"results/ streams without a marked table in the docs: {missing}"
 
 
+def test_docs_leaderboard_folder_is_what_corl_report_makes_from_results(tmp_path, monkeypatch, capsys):
+    """docs/leaderboard/ (written by `corl-report results/ --out docs/leaderboard/`) holds the
+    tables corl-report computes from results/ now: regenerate it after every publish."""
+    folder = REPO / "docs" / "leaderboard"
+    if not (REPO / "results").is_dir():
+        pytest.skip("no results/ in this checkout")
+    assert folder.is_dir(), "docs/leaderboard/ is missing: run corl-report results/ --out docs/leaderboard/"
+    monkeypatch.chdir(REPO)
+    assert res.main(["results/", "--out", str(tmp_path / "lb"), "--no-plots"]) == 0
+    capsys.readouterr()
+    for name in ("leaderboard.md", "leaderboard.csv"):
+        assert (folder / name).read_text() == (tmp_path / "lb" / name).read_text(), (
+            f"docs/leaderboard/{name} is stale: run corl-report results/ --out docs/leaderboard/")
+
+
 # ----------------------------------------------------------------------------- paper-ready output
 def _latex_rows(tex, stream):
     """The body rows (lists of cells) of the LaTeX table whose label is tab:corl-bench-<stream>."""
