@@ -257,8 +257,9 @@ class CoD(Algorithm):
                                                config.diffusion_steps, config.prediction,
                                                config.action_weight).to(self.dev)
 
-        self.autocast = precision.choose(config.precision, self.dev, self._autocast_key(transition_dim),
-                                         lambda: self._probe_autocast(transition_dim))
+        self._transition_dim = transition_dim
+        self._autocast: dict[str, dict[str, bool]] = {}  # precision setting -> its choice, made once
+        self.autocast  # noqa: B018 -- choose (and for 'auto' measure) now, not in the first update
 
         self.conditions = np.asarray(info.conditions, np.float32)
         self.action_low = np.asarray(info.action_low, np.float32)
@@ -289,13 +290,20 @@ class CoD(Algorithm):
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
         return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
 
+    @property
+    def autocast(self) -> dict[str, bool]:
+        """{'train': bool, 'sample': bool} under the current `config.precision`: 'fp32'/'bf16' force
+        it either way, 'auto' the machine's measured choice. Chosen on first use per setting, so a
+        planner built at one precision can be evaluated at another, 'auto' included."""
+        p = self.config.precision
+        if p not in self._autocast:
+            self._autocast[p] = precision.choose(p, self.dev, self._autocast_key(self._transition_dim),
+                                                 lambda: self._probe_autocast(self._transition_dim))
+        return self._autocast[p]
+
     def _bf16(self, phase: str) -> bool:
-        """bf16 autocast for `phase` under the current config: 'fp32'/'bf16' force it either way (so a
-        planner can be evaluated at another precision than it was built with), 'auto' uses the
-        machine's measured choice."""
-        if self.config.precision == "auto":
-            return bool(self.autocast[phase])
-        return self.config.precision == "bf16"
+        """bf16 autocast for `phase` under the current config (see `autocast`)."""
+        return bool(self.autocast[phase])
 
     def _autocast_key(self, transition_dim: int) -> str:
         c = self.config

@@ -456,6 +456,25 @@ def test_auto_precision_probe_leaves_the_agent_untouched(monkeypatch):
     assert torch.equal(auto.train_gen.get_state(), plain.train_gen.get_state())
 
 
+def test_precision_choice_follows_the_setting_in_force(monkeypatch):
+    """A planner built at fp32 and switched to 'auto' uses the machine's measured choice, made once
+    per setting, not the choice forced at construction."""
+    from cod import precision
+
+    calls = []
+
+    def fake_choose(p, device, key, probe):
+        calls.append(p)
+        return {"train": p != "fp32", "sample": False}
+
+    monkeypatch.setattr(precision, "choose", fake_choose)
+    agent = CoD(make_info(2), tiny(precision="fp32"), seed=0)
+    assert calls == ["fp32"] and agent.autocast == {"train": False, "sample": False}
+    agent.config.precision = "auto"
+    assert agent.autocast == {"train": True, "sample": False}
+    assert agent.autocast["train"] is True and calls == ["fp32", "auto"]  # measured once, then remembered
+
+
 def test_presets_and_registry_variants():
     presets = CoD.presets()
     assert set(presets) >= {"smoke", "cpu", "paper", "authors"}
