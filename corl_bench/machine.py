@@ -1,9 +1,12 @@
-"""What machine this is: the CPU's model name and whether it has bf16 instructions (read from
-Linux's /proc/cpuinfo; elsewhere the model falls back to `platform` and bf16 is unknown)."""
+"""What machine and code this is: the CPU's model name and whether it has bf16 instructions (read
+from Linux's /proc/cpuinfo; elsewhere the model falls back to `platform` and bf16 is unknown), and
+the git revision of the checkout (recorded with runs and datasets)."""
 
 from __future__ import annotations
 
+import os
 import platform
+import subprocess
 from pathlib import Path
 
 
@@ -28,3 +31,17 @@ def cpu_bf16_instructions() -> bool | None:
     if flags is None:
         return None
     return bool(set(flags.split()) & {"avx512_bf16", "amx_bf16"})
+
+
+def git_revision(path: str | os.PathLike[str] | None = None) -> str | None:
+    """`git rev-parse HEAD` of the checkout holding `path` (default: this package), with a
+    ``+dirty`` suffix when tracked files are modified; None outside a git checkout."""
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "") if rev else None

@@ -40,7 +40,6 @@ import math
 import os
 import re
 import shlex
-import subprocess
 import sys
 import uuid
 import warnings
@@ -54,6 +53,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from corl_bench import metrics as M
+from corl_bench.machine import git_revision
 
 CONFIG_FILE = "config.json"
 MATRIX_FILE = "eval_matrix.parquet"
@@ -298,20 +298,6 @@ def package_version() -> str:
     from corl_bench import __version__
 
     return __version__
-
-
-def git_revision(path: str | os.PathLike[str] | None = None) -> str | None:
-    """`git rev-parse HEAD` of the checkout holding `path` (default: this package), with a
-    ``+dirty`` suffix when tracked files are modified; None outside a git checkout."""
-    where = Path(path) if path is not None else Path(__file__).resolve().parent
-    try:
-        rev = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return rev + ("+dirty" if dirty else "") if rev else None
 
 
 def validate_config(config: Mapping[str, Any]) -> None:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -14,6 +16,7 @@ import numpy as np
 import pytest
 
 from corl_bench.collect import collect_dataset, collect_many, default_episodes, default_policy
+from corl_bench.collect.cli import build_parser
 from corl_bench.collect.cli import main as collect_main
 from corl_bench.collect.launchers import RAY_MISSING, Job
 from corl_bench.collect.policies import PerturbedPolicy, PolicySpec, make_policy
@@ -128,6 +131,21 @@ def test_perturbation_rate_and_identity():
     assert replaced / (400 * 50) == pytest.approx(np.mean(rates), abs=0.02)
     with pytest.raises(ValueError):
         PerturbedPolicy(Zero(), 1.5, lo, hi)
+
+
+def test_calibration_tie_goes_to_the_smaller_strength(monkeypatch):
+    """Two evaluated strengths equally far from the target (11/20 and 9/20 around 0.5, equal only up
+    to float noise, which favours 9/20) are decided by the rule, not by the noise: the smaller."""
+    from corl_bench.collect import medium
+    from corl_bench.collect.policies import PolicySpec
+
+    table = {0.0: 1.0, 1.0: 0.3, 0.5: 11 / 20, 0.75: 9 / 20}
+    monkeypatch.setattr(medium, "success_rate", lambda env, spec, seed, n: table[spec.perturbation])
+    cal = medium.calibrate_strength(None, PolicySpec(task="push-v3", kind="scripted"), 0, episodes=20,
+                                    target=0.5, tolerance=0.01, iterations=2)
+    assert [p[0] for p in cal["trace"]] == [0.0, 1.0, 0.5, 0.75]
+    assert abs(11 / 20 - 0.5) > abs(9 / 20 - 0.5)  # the float noise the rule must ignore
+    assert cal["strength"] == 0.5 and "a tie to the smaller" in cal["rule"]
 
 
 def test_medium_dataset_is_calibrated_into_its_band():
@@ -266,6 +284,11 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     assert ds.num_episodes == 2 and ds.obs_dim == 17 and ds.act_dim == 6
     meta = ds.metadata
     assert meta["policy"]["kind"] == "sac" and meta["sac_training"]["steps_done"] == 500
+    # the recorded command names the SAC's hyperparameters, quoted so the shell gives them back
+    args = build_parser().parse_args(shlex.split(meta["command"])[1:])
+    hp = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.sac_hp)}
+    assert hp == meta["sac_training"]["hyperparameters"]
+    assert hp["batch_size"] == 32 and hp["policy_kwargs"]["net_arch"] == [32, 32] and hp["learning_starts"] == 100
     policy_file = p.with_name("expert.policy.zip")
     assert meta["policy_file"] == policy_file.name and policy_file.exists()
     model = SAC.load(policy_file, device="cpu")

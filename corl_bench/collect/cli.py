@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "'policy_kwargs={\"net_arch\": [128, 128]}'; repeatable")
     sac.add_argument("--sac-shared", action="store_true",
                      help="train one goal-conditioned SAC over all selected tasks (one suite) instead of one each")
+    sac.add_argument("--sac-tasks", metavar="TASK,TASK,...",
+                     help="the tasks one goal-conditioned SAC trains over (must include each collected task); "
+                          "how a dataset's recorded command names its shared SAC")
     return p
 
 
@@ -313,6 +316,16 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
     _parse_hp(args.sac_hp)
+    if args.sac_tasks:
+        from corl_bench.tasks import get_task
+
+        try:
+            group = [get_task(t.strip()).name for t in args.sac_tasks.split(",") if t.strip()]
+        except KeyError as exc:
+            bad(f"--sac-tasks: {exc.args[0] if exc.args else exc}")
+        outside = [t for t in tasks if t not in group]
+        if outside:
+            bad(f"--sac-tasks must include every collected task; {outside} are not in it")
     if args.launcher == "ray":
         from corl_bench.collect.launchers import RAY_MISSING
 
@@ -381,7 +394,9 @@ def main(argv: list[str] | None = None) -> int:
                           sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
                 if args.sac_hp:
                     kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
-                if args.sac_shared and len(jobs) > 1:
+                if args.sac_tasks:
+                    kw["sac_tasks"] = [get_task(t).name for t in args.sac_tasks.split(",") if t.strip()]
+                elif args.sac_shared and len(jobs) > 1:
                     kw["sac_tasks"] = [j.task for j in jobs]
             by_chunk: dict[int, list[Job]] = {}
             for j in jobs:

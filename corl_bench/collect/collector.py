@@ -21,6 +21,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import shlex
 import shutil
 import sys
 import time
@@ -37,6 +38,7 @@ from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import DatasetError, read_dataset, write_dataset
 from corl_bench.envs import episode_seed
 from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale_temporaries
+from corl_bench.machine import git_revision
 from corl_bench.naming import unknown_name_error
 from corl_bench.tasks import TaskSpec, get_task
 
@@ -76,18 +78,27 @@ def _versions() -> dict[str, str]:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
             pass
+    rev = git_revision()  # the code that made the bytes, where a checkout tells it
+    if rev:
+        out["corl-bench-revision"] = rev
     return out
 
 
 def _command(task: str, quality: str, episodes: int, policy: str, seed: int, extra: dict[str, Any]) -> str:
+    """The corl-collect command line that makes this dataset again, shell-quoted; a dict value
+    (`sac_hp`) becomes one `--sac-hp KEY=JSON` per key."""
     parts = ["corl-collect", "--env", task, "--quality", quality, "--episodes", str(episodes),
              "--policy", policy, "--seed", str(seed)]
     for k, v in extra.items():
         if v is None or v is False:
             continue
         flag = "--" + k.replace("_", "-")
-        parts += [flag] if v is True else [flag, str(v)]
-    return " ".join(parts)
+        if isinstance(v, dict):
+            for key in sorted(v):
+                parts += [flag, f"{key}={json.dumps(v[key], sort_keys=True)}"]
+        else:
+            parts += [flag] if v is True else [flag, str(v)]
+    return shlex.join(parts)
 
 
 def _resolve_target(task: str, quality: str, root: Any, out: Any) -> tuple[Path, Path]:
@@ -521,6 +532,11 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     if len(group) > 1:
         extra["sac_tasks"] = ",".join(group)
     train_info = json.loads((sac_dir / "train.json").read_text())
+    # what the SAC was built and checkpointed with decides the bytes: name it in the command
+    if train_info.get("checkpoint_every") and quality != "expert":  # the behaviour pool's checkpoints
+        extra["sac_checkpoint_every"] = int(train_info["checkpoint_every"])
+    if train_info.get("hyperparameters"):
+        extra["sac_hp"] = dict(train_info["hyperparameters"])
     metadata["sac_training"] = {k: train_info.get(k) for k in ("tasks", "goal_conditioned", "steps_done", "seed",
                                                              "checkpoint_every", "wall_seconds", "hyperparameters",
                                                              "resumed_from")}

@@ -83,8 +83,9 @@ def calibrate_strength(env, base: PolicySpec, seed: int, *, episodes: int = 40,
                     lo = mid
                 else:
                     hi = mid
-        # the evaluated strength closest to the target, preferring the band
-        best = min(trace, key=lambda p: (not (lo_band <= p[1] <= hi_band), abs(p[1] - target)))
+        # the evaluated strength closest to the target, preferring the band; distances are rounded
+        # so that float noise never decides, and an exact tie goes to the smaller strength
+        best = min(trace, key=lambda p: (not (lo_band <= p[1] <= hi_band), round(abs(p[1] - target), 9), p[0]))
         chosen = best[0]
     calibrated = dict(trace)[round(chosen, 6)]
     in_band = lo_band <= calibrated <= hi_band
@@ -95,4 +96,6 @@ def calibrate_strength(env, base: PolicySpec, seed: int, *, episodes: int = 40,
             "band": list(band), "target": target, "tolerance": tolerance, "episodes": episodes,
             "episode_seeds": f"episode_seed({seed}, k) for k < {episodes}: the dataset's first episodes",
             "trace": [list(p) for p in trace], "strength": chosen, "calibrated_success": calibrated,
-            "in_band": in_band, "note": note}
+            "in_band": in_band, "note": note,
+            "rule": "stop at the first strength within tolerance of the target (full strength included); else "
+                    "the evaluated strength closest to the target, in the band first, a tie to the smaller"}

@@ -1,4 +1,5 @@
-"""`corl-data`: list, inspect, verify, describe (cards), publish, download, export and import datasets."""
+"""`corl-data`: list, inspect, verify, describe (cards), reproduce, publish, download, export and import
+datasets."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ examples:
   corl-data info push-wall-v3 --quality expert
   corl-data verify --all                      # non-zero exit if any file fails its checksum
   corl-data card --all --out data_cards       # cards, histograms, manifest and summary README
+  corl-data reproduce push-wall-v3 expert     # re-collect a card's dataset, compare its sha256
   corl-data push YOUR-ORG/YOUR-REPO           # datasets + cards + manifest, one commit, to your Hub repo
   corl-data pull hf://YOUR-ORG/YOUR-REPO --env push-wall-v3 --quality expert
   corl-data export push-wall-v3 --quality expert --format minari   # -> Minari corl-bench/push-wall-v3/expert-v0
@@ -261,6 +263,31 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Re-collect a card's dataset with its recorded command; exit 0 on the card's sha256, 1 otherwise."""
+    from corl_bench.collect.reproduce import reproduce
+    from corl_bench.tasks import get_task
+
+    manifest = Path(args.cards) / "manifest.json"
+    if not manifest.exists():
+        print(f"corl-data: no {manifest} (give the cards directory with --cards)", file=sys.stderr)
+        return 2
+    r = reproduce(get_task(args.task).name, args.quality, manifest, cache_root=args.root, keep=args.keep)
+    print(f"card      {r.key}: {r.command}")
+    if r.note:
+        print(f"note      {r.note}")
+    if r.sha256 is None:
+        print(f"FAILED    re-collection did not finish:\n{r.log.strip()}", file=sys.stderr)
+        return 1
+    print(f"card      sha256 {r.card_sha256}")
+    print(f"collected sha256 {r.sha256}")
+    if r.matches:
+        print(f"match: {r.key} re-collects to its card's bytes on this machine")
+        return 0
+    print(f"MISMATCH: {r.key} does not re-collect to its card's bytes; {r.difference}", file=sys.stderr)
+    return 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-data", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -290,6 +317,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", default="data_cards", help="cards directory (default data_cards)")
     sp.add_argument("--no-merge", action="store_true", help="drop manifest entries of datasets not given now")
     sp.set_defaults(fn=cmd_card)
+    sp = sub.add_parser("reproduce", parents=[common],
+                        help="re-collect a card's dataset with its recorded command and compare sha256; exit 1 "
+                             "on a mismatch")
+    sp.add_argument("task", help="the card's task")
+    sp.add_argument("quality", choices=QUALITIES, help="the card's quality")
+    sp.add_argument("--cards", default="data_cards", help="cards directory with manifest.json (default data_cards)")
+    sp.add_argument("--keep", metavar="DIR", help="keep the re-collected file in DIR")
+    sp.set_defaults(fn=cmd_reproduce)
     sp = sub.add_parser("push", parents=[common], help="upload datasets, cards and manifest to a Hub repo")
     sp.add_argument("repo_id", help="ORG/REPO (or hf://ORG/REPO)")
     selection(sp)

@@ -119,6 +119,32 @@ def _canonical_arrays(ds: OfflineDataset) -> tuple[dict[str, np.ndarray], dict[s
     return arrays, episodes
 
 
+def first_difference(a: OfflineDataset, b: OfflineDataset) -> str | None:
+    """Where two datasets' checksummed arrays first differ (array, episode, step in it), or None
+    when every array is equal: what a sha256 mismatch alone cannot tell."""
+    arrays_a, episodes_a = _canonical_arrays(a)
+    arrays_b, episodes_b = _canonical_arrays(b)
+    starts = episodes_a["start"]
+    for group, xa, xb in (("", arrays_a, arrays_b), ("episodes/", episodes_a, episodes_b)):
+        for k in sorted(set(xa) | set(xb)):
+            name = group + k
+            if k not in xa or k not in xb:
+                return f"{name} exists in only one of them"
+            u, v = xa[k], xb[k]
+            if u.dtype != v.dtype or u.shape != v.shape:
+                return f"{name}: {u.dtype}{list(u.shape)} against {v.dtype}{list(v.shape)}"
+            rows = np.flatnonzero(~np.all((u == v).reshape(len(u), -1), axis=1)) if len(u) else []
+            if len(rows) == 0:
+                continue
+            r = int(rows[0])
+            if group:
+                return f"{name} first differs at episode {r} ({len(rows)} of {len(u)} episodes differ)"
+            ep = int(np.searchsorted(starts, r, side="right") - 1)
+            return (f"{name} first differs at episode {ep}, step {r - int(starts[ep])} (row {r}; "
+                    f"{len(rows)} of {len(u)} rows differ)")
+    return None
+
+
 def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> str:
     """Write `ds` to `path` atomically (temporary file, fsync, rename); returns the data sha256.
 

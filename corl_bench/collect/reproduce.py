@@ -1,0 +1,129 @@
+"""Re-collect a data card's dataset with its recorded command and compare the sha256.
+
+A card (an entry of `data_cards/manifest.json`) records the `corl-collect` command that made its
+dataset and the sha256 of the dataset's arrays. `reproduce` runs that command into a temporary
+directory and compares: the same bytes mean the card is reproducible on this machine. On a
+mismatch, a local copy with the card's sha256 (the cache) says which array and episode differ.
+A SAC card reuses the trained policy of the local cache when there is one (training it again is
+the slow part and is not what is checked); without one the command trains it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import io
+import shlex
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from corl_bench.data.cache import dataset_path, datasets_dir
+from corl_bench.data.cards import read_manifest
+from corl_bench.data.format import DatasetError, first_difference, read_dataset
+
+
+class ReproduceError(ValueError):
+    """The card cannot be re-collected as asked (unknown card, a command that is not corl-collect)."""
+
+
+@dataclass
+class Reproduction:
+    """What re-collecting one card gave."""
+
+    key: str  # "<task>/<quality>"
+    command: str
+    card_sha256: str
+    sha256: str | None  # of the re-collected arrays; None when the collection failed
+    difference: str | None = None  # where the arrays differ from a local copy with the card's sha256
+    note: str = ""
+    log: str = ""  # what corl-collect printed
+
+    @property
+    def matches(self) -> bool:
+        return self.sha256 is not None and self.sha256 == self.card_sha256
+
+
+def card_entry(manifest: str | Path, task: str, quality: str) -> tuple[str, dict[str, Any]]:
+    """The manifest entry of (task, quality); ReproduceError naming close matches when absent."""
+    entries = read_manifest(manifest).get("datasets", {})
+    key = f"{task}/{quality}"
+    if key not in entries:
+        close = difflib.get_close_matches(key, list(entries), n=4, cutoff=0.6)
+        hint = f"; did you mean: {', '.join(close)}?" if close else f" ({len(entries)} cards there)"
+        raise ReproduceError(f"no card for {key} in {manifest}{hint}")
+    return key, entries[key]
+
+
+def _command_args(entry: dict[str, Any]) -> list[str]:
+    cmd = entry.get("command")
+    argv = shlex.split(cmd) if isinstance(cmd, str) else []
+    if not argv or argv[0] != "corl-collect":
+        raise ReproduceError(f"the card records no corl-collect command (got {cmd!r}): it cannot be re-collected")
+    bad = [a for a in argv[1:] if a in ("--out", "--force") or a.startswith("--out=")]
+    if bad:
+        raise ReproduceError(f"the card's command sets {bad}, which reproduce chooses itself")
+    return argv[1:]
+
+
+def _reuse_sac(entry: dict[str, Any], argv: list[str], tmp: Path, cache_root: Path) -> str:
+    """Copy the local cache's trained SAC of this card (if any) into the temporary root."""
+    from corl_bench.collect.sac import sac_dir_for
+
+    if entry.get("policy") != "sac":
+        return ""
+    tasks = [entry["task"]]
+    if "--sac-tasks" in argv:
+        tasks = argv[argv.index("--sac-tasks") + 1].split(",")
+    src = sac_dir_for(tasks, cache_root)
+    if not (src / "final.zip").exists():
+        return f"no trained SAC in {src}: the command trains it (slow)"
+    dst = sac_dir_for(tasks, tmp)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("replay_buffer*"))
+    return f"reused the trained SAC of {src} (only the collection is re-run)"
+
+
+def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str | Path | None = None,
+              keep: str | Path | None = None) -> Reproduction:
+    """Re-collect the card (task, quality) of `manifest` into a temporary root and compare sha256s.
+
+    `cache_root` (default: the cache) is where a local copy and a trained SAC are looked for;
+    `keep` moves the re-collected file there instead of deleting it."""
+    from corl_bench.collect import cli as collect_cli
+
+    key, entry = card_entry(manifest, task, quality)
+    argv = _command_args(entry)
+    card_sha = str(entry.get("sha256", ""))
+    root = datasets_dir(cache_root)
+    with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
+        tmp = Path(tmp_name)
+        note = _reuse_sac(entry, argv, tmp, root)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+            rc = collect_cli.main([*argv, "--out", str(tmp), "--no-progress"])
+        made = dataset_path(entry["task"], entry["quality"], tmp)
+        if rc != 0 or not made.exists():
+            return Reproduction(key, entry["command"], card_sha, None, note=note or f"corl-collect exited {rc}",
+                                log=out.getvalue())
+        new = read_dataset(made, verify=True)
+        result = Reproduction(key, entry["command"], card_sha, str(new.metadata["sha256"]), note=note,
+                              log=out.getvalue())
+        if not result.matches:
+            local = dataset_path(entry["task"], entry["quality"], root)
+            try:
+                old = read_dataset(local, verify=True) if local.exists() else None
+            except DatasetError:
+                old = None
+            if old is not None and old.metadata.get("sha256") == card_sha:
+                result.difference = first_difference(old, new) or "the arrays are equal (a checksum bug)"
+            else:
+                result.difference = (f"no local copy with the card's sha256 in {root} to compare arrays with "
+                                     f"(collect it there, then run reproduce again)")
+        if keep is not None:
+            dest = Path(keep)
+            dest.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(made), dest / f"{entry['task']}-{entry['quality']}.hdf5")
+    return result

@@ -1,0 +1,90 @@
+"""`corl-data reproduce`: a card's recorded command re-collects its dataset's bytes, a changed
+setting is caught with the first differing array and episode, and every committed card records a
+command that corl-collect accepts as it stands."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+import pytest
+
+from corl_bench.collect import collect_dataset
+from corl_bench.collect.cli import build_parser as collect_parser
+from corl_bench.data.cards import read_manifest, write_cards
+from corl_bench.data.cli import main as data_main
+
+REPO = Path(__file__).resolve().parents[1]
+CARDS = REPO / "data_cards"
+
+
+@pytest.fixture(scope="module")
+def carded(tmp_path_factory):
+    """A small real dataset in a cache root and its card."""
+    root = tmp_path_factory.mktemp("datasets")
+    path = collect_dataset("reach-v3", "expert", episodes=3, root=root, progress=False)
+    cards = tmp_path_factory.mktemp("cards")
+    write_cards([path], cards)
+    return root, cards
+
+
+def test_reproduce_matches_the_card(carded, capsys):
+    root, cards = carded
+    assert data_main(["reproduce", "reach-v3", "expert", "--cards", str(cards), "--root", str(root)]) == 0
+    out = capsys.readouterr().out
+    sha = read_manifest(cards / "manifest.json")["datasets"]["reach-v3/expert"]["sha256"]
+    assert f"card      sha256 {sha}" in out and f"collected sha256 {sha}" in out
+    assert "match: reach-v3/expert re-collects to its card's bytes" in out
+
+
+def test_reproduce_names_the_first_difference(carded, tmp_path, capsys):
+    root, cards = carded
+    edited = tmp_path / "cards"
+    edited.mkdir()
+    manifest = json.loads((cards / "manifest.json").read_text())
+    entry = manifest["datasets"]["reach-v3/expert"]
+    entry["command"] = entry["command"].replace("--seed 0", "--seed 1")  # a card whose command lost a setting
+    (edited / "manifest.json").write_text(json.dumps(manifest))
+    assert data_main(["reproduce", "reach-v3", "expert", "--cards", str(edited), "--root", str(root)]) == 1
+    err = capsys.readouterr().err
+    assert "MISMATCH: reach-v3/expert" in err
+    assert "first differs at episode 0" in err  # other seeds: other goals from the first episode on
+
+
+def test_reproduce_refuses_unknown_cards_with_suggestions(carded, tmp_path, capsys):
+    root, cards = carded
+    assert data_main(["reproduce", "reach-v3", "medium", "--cards", str(cards), "--root", str(root)]) == 2
+    assert "no card for reach-v3/medium" in capsys.readouterr().err
+    assert data_main(["reproduce", "reach-v3", "expert", "--cards", str(tmp_path / "none")]) == 2
+    assert "give the cards directory with --cards" in capsys.readouterr().err
+
+
+def _committed_entries():
+    return read_manifest(CARDS / "manifest.json")["datasets"] if (CARDS / "manifest.json").exists() else {}
+
+
+@pytest.mark.parametrize("key", sorted(_committed_entries()))
+def test_every_committed_card_records_a_complete_command(key):
+    """The recorded command parses as it stands (no flag corl-collect lacks) and names everything
+    that decides the bytes: task, quality, episodes, policy, seed, and the medium calibration or
+    the SAC budget; re-collection needs nothing else."""
+    e = _committed_entries()[key]
+    argv = shlex.split(e["command"])
+    assert argv[0] == "corl-collect"
+    args = collect_parser().parse_args(argv[1:])  # exits on an unknown flag
+    assert args.env == [e["task"]] and args.quality == e["quality"] and args.episodes == e["episodes"]
+    assert args.policy == e["policy"] and "--seed" in argv
+    if e["policy"] == "scripted" and e["quality"] == "medium":
+        assert "--calibration-episodes" in argv or "--strength" in argv
+    if e["policy"] == "sac":
+        assert "--sac-steps" in argv
+    assert len(e["sha256"]) == 64
+
+
+@pytest.mark.parametrize("task", ["push-wall-v3", "window-close-v3"])
+def test_committed_expert_cards_recollect_to_their_sha256(task, capsys):
+    """Two committed cards re-collected from scratch on this machine (50 scripted episodes each)."""
+    if f"{task}/expert" not in _committed_entries():
+        pytest.skip(f"no committed card for {task}/expert")
+    assert data_main(["reproduce", task, "expert", "--cards", str(CARDS)]) == 0, capsys.readouterr()
