@@ -41,7 +41,6 @@ import os
 import re
 import shlex
 import sys
-import uuid
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -53,6 +52,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from corl_bench import metrics as M
+from corl_bench.fsutil import atomic_path
 from corl_bench.machine import git_revision
 
 CONFIG_FILE = "config.json"
@@ -108,21 +108,10 @@ class RunFormatError(ValueError):
 # ----------------------------------------------------------------------------- atomic files
 
 def _atomic_write(path: Path, write: Any) -> Path:
-    """Call `write(tmp_path)` on a temporary file beside `path`, then move it onto `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # a unique name beside the target (same filesystem, so os.replace is atomic); created with
-    # open(..., "x") so the file gets the umask's permissions, not mkstemp's private 0600
-    tmp = str(path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp")
-    open(tmp, "x").close()
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Call `write(tmp_path)` on a temporary file beside `path`, then fsync and move it onto `path`
+    (`corl_bench.fsutil.atomic_path`, the one atomic writer of the package)."""
+    with atomic_path(path) as tmp:
+        write(str(tmp))
     return path
 
 

@@ -555,3 +555,24 @@ def test_cards_refuse_metadata_that_names_no_known_task(small_root, tmp_path, ca
     err = capsys.readouterr().err
     assert rc == 1 and "names task '../../escaped'" in err and _one_line(err)
     assert not list(tmp_path.rglob("*escaped*"))
+
+
+def test_checkpoints_and_run_files_are_fsynced_before_their_rename(tmp_path, monkeypatch):
+    """Resume depends on the checkpoint surviving a crash, not only a kill: its bytes (and the run
+    files') reach the disk before the rename makes them the current version."""
+    import os as _os
+
+    from corl_bench import results as res
+    from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
+
+    events = []
+    real_fsync, real_replace = _os.fsync, _os.replace
+    monkeypatch.setattr(_os, "fsync", lambda fd: (events.append("fsync"), real_fsync(fd))[1])
+    monkeypatch.setattr(_os, "replace", lambda a, b: (events.append("replace"), real_replace(a, b))[1])
+    path = save_checkpoint(tmp_path / "ck" / "latest.pt", {"step": 3})
+    assert load_checkpoint(path) == {"step": 3}
+    assert events[:2] == ["fsync", "replace"]
+    events.clear()
+    res.write_summary(tmp_path / "run", {"wall_time_s": 1.0})
+    assert events[:2] == ["fsync", "replace"]
+    assert not [p for p in tmp_path.rglob("*.tmp*")]  # no temporaries left

@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from corl_bench.fsutil import atomic_path
+
 _ND = "__ndarray__"
 
 
@@ -40,16 +42,11 @@ def from_storable(obj: Any) -> Any:
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Write `payload` atomically (temporary file, then rename)."""
+    """Write `payload` atomically and durably (temporary file, fsync, rename, fsync of the folder):
+    resume depends on it surviving a crash or a power cut, not only a kill."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         torch.save(to_storable(payload), tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

@@ -32,6 +32,7 @@ import torch
 from corl_bench import results
 from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
+from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
 from corl_bench.harness.evaluation import BatchedEvaluator
 from corl_bench.machine import cpu_model
@@ -314,12 +315,10 @@ class Run:
         path = save_checkpoint(self.dir / "checkpoints" / "latest.pt", payload)
         if tag.startswith("task"):
             save_checkpoint(self.dir / "checkpoints" / f"{tag}.pt", payload)
-        marker = self.dir / "checkpoints" / "latest.json"
-        tmp = marker.with_name(f".{marker.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(
+        # a reader (or a kill) never sees half of it
+        atomic_write_text(self.dir / "checkpoints" / "latest.json", json.dumps(
             {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
              "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n}))
-        os.replace(tmp, marker)  # a reader (or a kill) never sees half of it
         return path
 
     # ------------------------------------------------------------------ main
