@@ -16,12 +16,13 @@ import functools
 import math
 import warnings
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 
-from corl_bench.tasks import TaskSpec
+if TYPE_CHECKING:  # types only: tasks imports envs (lazily, to make envs), not the reverse
+    from corl_bench.tasks import TaskSpec
 
 
 def episode_seed(base_seed: int, episode: int) -> int:

@@ -306,7 +306,7 @@ def _load_scripted(out_dir: Path) -> dict[str, Any] | None:
 
 def streams_of(task: str, quality: str) -> list[str]:
     """Named streams that use this dataset (the task at the stream's quality)."""
-    from corl_bench.streams import NAMED_STREAMS
+    from corl_bench.stream_defs import NAMED_STREAMS
 
     return [name for name, (tasks, q, _s, _d) in NAMED_STREAMS.items() if task in tasks and q == quality]
 
