@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import types
 import warnings
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
@@ -71,6 +72,26 @@ class _SeededEpisodes(gym.Env):
         return s
 
 
+def touching_object_fast(env: Any, object_geom_id: int) -> bool:
+    """Meta-World's `SawyerXYZEnv.touching_object` with the contact filter done on MuJoCo's contact
+    arrays instead of a Python loop over every contact (a quarter of a step's time). The forces of
+    the matching contacts are summed in the same order with the same arithmetic, so the answer is
+    identical, and so are the rewards and datasets (tested against the original on rollouts)."""
+    data = env.data
+    contacts = data.contact
+    g1, g2 = np.asarray(contacts.geom1), np.asarray(contacts.geom2)
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    efc_address, efc_force = contacts.efc_address, data.efc_force
+
+    def force(pad: int) -> Any:
+        total: Any = 0  # sum() of Meta-World: an int 0 plus each contact's force, in contact order
+        for k in np.flatnonzero(on_object & ((g1 == pad) | (g2 == pad))):
+            total = total + efc_force[efc_address[k]]
+        return total
+
+    return 0 < force(data.geom("leftpad_geom").id) and 0 < force(data.geom("rightpad_geom").id)
+
+
 class MetaWorldEnv(_SeededEpisodes):
     """A Meta-World v3 task with a fixed goal per episode, observable goal, 200-step limit."""
 
@@ -82,6 +103,7 @@ class MetaWorldEnv(_SeededEpisodes):
             self._env = self._mt1.train_classes[name]()
             self._env.set_task(self._mt1.train_tasks[0])
         self._env._partially_observable = False
+        self._env.touching_object = types.MethodType(touching_object_fast, self._env)  # same answer, faster
         self._env.max_path_length = self.max_episode_steps + 1  # we truncate ourselves, before MW does
         self.action_space = gym.spaces.Box(-1.0, 1.0, (task.act_dim,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)

@@ -132,3 +132,42 @@ def test_locomotion_reward_matches_direction():
     expect = (info["x_velocity"] * math.cos(g) + info["y_velocity"] * math.sin(g) + info["reward_survive"]
               + info["reward_ctrl"] + info["reward_contact"])
     assert np.isclose(r, expect)
+
+
+@pytest.mark.parametrize("name", ["pick-place-v3", "push-back-v3", "shelf-place-v3", "stick-pull-v3", "push-wall-v3"])
+def test_fast_contact_check_equals_metaworlds_own(name):
+    """The vectorized `touching_object` gives Meta-World's answer at every step of a scripted
+    episode that grasps, and the episode (observations, rewards, success) is bit-identical with
+    Meta-World's own loop over contacts."""
+    from corl_bench.collect.policies import PolicySpec, make_policy
+    from corl_bench.envs import touching_object_fast
+
+    task = corl_bench.get_task(name)
+
+    def rollout(fast: bool):
+        env = task.make_env(seed=3)
+        mw = env.unwrapped_metaworld
+        if not fast:
+            del mw.touching_object  # back to the class's method
+        policy = make_policy(PolicySpec("scripted", task.name), -np.ones(task.act_dim), np.ones(task.act_dim))
+        policy.reset(np.random.default_rng(0))
+        obs, _ = env.reset(seed=11)
+        rows, agree, touched = [obs], [], 0
+        for _ in range(task.max_episode_steps):
+            gid = mw._get_id_main_object() if hasattr(mw, "_get_id_main_object") else None
+            if gid is not None:
+                slow = type(mw).touching_object(mw, gid)
+                agree.append(slow == touching_object_fast(mw, gid))
+                touched += bool(slow)
+            obs, r, term, trunc, info = env.step(policy.act(obs))
+            rows.append(np.concatenate([obs, [r, info["success"]]]))
+            if term or trunc:
+                break
+        env.close()
+        return np.concatenate(rows[1:]), agree, touched
+
+    fast_rows, agree, touched = rollout(True)
+    slow_rows, _, _ = rollout(False)
+    assert agree and all(agree)
+    assert touched > 0, "the episode never touched the object: the check was not exercised"
+    np.testing.assert_array_equal(fast_rows, slow_rows)
