@@ -258,7 +258,7 @@ class CoD(Algorithm):
                                                config.action_weight).to(self.dev)
 
         self._transition_dim = transition_dim
-        self._autocast: dict[str, dict[str, bool]] = {}  # precision setting -> its choice, made once
+        self._autocast: dict[tuple[str, str], dict[str, bool]] = {}  # (precision, shapes key) -> choice
         self.autocast  # noqa: B018 -- choose (and for 'auto' measure) now, not in the first update
 
         self.conditions = np.asarray(info.conditions, np.float32)
@@ -295,11 +295,11 @@ class CoD(Algorithm):
         """{'train': bool, 'sample': bool} under the current `config.precision`: 'fp32'/'bf16' force
         it either way, 'auto' the machine's measured choice. Chosen on first use per setting, so a
         planner built at one precision can be evaluated at another, 'auto' included."""
-        p = self.config.precision
-        if p not in self._autocast:
-            self._autocast[p] = precision.choose(p, self.dev, self._autocast_key(self._transition_dim),
-                                                 lambda: self._probe_autocast(self._transition_dim))
-        return self._autocast[p]
+        p, key = self.config.precision, self._autocast_key(self._transition_dim)
+        if (p, key) not in self._autocast:  # the key holds the shapes the choice was measured for
+            self._autocast[(p, key)] = precision.choose(p, self.dev, key,
+                                                        lambda: self._probe_autocast(self._transition_dim))
+        return self._autocast[(p, key)]
 
     def _bf16(self, phase: str) -> bool:
         """bf16 autocast for `phase` under the current config (see `autocast`)."""

@@ -353,8 +353,9 @@ def compute_all(
     `curves` (mapping of columns step/train_task/eval_task/value) adds Continual World's
     `cw_performance`, `cw_forgetting` (last `CW_LAST` logged evaluations) and per-task `cw_auc`,
     `cw_forgetting`; `reference_aucs` (AUC^b per position from single-task runs, NaN where none)
-    adds per-task `cw_ft`, their mean over the positions where it is defined as `cw_ft`, and
-    that count as `cw_ft_tasks` (success or normalized streams only).
+    adds per-task `cw_ft`, their mean as `cw_ft` over the positions whose reference is below 1.0
+    (FT_i is 0/0 at a perfect reference; a missing reference or curve keeps the mean NaN), and that
+    count as `cw_ft_tasks` (success or normalized streams only).
     """
     if metric_kind not in METRIC_KINDS:
         raise ValueError(f"metric_kind must be one of {METRIC_KINDS}; got {metric_kind!r}")
@@ -408,11 +409,13 @@ def compute_all(
             ref = np.broadcast_to(np.asarray(reference_aucs, dtype=np.float64), (I,))
             ref = (ref - shift) * scale
             ft = np.asarray(cw_forward_transfer(aucs, ref))
-            defined = np.isfinite(ft)
             # With one evaluation per task a reference often ends at exactly 1.0, where FT_i is
-            # undefined: average the defined positions and say how many there were.
-            out["cw_ft"] = float(np.mean(ft[defined])) if defined.any() else float("nan")
-            out["cw_ft_tasks"] = int(defined.sum())
+            # 0/0: leave those positions out and say how many remain. A missing reference or a
+            # position without curves still makes the mean NaN: that is missing data, not 0/0.
+            perfect = np.isfinite(ref) & (ref >= 1.0)
+            kept = ft[~perfect]
+            out["cw_ft"] = float(np.mean(kept)) if kept.size else float("nan")
+            out["cw_ft_tasks"] = int(kept.size)
             per["cw_ft"] = ft.tolist()
     out["per_task"] = per
     out["matrix"] = raw.tolist()

@@ -873,7 +873,7 @@ CW_COLUMNS = [("cw_performance", "CW P"), ("cw_forgetting", "CW F")]
 RETURN_COLUMNS = [("mean_return", "mean return")]
 NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
 CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
-               "cw_performance", "cw_forgetting", "cw_ft", "wall_time_s"]
+               "cw_performance", "cw_forgetting", "cw_ft", "cw_ft_tasks", "wall_time_s"]
 
 
 def _aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int) -> dict[str, M.Aggregate]:
@@ -946,6 +946,8 @@ def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
                      if isinstance(d.get("cw_ft_tasks"), int)})
     if not counts or counts == [n_tasks]:
         return ""
+    if counts == [0]:
+        return f" CW FT is undefined: every reference run of the {n_tasks} tasks ends at 1.0."
     k = "/".join(str(c) for c in counts)
     return (f" CW FT averages the {k} of {n_tasks} tasks whose reference run ends below 1.0"
             " (undefined where the reference is already perfect).")

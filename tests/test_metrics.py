@@ -172,6 +172,10 @@ def test_cw_forward_transfer_hand():
     none = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
                          curves=_two_task_curves(), reference_aucs=[1.0, 1.0])
     assert math.isnan(none["cw_ft"]) and none["cw_ft_tasks"] == 0
+    # a missing reference is missing data, not 0/0: the mean stays undefined
+    missing = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
+                            curves=_two_task_curves(), reference_aucs=[0.2, float("nan")])
+    assert math.isnan(missing["cw_ft"]) and missing["cw_ft_tasks"] == 2
     # the paper's FT of the same run is a different number under a different name:
     # AUC = [(0 + 1)/2, (0.1 + 1)/2] = [0.5, 0.55] -> FT = [0, 0.1], mean 0.05
     assert out["ft"] == pytest.approx(0.05)

@@ -556,11 +556,15 @@ def test_docs_leaderboard_folder_is_what_corl_report_makes_from_results(tmp_path
         pytest.skip("no results/ in this checkout")
     assert folder.is_dir(), "docs/leaderboard/ is missing: run corl-report results/ --out docs/leaderboard/"
     monkeypatch.chdir(REPO)
-    assert res.main(["results/", "--out", str(tmp_path / "lb"), "--no-plots"]) == 0
+    fresh = tmp_path / "lb"
+    assert res.main(["results/", "--out", str(fresh)]) == 0
     capsys.readouterr()
-    for name in ("leaderboard.md", "leaderboard.csv"):
-        assert (folder / name).read_text() == (tmp_path / "lb" / name).read_text(), (
-            f"docs/leaderboard/{name} is stale: run corl-report results/ --out docs/leaderboard/")
+    hint = "run: rm -r docs/leaderboard && corl-report results/ --out docs/leaderboard/"
+    assert sorted(p.name for p in folder.iterdir()) == sorted(p.name for p in fresh.iterdir()), \
+        f"docs/leaderboard/ holds other files than corl-report writes now; {hint}"
+    for p in sorted(fresh.iterdir()):
+        if p.suffix != ".png":  # the tables and exports byte for byte (plots differ by renderer)
+            assert (folder / p.name).read_text() == p.read_text(), f"docs/leaderboard/{p.name} is stale; {hint}"
 
 
 # ----------------------------------------------------------------------------- paper-ready output

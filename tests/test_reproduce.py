@@ -60,11 +60,47 @@ def test_reproduce_refuses_unknown_cards_with_suggestions(carded, tmp_path, caps
     assert "give the cards directory with --cards" in capsys.readouterr().err
 
 
+def test_reproduce_refuses_a_command_corl_collect_does_not_accept(carded, tmp_path, capsys):
+    root, cards = carded
+    edited = tmp_path / "cards"
+    edited.mkdir()
+    manifest = json.loads((cards / "manifest.json").read_text())
+    manifest["datasets"]["reach-v3/expert"]["command"] += " --bogus-flag 1"
+    (edited / "manifest.json").write_text(json.dumps(manifest))
+    assert data_main(["reproduce", "reach-v3", "expert", "--cards", str(edited), "--root", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert "corl-collect does not accept the card's command" in err and "--bogus-flag" in err
+
+
+def test_first_difference_sees_bytes_as_the_checksum_does(carded):
+    """-0.0 and 0.0 hash differently and are named; a NaN equal to itself is not a difference."""
+    import numpy as np
+
+    from corl_bench.data.cache import dataset_path
+    from corl_bench.data.format import first_difference, read_dataset
+
+    root, _ = carded
+    a = read_dataset(dataset_path("reach-v3", "expert", root))
+    b = read_dataset(dataset_path("reach-v3", "expert", root))
+    assert first_difference(a, b) is None
+    a.rewards[0], b.rewards[0] = np.nan, np.nan
+    assert first_difference(a, b) is None
+    a.rewards[5], b.rewards[5] = 0.0, -0.0
+    assert first_difference(a, b) == "rewards first differs at episode 0, step 5 (row 5; 1 of 600 rows differ)"
+
+
 def _committed_entries():
     return read_manifest(CARDS / "manifest.json")["datasets"] if (CARDS / "manifest.json").exists() else {}
 
 
-@pytest.mark.parametrize("key", sorted(_committed_entries()))
+# Cards made before commands recorded the SAC's hyperparameters: their commands cannot rebuild
+# their SAC. They stay marked until they are re-collected (strict: the mark fails once they pass).
+INCOMPLETE_SAC_CARDS = {f"ant-dir-{g}/expert" for g in (10, 15, 19, 25)}
+
+
+@pytest.mark.parametrize("key", [pytest.param(k, marks=pytest.mark.xfail(
+    strict=True, reason="made before commands recorded the SAC hyperparameters")) if k in INCOMPLETE_SAC_CARDS
+    else k for k in sorted(_committed_entries())])
 def test_every_committed_card_records_a_complete_command(key):
     """The recorded command parses as it stands (no flag corl-collect lacks) and names everything
     that decides the bytes: task, quality, episodes, policy, seed, and the medium calibration or
@@ -78,7 +114,7 @@ def test_every_committed_card_records_a_complete_command(key):
     if e["policy"] == "scripted" and e["quality"] == "medium":
         assert "--calibration-episodes" in argv or "--strength" in argv
     if e["policy"] == "sac":
-        assert "--sac-steps" in argv
+        assert "--sac-steps" in argv and "--sac-hp" in argv
     assert len(e["sha256"]) == 64
 
 

@@ -316,14 +316,15 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
     _parse_hp(args.sac_hp)
+    args.sac_task_names = None
     if args.sac_tasks:
         from corl_bench.tasks import get_task
 
         try:
-            group = [get_task(t.strip()).name for t in args.sac_tasks.split(",") if t.strip()]
+            args.sac_task_names = [get_task(t.strip()).name for t in args.sac_tasks.split(",") if t.strip()]
         except KeyError as exc:
             bad(f"--sac-tasks: {exc.args[0] if exc.args else exc}")
-        outside = [t for t in tasks if t not in group]
+        outside = [t for t in tasks if t not in args.sac_task_names]
         if outside:
             bad(f"--sac-tasks must include every collected task; {outside} are not in it")
     if args.launcher == "ray":
@@ -394,8 +395,8 @@ def main(argv: list[str] | None = None) -> int:
                           sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
                 if args.sac_hp:
                     kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
-                if args.sac_tasks:
-                    kw["sac_tasks"] = [get_task(t).name for t in args.sac_tasks.split(",") if t.strip()]
+                if args.sac_task_names:
+                    kw["sac_tasks"] = args.sac_task_names
                 elif args.sac_shared and len(jobs) > 1:
                     kw["sac_tasks"] = [j.task for j in jobs]
             by_chunk: dict[int, list[Job]] = {}

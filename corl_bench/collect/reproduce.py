@@ -10,9 +10,12 @@ the slow part and is not what is checked); without one the command trains it.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import difflib
 import io
+import json
+import logging
 import shlex
 import shutil
 import tempfile
@@ -57,29 +60,46 @@ def card_entry(manifest: str | Path, task: str, quality: str) -> tuple[str, dict
     return key, entries[key]
 
 
-def _command_args(entry: dict[str, Any]) -> list[str]:
+def _command_args(entry: dict[str, Any]) -> tuple[list[str], argparse.Namespace]:
+    """The card's corl-collect arguments, checked by corl-collect's own parser."""
+    from corl_bench.collect.cli import build_parser
+
     cmd = entry.get("command")
     argv = shlex.split(cmd) if isinstance(cmd, str) else []
     if not argv or argv[0] != "corl-collect":
         raise ReproduceError(f"the card records no corl-collect command (got {cmd!r}): it cannot be re-collected")
-    bad = [a for a in argv[1:] if a in ("--out", "--force") or a.startswith("--out=")]
-    if bad:
-        raise ReproduceError(f"the card's command sets {bad}, which reproduce chooses itself")
-    return argv[1:]
+    parser = build_parser()
+    parser.exit_on_error = False
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            args = parser.parse_args(argv[1:])
+    except (argparse.ArgumentError, SystemExit) as exc:
+        raise ReproduceError(f"corl-collect does not accept the card's command {cmd!r}: {exc}") from None
+    if args.out is not None or args.force:
+        raise ReproduceError("the card's command sets --out or --force, which reproduce chooses itself")
+    return argv[1:], args
 
 
-def _reuse_sac(entry: dict[str, Any], argv: list[str], tmp: Path, cache_root: Path) -> str:
-    """Copy the local cache's trained SAC of this card (if any) into the temporary root."""
+def _reuse_sac(entry: dict[str, Any], args: argparse.Namespace, tmp: Path, cache_root: Path) -> str:
+    """Copy the local cache's trained SAC of this card into the temporary root, if it is the one the
+    card records (same tasks, seed, steps and hyperparameters); otherwise say why not."""
     from corl_bench.collect.sac import sac_dir_for
 
     if entry.get("policy") != "sac":
         return ""
-    tasks = [entry["task"]]
-    if "--sac-tasks" in argv:
-        tasks = argv[argv.index("--sac-tasks") + 1].split(",")
+    tasks = [t.strip() for t in args.sac_tasks.split(",")] if args.sac_tasks else [entry["task"]]
     src = sac_dir_for(tasks, cache_root)
-    if not (src / "final.zip").exists():
+    if not (src / "final.zip").exists() or not (src / "train.json").exists():
         return f"no trained SAC in {src}: the command trains it (slow)"
+    try:
+        have = json.loads((src / "train.json").read_text())
+    except (OSError, ValueError):
+        return f"the SAC in {src} has an unreadable train.json: the command trains a new one (slow)"
+    want = entry.get("sac_training") or {}
+    differs = [k for k in ("steps_done", "seed", "hyperparameters") if k in want and have.get(k) != want[k]]
+    if differs:
+        return (f"the SAC in {src} is not the card's (it differs in {', '.join(differs)}): the command trains "
+                "a new one (slow)")
     dst = sac_dir_for(tasks, tmp)
     dst.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("replay_buffer*"))
@@ -95,19 +115,27 @@ def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str 
     from corl_bench.collect import cli as collect_cli
 
     key, entry = card_entry(manifest, task, quality)
-    argv = _command_args(entry)
+    argv, args = _command_args(entry)
     card_sha = str(entry.get("sha256", ""))
     root = datasets_dir(cache_root)
     with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
         tmp = Path(tmp_name)
-        note = _reuse_sac(entry, argv, tmp, root)
+        note = _reuse_sac(entry, args, tmp, root)
         out = io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-            rc = collect_cli.main([*argv, "--out", str(tmp), "--no-progress"])
+        root_log = logging.getLogger()
+        handlers_before = list(root_log.handlers)
+        try:  # corl-collect's output and log go with the result (its logging setup binds to `out`)
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+                rc = collect_cli.main([*argv, "--out", str(tmp), "--no-progress"])
+        except SystemExit as exc:  # an argument corl-collect refused after all
+            rc = exc.code if isinstance(exc.code, int) else 1
+        finally:  # no handler left writing to `out` once it is gone
+            for h in [h for h in root_log.handlers if h not in handlers_before]:
+                root_log.removeHandler(h)
         made = dataset_path(entry["task"], entry["quality"], tmp)
         if rc != 0 or not made.exists():
-            return Reproduction(key, entry["command"], card_sha, None, note=note or f"corl-collect exited {rc}",
-                                log=out.getvalue())
+            failed = f"corl-collect exited {rc}" + (f"; {note}" if note else "")
+            return Reproduction(key, entry["command"], card_sha, None, note=failed, log=out.getvalue())
         new = read_dataset(made, verify=True)
         result = Reproduction(key, entry["command"], card_sha, str(new.metadata["sha256"]), note=note,
                               log=out.getvalue())

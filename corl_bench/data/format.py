@@ -119,6 +119,16 @@ def _canonical_arrays(ds: OfflineDataset) -> tuple[dict[str, np.ndarray], dict[s
     return arrays, episodes
 
 
+def _differing_rows(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Indices of the rows whose bytes differ, as the checksum sees them (NaN equals the same NaN,
+    -0.0 differs from 0.0)."""
+    if len(u) == 0:
+        return np.zeros(0, np.int64)
+    bu = np.ascontiguousarray(u).reshape(len(u), -1).view(np.uint8)
+    bv = np.ascontiguousarray(v).reshape(len(v), -1).view(np.uint8)
+    return np.flatnonzero(np.any(bu != bv, axis=1))
+
+
 def first_difference(a: OfflineDataset, b: OfflineDataset) -> str | None:
     """Where two datasets' checksummed arrays first differ (array, episode, step in it), or None
     when every array is equal: what a sha256 mismatch alone cannot tell."""
@@ -133,7 +143,7 @@ def first_difference(a: OfflineDataset, b: OfflineDataset) -> str | None:
             u, v = xa[k], xb[k]
             if u.dtype != v.dtype or u.shape != v.shape:
                 return f"{name}: {u.dtype}{list(u.shape)} against {v.dtype}{list(v.shape)}"
-            rows = np.flatnonzero(~np.all((u == v).reshape(len(u), -1), axis=1)) if len(u) else []
+            rows = _differing_rows(u, v)
             if len(rows) == 0:
                 continue
             r = int(rows[0])
