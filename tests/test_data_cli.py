@@ -210,6 +210,9 @@ def test_cards_match_the_data(root, tmp_path, capsys):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size < 100_000
     medium = (cards / "push-v3" / "medium.md").read_text()
     assert "perturbation" in medium and "0.6" in medium
+    # each card says what its quality means, in the paper and here
+    assert "**What medium means.** In the paper: behaviour policies taken between the middle and the end" in medium
+    assert "Here: Meta-World's scripted expert policy" in (cards / "reach-v3" / "expert.md").read_text()
     manifest = json.loads((cards / "manifest.json").read_text())
     assert set(manifest["datasets"]) == {"reach-v3/expert", "push-v3/medium"}
     readme = (cards / "README.md").read_text()
@@ -221,6 +224,7 @@ def test_cards_match_the_data(root, tmp_path, capsys):
     assert cells[-2:] == ["-", "5000 / 1.0000"]
     push_row = next(r for r in readme.splitlines() if r.startswith("| [push-v3](push-v3/medium.md) |"))
     assert "scripted + perturbation 0.600" in push_row
+    assert "## What each quality means" in readme and "| random | not part of the paper's benchmark" in readme
 
 
 

@@ -132,6 +132,37 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return str(x)
 
 
+#: What each quality means, as the paper's dataset tables define it and as it is made here
+#: (Meta-World from the scripted experts, locomotion from SAC).
+QUALITY_MEANING: dict[str, dict[str, str]] = {
+    "expert": {
+        "paper": "the final policy of a SAC trained about 1M steps on the task",
+        "metaworld": "Meta-World's scripted expert policy for the task, unperturbed (actions clipped to the box)",
+        "locomotion": "the final SAC policy, its mean action (deterministic)",
+    },
+    "medium": {
+        "paper": "behaviour policies taken between the middle and the end of SAC training (mixed quality: "
+                 "CW4's mean success 0.32-0.94)",
+        "metaworld": "the scripted expert with a per-episode random-action rate, its strength calibrated so the "
+                     "mean success falls in 0.3-0.8 (target 0.55): a mix of clean, clumsy and failed episodes",
+        "locomotion": "SAC checkpoints from the second half of training, one drawn per episode, sampling "
+                      "their own Gaussian actions",
+    },
+    "random": {
+        "paper": "not part of the paper's benchmark (its tables have expert and medium data)",
+        "metaworld": "uniform random actions in the action box",
+        "locomotion": "uniform random actions in the action box",
+    },
+}
+
+
+def quality_meaning(quality: str, suite: str | None) -> tuple[str, str]:
+    """(the paper's meaning, this project's) of a quality for a suite."""
+    m = QUALITY_MEANING.get(quality, {})
+    ours = m.get("metaworld" if suite == "metaworld" else "locomotion", "not defined")
+    return m.get("paper", "not defined"), ours
+
+
 def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str:
     """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`)."""
     from huggingface_hub import DatasetCardData
@@ -160,6 +191,8 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
              f"{summary['episodes']} episodes, {summary['transitions']} transitions of at most "
              f"{meta.get('episode_steps', 200)} steps. Collected by `corl-collect`; "
              f"metric `{meta.get('metric', 'success')}`.", "",
+             f"**What {quality} means.** In the paper: {quality_meaning(quality, summary['suite'])[0]}. "
+             f"Here: {quality_meaning(quality, summary['suite'])[1]}.", "",
              "## Statistics", "", "| | value |", "|---|---|",
              f"| episodes | {summary['episodes']} |", f"| transitions | {summary['transitions']} |",
              f"| observation dim | {summary['obs_dim']} |", f"| action dim | {summary['act_dim']} |"]
@@ -331,7 +364,11 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
              "behaviour policy, command and checksums; `manifest.json` lists the checksums that `corl-data pull` "
              "verifies. Episode counts here are small (what a 2-core CPU could collect); the commands reproduce "
              "the paper-sized datasets with the default `--episodes`.", "",
-             f"{len(rows)} datasets, {total} transitions.", ""]
+             f"{len(rows)} datasets, {total} transitions.", "",
+             "## What each quality means", "",
+             "| quality | in the paper | here, Meta-World | here, Ant-dir / Cheetah-dir |", "|---|---|---|---|"]
+    lines += [f"| {q} | {m['paper']} | {m['metaworld']} | {m['locomotion']} |" for q, m in QUALITY_MEANING.items()]
+    lines.append("")
     mw = [e for e in rows if e["suite"] == "metaworld"]
     if mw:
         lines += ["## Continual World tasks (Meta-World v3)", "",
