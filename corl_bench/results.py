@@ -53,6 +53,7 @@ import pyarrow.parquet as pq
 
 from corl_bench import metrics as M
 from corl_bench.fsutil import atomic_path
+from corl_bench.jsonutil import json_ready
 from corl_bench.machine import git_revision
 
 CONFIG_FILE = "config.json"
@@ -115,27 +116,8 @@ def _atomic_write(path: Path, write: Any) -> Path:
     return path
 
 
-def _json_ready(obj: Any) -> Any:
-    """Plain JSON values: numpy scalars/arrays to Python, NaN and infinities to None."""
-    if isinstance(obj, Mapping):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_ready(obj.tolist())
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer, int)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def _write_json(path: Path, data: Mapping[str, Any]) -> Path:
-    text = json.dumps(_json_ready(data), indent=2, allow_nan=False) + "\n"
+    text = json.dumps(json_ready(data), indent=2, allow_nan=False) + "\n"
     return _atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.fsutil import atomic_path
+from corl_bench.jsonutil import json_default
 
 FORMAT_VERSION = 1
 FORMAT_NAME = "corl-bench-hdf5"
@@ -172,7 +173,7 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
                  "episodes": ds.num_episodes, "transitions": ds.num_transitions,
                  "obs_dim": ds.obs_dim, "act_dim": ds.act_dim, "sha256": digest})
     meta.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    text = json.dumps(meta, default=_json_default)
+    text = json.dumps(meta, default=json_default)
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for k, v in arrays.items():
@@ -186,16 +187,6 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
             f.attrs["metadata"] = text
             f.attrs[METADATA_CHECKSUM_ATTR] = metadata_checksum(text)
     return digest
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serializable: {type(o)}")
 
 
 def _text(value: Any) -> str:

@@ -36,6 +36,7 @@ import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import read_dataset, write_dataset
+from corl_bench.jsonutil import json_default
 
 METADATA_KEY = "corl_bench_metadata"
 MINARI_MISSING = 'Minari interop needs Minari, which is not installed: pip install "corl-bench[minari]"'
@@ -157,16 +158,8 @@ def export_minari(source: str | os.PathLike | OfflineDataset, dataset_id: str | 
         mds.storage.update_episode_metadata(
             [{"return": float(r), "success": bool(s)} for r, s in zip(ep["return"], ep["success"])],
             range(ds.num_episodes))
-        mds.storage.update_metadata({METADATA_KEY: json.dumps(meta, default=_json_default)})
+        mds.storage.update_metadata({METADATA_KEY: json.dumps(meta, default=json_default)})
         return Path(mds.storage.data_path).parent
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def _open(source: str | os.PathLike, root: str | os.PathLike | None) -> Any:
