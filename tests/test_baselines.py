@@ -14,6 +14,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import stream_info
 
 from corl_bench.algorithms import StreamInfo, get_algorithm, list_algorithms
 from corl_bench.data.dataset import OfflineDataset
@@ -44,9 +45,7 @@ NAMES = _my_names()
 
 
 def make_info(num_tasks: int = 3, low: float = -1.0, high: float = 1.0) -> StreamInfo:
-    return StreamInfo(OBS, ACT, num_tasks, np.eye(num_tasks, dtype=np.float32),
-                      np.full(ACT, low, np.float32), np.full(ACT, high, np.float32),
-                      tuple(f"task{i}" for i in range(num_tasks)))
+    return stream_info(num_tasks, OBS, ACT, low=low, high=high)
 
 
 def make_task_data(k: int, episodes: int = 6, length: int = 50, sign: float | None = None) -> OfflineDataset:

@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import stream_info
 
 from cod.agent import CoD, CoDConfig, NarrowNetworkWarning
 from cod.diffusion import GaussianDiffusion, cosine_betas, ddim_grid
@@ -35,9 +36,7 @@ def make_dataset(n_ep: int = 8, ep_len: int = 24, seed: int = 0, obs_shift: floa
 
 
 def make_info(num_tasks: int = 3, obs_dim: int = OBS, act_dim: int = ACT) -> StreamInfo:
-    conds = np.eye(num_tasks, dtype=np.float32) + 0.5
-    return StreamInfo(obs_dim, act_dim, num_tasks, conds, -np.ones(act_dim, np.float32),
-                      np.ones(act_dim, np.float32), tuple(f"t{i}" for i in range(num_tasks)), "return")
+    return stream_info(num_tasks, obs_dim, act_dim, conditions=np.eye(num_tasks) + 0.5, prefix="t", metric="return")
 
 
 def tiny(**kw) -> CoDConfig:

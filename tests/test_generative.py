@@ -16,6 +16,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import stream_info
 
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
@@ -29,9 +30,7 @@ FAST_GEN = dict(gen_dim=32, gen_dim_mults=(1,), gen_batch_size=64, gen_lr=1e-3, 
 
 
 def make_info(num_tasks: int = 3) -> StreamInfo:
-    return StreamInfo(OBS, ACT, num_tasks, np.eye(num_tasks, dtype=np.float32),
-                      np.full(ACT, -1.0, np.float32), np.full(ACT, 1.0, np.float32),
-                      tuple(f"task{i}" for i in range(num_tasks)))
+    return stream_info(num_tasks, OBS, ACT)
 
 
 def dataset(obs: np.ndarray, act: np.ndarray, length: int, final_obs: np.ndarray | None = None) -> OfflineDataset:

@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import stream_info
 
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
@@ -27,9 +28,7 @@ B_MAT = np.array([[0.5, 0.0], [0.0, 0.5], [0.3, -0.3]])
 
 
 def make_info(num_tasks: int = 2, conditions: np.ndarray | None = None) -> StreamInfo:
-    cond = np.eye(num_tasks, dtype=np.float32) if conditions is None else conditions
-    return StreamInfo(OBS, ACT, num_tasks, cond, np.full(ACT, -1.0, np.float32), np.full(ACT, 1.0, np.float32),
-                      tuple(f"task{i}" for i in range(num_tasks)))
+    return stream_info(num_tasks, OBS, ACT, conditions=conditions)
 
 
 def dataset(obs, act, rewards, length: int) -> OfflineDataset:

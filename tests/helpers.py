@@ -1,0 +1,15 @@
+"""Helpers shared by the learner tests (imported as `helpers`; pytest puts this folder on the path)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from corl_bench.algorithms import StreamInfo
+
+
+def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.ndarray | None = None,
+                low: float = -1.0, high: float = 1.0, prefix: str = "task", metric: str = "success") -> StreamInfo:
+    """A StreamInfo for `num_tasks` made-up tasks: one-hot conditions unless given, a box action space."""
+    cond = np.eye(num_tasks, dtype=np.float32) if conditions is None else np.asarray(conditions, np.float32)
+    return StreamInfo(obs_dim, act_dim, num_tasks, cond, np.full(act_dim, low, np.float32),
+                      np.full(act_dim, high, np.float32), tuple(f"{prefix}{i}" for i in range(num_tasks)), metric)
