@@ -390,6 +390,18 @@ def test_normalize_returns_by_training_data(tmp_path, capsys):
     assert float(cells["mean return"]) == pytest.approx(6.75)
 
 
+def test_published_return_run_normalizes_from_the_datasets_root(tmp_path, monkeypatch):
+    """A published config records dataset paths relative to the datasets root: normalizing finds
+    them in the cache ($CORL_BENCH_HOME/datasets), checked by sha256."""
+    d, _ = _return_run_with_data(tmp_path)
+    res.write_summary(d, {"wall_time_s": 1.0})
+    pub = res.publish_run(d, tmp_path / "results" / "dir")
+    monkeypatch.setenv("CORL_BENCH_HOME", str(tmp_path))  # its datasets root is tmp_path/datasets
+    (tmp_path / "data").rename(tmp_path / "datasets")
+    low, high = res.data_return_range(res.read_run(pub))
+    assert high == pytest.approx([6.0, 7.5])
+
+
 def test_normalize_returns_refuses_other_or_missing_data(tmp_path, capsys):
     from conftest import make_synthetic
 
@@ -501,6 +513,28 @@ def test_publish_run_copies_the_small_files_only(runs, tmp_path):
     res.write_config(partial, _config("gamma", "toy2", 0, TOY))
     with pytest.raises(res.RunFormatError, match="not finished"):
         res.publish_run(partial, tmp_path / "results" / "p")
+
+
+def test_published_config_names_no_place_of_the_machine(runs, tmp_path):
+    """Dataset paths become `<task>/<quality>.hdf5` (relative to the datasets root, beside their
+    sha256), absolute directories in the settings and the command become DIR; the rest is kept."""
+    root, _ = runs
+    src = root / "alpha" / "alpha_toy2_s0"
+    cfg = json.loads((src / res.CONFIG_FILE).read_text())
+    cfg["train_data"] = [{"position": i, "task": t, "quality": "expert", "sha256": "ab" * 32,
+                          "path": f"/home/someone/cache/datasets/{t}/expert.hdf5", "episodes": 50}
+                         for i, t in enumerate(TOY)]
+    cfg["run_config"] = {"out": "/home/someone/runs", "data_root": None}
+    cfg["command"] = "/home/someone/.venv/bin/corl-run --algo alpha --out /home/someone/runs --publish results/"
+    (src / res.CONFIG_FILE).write_text(json.dumps(cfg))
+    dest = res.publish_run(src, tmp_path / "results" / "toy2" / "alpha" / "smoke-seed0")
+    pub = json.loads((dest / res.CONFIG_FILE).read_text())
+    assert [e["path"] for e in pub["train_data"]] == ["hammer-v3/expert.hdf5", "push-v3/expert.hdf5"]
+    assert pub["train_data"][0]["sha256"] == "ab" * 32 and pub["run_config"] == {"out": "DIR", "data_root": None}
+    assert pub["command"] == "corl-run --algo alpha --out DIR --publish results/"
+    assert "/home/someone" not in (dest / res.CONFIG_FILE).read_text()
+    assert {k: v for k, v in pub.items() if k not in ("train_data", "run_config", "command")} == \
+        {k: v for k, v in cfg.items() if k not in ("train_data", "run_config", "command")}
 
 
 # ----------------------------------------------------------------------------- tables in the docs
