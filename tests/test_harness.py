@@ -334,7 +334,7 @@ def test_start_evaluation_after_begin_task_before_first_update(spy, data_root, t
                   ("begin", 1), ("act", (1,), 20), ("update", 21), ("end", 1), ("act", both, 40)]
     r = results.read_run(d)
     assert r.steps_per_task == 20 and r.config["algo_config"]["steps_per_task"] == 20
-    start = results._read_table(d / results.START_FILE, results.START_SCHEMA).to_pylist()
+    start = results.read_table(d / results.START_FILE, results.START_SCHEMA).to_pylist()
     assert [(x["eval_task"], x["step"], x["episodes"]) for x in start] == [(0, 0, 1), (1, 20, 1)]
     assert r.config["kept_data_fraction"] == 0.0
 

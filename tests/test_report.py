@@ -312,7 +312,9 @@ def test_append_replaces_and_failed_write_keeps_old_file(tmp_path, monkeypatch):
         Path(where).write_bytes(b"PAR1 half a file")
         raise OSError("disk full")
 
-    monkeypatch.setattr(res.pq, "write_table", broken)
+    import pyarrow.parquet as pq
+
+    monkeypatch.setattr(pq, "write_table", broken)
     with pytest.raises(OSError, match="disk full"):
         res.write_matrix(d, rows)
     assert (d / res.MATRIX_FILE).read_bytes() == before

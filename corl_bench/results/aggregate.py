@@ -1,0 +1,182 @@
+"""Grouping runs into leaderboard entries (the seeds of one setting), reference AUCs, aggregation."""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from corl_bench import metrics as M
+from corl_bench.results.read import RunResult
+from corl_bench.results.store import CURVES_FILE, RunFormatError
+
+# ----------------------------------------------------------------------------- report
+
+
+
+@dataclass
+class Group:
+    """The seeds of one (algo, stream, preset, budget, evaluation episodes, overrides, training data size)."""
+
+    algo: str
+    stream: str
+    preset: str
+    metric_kind: str
+    tasks: list[str]
+    steps_per_task: int
+    runs: list[RunResult] = field(default_factory=list)
+    label: str = ""  # the algorithm as shown (algo, plus what tells apart its groups on one stream)
+    per_run: list[dict[str, Any]] = field(default_factory=list)  # run_metrics of each run
+    eval_episodes: tuple[int, ...] = ()
+    overrides: tuple[str, ...] = ()
+    qualities: list[str | None] = field(default_factory=list)
+    data_episodes: tuple[int, ...] = ()  # training episodes per position (empty: not recorded)
+
+    @property
+    def seeds(self) -> list[int]:
+        return [r.seed for r in self.runs]
+
+    @property
+    def kept_data_fractions(self) -> list[float | None]:
+        return sorted({r.kept_data_fraction for r in self.runs}, key=lambda v: (v is None, v or 0.0))
+
+
+def warn(msg: str) -> None:
+    print(f"corl-report: warning: {msg}", file=sys.stderr)
+
+
+def _overrides_of(r: RunResult) -> tuple[str, ...]:
+    rc = r.config.get("run_config")
+    ov = rc.get("overrides") if isinstance(rc, Mapping) else None
+    return tuple(sorted(str(o) for o in ov)) if isinstance(ov, (list, tuple)) else ()
+
+
+def _qualities_of(r: RunResult) -> list[str | None]:
+    q = r.config.get("qualities")
+    if isinstance(q, list) and len(q) == r.n_tasks:
+        return [str(v) for v in q]
+    return [None] * r.n_tasks
+
+
+def _data_episodes_of(r: RunResult) -> tuple[int, ...]:
+    """Training episodes per stream position, from config.json's `train_data` (empty when not recorded)."""
+    td = r.config.get("train_data")
+    if not isinstance(td, list) or not td:
+        return ()
+    try:
+        return tuple(int(t["episodes"]) for t in td)
+    except (KeyError, TypeError, ValueError):
+        return ()
+
+
+def group_runs(runs: Sequence[RunResult]) -> list[Group]:
+    """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides,
+    training episodes per task), sorted; tasks must agree within a group. Groups of one algorithm
+    on one stream get labels that say what tells them apart (e.g. `alpha (paper)`, `alpha (500
+    steps)`, `alpha (data 50 ep/task)`)."""
+    groups: dict[tuple[Any, ...], Group] = {}
+    for r in runs:
+        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), _overrides_of(r),
+               _data_episodes_of(r))
+        g = groups.get(key)
+        if g is None:
+            g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
+                                    eval_episodes=tuple(r.eval_episodes), overrides=key[5],
+                                    qualities=_qualities_of(r), data_episodes=key[6])
+        elif r.tasks != g.tasks or r.metric_kind != g.metric_kind:
+            raise RunFormatError(
+                f"runs of {r.algo} on {r.stream} ({r.preset}) disagree on the task list or metric: "
+                f"{g.runs[0].path} vs {r.path}; report them separately"
+            )
+        g.runs.append(r)
+    siblings: dict[tuple[str, str], list[tuple[Any, ...]]] = {}
+    for k in groups:
+        siblings.setdefault((k[0], k[1]), []).append(k)
+    for k, g in groups.items():
+        g.runs.sort(key=lambda r: (r.seed, str(r.path)))
+        others = siblings[(k[0], k[1])]
+        parts = []
+        if len({o[2] for o in others}) > 1:
+            parts.append(g.preset)
+        if len({o[3] for o in others}) > 1:
+            parts.append(f"{g.steps_per_task} steps")
+        if len({o[4] for o in others}) > 1:
+            parts.append(f"{'/'.join(map(str, g.eval_episodes))} episodes")
+        if len({o[5] for o in others}) > 1:
+            parts.append(" ".join(g.overrides) or "defaults")
+        if len({o[6] for o in others}) > 1:
+            eps = sorted(set(g.data_episodes))
+            parts.append(f"data {'/'.join(map(str, eps))} ep/task" if eps else "data not recorded")
+        g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
+        seeds = g.seeds
+        if len(set(seeds)) != len(seeds):
+            warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6]))]
+
+
+RefKey = tuple[str, str | None, int, str]
+
+
+def reference_aucs(ref_runs: Sequence[RunResult]) -> dict[RefKey, float]:
+    """AUC^b of every (task, quality, steps per task, algorithm) with single-task reference runs:
+    the mean over the reference seeds of the curve AUC (Continual World averages over seeds
+    before normalizing). The quality is None where a run does not record it."""
+    per_key: dict[RefKey, list[float]] = {}
+    for r in ref_runs:
+        if r.n_tasks != 1:
+            warn(f"reference {r.path} has {r.n_tasks} tasks, not 1; ignored")
+            continue
+        if r.curves is None or not len(r.curves):
+            warn(f"reference {r.path} has no {CURVES_FILE}; ignored")
+            continue
+        auc = float(M.curve_aucs(r.curves, 1)[0])
+        if math.isfinite(auc):
+            per_key.setdefault((r.tasks[0], _qualities_of(r)[0], r.steps_per_task, r.algo), []).append(auc)
+    return {k: float(np.mean(v)) for k, v in per_key.items()}
+
+
+def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
+    """AUC^b by task name alone (every quality, budget and algorithm pooled); see `reference_aucs`."""
+    pooled: dict[str, list[float]] = {}
+    for (task, *_), auc in reference_aucs(ref_runs).items():
+        pooled.setdefault(task, []).append(auc)
+    return {t: float(np.mean(v)) for t, v in pooled.items()}
+
+
+def group_reference(g: Group, refs: Mapping[RefKey, float]) -> tuple[list[float], set[str]]:
+    """AUC^b per position of `g` and the algorithms it came from: reference runs of the same task,
+    quality (where both record one) and steps per task (Continual World compares curves on the
+    same steps), of `g`'s own algorithm when there are such, else of every algorithm (averaged).
+    NaN where none."""
+    out, used = [], set()
+    for task, q in zip(g.tasks, g.qualities or [None] * len(g.tasks)):
+        cands = {k: v for k, v in refs.items()
+                 if k[0] == task and k[2] == g.steps_per_task and (k[1] == q or k[1] is None or q is None)}
+        own = {k: v for k, v in cands.items() if k[3] == g.algo}
+        pick = own or cands
+        out.append(float(np.mean(list(pick.values()))) if pick else math.nan)
+        used |= {k[3] for k in pick}
+    return out, used
+
+
+#: (key in the metrics dict, column title) of the leaderboard, success streams and return streams.
+SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("forgetting", "F"), ("total_score", "P+FT-F")]
+CW_COLUMNS = [("cw_performance", "CW P"), ("cw_forgetting", "CW F")]
+RETURN_COLUMNS = [("mean_return", "mean return")]
+NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
+CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
+               "cw_performance", "cw_forgetting", "cw_ft", "cw_ft_tasks", "wall_time_s"]
+
+
+def aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int) -> dict[str, M.Aggregate]:
+    out = {}
+    for key in CSV_METRICS:
+        vals = [d.get(key) for d in g.per_run]
+        vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+        if vals:
+            out[key] = M.aggregate(vals, confidence, n_resamples, np.random.default_rng(seed))
+    return out

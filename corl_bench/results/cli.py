@@ -1,0 +1,271 @@
+"""`corl-report`: the command line, the report it builds, and the marked tables of the docs."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import shlex
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from corl_bench import metrics as M
+from corl_bench.results.aggregate import (
+    Group,
+    RefKey,
+    aggregate_group,
+    group_reference,
+    group_runs,
+    reference_aucs,
+    warn,
+)
+from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
+from corl_bench.results.normalize import data_return_range
+from corl_bench.results.plots import plot_curves, plot_matrix
+from corl_bench.results.read import RunResult, read_run, run_metrics
+from corl_bench.results.store import SUMMARY_FILE, RunFormatError, atomic_write
+from corl_bench.results.tables import (
+    leaderboard_csv,
+    leaderboard_latex,
+    leaderboard_markdown,
+    per_task_csv,
+    slug,
+    stream_tables,
+)
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has one (not for flags and options without a default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="corl-report",
+        description=(
+            "Leaderboard and plots from corl-bench run directories. Runs are grouped by "
+            "(algorithm, stream, preset, steps per task, evaluation episodes, overrides, training episodes per "
+            "task): runs of different presets or budgets are never averaged together; each group's "
+            "seeds are aggregated as the mean with a percentile-bootstrap confidence interval (std and CI "
+            "in the CSV). Success streams report P, FT (paper), F and P+FT-F, and Continual World's "
+            "performance, forgetting and (with reference runs) forward transfer; return streams report the "
+            "final mean return."
+        ),
+        epilog=(
+            "A run directory holds config.json and eval_matrix.parquet (curves.parquet and "
+            "start_eval.parquet optional), as written by the harness. Runs below a folder named "
+            f"'{REFERENCE_DIR}' directly inside a given folder are single-task reference runs (corl-run "
+            "--reference puts them there) and serve for CW FT unless --reference is given. Examples: "
+            "corl-report runs/ --out report/ ; corl-report results/ --out docs/leaderboard/ ; "
+            "corl-report --check-docs docs/*.md (tables marked <!-- corl-report: ARGS --> ... "
+            "<!-- /corl-report --> must equal what corl-report ARGS computes)"
+        ),
+        formatter_class=_HelpFormatter,
+    )
+    p.add_argument("runs", nargs="*", metavar="RUN_DIR",
+                   help="run directories, or folders searched recursively for them (by config.json)")
+    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+                   help="write leaderboard.md, leaderboard.csv, leaderboard.tex, per_task.csv and PNG plots here")
+    p.add_argument("--format", choices=["markdown", "csv", "latex"], default="markdown",
+                   help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric) or LaTeX "
+                        "tables (booktabs)")
+    p.add_argument("--reference", metavar="DIR", action="append", default=None,
+                   help="single-task reference runs (or folders of them) for Continual World's forward "
+                        "transfer, matched by task, quality and steps per task; repeatable")
+    p.add_argument("--ft-p0", choices=M.FT_P0, default=None,
+                   help="p_0(start) in the paper's FT: measured, or zero (t-DGR's convention); default: each "
+                        "run's recorded choice (measured when none)")
+    p.add_argument("--decimals", type=int, default=2, help="decimals in the markdown table")
+    p.add_argument("--confidence", type=float, default=0.9, help="bootstrap confidence level")
+    p.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
+    p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap generator")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--normalize-returns", action="store_true",
+                   help="for return-metric streams (Ant-dir, Cheetah-dir), divide each task's returns by the "
+                        "mean episode return of its training dataset (read from the path in config.json, "
+                        "checksum verified) and report P, FT, F and P+FT-F on that scale")
+    p.add_argument("--data-root", metavar="DIR", default=None,
+                   help="with --normalize-returns: look for datasets under DIR/<task>/<quality>.hdf5 instead "
+                        "of the paths the runs recorded")
+    p.add_argument("--check-docs", metavar="MD", nargs="+", default=None,
+                   help="check that the tables marked <!-- corl-report: ARGS --> in these markdown files equal "
+                        "what corl-report computes (paths in ARGS relative to the current directory); "
+                        "exit 1 naming the stale ones")
+    p.add_argument("--update-docs", metavar="MD", nargs="+", default=None,
+                   help="rewrite the marked tables of these markdown files from the runs")
+    return p
+
+
+def _load(paths: Sequence[str | os.PathLike[str]], what: str) -> list[RunResult]:
+    """Complete runs among `paths`; an incomplete or unreadable run is skipped with a one-line warning."""
+    runs = []
+    for d in find_runs(paths):
+        runs += _read_or_warn(d, what)
+    return runs
+
+
+def _read_or_warn(d: Path, what: str) -> list[RunResult]:
+    try:
+        r = read_run(d)
+    except RunFormatError as exc:
+        warn(f"skipping {what} {d}: " + " ".join(str(exc).split()))
+        return []
+    if not r.complete:
+        warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
+              f"{' ...' if len(r.missing_cells) > 6 else ''}")
+        return []
+    return [r]
+
+
+def _wall_time(r: RunResult) -> float | None:
+    """summary.json's wall_time_s; a value that is not a finite number is left out with a warning."""
+    w = r.summary.get("wall_time_s")
+    if w is None:
+        return None
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w):
+        warn(f"{r.path / SUMMARY_FILE}: wall_time_s {w!r} is not a number; this run's wall time is left out")
+        return None
+    return float(w)
+
+
+@dataclass
+class Report:
+    """What `corl-report` computed: the groups with their per-run metrics and aggregates."""
+
+    groups: list[Group]
+    aggs: dict[int, dict[str, M.Aggregate]]
+    show_cw: bool
+
+
+def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
+    """Read, group and aggregate the runs named by parsed `corl-report` arguments (paths relative
+    to `root` when given). RunFormatError / FileNotFoundError when nothing usable is found."""
+    def at(p: str) -> Path:
+        return Path(p) if root is None or Path(p).is_absolute() else root / p
+
+    if not args.runs:
+        raise RunFormatError("no run directories given")
+    run_dirs, auto_refs = split_reference_runs([at(p) for p in args.runs])
+    runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    if not runs:
+        raise RunFormatError(f"no complete runs in {', '.join(args.runs)} (every run was incomplete or unreadable)")
+    groups = group_runs(runs)
+    refs: dict[RefKey, float] = {}
+    if args.reference:
+        refs = reference_aucs(_load([at(p) for p in args.reference], "reference run"))
+        if not refs:
+            raise RunFormatError(f"no usable single-task reference runs in {', '.join(args.reference)}")
+    elif auto_refs:
+        refs = reference_aucs([r for d in auto_refs for r in _read_or_warn(d, "reference run")])
+    for g in groups:
+        ref = None
+        if refs and g.metric_kind == "success":
+            ref, used = group_reference(g, refs)
+            if used - {g.algo}:
+                warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)")
+            missing = sorted({t for t, v in zip(g.tasks, ref) if not math.isfinite(v)})
+            if missing:
+                warn(f"no reference run with {g.steps_per_task} steps per task for {missing}: CW FT of {g.label} "
+                      f"on {g.stream} is undefined")
+        norm = args.normalize_returns and g.metric_kind == "return"
+        g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=args.ft_p0,
+                                 return_range=data_return_range(r, args.data_root) if norm else None)
+                     for r in g.runs]
+        for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
+            d["wall_time_s"] = _wall_time(r)
+    aggs = {i: aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed)
+            for i, g in enumerate(groups)}
+    return Report(groups, aggs, bool(refs))
+
+
+MARKER = re.compile(r"^(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S | re.M)
+_FENCE = re.compile(r"^```.*?^```", re.S | re.M)
+
+
+def _markers(text: str) -> list[re.Match[str]]:
+    """The marked regions of `text`, except those inside fenced code blocks (examples)."""
+    fences = [m.span() for m in _FENCE.finditer(text)]
+    return [m for m in MARKER.finditer(text) if not any(a <= m.start() < b for a, b in fences)]
+
+
+def marked_table(marker_args: str, root: Path | None = None) -> str:
+    """The content `corl-report` puts between `<!-- corl-report: ARGS -->` and `<!-- /corl-report -->`:
+    the per-stream tables of `corl-report ARGS` (paths relative to `root`)."""
+    args = build_parser().parse_args(shlex.split(marker_args))
+    rep = build_report(args, root)
+    tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
+    return "\n".join(tables.values())
+
+
+def update_marked_tables(text: str, root: Path | None = None) -> str:
+    """`text` (markdown) with every marked table regenerated from the runs it names."""
+    out, pos = [], 0
+    for m in _markers(text):
+        out += [text[pos:m.start()], m.group(1), marked_table(m.group("args"), root), m.group(4)]
+        pos = m.end()
+    return "".join(out) + text[pos:]
+
+
+def marked_args(text: str) -> list[str]:
+    """The ARGS of every `<!-- corl-report: ARGS -->` marker in `text`."""
+    return [m.group("args") for m in _markers(text)]
+
+
+def _docs(paths: Sequence[str], update: bool) -> int:
+    stale = []
+    for p in paths:
+        text = Path(p).read_text(encoding="utf-8")
+        new = update_marked_tables(text)
+        if new != text:
+            if update:
+                atomic_write(Path(p), lambda tmp, t=new: Path(tmp).write_text(t, encoding="utf-8"))
+                print(f"updated {p}", file=sys.stderr)
+            else:
+                stale.append(p)
+    for p in stale:
+        print(f"corl-report: {p}: a marked table differs from what corl-report computes "
+              f"(refresh it with: corl-report --update-docs {p})", file=sys.stderr)
+    return 1 if stale else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not 0.0 < args.confidence < 1.0:
+        parser.error("--confidence must be in (0, 1)")
+    try:
+        if args.check_docs or args.update_docs:
+            return _docs(args.update_docs or args.check_docs, update=bool(args.update_docs))
+        if not args.runs:
+            parser.error("give run directories (or --check-docs / --update-docs)")
+        rep = build_report(args)
+    except (RunFormatError, FileNotFoundError) as exc:
+        print(f"corl-report: error: {exc}", file=sys.stderr)
+        return 2
+    groups, aggs = rep.groups, rep.aggs
+    md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
+    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
+    table = leaderboard_csv(groups, aggs)
+    sys.stdout.write({"markdown": md, "csv": table, "latex": tex}[args.format])
+    if args.out is not None:
+        out: Path = args.out
+        out.mkdir(parents=True, exist_ok=True)
+        for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
+                           ("per_task.csv", per_task_csv(groups))):
+            atomic_write(out / name, lambda tmp, t=text: Path(tmp).write_text(t, encoding="utf-8"))
+        if not args.no_plots:
+            for g in groups:
+                stem = slug(g.label, g.stream)
+                if plot_curves(g, out / f"curves_{stem}.png") is None:
+                    warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
+                plot_matrix(g, out / f"matrix_{stem}.png")
+        print(f"\nwrote {out}", file=sys.stderr)
+    return 0

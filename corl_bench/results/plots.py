@@ -1,0 +1,116 @@
+"""Leaderboard plots: learning curves and success matrices (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from corl_bench.results.aggregate import Group
+
+
+def _task_boundaries(g: Group) -> list[float]:
+    """Global steps where training moves to the next position: i * steps_per_task (the format's
+    convention: global step = position * steps_per_task + step within the task)."""
+    return [float(i * g.steps_per_task) for i in range(1, len(g.tasks))]
+
+
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
+
+
+def curves_figure(g: Group) -> Any | None:
+    """The curve figure of `g`: per eval task, the mean over seeds with a marker at every evaluation
+    (open markers, one shape per task, so that overlapping curves stay visible), with more than one
+    seed also each seed as a thin line and a ± std band; dashed lines at task changes. None when no
+    run of the group has curves."""
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    runs = [r for r in g.runs if r.curves is not None and len(r.curves)]
+    if not runs:
+        return None
+    step = np.concatenate([r.curves.step for r in runs])
+    ev = np.concatenate([r.curves.eval_task for r in runs])
+    val = np.concatenate([r.curves.value for r in runs])
+    I = len(g.tasks)
+    fig = Figure(figsize=(min(6 + 0.5 * I, 16), 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    cmap = matplotlib.colormaps["tab10" if I <= 10 else "tab20"]
+    for j in range(I):
+        sel = ev == j
+        if not sel.any():
+            continue
+        s_u, inv = np.unique(step[sel], return_inverse=True)
+        cnt = np.bincount(inv)
+        mean = np.bincount(inv, weights=val[sel]) / cnt
+        var = np.maximum(np.bincount(inv, weights=val[sel] ** 2) / cnt - mean ** 2, 0.0)
+        color = cmap(j % cmap.N)
+        marker = MARKERS[j % len(MARKERS)]
+        if len(runs) > 1:
+            for r in runs:
+                mine = r.curves.eval_task == j
+                order = np.argsort(r.curves.step[mine], kind="stable")
+                ax.plot(r.curves.step[mine][order], r.curves.value[mine][order], color=color, lw=0.6, alpha=0.45,
+                        gid=f"seed-{r.seed}-task-{j}")
+            sd = np.sqrt(var)
+            ax.fill_between(s_u, mean - sd, mean + sd, color=color, alpha=0.12, lw=0)
+        ax.plot(s_u, mean, color=color, lw=1.5, marker=marker, ms=5, mfc="none", mew=1.2, alpha=0.9,
+                label=f"{j}: {g.tasks[j]}", gid=f"mean-task-{j}")
+    for b in _task_boundaries(g):
+        ax.axvline(b, color="0.4", ls="--", lw=0.8)
+    ax.set_xlabel("global training step")
+    ax.set_ylabel("success rate" if g.metric_kind == "success" else "return")
+    if g.metric_kind == "success":
+        ax.set_ylim(-0.03, 1.03)
+    what = f"mean of {len(runs)} seeds (markers), each seed (thin), ± std" if len(runs) > 1 else "one seed"
+    ax.set_title(f"{g.label} on {g.stream}: {what}")
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
+    return fig
+
+
+def plot_curves(g: Group, path: Path) -> Path | None:
+    """`curves_figure(g)` saved as a PNG at `path`; None when no run of the group has curves."""
+    fig = curves_figure(g)
+    if fig is None:
+        return None
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_matrix(g: Group, path: Path) -> Path:
+    """The evaluation matrix, mean over seeds, as an annotated heatmap."""
+    from matplotlib.figure import Figure
+
+    stack = np.stack([r.matrix for r in g.runs])
+    with warnings.catch_warnings():  # an all-NaN "before" cell stays NaN (blank)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        R = np.nanmean(stack, axis=0)
+    I = len(g.tasks)
+    size = max(4.0, 0.55 * I + 2.5)
+    fig = Figure(figsize=(size + 1.5, size), layout="constrained")
+    ax = fig.add_subplot()
+    success = g.metric_kind == "success"
+    masked = np.ma.masked_invalid(R)
+    im = ax.imshow(masked, cmap="viridis", vmin=0.0 if success else None, vmax=1.0 if success else None,
+                   aspect="auto")
+    fig.colorbar(im, ax=ax, label="success rate" if success else "return")
+    lo, hi = (0.0, 1.0) if success else (float(np.nanmin(R)), float(np.nanmax(R)))
+    fs = 9 if I <= 10 else 6
+    for r in range(I + 1):
+        for c in range(I):
+            v = R[r, c]
+            if not np.isfinite(v):
+                continue
+            frac = (v - lo) / (hi - lo) if hi > lo else 0.5
+            ax.text(c, r, f"{v:.2f}" if success else f"{v:.0f}", ha="center", va="center", fontsize=fs,
+                    color="black" if frac > 0.6 else "white")
+    ax.set_xticks(range(I), [f"{j}: {t}" for j, t in enumerate(g.tasks)], rotation=60, ha="right",
+                  fontsize=fs)
+    ax.set_yticks(range(I + 1), ["before"] + [f"after {k}" for k in range(I)], fontsize=fs)
+    ax.set_xlabel("evaluated task (stream position)")
+    ax.set_ylabel("after training position")
+    ax.set_title(f"{g.label} on {g.stream}: evaluation matrix, mean over {len(g.runs)} seed(s)")
+    fig.savefig(path, dpi=110)
+    return path

@@ -1,0 +1,245 @@
+"""Reading a run directory back: `read_run`, its curves and metrics."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from corl_bench import metrics as M
+from corl_bench.results.store import (
+    CONFIG_FILE,
+    CURVES_FILE,
+    CURVES_SCHEMA,
+    MATRIX_FILE,
+    MATRIX_KEY,
+    MATRIX_SCHEMA,
+    METRICS_FILE,
+    START_FILE,
+    START_KEY,
+    START_SCHEMA,
+    SUMMARY_FILE,
+    RunFormatError,
+    check_against_config,
+    check_keys_unique,
+    read_json,
+    read_table,
+    validate_config,
+    write_json,
+)
+
+# ----------------------------------------------------------------------------- readers
+
+@dataclass(frozen=True)
+class Curves:
+    """The curves table as numpy columns; indexable by column name like a mapping."""
+
+    step: np.ndarray
+    train_task: np.ndarray
+    eval_task: np.ndarray
+    task_name: np.ndarray
+    value: np.ndarray
+
+    COLUMNS = tuple(CURVES_SCHEMA.names)
+
+    @classmethod
+    def from_table(cls, table: pa.Table) -> Curves:
+        return cls(**{n: np.asarray(table.column(n).to_numpy(zero_copy_only=False)) for n in cls.COLUMNS})
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self.COLUMNS:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def keys(self) -> tuple[str, ...]:
+        return self.COLUMNS
+
+    def __len__(self) -> int:
+        return int(self.step.shape[0])
+
+    def to_pandas(self) -> Any:
+        """A pandas DataFrame (needs pandas, which corl-bench does not require)."""
+        import pandas as pd
+
+        return pd.DataFrame({n: getattr(self, n) for n in self.COLUMNS})
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """One run directory, read: config, the (I + 1, I) matrix, curves, summary, metrics."""
+
+    path: Path
+    config: dict[str, Any]
+    matrix: np.ndarray  # (I + 1, I), NaN where no evaluation was recorded
+    matrix_table: dict[str, np.ndarray]  # the long table, numpy columns (steps, episodes, ...)
+    curves: Curves | None
+    summary: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] | None = None  # metrics.json as written, if present
+    start: np.ndarray | None = None  # (I,) p_i(start) from start_eval.parquet, NaN where missing; None without it
+
+    @property
+    def algo(self) -> str:
+        return str(self.config["algo"])
+
+    @property
+    def stream(self) -> str:
+        return str(self.config["stream"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    @property
+    def preset(self) -> str:
+        return str(self.config["preset"])
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.config["tasks"])
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.config["tasks"])
+
+    @property
+    def metric_kind(self) -> str:
+        return str(self.config["metric"])
+
+    @property
+    def missing_cells(self) -> list[tuple[int, int]]:
+        """(after_task, eval_task) cells needed by the metrics (after_task >= 0) not recorded."""
+        return [(int(r) - 1, int(c)) for r, c in np.argwhere(np.isnan(self.matrix[1:])) + (1, 0)]
+
+    @property
+    def complete(self) -> bool:
+        """Every evaluation after every task is recorded (the "before" row is optional)."""
+        return not self.missing_cells
+
+    @property
+    def steps_per_task(self) -> int:
+        return int(self.config["steps_per_task"])
+
+    @property
+    def eval_episodes(self) -> list[int]:
+        """The distinct numbers of evaluation episodes per task in the matrix (one value normally)."""
+        return sorted({int(e) for e in self.matrix_table["episodes"].tolist()})
+
+    @property
+    def kept_data_fraction(self) -> float | None:
+        """The fraction of each finished task's episodes the algorithm kept (None when not recorded)."""
+        v = self.config.get("kept_data_fraction")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    @property
+    def ft_p0(self) -> str:
+        """The run's p_0(start) convention for the paper's FT ("measured" when not recorded)."""
+        v = self.config.get("ft_p0")
+        return v if v in M.FT_P0 else "measured"
+
+
+def read_config(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """``run_dir/config.json``, validated."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise RunFormatError(
+            f"{run_dir} is not a run directory: it has no {CONFIG_FILE} (a run directory holds "
+            f"{CONFIG_FILE} and {MATRIX_FILE}, written by the harness / corl-run)"
+        )
+    cfg = read_json(path)
+    try:
+        validate_config(cfg)
+    except RunFormatError as exc:
+        raise RunFormatError(f"{path}: {exc}") from None
+    return cfg
+
+
+def matrix_from_table(table: Mapping[str, Any], n_tasks: int) -> np.ndarray:
+    """The (I + 1, I) matrix from the long table's columns; NaN where a cell has no row."""
+    R = np.full((n_tasks + 1, n_tasks), np.nan)
+    after = np.asarray(table["after_task"], dtype=np.int64)
+    ev = np.asarray(table["eval_task"], dtype=np.int64)
+    R[after + 1, ev] = np.asarray(table["value"], dtype=np.float64)
+    return R
+
+
+def read_run(run_dir: str | os.PathLike[str]) -> RunResult:
+    """Read a run directory. A missing eval_matrix.parquet gives an all-NaN matrix
+    (`complete` False); a malformed file raises RunFormatError naming it."""
+    run_dir = Path(run_dir)
+    config = read_config(run_dir)
+    I = len(config["tasks"])
+    mpath = run_dir / MATRIX_FILE
+    mtable = read_table(mpath, MATRIX_SCHEMA) if mpath.exists() else MATRIX_SCHEMA.empty_table()
+    check_keys_unique(mtable, MATRIX_KEY, str(mpath))
+    check_against_config(mtable, config, str(mpath), ("after_task", "eval_task"))
+    cols = {n: np.asarray(mtable.column(n).to_numpy(zero_copy_only=False)) for n in MATRIX_SCHEMA.names}
+    curves = None
+    cpath = run_dir / CURVES_FILE
+    if cpath.exists():
+        ctable = read_table(cpath, CURVES_SCHEMA)
+        check_against_config(ctable, config, str(cpath), ("train_task", "eval_task"))
+        curves = Curves.from_table(ctable)
+    start = None
+    spath = run_dir / START_FILE
+    if spath.exists():
+        stable = read_table(spath, START_SCHEMA)
+        check_keys_unique(stable, START_KEY, str(spath))
+        check_against_config(stable, config, str(spath), ("eval_task",))
+        start = np.full(I, np.nan)
+        start[np.asarray(stable.column("eval_task").to_numpy(), dtype=np.int64)] = \
+            np.asarray(stable.column("value").to_numpy(), dtype=np.float64)
+    summary = read_json(run_dir / SUMMARY_FILE) if (run_dir / SUMMARY_FILE).exists() else {}
+    metrics = read_json(run_dir / METRICS_FILE) if (run_dir / METRICS_FILE).exists() else None
+    return RunResult(run_dir, config, matrix_from_table(cols, I), cols, curves, summary, metrics, start)
+
+
+def run_metrics(
+    run: RunResult,
+    *,
+    reference_aucs: Sequence[float] | None = None,
+    return_range: tuple[Any, Any] | None = None,
+    ft_p0: str | None = None,
+) -> dict[str, Any]:
+    """`compute_all` of a complete run, with algo/stream/seed/preset/tasks for context.
+
+    The paper's FT uses the run's p_i(start) (start_eval.parquet; a run without it falls back to
+    the matrix's R[i, i]) and `ft_p0`, by default the convention recorded in the run's config."""
+    if not run.complete:
+        raise RunFormatError(
+            f"{run.path}: incomplete evaluation matrix, missing (after_task, eval_task) cells "
+            f"{run.missing_cells[:10]}{' ...' if len(run.missing_cells) > 10 else ''}"
+        )
+    out = {
+        "algo": run.algo, "stream": run.stream, "seed": run.seed, "preset": run.preset,
+        "tasks": run.tasks,
+    }
+    curves = run.curves if run.curves is not None and len(run.curves) else None
+    out.update(M.compute_all(run.matrix, run.metric_kind, start=run.start, ft_p0=ft_p0 or run.ft_p0,
+                             curves=curves, reference_aucs=reference_aucs if curves is not None else None,
+                             return_range=return_range))
+    return out
+
+
+def write_metrics(
+    run_dir: str | os.PathLike[str],
+    *,
+    reference_aucs: Sequence[float] | None = None,
+    return_range: tuple[Any, Any] | None = None,
+    ft_p0: str | None = None,
+) -> dict[str, Any]:
+    """Compute `compute_all` of the run and write ``run_dir/metrics.json``; returns the dict.
+
+    Raises RunFormatError when the matrix is incomplete (rows after_task 0..I-1 are all needed).
+    `reference_aucs` (AUC^b per stream position) adds Continual World's `cw_ft`; `return_range`
+    normalizes a return-metric run; `ft_p0` (default: the run's config, else "measured") is the
+    p_0(start) convention of the paper's FT (see `metrics.compute_all`).
+    """
+    run = read_run(run_dir)
+    out = run_metrics(run, reference_aucs=reference_aucs, return_range=return_range, ft_p0=ft_p0)
+    write_json(run.path / METRICS_FILE, out)
+    return out

@@ -1,0 +1,285 @@
+"""Leaderboard tables: cells, per-stream tables, markdown, LaTeX and CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from corl_bench import metrics as M
+from corl_bench.results.aggregate import (
+    CSV_METRICS,
+    CW_COLUMNS,
+    NORMALIZED_RETURN_COLUMNS,
+    RETURN_COLUMNS,
+    SUCCESS_COLUMNS,
+    Group,
+)
+
+
+def _fmt(x: float, decimals: int) -> str:
+    s = f"{x:.{decimals}f}"
+    return s[1:] if re.fullmatch(r"-0\.?0*", s) else s
+
+
+def format_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
+    """'mean [CI low, CI high]' (the bootstrap CI of the mean over seeds; the mean alone for one
+    seed; an em dash when undefined)."""
+    if agg is None:
+        return "—"
+    if n_seeds < 2:
+        return _fmt(agg.mean, decimals)
+    return f"{_fmt(agg.mean, decimals)} [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]"
+
+
+def _fraction_cell(values: Sequence[float | None]) -> str:
+    def pct(v: float | None) -> str:
+        return "—" if v is None else f"{100 * v:.3g}%"
+    return " / ".join(pct(v) for v in values) if values else "—"
+
+
+def _normalized(g: Group) -> bool:
+    return bool(g.per_run) and all(d.get("normalized") for d in g.per_run)
+
+
+def _primary(g: Group) -> str:
+    return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
+
+
+def _legend(confidence: float, show_cw: bool) -> str:
+    return (
+        f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]; one seed: "
+        "the mean. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
+        "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
+        "joint learners). P: final average performance; FT: forward transfer (paper definition, "
+        "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
+        "update); F: forgetting; P+FT-F: total score. CW P / CW F: Continual World's performance and "
+        "forgetting (means of the last 5 logged evaluations)."
+        + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else "")
+        + " Wall: minutes per run (summary.json). Return-metric streams report the final mean return, "
+        "or with --normalize-returns P/FT/F on returns divided by the mean episode return of each task's "
+        "training data."
+    )
+
+
+def _ft_note(members: Sequence[Group]) -> str:
+    conv = sorted({d.get("ft_p0", "measured") for g in members for d in g.per_run} - {None})
+    if conv == ["zero"]:
+        return "FT with p_0(start) := 0 (t-DGR's convention)."
+    if conv == ["measured"] or not conv:
+        return "FT with p_0(start) measured."
+    return "FT: runs mix the p_0(start) conventions " + " and ".join(conv) + "."
+
+
+def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
+    """Where CW FT is undefined for some tasks (a reference run that ends at 1.0), how many it averages."""
+    counts = sorted({d["cw_ft_tasks"] for g in members for d in g.per_run
+                     if isinstance(d.get("cw_ft_tasks"), int)})
+    if not counts or counts == [n_tasks]:
+        return ""
+    if counts == [0]:
+        return f" CW FT is undefined: every reference run of the {n_tasks} tasks ends at 1.0."
+    k = "/".join(str(c) for c in counts)
+    return (f" CW FT averages the {k} of {n_tasks} tasks whose reference run ends below 1.0"
+            " (undefined where the reference is already perfect).")
+
+
+def _machine_note(members: Sequence[Group]) -> str:
+    """'Machine: <CPU> (<n> CPUs[, GPU])' from the runs' config.json (several: joined by '; ')."""
+    seen: dict[str, None] = {}
+    for g in members:
+        for r in g.runs:
+            m = r.config.get("machine")
+            if isinstance(m, Mapping) and m.get("cpu"):
+                desc = f"{m['cpu']} ({m.get('cpus', '?')} CPUs" + (f", {m['gpu']}" if m.get("gpu") else "") + ")"
+                seen[desc] = None
+    if not seen:
+        return ""
+    return (" Machine: " if len(seen) == 1 else " Machines: ") + "; ".join(seen) + "."
+
+
+@dataclass
+class StreamTable:
+    """One stream's leaderboard table, before it is rendered (markdown or LaTeX)."""
+
+    stream: str
+    what: str  # "success", "return", or the normalized-return phrase
+    n_tasks: int
+    notes: str  # FT convention and machine
+    columns: list[tuple[str, str]]  # (metrics key, title)
+    members: list[int]  # group indices, best first
+
+
+def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
+                       show_cw: bool = False) -> list[StreamTable]:
+    """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric."""
+    out = []
+    for s in sorted({g.stream for g in groups}):
+        members = [i for i, g in enumerate(groups) if g.stream == s]
+        kind = groups[members[0]].metric_kind
+        normalized = kind == "return" and all(_normalized(groups[i]) for i in members)
+        cols = list(NORMALIZED_RETURN_COLUMNS if normalized else
+                    RETURN_COLUMNS if kind == "return" else SUCCESS_COLUMNS)
+        if kind == "success" or normalized:
+            if any(k in aggs[i] for i in members for k, _ in CW_COLUMNS):
+                cols += CW_COLUMNS
+            if show_cw and kind == "success":
+                cols.append(("cw_ft", "CW FT"))
+        members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
+                                      if _primary(groups[i]) in aggs[i] else -math.inf), groups[i].label))
+        what = "return normalized by the training data's mean return" if normalized else kind
+        mem = [groups[i] for i in members]
+        cw_note = _cw_ft_note(mem, len(mem[0].tasks)) if ("cw_ft", "CW FT") in cols else ""
+        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{_machine_note(mem)}",
+                               cols, members))
+    return out
+
+
+def _protocol_cells(g: Group) -> list[str]:
+    return [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
+            _fraction_cell(g.kept_data_fractions)]
+
+
+def _wall_cell(aggs: Mapping[str, M.Aggregate]) -> str:
+    wall = aggs.get("wall_time_s")
+    return "—" if wall is None else _fmt(wall.mean / 60, 1)
+
+
+TABLE_HEAD = ["algorithm", "seeds", "episodes", "steps/task", "kept data"]
+
+
+def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
+                  show_cw: bool = False) -> dict[str, str]:
+    """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
+    out: dict[str, str] = {}
+    for t in _stream_table_data(groups, aggs, show_cw):
+        lines = [f"**{t.stream}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
+        lines.append("| " + " | ".join(TABLE_HEAD) + " | " + " | ".join(title for _, title in t.columns)
+                     + " | wall (min) |")
+        lines.append("|---|---|---|---|---|" + "---|" * (len(t.columns) + 1))
+        for i in t.members:
+            g = groups[i]
+            cells = _protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
+            cells.append(_wall_cell(aggs[i]))
+            lines.append(f"| {g.label} | " + " | ".join(cells) + " |")
+        out[t.stream] = "\n".join(lines) + "\n"
+    return out
+
+
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+                  "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "—": "--",
+                  "±": r"$\pm$"}
+
+
+def latex_escape(text: str) -> str:
+    """`text` with LaTeX's special characters escaped (and an em dash as `--`)."""
+    return "".join(_LATEX_SPECIAL.get(c, c) for c in text)
+
+
+def _latex_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
+    """The mean and its CI in `\\scriptsize` (one seed: the mean alone)."""
+    if agg is None:
+        return "--"
+    if n_seeds < 2:
+        return _fmt(agg.mean, decimals)
+    return f"{_fmt(agg.mean, decimals)} {{\\scriptsize [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]}}"
+
+
+def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
+                      show_cw: bool = False, confidence: float = 0.9) -> str:
+    """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
+    markdown: mean [CI] over seeds; the caption says what the cells are."""
+    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). {latex_escape(_legend(confidence, show_cw))}"]
+    for t in _stream_table_data(groups, aggs, show_cw):
+        head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
+        lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
+                 rf"\caption{{{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks): mean over seeds "
+                 rf"[{round(100 * confidence)}\% bootstrap CI]. {latex_escape(t.notes.strip())}}}",
+                 rf"\label{{tab:corl-bench-{slug(t.stream)}}}",
+                 r"\begin{tabular}{l" + "r" * (len(head) - 1) + "}", r"\toprule",
+                 " & ".join(latex_escape(h) for h in head) + r" \\", r"\midrule"]
+        for i in t.members:
+            g = groups[i]
+            cells = [latex_escape(c) for c in [g.label] + _protocol_cells(g)]
+            cells += [_latex_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
+            cells.append(latex_escape(_wall_cell(aggs[i])))
+            lines.append(" & ".join(cells) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+        parts.append("\n".join(lines))
+    return "\n".join(parts) + "\n"
+
+
+def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
+                         decimals: int = 2, show_cw: bool = False, confidence: float = 0.9) -> str:
+    """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
+    lines = ["# corl-bench leaderboard", "", _legend(confidence, show_cw), ""]
+    streams = sorted({g.stream for g in groups})
+    labels = sorted({g.label for g in groups})
+    by = {(g.label, g.stream): i for i, g in enumerate(groups)}
+    lines += ["## Overview (P+FT-F; mean return for return-metric streams)", ""]
+    lines.append("| algorithm | " + " | ".join(streams) + " |")
+    lines.append("|---|" + "---|" * len(streams))
+    for lab in labels:
+        cells = []
+        for s in streams:
+            i = by.get((lab, s))
+            cells.append("" if i is None else format_cell(aggs[i].get(_primary(groups[i])),
+                                                          len(groups[i].runs), decimals))
+        lines.append(f"| {lab} | " + " | ".join(cells) + " |")
+    for s, table in stream_tables(groups, aggs, decimals, show_cw).items():
+        lines += ["", f"## {s}", "", table.rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]]) -> str:
+    """One row per group: mean, std, CI bounds of every metric (empty: undefined), and the protocol."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = ["algo", "label", "stream", "preset", "metric_kind", "n_tasks", "n_seeds", "seeds", "steps_per_task",
+            "eval_episodes", "kept_data_fraction", "ft_p0", "overrides", "train_episodes"]
+    for k in CSV_METRICS:
+        head += [f"{k}_mean", f"{k}_std", f"{k}_ci_low", f"{k}_ci_high"]
+    w.writerow(head)
+    for i, g in enumerate(groups):
+        kept = ";".join("" if v is None else repr(v) for v in g.kept_data_fractions)
+        conv = ";".join(sorted({str(d.get("ft_p0")) for d in g.per_run}))
+        row: list[Any] = [g.algo, g.label, g.stream, g.preset, g.metric_kind, len(g.tasks), len(g.runs),
+                          ";".join(map(str, g.seeds)), g.steps_per_task, ";".join(map(str, g.eval_episodes)),
+                          kept, conv, " ".join(g.overrides), ";".join(map(str, g.data_episodes))]
+        for k in CSV_METRICS:
+            a = aggs[i].get(k)
+            row += ["", "", "", ""] if a is None else [repr(a.mean), repr(a.std), repr(a.ci[0]), repr(a.ci[1])]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def per_task_csv(groups: Sequence[Group]) -> str:
+    """One row per (group, stream position): mean and std over seeds of each per-task metric."""
+    keys = ["performance", "forgetting", "ft", "start", "cw_auc", "cw_forgetting", "cw_ft"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["algo", "label", "stream", "preset", "position", "task_name", "n_seeds"]
+               + [f"{k}_{s}" for k in keys for s in ("mean", "std")])
+    for g in groups:
+        for j, name in enumerate(g.tasks):
+            row: list[Any] = [g.algo, g.label, g.stream, g.preset, j, name, len(g.runs)]
+            for k in keys:
+                vals = [d["per_task"].get(k) for d in g.per_run]
+                vals = [v[j] for v in vals if v is not None and v[j] is not None and math.isfinite(v[j])]
+                if vals:
+                    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+                    row += [repr(float(np.mean(vals))), repr(std)]
+                else:
+                    row += ["", ""]
+            w.writerow(row)
+    return buf.getvalue()
+
+
+def slug(*parts: str) -> str:
+    return "_".join(re.sub(r"[^A-Za-z0-9.+-]+", "-", p).strip("-") for p in parts)
