@@ -96,7 +96,10 @@ def _reuse_sac(entry: dict[str, Any], args: argparse.Namespace, tmp: Path, cache
     except (OSError, ValueError):
         return f"the SAC in {src} has an unreadable train.json: the command trains a new one (slow)"
     want = entry.get("sac_training") or {}
-    differs = [k for k in ("steps_done", "seed", "hyperparameters") if k in want and have.get(k) != want[k]]
+    if not {"seed", "hyperparameters"} <= set(want):
+        return (f"the card does not record its SAC's seed and hyperparameters, so the SAC in {src} cannot be "
+                "checked against it: the command trains a new one (slow)")
+    differs = [k for k in ("steps_done", "seed", "hyperparameters") if have.get(k) != want[k]]
     if differs:
         return (f"the SAC in {src} is not the card's (it differs in {', '.join(differs)}): the command trains "
                 "a new one (slow)")

@@ -287,6 +287,7 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
             "calibration": {k: ds.metadata["calibration"].get(k) for k in ("strength", "calibrated_success")}
             if ds.metadata.get("calibration") else None,
             "sac_training": {k: ds.metadata["sac_training"].get(k) for k in ("steps_done", "goal_conditioned",
+                                                                             "seed", "hyperparameters",
                                                                              "wall_seconds")}
             if ds.metadata.get("sac_training") else None}
 
