@@ -19,6 +19,7 @@ import logging
 import shlex
 import shutil
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,11 +111,12 @@ def _reuse_sac(entry: dict[str, Any], args: argparse.Namespace, tmp: Path, cache
 
 
 def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str | Path | None = None,
-              keep: str | Path | None = None) -> Reproduction:
+              keep: str | Path | None = None, say: Callable[[str], None] | None = None) -> Reproduction:
     """Re-collect the card (task, quality) of `manifest` into a temporary root and compare sha256s.
 
     `cache_root` (default: the cache) is where a local copy and a trained SAC are looked for;
-    `keep` moves the re-collected file there instead of deleting it."""
+    `keep` moves the re-collected file there instead of deleting it; `say` is told what is about
+    to run before the collection starts (it can take long: a SAC trained again)."""
     from corl_bench.collect import cli as collect_cli
 
     key, entry = card_entry(manifest, task, quality)
@@ -124,6 +126,11 @@ def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str 
     with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
         tmp = Path(tmp_name)
         note = _reuse_sac(entry, args, tmp, root)
+        if say is not None:
+            say(f"card      {key}: {entry['command']}")
+            if note:
+                say(f"note      {note}")
+            say("re-collecting into a temporary directory ...")
         out = io.StringIO()
         root_log = logging.getLogger()
         handlers_before = list(root_log.handlers)

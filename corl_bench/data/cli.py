@@ -272,12 +272,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if not manifest.exists():
         print(f"corl-data: no {manifest} (give the cards directory with --cards)", file=sys.stderr)
         return 2
-    r = reproduce(get_task(args.task).name, args.quality, manifest, cache_root=args.root, keep=args.keep)
-    print(f"card      {r.key}: {r.command}")
-    if r.note:
-        print(f"note      {r.note}")
+    r = reproduce(get_task(args.task).name, args.quality, manifest, cache_root=args.root, keep=args.keep,
+                  say=lambda line: print(line, flush=True))
     if r.sha256 is None:
-        print(f"FAILED    re-collection did not finish:\n{r.log.strip()}", file=sys.stderr)
+        print(f"FAILED    re-collection did not finish ({r.note}):\n{r.log.strip()}", file=sys.stderr)
         return 1
     print(f"card      sha256 {r.card_sha256}")
     print(f"collected sha256 {r.sha256}")
