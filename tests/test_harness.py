@@ -434,9 +434,11 @@ def test_local_launcher_runs_in_parallel_with_the_results_of_one_at_a_time(data_
     def configs(out):
         return [_cfg(data_root, out, algo=a, steps_per_task=10) for a in ("finetune", "cod-norehearsal")]
 
-    serial = launch(configs(tmp_path / "serial"), "local", progress=False)
-    parallel = launch(configs(tmp_path / "parallel"), "local", progress=True, jobs=2)
+    seen: dict[str, list] = {"serial": [], "parallel": []}
+    serial = launch(configs(tmp_path / "serial"), "local", progress=False, on_done=seen["serial"].append)
+    parallel = launch(configs(tmp_path / "parallel"), "local", progress=True, jobs=2, on_done=seen["parallel"].append)
     assert "2 runs, 2 at once" in capsys.readouterr().out
+    assert seen["serial"] == serial and sorted(seen["parallel"]) == sorted(parallel)  # each run as it finished
     assert [p.relative_to(tmp_path / "parallel") for p in parallel] == \
         [p.relative_to(tmp_path / "serial") for p in serial]
     for a, b in zip(serial, parallel, strict=True):
@@ -445,6 +447,43 @@ def test_local_launcher_runs_in_parallel_with_the_results_of_one_at_a_time(data_
         _equal_states(_weights(a), _weights(b))
     with pytest.raises(ValueError, match="jobs"):
         launch(configs(tmp_path / "x"), "local", jobs=0)
+
+
+def test_a_run_process_that_dies_is_one_clear_error_and_keeps_the_finished_runs(data_root, tmp_path, monkeypatch):
+    """A pool process killed mid-run (the out-of-memory killer) surfaces as RunProcessDied naming
+    the likely cause and the way to resume; the runs finished before it were handed on."""
+    import concurrent.futures as cf
+    import threading
+    from concurrent.futures.process import BrokenProcessPool
+
+    from corl_bench.harness.launch import RunProcessDied, launch
+
+    class OneDies:
+        def __init__(self, *a, **k):
+            self.kw = k
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, cfg, *a):
+            f = cf.Future()
+            if cfg.algo == "finetune":
+                f.set_result(str(tmp_path / "done-run"))
+            else:  # dies after the other run finished
+                threading.Timer(0.2, f.set_exception,
+                                [BrokenProcessPool("A process in the process pool was terminated abruptly")]).start()
+            return f
+
+    monkeypatch.setattr(cf, "ProcessPoolExecutor", OneDies)
+    cfgs = [_cfg(data_root, tmp_path / "out", algo=a, steps_per_task=10) for a in ("finetune", "cod-norehearsal")]
+    finished = []
+    with pytest.raises(RunProcessDied, match="out of memory is the usual cause") as info:
+        launch(cfgs, "local", progress=False, jobs=2, on_done=finished.append)
+    assert "the same command resumes the others" in str(info.value)
+    assert finished == [tmp_path / "done-run"]
 
 
 def test_a_finished_run_of_another_budget_is_refused_not_taken_for_this_one(data_root, tmp_path):

@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from corl_bench.algorithms import get_algorithm, list_algorithms
     from corl_bench.data.format import DatasetError
-    from corl_bench.harness.launch import check_configs, expand, launch, needed_datasets, unique_configs
+    from corl_bench.harness.launch import RunProcessDied, check_configs, expand, launch, needed_datasets, unique_configs
     from corl_bench.harness.runner import RunConfig, TrainingDiverged, algorithm_config, is_finished, resume
     from corl_bench.naming import UnknownNameError
     from corl_bench.streams import NAMED_STREAMS
@@ -270,13 +270,18 @@ def main(argv: list[str] | None = None) -> int:
                 print(_missing_message(missing, args.data_root, needed_datasets(configs)), file=sys.stderr)
                 return 2
             _collect(missing, args.collect, args.data_root, not args.no_progress)
-        dirs = launch(configs, args.launcher, progress=not args.no_progress, jobs=args.jobs)
+        published: list[Path] = []
+
+        def publish_one(d: Path) -> None:  # as each run finishes: a later failure loses nothing
+            if args.publish:
+                published.extend(publish([d], args.out, args.publish))
+
+        dirs = launch(configs, args.launcher, progress=not args.no_progress, jobs=args.jobs, on_done=publish_one)
         print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
         for d in dirs:
             print(f"  {d}")
-        if args.publish:
-            for d in publish(dirs, args.out, args.publish):
-                print(f"  published {d}")
+        for d in published:
+            print(f"  published {d}")
         print(f"leaderboard and plots: corl-report {args.out} --out {Path(args.out) / 'report'}")
         return 0
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
@@ -284,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except TrainingDiverged as exc:
         print(f"corl-run: training diverged: {exc}", file=sys.stderr)
+        return 1
+    except RunProcessDied as exc:
+        print(f"corl-run: {exc}", file=sys.stderr)
         return 1
 
 

@@ -7,7 +7,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from corl_bench.harness.runner import RunConfig, read_run_config, run
@@ -153,30 +154,54 @@ def collect_commands(missing: Sequence[MissingData], root: str | None = None) ->
             for q, tasks in by_quality.items()]
 
 
+class RunProcessDied(RuntimeError):
+    """A run's process ended without an answer (killed, e.g. by the out-of-memory killer)."""
+
+
 def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool = True,
-           skip_done: bool = True, jobs: int = 1) -> list[Path]:
+           skip_done: bool = True, jobs: int = 1, on_done: Callable[[Path], None] | None = None) -> list[Path]:
     """Run every config (a repeated run directory once); returns their run directories. Finished
-    runs are skipped; killed ones resume. Locally, `jobs` > 1 runs that many at once, each in its
-    own process (one core each: their environments are stepped in-process). With Ray each run is
+    runs are skipped; killed ones resume. `on_done(run_dir)` is called as each run finishes (so a
+    later failure loses nothing already done). Locally, `jobs` > 1 runs that many at once, each in
+    a fresh process of its own (one core each: their environments are stepped in-process; a process
+    is not reused, since memory a run's environments leave behind is not returned). A process that
+    dies raises `RunProcessDied`; the finished runs are kept. With Ray each run is
     one task of one CPU, run in this process's working directory with its `CORL_BENCH_HOME` (the
     paths must be on a filesystem every node sees); a local Ray instance is started unless one is
     already initialized."""
     configs = unique_configs(configs)
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    done = on_done or (lambda _d: None)
     if launcher == "local" and (jobs == 1 or len(configs) == 1):
-        return [_run_or_resume(c, progress, skip_done) for c in configs]
+        out = []
+        for c in configs:
+            out.append(_run_or_resume(c, progress, skip_done))
+            done(out[-1])
+        return out
     if launcher == "local":
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
 
         env = {**_worker_env(), "CORL_BENCH_ENV_WORKERS": "0"}
-        with ProcessPoolExecutor(min(jobs, len(configs)), mp_context=mp.get_context("spawn")) as pool:
+        fresh = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}  # 3.10 reuses workers
+        n = min(jobs, len(configs))
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), **fresh) as pool:
             futures = [pool.submit(_run_in, c, skip_done, os.getcwd(), env) for c in configs]
             if progress:  # one line per finished run: bars of parallel runs would interleave
-                print(f"{len(configs)} runs, {min(jobs, len(configs))} at once", flush=True)
+                print(f"{len(configs)} runs, {n} at once", flush=True)
+            try:
                 for k, f in enumerate(as_completed(futures), 1):
-                    print(f"  [{k}/{len(configs)}] done: {f.result()}", flush=True)
+                    d = Path(f.result())
+                    done(d)
+                    if progress:
+                        print(f"  [{k}/{len(configs)}] done: {d}", flush=True)
+            except BrokenProcessPool as exc:
+                raise RunProcessDied(
+                    "a run's process ended abruptly (killed; out of memory is the usual cause: each run "
+                    "holds its evaluation environments, several GB for a 10-task stream, so run fewer "
+                    "--jobs); finished runs are kept, and the same command resumes the others") from exc
             return [Path(f.result()) for f in futures]
     if launcher == "ray":
         try:
@@ -189,7 +214,10 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
         remote = ray.remote(num_cpus=1)(_run_in)
         env = _worker_env()
         refs = [remote.remote(c, skip_done, os.getcwd(), env) for c in configs]
-        return [Path(p) for p in ray.get(refs)]
+        paths = [Path(p) for p in ray.get(refs)]
+        for d in paths:
+            done(d)
+        return paths
     raise ValueError(f"unknown launcher {launcher!r}: use local or ray")
 
 
