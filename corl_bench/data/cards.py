@@ -191,8 +191,8 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
              f"{summary['episodes']} episodes, {summary['transitions']} transitions of at most "
              f"{meta.get('episode_steps', 200)} steps. Collected by `corl-collect`; "
              f"metric `{meta.get('metric', 'success')}`.", "",
-             f"**What {quality} means.** In the paper: {quality_meaning(quality, summary['suite'])[0]}. "
-             f"Here: {quality_meaning(quality, summary['suite'])[1]}.", "",
+             "**What {} means.** In the paper: {}. Here: {}.".format(
+                 quality, *quality_meaning(quality, summary["suite"])), "",
              "## Statistics", "", "| | value |", "|---|---|",
              f"| episodes | {summary['episodes']} |", f"| transitions | {summary['transitions']} |",
              f"| observation dim | {summary['obs_dim']} |", f"| action dim | {summary['act_dim']} |"]

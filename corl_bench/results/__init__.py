@@ -94,7 +94,6 @@ from corl_bench.results.store import (
     append_curves,
     append_matrix,
     append_start,
-    atomic_write,
     check_against_config,
     check_keys_unique,
     package_version,
@@ -124,7 +123,7 @@ from corl_bench.results.tables import (
 __all__ = [
     'CONFIG_FILE', 'CONFIG_REQUIRED', 'CURVES_FILE', 'CURVES_KEY', 'CURVES_SCHEMA', 'MATRIX_FILE', 'MATRIX_KEY',
     'MATRIX_SCHEMA', 'METRICS_FILE', 'PUBLISHED_FILES', 'RunFormatError', 'START_FILE', 'START_KEY',
-    'START_SCHEMA', 'SUMMARY_FILE', 'append_curves', 'append_matrix', 'append_start', 'atomic_write',
+    'START_SCHEMA', 'SUMMARY_FILE', 'append_curves', 'append_matrix', 'append_start',
     'check_against_config', 'check_keys_unique', 'package_version', 'read_json', 'read_table',
     'validate_config', 'write_config', 'write_curves', 'write_json', 'write_matrix', 'write_start',
     'write_summary', 'Curves', 'RunResult', 'matrix_from_table', 'read_config', 'read_run', 'run_metrics',

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench import metrics as M
+from corl_bench.fsutil import atomic_write_text
 from corl_bench.results.aggregate import (
     Group,
     RefKey,
@@ -26,7 +27,7 @@ from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_referenc
 from corl_bench.results.normalize import data_return_range
 from corl_bench.results.plots import plot_curves, plot_matrix
 from corl_bench.results.read import RunResult, read_run, run_metrics
-from corl_bench.results.store import SUMMARY_FILE, RunFormatError, atomic_write
+from corl_bench.results.store import SUMMARY_FILE, RunFormatError
 from corl_bench.results.tables import (
     leaderboard_csv,
     leaderboard_latex,
@@ -225,7 +226,7 @@ def _docs(paths: Sequence[str], update: bool) -> int:
         new = update_marked_tables(text)
         if new != text:
             if update:
-                atomic_write(Path(p), lambda tmp, t=new: Path(tmp).write_text(t, encoding="utf-8"))
+                atomic_write_text(Path(p), new)
                 print(f"updated {p}", file=sys.stderr)
             else:
                 stale.append(p)
@@ -260,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
                            ("per_task.csv", per_task_csv(groups))):
-            atomic_write(out / name, lambda tmp, t=text: Path(tmp).write_text(t, encoding="utf-8"))
+            atomic_write_text(out / name, text)
         if not args.no_plots:
             for g in groups:
                 stem = slug(g.label, g.stream)

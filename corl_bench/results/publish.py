@@ -8,8 +8,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from corl_bench.fsutil import atomic_write_bytes
 from corl_bench.results.read import read_run
-from corl_bench.results.store import CONFIG_FILE, PUBLISHED_FILES, RunFormatError, atomic_write, write_json
+from corl_bench.results.store import CONFIG_FILE, PUBLISHED_FILES, RunFormatError, write_json
 
 # ----------------------------------------------------------------------------- publishing
 
@@ -61,7 +62,7 @@ def publish_run(run_dir: str | os.PathLike[str], dest: str | os.PathLike[str]) -
             write_json(dest / name, public_config(run.config))
         elif (src / name).exists():
             data = (src / name).read_bytes()
-            atomic_write(dest / name, lambda tmp, d=data: Path(tmp).write_bytes(d))
+            atomic_write_bytes(dest / name, data)
         elif (dest / name).exists():
             (dest / name).unlink()
     return dest

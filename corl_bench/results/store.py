@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from corl_bench import metrics as M
-from corl_bench.fsutil import atomic_path
+from corl_bench.fsutil import atomic_path, atomic_write_text
 from corl_bench.jsonutil import json_ready
 from corl_bench.machine import git_revision
 
@@ -70,17 +70,10 @@ class RunFormatError(ValueError):
 
 # ----------------------------------------------------------------------------- atomic files
 
-def atomic_write(path: Path, write: Any) -> Path:
-    """Call `write(tmp_path)` on a temporary file beside `path`, then fsync and move it onto `path`
-    (`corl_bench.fsutil.atomic_path`, the one atomic writer of the package)."""
-    with atomic_path(path) as tmp:
-        write(str(tmp))
-    return path
-
-
 def write_json(path: Path, data: Mapping[str, Any]) -> Path:
     text = json.dumps(json_ready(data), indent=2, allow_nan=False) + "\n"
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    atomic_write_text(path, text)
+    return path
 
 
 def read_json(path: Path) -> dict[str, Any]:
@@ -201,7 +194,9 @@ def _config_if_any(run_dir: Path) -> dict[str, Any] | None:
 
 
 def _write_table(run_dir: Path, name: str, table: pa.Table) -> Path:
-    return atomic_write(run_dir / name, lambda tmp: pq.write_table(table, tmp))
+    with atomic_path(run_dir / name) as tmp:
+        pq.write_table(table, str(tmp))
+    return run_dir / name
 
 
 def read_table(path: Path, schema: pa.Schema) -> pa.Table:
