@@ -2,9 +2,10 @@
 
 An algorithm is built from the stream's dimensions (`StreamInfo`) and its own config dataclass.
 The harness drives it: `begin_task`, `update()` many times, `end_task`, and batched `act` calls
-for evaluation. Built-in algorithms are registered lazily by import path; third-party packages
-register through the `corl_bench.algorithms` entry-point group, whose value names either an
-`AlgorithmSpec` or an `Algorithm` subclass.
+for evaluation. The registry names no algorithm itself: every package, this project's own
+(`corl_bench_baselines`, `cod`) and third-party ones alike, registers through the
+`corl_bench.algorithms` entry-point group of its `pyproject.toml`, whose value names either an
+`AlgorithmSpec` or an `Algorithm` subclass; `register_algorithm` adds one at run time.
 """
 
 from __future__ import annotations
@@ -142,36 +143,8 @@ class AlgorithmSpec:
         return self.load()(info, config, device=device, seed=seed)
 
 
-_BUILTIN: dict[str, AlgorithmSpec] = {}
 _REGISTRY: dict[str, AlgorithmSpec] = {}
 _ENTRY_POINTS_LOADED = False
-
-
-def _builtin(name: str, target: str, description: str, **overrides: Any) -> None:
-    _BUILTIN[name] = AlgorithmSpec(name, target, overrides, description)
-
-
-_B = "corl_bench_baselines"
-_builtin("finetune", f"{_B}.bc:Finetune", "BC trained on each task in turn, nothing against forgetting")
-_builtin("multitask", f"{_B}.bc:Multitask", "BC trained on all tasks at once (upper bound)")
-_builtin("l2", f"{_B}.regularizers:L2", "BC + L2 pull towards the previous tasks' parameters")
-_builtin("ewc", f"{_B}.regularizers:EWC", "BC + elastic weight consolidation (diagonal Fisher)")
-_builtin("mas", f"{_B}.regularizers:MAS", "BC + memory aware synapses (output-norm sensitivity)")
-_builtin("vcl", f"{_B}.vcl:VCL", "Variational continual learning (mean-field Gaussian BC)")
-_builtin("packnet", f"{_B}.packnet:PackNet", "Iterative magnitude pruning, one weight share per task")
-_builtin("agem", f"{_B}.agem:AGEM", "Averaged gradient episodic memory")
-_builtin("il-rehearsal", f"{_B}.rehearsal:ILRehearsal", "BC with CoD's rehearsal buffer and schedule")
-_builtin("dgr", f"{_B}.generative:DGR", "Deep generative replay (diffusion over states)")
-_builtin("tdgr", f"{_B}.generative:TDGR", "Trajectory-based deep generative replay")
-_builtin("cril", f"{_B}.generative:CRIL", "Continual RL via generated start states and learned dynamics")
-_builtin("cod", "cod.agent:CoD", "Continual Diffuser with experience rehearsal")
-_builtin("cod-norehearsal", "cod.agent:CoD", "Diffuser trained sequentially (CoD w/o rehearsal)", rehearsal=False)
-_builtin("cod-multitask", "cod.agent:CoD", "CoD trained on all tasks at once (upper bound)", multitask=True)
-_builtin("cod-lora", "cod.agent:CoD", "CoD base frozen after task 0, per-task LoRA adapters", lora=True)
-_builtin("cod-rcr", "cod.agent:CoD", "CoD with a return condition instead of the task condition",
-         condition="return")
-_builtin("dd-norehearsal", f"{_B}.planners:DecisionDiffuser", "Decision Diffuser trained sequentially")
-_builtin("mtdiff", f"{_B}.planners:MTDiff", "Multi-task diffusion planner with task prompts")
 
 
 def register_algorithm(name: str, factory: str | type, *, overrides: dict[str, Any] | None = None,
@@ -205,7 +178,7 @@ def _load_entry_points() -> None:
 
 def _all_specs() -> dict[str, AlgorithmSpec]:
     _load_entry_points()
-    return {**_BUILTIN, **_REGISTRY}
+    return dict(_REGISTRY)
 
 
 def list_algorithms(available_only: bool = True) -> list[str]:
@@ -226,6 +199,10 @@ def list_algorithms(available_only: bool = True) -> list[str]:
 def get_algorithm(name: str) -> AlgorithmSpec:
     """The registry entry for `name`; an unknown name suggests close ones."""
     specs = _all_specs()
+    if not specs:
+        raise LookupError(f"no algorithm is registered, so {name!r} cannot be found: the registry is filled "
+                          f"from the {ENTRY_POINT_GROUP!r} entry points of installed packages; install "
+                          "this project (pip install -e .) rather than running it from a bare source tree")
     if name not in specs:
         raise unknown_name_error("algorithm", name, sorted(specs))
     return specs[name]

@@ -497,3 +497,44 @@ def test_a_finished_run_of_another_budget_is_refused_not_taken_for_this_one(data
     with pytest.raises(ValueError, match="overrides"):
         check_configs([_cfg(data_root, tmp_path, steps_per_task=6, overrides=("lr=0.01",))])
     assert (done / "metrics.json").exists()  # nothing was touched
+
+
+def test_core_names_no_downstream_package():
+    """The core (`corl_bench/`) imports neither `cod` nor `corl_bench_baselines`, nor names them as
+    import strings: every algorithm arrives through the entry points of its own package."""
+    import ast
+    import re
+    from pathlib import Path
+
+    root = Path(registry.__file__).parent
+    offenders = []
+    for path in root.rglob("*.py"):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str) and " " not in node.value:
+                names = [node.value] if re.match(r"(cod[.:]|corl_bench_baselines\b)", node.value) else []
+            offenders += [f"{path.relative_to(root)}:{node.lineno} {n}" for n in names
+                          if re.match(r"(cod|corl_bench_baselines)\b", n)]
+    assert not offenders, offenders
+
+
+def test_every_builtin_algorithm_comes_from_an_entry_point():
+    from importlib.metadata import entry_points
+
+    declared = {ep.name: ep.value for ep in entry_points(group=registry.ENTRY_POINT_GROUP)}
+    for name in ("finetune", "ewc", "agem", "packnet", "cril", "cod", "cod-norehearsal", "cod-rcr", "mtdiff"):
+        assert name in declared, f"{name} is not declared in pyproject.toml's entry points (reinstall?)"
+        assert declared[name].split(".")[0] in ("cod", "corl_bench_baselines")
+    assert registry.get_algorithm("cod-norehearsal").overrides == {"rehearsal": False}
+
+
+def test_empty_registry_says_install(monkeypatch):
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", True)
+    monkeypatch.setattr(registry, "_REGISTRY", {})
+    with pytest.raises(LookupError, match="pip install -e ."):
+        registry.get_algorithm("cod")

@@ -1,0 +1,17 @@
+"""CoD's registry entries (one agent, five variants), published through the
+`corl_bench.algorithms` entry points declared in `pyproject.toml`."""
+
+from __future__ import annotations
+
+from corl_bench.algorithms import AlgorithmSpec
+
+_T = "cod.agent:CoD"
+
+COD = AlgorithmSpec("cod", _T, {}, "Continual Diffuser with experience rehearsal")
+COD_NOREHEARSAL = AlgorithmSpec("cod-norehearsal", _T, {"rehearsal": False},
+                                "Diffuser trained sequentially (CoD w/o rehearsal)")
+COD_MULTITASK = AlgorithmSpec("cod-multitask", _T, {"multitask": True},
+                              "CoD trained on all tasks at once (upper bound)")
+COD_LORA = AlgorithmSpec("cod-lora", _T, {"lora": True}, "CoD base frozen after task 0, per-task LoRA adapters")
+COD_RCR = AlgorithmSpec("cod-rcr", _T, {"condition": "return"},
+                        "CoD with a return condition instead of the task condition")
