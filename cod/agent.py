@@ -71,7 +71,7 @@ if TYPE_CHECKING:
 STATE_FORMAT = 1
 
 
-@dataclass
+@dataclass(frozen=True)
 class CoDConfig:
     """Configuration of Continual Diffuser and its variants (one dataclass for all of them)."""
 
@@ -122,7 +122,8 @@ class CoDConfig:
     precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
                                "it faster, per phase; cached), 'fp32' or 'bf16' (training and sampling)")
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
+        """Refuse an inconsistent config when it is made (every config of the project checks here)."""
         if self.condition not in ("task", "return"):
             raise ValueError(f"condition must be 'task' or 'return', got {self.condition!r}")
         if self.prediction not in PREDICTIONS:
@@ -231,7 +232,6 @@ class CoD(Algorithm):
     def __init__(self, info: StreamInfo, config: CoDConfig | None = None, *, device: str = "cpu",
                  seed: int = 0) -> None:
         config = config if config is not None else CoDConfig()
-        config.validate()
         super().__init__(info, config, device=device, seed=seed)
         self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
@@ -576,7 +576,7 @@ class CoD(Algorithm):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"unknown CoD state format {state.get('format')!r}")
-        saved = from_dict(CoDConfig, state["config"])
+        saved = from_dict(type(self.config), state["config"])  # a checkpoint of another variant is refused
         arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition", "state_condition",
                 "prediction")
         diff = [k for k in arch if getattr(saved, k) != getattr(self.config, k)]

@@ -2,6 +2,9 @@
 
 Every algorithm (and the harness) has one config dataclass with a docstring per field; the CLI
 and `--help` are built from it, and presets are named instances of it, not scattered branches.
+One convention for all of them: frozen dataclasses that check themselves in `__post_init__`
+(so `dataclasses.replace` and every override are checked too), and unknown keys refused, in
+`--set` overrides and in records read back alike.
 """
 
 from __future__ import annotations
@@ -98,8 +101,16 @@ def to_dict(config: Any) -> dict[str, Any]:
 
 
 def from_dict(cls: type[C], data: dict[str, Any]) -> C:
-    """Rebuild a config from `to_dict` output; tuples are restored from lists."""
+    """Rebuild a config from `to_dict` output; tuples are restored from lists.
+
+    A key the dataclass does not have is refused (a record written by other code, or a typo, must
+    not be half-read silently); a missing key takes the field's default."""
     hints = typing.get_type_hints(cls)
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field {', '.join(map(repr, unknown))}: the record was written by "
+                         "other code (another corl-bench version?) or edited; remove the key or use the code "
+                         "that wrote it")
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in data:

@@ -94,6 +94,21 @@ def forgetting(R: Any) -> float:
     return float(forgetting_per_task(R).mean())
 
 
+def own_training_per_task(R: Any) -> np.ndarray:
+    """p_i(i) for every position: the performance on task i right after its own training (what a
+    method that shares its steps with old tasks, such as rehearsal, may pay for)."""
+    M = check_matrix(R)
+    idx = np.arange(M.shape[1])
+    return M[idx + 1, idx].copy()
+
+
+def forgetting_before_last(R: Any) -> float:
+    """Mean F_i over the positions before the last (the last cannot be forgotten: its F is 0 by
+    definition, which dilutes F); NaN for a one-task stream."""
+    f = forgetting_per_task(R)[:-1]
+    return float(f.mean()) if f.size else float("nan")
+
+
 def start_values(R: Any, start: Any = None, ft_p0: str = "measured") -> np.ndarray:
     """p_i(start) for every position: `start` (the harness's evaluation after `begin_task(i)`,
     before the first update) or, without it, the matrix's R[i, i]; `ft_p0="zero"` sets p_0 := 0

@@ -89,7 +89,7 @@ def _presets_as(config_cls: type, **fixed: Any) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- Decision Diffuser
-@dataclass
+@dataclass(frozen=True)
 class DecisionDiffuserConfig(CoDConfig):
     """Decision Diffuser: states-only diffusion conditioned on returns, plus inverse dynamics."""
 
@@ -98,8 +98,8 @@ class DecisionDiffuserConfig(CoDConfig):
     inv_hidden_sizes: tuple[int, ...] = doc_field((256, 256), "widths of the inverse dynamics MLP's hidden layers")
     inv_lr: float = doc_field(3e-4, "Adam learning rate of the inverse dynamics model")
 
-    def validate(self) -> None:
-        super().validate()
+    def __post_init__(self) -> None:
+        super().__post_init__()
         if self.condition != "return":
             raise ValueError("the Decision Diffuser is conditioned on returns (condition='return')")
         if self.multitask or self.lora:
@@ -198,7 +198,7 @@ class DecisionDiffuser(CoD):
 
 
 # ----------------------------------------------------------------------------------------- MTDiff
-@dataclass
+@dataclass(frozen=True)
 class MTDiffConfig(CoDConfig):
     """MTDiff: a multi-task diffusion planner conditioned on task prompts (trained on all tasks)."""
 
@@ -210,8 +210,8 @@ class MTDiffConfig(CoDConfig):
     prompts_per_task: int = doc_field(8, "prompts kept per task (one drawn per training row)")
     prompt_episodes: int = doc_field(10, "the task's highest-return episodes the prompts are cut from")
 
-    def validate(self) -> None:
-        super().validate()
+    def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.multitask or self.lora:
             raise ValueError("MTDiff trains on all tasks at once (multitask=True, lora=False)")
         if min(self.prompt_segments, self.prompt_length, self.prompts_per_task, self.prompt_episodes) < 1:

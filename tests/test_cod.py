@@ -469,7 +469,7 @@ def test_precision_choice_follows_the_setting_in_force(monkeypatch):
     monkeypatch.setattr(precision, "choose", fake_choose)
     agent = CoD(make_info(2), tiny(precision="fp32"), seed=0)
     assert calls == ["fp32"] and agent.autocast == {"train": False, "sample": False}
-    agent.config.precision = "auto"
+    agent.config = dataclasses.replace(agent.config, precision="auto")
     assert agent.autocast == {"train": True, "sample": False}
     assert agent.autocast["train"] is True and calls == ["fp32", "auto"]  # measured once, then remembered
 
@@ -614,7 +614,7 @@ def test_lr_schedule_warms_up_decays_per_task_and_reaches_the_optimizer():
     assert lrs[-1] == pytest.approx(1e-4) and lr_at(cfg, 500) == pytest.approx(1e-4)  # floor, never below
     assert lr_at(CoDConfig(lr=3e-4), 12345) == 3e-4  # the paper's constant rate
     with pytest.raises(ValueError, match="lr_decay"):
-        CoDConfig(lr_decay="linear").validate()
+        CoDConfig(lr_decay="linear")
     agent = CoD(make_info(1), tiny(steps_per_task=4, lr_decay="cosine", lr_final=0.5), seed=0)
     agent.begin_task(0, None, make_dataset())
     seen = []

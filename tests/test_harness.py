@@ -538,3 +538,26 @@ def test_empty_registry_says_install(monkeypatch):
     monkeypatch.setattr(registry, "_REGISTRY", {})
     with pytest.raises(LookupError, match="pip install -e ."):
         registry.get_algorithm("cod")
+
+
+def test_one_config_convention_frozen_and_unknown_keys_refused():
+    """Every registered algorithm's config is a frozen dataclass checked when made; records with a
+    key the config does not know are refused, not half-read."""
+    import dataclasses as dc
+
+    from corl_bench.config import from_dict, to_dict
+
+    for name in registry.list_algorithms():
+        cls = registry.get_algorithm(name).load().Config
+        assert cls.__dataclass_params__.frozen, f"{name}: {cls.__name__} is not frozen"
+    cod_config = registry.get_algorithm("cod").make_config("smoke")
+    with pytest.raises(dc.FrozenInstanceError):
+        cod_config.guidance = 2.0
+    with pytest.raises(ValueError, match="lr_decay"):
+        dc.replace(cod_config, lr_decay="linear")  # replace is checked like construction
+    record = to_dict(cod_config)
+    assert from_dict(type(cod_config), record) == cod_config
+    with pytest.raises(ValueError, match="has no field 'guidence'"):
+        from_dict(type(cod_config), {**record, "guidence": 1.0})
+    with pytest.raises(ValueError, match="RunConfig has no field 'stream_name'"):
+        from_dict(RunConfig, {**to_dict(RunConfig()), "stream_name": "cw10"})

@@ -704,3 +704,52 @@ def test_report_cw_ft_over_defined_tasks_when_a_reference_is_perfect(runs, tmp_p
     # alpha's hammer AUCs 0.8 (seed 0) and 0.7 (seed 1) against 0.5: FT 0.6 and 0.4 -> 0.5
     cells = _cells(md, "toy2")
     assert cells[0]["CW FT"].startswith("0.50 ")
+
+
+def _paired_run(root, algo, seed, R, eval_base=0, sha="aa"):
+    tasks = ["hammer-v3", "push-wall-v3", "faucet-close-v3"]
+    d = Path(root) / algo / f"s{seed}"
+    cfg = _config(algo, "cw3", seed, tasks)
+    cfg["eval_seeds"] = {"base": seed, "per_position": [[eval_base + seed, 7], [8, 9], [10, 11]]}
+    cfg["train_data"] = [{"position": i, "task": t, "sha256": sha} for i, t in enumerate(tasks)]
+    res.write_config(d, cfg)
+    res.write_matrix(d, _matrix_rows(R, tasks))
+    return d
+
+
+# forgetting before the last = mean(p_0(0) - p_0(2), p_1(1) - p_1(2))
+PAIRED_A = {0: [[0, 0, 0], [0.8, 0, 0], [0.7, 0.9, 0], [0.7, 0.8, 1.0]],   # (0.1 + 0.1) / 2 = 0.10
+            1: [[0, 0, 0], [0.6, 0, 0], [0.6, 0.7, 0], [0.5, 0.7, 0.9]],   # (0.1 + 0.0) / 2 = 0.05
+            2: [[0, 0, 0], [1.0, 0, 0], [0.9, 0.8, 0], [0.8, 0.8, 0.8]]}   # (0.2 + 0.0) / 2 = 0.10
+PAIRED_B = {0: [[0, 0, 0], [0.9, 0, 0], [0.1, 0.9, 0], [0.0, 0.3, 1.0]],   # (0.9 + 0.6) / 2 = 0.75
+            1: [[0, 0, 0], [0.8, 0, 0], [0.2, 1.0, 0], [0.1, 0.2, 0.9]],   # (0.7 + 0.8) / 2 = 0.75
+            2: [[0, 0, 0], [1.0, 0, 0], [0.0, 0.8, 0], [0.0, 0.4, 0.8]]}   # (1.0 + 0.4) / 2 = 0.70
+
+
+def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
+    from scipy import stats
+
+    for s in range(3):
+        _paired_run(tmp_path, "cod", s, PAIRED_A[s])
+        _paired_run(tmp_path, "cod-norehearsal", s, PAIRED_B[s])
+    _paired_run(tmp_path, "cod", 5, PAIRED_A[0])  # no partner: left out
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    pairs = res.pair_runs(runs, "cod", "cod-norehearsal")
+    assert [p.seed for p in pairs] == [0, 1, 2]
+    s = res.summarize(pairs, "forgetting_before_last")
+    diff = np.array([0.10 - 0.75, 0.05 - 0.75, 0.10 - 0.70])
+    assert np.allclose(s.diff, diff) and s.mean == pytest.approx(diff.mean())
+    half = stats.t.ppf(0.95, 2) * diff.std(ddof=1) / np.sqrt(3)
+    assert s.ci == pytest.approx((diff.mean() - half, diff.mean() + half))
+    assert np.allclose(res.summarize(pairs, "own_training").a, [0.9, 2.2 / 3, 2.6 / 3])
+    assert res.main(["--paired", "cod,cod-norehearsal", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| 1 | 0.05 | 0.75 | -0.70 |" in out and f"| mean | 0.08 | 0.73 | {diff.mean():+.2f} [" in out
+    assert "| cod-norehearsal | 0.90 | 0.90 | 0.90 |" in out  # right after each task's own training
+    _paired_run(tmp_path / "other", "cod", 0, PAIRED_A[0], eval_base=100)
+    _paired_run(tmp_path / "other", "cod-norehearsal", 0, PAIRED_B[0])
+    with pytest.raises(res.PairingError, match="different goals"):
+        res.pair_runs([res.read_run(d) for d in res.find_runs([tmp_path / "other"])], "cod", "cod-norehearsal")
+    assert res.main(["--paired", "cod,finetune", str(tmp_path)]) == 2
+    assert "no seed has runs of both cod and finetune" in capsys.readouterr().err
+    assert res.main(["--paired", "cod", str(tmp_path)]) == 2

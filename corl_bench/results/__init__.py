@@ -28,11 +28,12 @@ the repository's ``results/``.
 
 The package is split by job: `store` (format, schemas, writers), `read` (`read_run`, metrics of
 a run), `normalize` (return normalization by the training data), `discover` (finding runs,
-reference runs), `publish`, `aggregate` (grouping seeds, reference AUCs), `tables` (markdown,
-LaTeX, CSV), `plots` and `cli` (`corl-report`). Everything public is importable from
-`corl_bench.results` itself.
+reference runs), `publish`, `aggregate` (grouping seeds, reference AUCs), `paired` (two
+algorithms compared seed by seed), `tables` (markdown, LaTeX, CSV), `plots` and `cli`
+(`corl-report`). Everything public is importable from `corl_bench.results` itself.
 
-Dependencies: pyarrow and numpy. pandas is optional (only `Curves.to_pandas`).
+Dependencies: pyarrow and numpy; scipy for the Student-t quantile of `paired`. pandas is
+optional (only `Curves.to_pandas`).
 """
 
 from __future__ import annotations
@@ -64,6 +65,16 @@ from corl_bench.results.cli import (
 )
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
 from corl_bench.results.normalize import data_return_range
+from corl_bench.results.paired import (
+    QUANTITIES,
+    Pair,
+    PairedSummary,
+    PairingError,
+    pair_runs,
+    paired_markdown,
+    summarize,
+    t_interval,
+)
 from corl_bench.results.plots import MARKERS, curves_figure, plot_curves, plot_matrix
 from corl_bench.results.publish import public_config, publish_run
 from corl_bench.results.read import (
@@ -133,5 +144,6 @@ __all__ = [
     'reference_aucs_by_task', 'warn', 'StreamTable', 'TABLE_HEAD', 'format_cell', 'latex_escape',
     'leaderboard_csv', 'leaderboard_latex', 'leaderboard_markdown', 'per_task_csv', 'slug', 'stream_tables',
     'MARKERS', 'curves_figure', 'plot_curves', 'plot_matrix', 'MARKER', 'Report', 'build_parser',
-    'build_report', 'main', 'marked_args', 'marked_table', 'update_marked_tables',
+    'build_report', 'main', 'marked_args', 'marked_table', 'update_marked_tables', 'QUANTITIES', 'Pair',
+    'PairedSummary', 'PairingError', 'pair_runs', 'paired_markdown', 'summarize', 't_interval',
 ]

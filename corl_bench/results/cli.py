@@ -25,6 +25,7 @@ from corl_bench.results.aggregate import (
 )
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
 from corl_bench.results.normalize import data_return_range
+from corl_bench.results.paired import pair_runs, paired_markdown
 from corl_bench.results.plots import plot_curves, plot_matrix
 from corl_bench.results.read import RunResult, read_run, run_metrics
 from corl_bench.results.store import SUMMARY_FILE, RunFormatError
@@ -101,7 +102,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "exit 1 naming the stale ones")
     p.add_argument("--update-docs", metavar="MD", nargs="+", default=None,
                    help="rewrite the marked tables of these markdown files from the runs")
+    p.add_argument("--paired", metavar="A,B", default=None,
+                   help="instead of the leaderboard, compare algorithm A with B seed by seed (same goals and "
+                        "data within a seed): forgetting before the last task, P and success right after each "
+                        "task's own training, with each seed's difference A - B and a Student-t interval at "
+                        "--confidence, e.g. --paired cod,cod-norehearsal results/cw4")
     return p
+
+
+def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
+    """The markdown of `--paired A,B` over the runs named by `args`."""
+    names = [n.strip() for n in args.paired.split(",") if n.strip()]
+    if len(names) != 2 or names[0] == names[1]:
+        raise RunFormatError(f"--paired takes two different algorithm names, A,B; got {args.paired!r}")
+    run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
+                                        for p in args.runs])
+    runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    return paired_markdown(pair_runs(runs, names[0], names[1]), args.confidence)
 
 
 def _load(paths: Sequence[str | os.PathLike[str]], what: str) -> list[RunResult]:
@@ -200,6 +217,8 @@ def marked_table(marker_args: str, root: Path | None = None) -> str:
     """The content `corl-report` puts between `<!-- corl-report: ARGS -->` and `<!-- /corl-report -->`:
     the per-stream tables of `corl-report ARGS` (paths relative to `root`)."""
     args = build_parser().parse_args(shlex.split(marker_args))
+    if args.paired:
+        return paired_report(args, root)
     rep = build_report(args, root)
     tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
     return "\n".join(tables.values())
@@ -247,8 +266,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _docs(args.update_docs or args.check_docs, update=bool(args.update_docs))
         if not args.runs:
             parser.error("give run directories (or --check-docs / --update-docs)")
+        if args.paired:
+            sys.stdout.write(paired_report(args))
+            return 0
         rep = build_report(args)
-    except (RunFormatError, FileNotFoundError) as exc:
+    except (RunFormatError, FileNotFoundError, ValueError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
     groups, aggs = rep.groups, rep.aggs

@@ -1,0 +1,111 @@
+"""Golden results of every registered algorithm: record them before a refactoring, check after it.
+
+Runs each algorithm's `smoke` preset on a real two-task stream (4 scripted-expert episodes of
+push-v3 and window-close-v3, collected here) for 6 steps per task, and keeps what a behaviour-
+preserving change must not alter: the evaluation matrix, p_i(start) and every logged loss, as
+exact float64 values. `--check` reruns and compares bit for bit, naming the first difference.
+Floats differ between CPU models (vector instruction sets), so record and check on one machine;
+the file names the machine it was recorded on and `--check` refuses another one.
+
+    python benchmarks/golden.py --record golden.json
+    python benchmarks/golden.py --check golden.json       # exit 1 on any difference
+
+Prints one JSON line per algorithm (name, seconds, number of values, status).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+STREAM = "push-v3,window-close-v3"
+
+
+def golden_of(algo: str, data_root: str, out: Path) -> dict[str, Any]:
+    """The smoke run's matrix, start values and losses (floats, in order)."""
+    from corl_bench import results
+    from corl_bench.harness.runner import RunConfig, run
+
+    cfg = RunConfig(algo=algo, stream=STREAM, seed=0, preset="smoke", steps_per_task=6, eval_episodes=1,
+                    evals_per_task=2, data_root=data_root, out=str(out))
+    d = run(cfg, progress=False)
+    r = results.read_run(d)
+    losses = [float(e["loss"]) for e in map(json.loads, (d / "log.jsonl").read_text().splitlines())
+              if e.get("event") == "update"]
+    return {"matrix": r.matrix.tolist(), "start": None if r.start is None else r.start.tolist(), "losses": losses}
+
+
+def first_difference(want: Any, got: Any, where: str = "") -> str | None:
+    """Where two nested lists/dicts of floats first differ (exactly), or None."""
+    if isinstance(want, dict) and isinstance(got, dict):
+        for k in sorted(set(want) | set(got)):
+            if k not in want or k not in got:
+                return f"{where}.{k}: present on one side only"
+            diff = first_difference(want[k], got[k], f"{where}.{k}")
+            if diff:
+                return diff
+        return None
+    if isinstance(want, list) and isinstance(got, list):
+        if len(want) != len(got):
+            return f"{where}: length {len(want)} != {len(got)}"
+        for i, (a, b) in enumerate(zip(want, got)):
+            diff = first_difference(a, b, f"{where}[{i}]")
+            if diff:
+                return diff
+        return None
+    same = want == got or (isinstance(want, float) and isinstance(got, float) and want != want and got != got)
+    return None if same else f"{where}: {want!r} != {got!r}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from corl_bench.algorithms import list_algorithms
+    from corl_bench.collect import collect_dataset
+    from corl_bench.machine import cpu_model
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--record", metavar="FILE", type=Path)
+    g.add_argument("--check", metavar="FILE", type=Path)
+    p.add_argument("--algo", default=None, help="comma-separated algorithms (default: every registered one)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    want = json.loads(args.check.read_text()) if args.check else None
+    if want is not None and want["machine"] != cpu_model():
+        print(f"golden: {args.check} was recorded on {want['machine']!r}, this is {cpu_model()!r}: floats may "
+              "differ between CPU models; record a new file here before the change", file=sys.stderr)
+        return 2
+    algos = args.algo.split(",") if args.algo else (sorted(want["algorithms"]) if want else list_algorithms())
+    got: dict[str, Any] = {}
+    failed = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "datasets"
+        for task in STREAM.split(","):
+            collect_dataset(task, "expert", episodes=4, root=root, progress=False)
+        for algo in algos:
+            t0 = time.perf_counter()
+            got[algo] = golden_of(algo, str(root), Path(tmp) / "runs")
+            line: dict[str, Any] = {"algo": algo, "seconds": round(time.perf_counter() - t0, 1),
+                                    "losses": len(got[algo]["losses"])}
+            if want is not None:
+                diff = first_difference(want["algorithms"].get(algo), got[algo], algo)
+                line["status"] = "identical" if diff is None else f"DIFFERENT {diff}"
+                failed += diff is not None
+            print(json.dumps(line), flush=True)
+    if args.record:
+        doc = {"machine": cpu_model(), "torch": torch.__version__, "stream": STREAM, "algorithms": got}
+        from corl_bench.fsutil import atomic_write_text
+
+        atomic_write_text(args.record, json.dumps(doc, indent=1) + "\n")
+        print(f"wrote {args.record}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

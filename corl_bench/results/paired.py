@@ -1,0 +1,144 @@
+"""Paired comparisons of two algorithms over the same seeds (`corl-report --paired A,B`).
+
+Within one seed the protocol evaluates every algorithm on the same goals and starts and trains it
+on the same data, so the per-seed difference A - B removes the goal-to-goal noise that two
+unpaired means both carry. This module pairs runs by (stream, preset, seed), refuses pairs whose
+evaluation seeds or data differ, and reports each seed's difference with the mean and a 90%
+Student-t interval over seeds (`scipy.stats.t`; with 3 seeds a percentile bootstrap interval can
+never be wider than the three values, so it overstates certainty).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from corl_bench import metrics as M
+from corl_bench.results.read import RunResult
+
+#: The quantities compared, each a function of the (I + 1, I) matrix: name -> (function, meaning).
+QUANTITIES: dict[str, tuple[Callable[[np.ndarray], float], str]] = {
+    "forgetting_before_last": (M.forgetting_before_last,
+                               "mean F_i over the tasks before the last (F_i = p_i(i) - p_i(I-1))"),
+    "performance": (M.final_performance, "P: mean final success over all tasks"),
+    "own_training": (lambda R: float(M.own_training_per_task(R).mean()),
+                     "mean p_i(i): each task right after its own training"),
+}
+
+
+class PairingError(ValueError):
+    """Two runs of one seed that cannot be compared (different goals, data or stream)."""
+
+
+@dataclass(frozen=True)
+class Pair:
+    """The runs of algorithms A and B for one (stream, preset, seed)."""
+
+    stream: str
+    preset: str
+    seed: int
+    a: RunResult
+    b: RunResult
+
+
+@dataclass(frozen=True)
+class PairedSummary:
+    """Per-seed values of a quantity for A and B, their differences, the mean and its interval."""
+
+    quantity: str
+    seeds: tuple[int, ...]
+    a: tuple[float, ...]
+    b: tuple[float, ...]
+    diff: tuple[float, ...]
+    mean: float
+    ci: tuple[float, float]
+    confidence: float
+
+
+def _overrides(r: RunResult) -> tuple[str, ...]:
+    return tuple(r.config.get("run_config", {}).get("overrides") or ())
+
+
+def _check_pair(a: RunResult, b: RunResult) -> None:
+    where = f"{a.stream} seed {a.seed}"
+    if a.tasks != b.tasks:
+        raise PairingError(f"{where}: {a.algo} ran tasks {a.tasks}, {b.algo} ran {b.tasks}")
+    if a.config.get("eval_seeds") != b.config.get("eval_seeds"):
+        raise PairingError(f"{where}: {a.algo} and {b.algo} were evaluated on different goals (eval_seeds differ); "
+                           "rerun one of them with the same protocol")
+    sha_a = [d.get("sha256") for d in a.config.get("train_data") or []]
+    sha_b = [d.get("sha256") for d in b.config.get("train_data") or []]
+    if sha_a != sha_b:
+        raise PairingError(f"{where}: {a.algo} and {b.algo} trained on different datasets (train_data sha256 "
+                           "differ); rerun one of them on the other's data")
+
+
+def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]:
+    """Every (stream, preset, seed) where both algorithms have a run without overrides, in order;
+    PairingError when a pair's goals or data differ, ValueError when no pair exists."""
+    by_key: dict[tuple[str, str, int, str], RunResult] = {}
+    for r in runs:
+        if r.algo in (algo_a, algo_b) and not _overrides(r):
+            by_key[(r.stream, r.preset, r.seed, r.algo)] = r
+    pairs = []
+    for (stream, preset, seed, algo), ra in sorted(by_key.items()):
+        if algo != algo_a or (stream, preset, seed, algo_b) not in by_key:
+            continue
+        rb = by_key[(stream, preset, seed, algo_b)]
+        _check_pair(ra, rb)
+        pairs.append(Pair(stream, preset, seed, ra, rb))
+    if not pairs:
+        have = sorted({f"{r.algo} seed {r.seed}" for r in runs if r.algo in (algo_a, algo_b)})
+        raise ValueError(f"no seed has runs of both {algo_a} and {algo_b} (found: {', '.join(have) or 'none'})")
+    return pairs
+
+
+def t_interval(values: Sequence[float], confidence: float = 0.9) -> tuple[float, float]:
+    """Student-t interval of the mean of `values` (NaN bounds for fewer than 2 values)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return (float("nan"), float("nan"))
+    half = stats.t.ppf((1 + confidence) / 2, df=v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
+    return (float(v.mean() - half), float(v.mean() + half))
+
+
+def summarize(pairs: Sequence[Pair], quantity: str, confidence: float = 0.9) -> PairedSummary:
+    """The per-seed values of `quantity` (a key of `QUANTITIES`) for A and B and their paired difference."""
+    fn = QUANTITIES[quantity][0]
+    a = tuple(fn(p.a.matrix) for p in pairs)
+    b = tuple(fn(p.b.matrix) for p in pairs)
+    diff = tuple(x - y for x, y in zip(a, b))
+    return PairedSummary(quantity, tuple(p.seed for p in pairs), a, b, diff, float(np.mean(diff)),
+                         t_interval(diff, confidence), confidence)
+
+
+def _f(x: float) -> str:
+    return "—" if not math.isfinite(x) else f"{x:+.2f}"
+
+
+def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
+    """Markdown: one table per quantity (a row per seed, then the mean and its t interval), and each
+    task's success right after its own training for both algorithms."""
+    a_name, b_name = pairs[0].a.algo, pairs[0].b.algo
+    streams = sorted({p.stream for p in pairs})
+    out = [f"**{a_name} against {b_name}, paired by seed** ({', '.join(streams)}; {len(pairs)} seed(s); "
+           f"difference = {a_name} - {b_name}; {int(confidence * 100)}% Student-t interval over seeds)", ""]
+    for q, (_, meaning) in QUANTITIES.items():
+        s = summarize(pairs, q, confidence)
+        out += [f"*{q}*: {meaning}", "", f"| seed | {a_name} | {b_name} | difference |", "|---|---|---|---|"]
+        out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
+        ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
+        out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
+    tasks = pairs[0].a.tasks
+    out += ["*Success right after its own training* (p_i(i), mean over seeds)", "",
+            "| task | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for name, runs in ((a_name, [p.a for p in pairs]), (b_name, [p.b for p in pairs])):
+        own = np.mean([M.own_training_per_task(r.matrix) for r in runs], axis=0)
+        out.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in own) + " |")
+    return "\n".join(out) + "\n"
