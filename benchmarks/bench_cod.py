@@ -27,12 +27,12 @@ import time
 import numpy as np
 import torch
 
-from cod import precision
 from cod.agent import CoD, CoDConfig
-from cod.diffusion import GaussianDiffusion
-from cod.unet import TemporalUnet
 from corl_bench.algorithms import StreamInfo
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.nn import precision
+from corl_bench.nn.diffusion import GaussianDiffusion
+from corl_bench.nn.unet import TemporalUnet
 
 OBS, ACT, TASKS = 39, 4, 4
 

@@ -6,7 +6,7 @@ Experience Rehearsal", 2024 (arXiv:2409.02512). Reference implementation: the au
 code (a Diffuser/Decision-Diffuser derived code base with one training script per variant).
 Written for this project from the paper and the description of the authors' code; no code was copied.
 
-What it does: a task-conditioned diffusion planner (`cod.unet.TemporalUnet`, `cod.diffusion`)
+What it does: a task-conditioned diffusion planner (`corl_bench.nn.unet.TemporalUnet`, `corl_bench.nn.diffusion`)
 over `[obs | act]` windows, trained on each task's offline data in turn, with experience
 rehearsal through the project's one shared implementation (`corl_bench.rehearsal`): after task i
 a fraction xi of its episodes is kept, and while training task j > 0 every upsilon-th optimizer
@@ -29,10 +29,10 @@ Deliberate deviations from the authors' code:
   min/max in the task's normalized data (what Diffuser's limits normalizer and clipping amount
   to); the action is clipped to the action box after unnormalizing.
 - The diffusion loss leaves the inpainted first-state entries (which carry no noise) out of the
-  mean; see `cod.diffusion`.
+  mean; see `corl_bench.nn.diffusion`.
 - Rehearsal keeps a random fraction of episodes by default (`rehearsal_where="random"`); the
   `authors` preset keeps the tail of the episode list, every 14 steps, 1%, as their code ships.
-- LoRA adapters are this package's own module (`cod.unet.ConvLoRA`), not `peft`, so one batched
+- LoRA adapters are this package's own module (`corl_bench.nn.unet.ConvLoRA`), not `peft`, so one batched
   forward can route rows of different tasks through different adapters. In CoD-LoRA the rehearsal
   schedule is off: after task 0 only the current task's adapters train, so a batch of an old
   task would have nothing to update. When the base freezes (and at the end of every LoRA task),
@@ -55,13 +55,13 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from cod import precision
-from cod.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
-from cod.precision import CHOICES as PRECISIONS
-from cod.unet import TemporalUnet
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
 from corl_bench.data.dataset import TaskNormalizers
+from corl_bench.nn import precision
+from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
+from corl_bench.nn.precision import CHOICES as PRECISIONS
+from corl_bench.nn.unet import TemporalUnet
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
 
 if TYPE_CHECKING:

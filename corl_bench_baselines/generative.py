@@ -16,7 +16,7 @@ no code was copied.
 
 Every method here is `corl_bench_baselines.bc.BCLearner` plus generators; the BC training loop,
 normalizers, conditions and checkpoints are the learner's. The generators are CoD's pieces:
-`cod.unet.TemporalUnet` as the noise network and `cod.diffusion.GaussianDiffusion` (cosine
+`corl_bench.nn.unet.TemporalUnet` as the noise network and `corl_bench.nn.diffusion.GaussianDiffusion` (cosine
 schedule, epsilon MSE, DDIM/DDPM samplers), used over states only and unconditionally on any
 observed state: a `GaussianDiffusion` with `obs_dim=0` has no inpainted channel, so every channel
 of the window is generated (`StateGenerator`).
@@ -38,7 +38,7 @@ windows). Replay rows are drawn uniformly from the pool, which holds the same nu
 every previous task.
 
 t-DGR (`tdgr`). As DGR, with the generator also conditioned on the trajectory timestep of the
-window's first state (a sinusoidal embedding, `cod.unet.SinusoidalPosEmb`, concatenated with the
+window's first state (a sinusoidal embedding, `corl_bench.nn.unet.SinusoidalPosEmb`, concatenated with the
 task vector before the U-Net's condition MLP). The pool's windows start at timesteps spread
 evenly over 0..(longest episode - gen_horizon), so every part of the task's trajectories is
 replayed (t-DGR generates one window per start time). Replay ratio 0.9.
@@ -84,11 +84,11 @@ import torch
 import torch.nn.functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from cod.diffusion import GaussianDiffusion
-from cod.unet import SinusoidalPosEmb, TemporalUnet
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.nn.diffusion import GaussianDiffusion
+from corl_bench.nn.unet import SinusoidalPosEmb, TemporalUnet
 
 from .bc import MLP, Batch, BCConfig, BCLearner
 
@@ -103,8 +103,8 @@ def _seed_list(seed: int, salt: int, n: int) -> list[int]:
 class StateGenerator:
     """A conditional diffusion model of windows of (normalized) states, built from CoD's pieces.
 
-    `cod.unet.TemporalUnet(state_dim, cond_dim + time_embed_dim)` predicts the noise;
-    `cod.diffusion.GaussianDiffusion(net, obs_dim=0, act_dim=state_dim)` (no inpainted channel)
+    `corl_bench.nn.unet.TemporalUnet(state_dim, cond_dim + time_embed_dim)` predicts the noise;
+    `corl_bench.nn.diffusion.GaussianDiffusion(net, obs_dim=0, act_dim=state_dim)` (no inpainted channel)
     gives the loss and the samplers. The condition is the task vector, with a sinusoidal
     embedding of the window's first trajectory timestep appended when `time_embed_dim > 0`.
     An EMA copy of the network (`ema_decay`; the live weights are copied until `ema_start`
@@ -187,7 +187,7 @@ class GenerativeReplayConfig(BCConfig):
 
     replay_ratio: float = doc_field(0.85, "Fraction of each learner (and generator) batch that is replay once "
                                           "there are previous tasks.")
-    gen_dim: int = doc_field(32, "Generator U-Net base width (cod.unet.TemporalUnet dim).")
+    gen_dim: int = doc_field(32, "Generator U-Net base width (corl_bench.nn.unet.TemporalUnet dim).")
     gen_dim_mults: tuple[int, ...] = doc_field((1,), "Generator U-Net width multipliers per level (cpu: one "
                                                     "level, no temporal downsampling).")
     gen_diffusion_steps: int = doc_field(100, "Diffusion steps K of the generator (cosine schedule).")

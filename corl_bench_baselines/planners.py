@@ -11,7 +11,7 @@ Both appear in the Continual Diffuser paper (Hu et al. 2024) as "DD-w/o rehearsa
 Written for this project from the papers; no code was copied.
 
 Both are the CoD agent (`cod.agent.CoD`) with a different network input and condition: the
-U-Net (`cod.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
+U-Net (`corl_bench.nn.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
 guidance, inpainting of the observed first state, EMA, per-task normalizers, x0 clipping to the
 task's data range and the optional rehearsal are CoD's own. Each overrides CoD's one network hook,
 `_network_widths`, so CoD's constructor builds the U-Net with the right input and condition widths.
@@ -72,7 +72,7 @@ if TYPE_CHECKING:
 
 
 # Smoke planners act once per env step of every evaluation: one U-Net level and a one-step
-# diffusion (K = 1: alpha_bar 1e-3, one denoising pass from pure noise). `cod.diffusion.ddim_grid`
+# diffusion (K = 1: alpha_bar 1e-3, one denoising pass from pure noise). `corl_bench.nn.diffusion.ddim_grid`
 # starts at K - K // n, so a coarse grid over a small K would start far from pure noise
 # (K = 20, n = 2: t = 10, alpha_bar 0.42; n = 1: t = 0 only, alpha_bar 0.99).
 SMOKE_PLANNER: dict[str, Any] = {"dim_mults": (1,), "horizon": 4, "diffusion_steps": 1, "sampling_steps": 1}

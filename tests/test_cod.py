@@ -14,11 +14,11 @@ import torch
 from helpers import stream_info
 
 from cod.agent import CoD, CoDConfig, NarrowNetworkWarning
-from cod.diffusion import GaussianDiffusion, cosine_betas, ddim_grid
-from cod.unet import TemporalUnet
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
+from corl_bench.nn.diffusion import GaussianDiffusion, cosine_betas, ddim_grid
+from corl_bench.nn.unet import TemporalUnet
 
 OBS, ACT = 3, 2
 
@@ -415,7 +415,7 @@ def test_bf16_autocast_trains_and_acts_on_cpu():
 
 
 def test_auto_precision_measures_once_per_machine_and_size_and_skips_cpus_without_bf16(monkeypatch):
-    from cod import precision
+    from corl_bench.nn import precision
 
     calls = []
 
@@ -444,7 +444,7 @@ def test_auto_precision_measures_once_per_machine_and_size_and_skips_cpus_withou
 
 def test_auto_precision_probe_leaves_the_agent_untouched(monkeypatch):
     """The timing runs on a copy: weights and random streams are those of an fp32 agent."""
-    from cod import precision
+    from corl_bench.nn import precision
 
     monkeypatch.setattr(precision, "cpu_bf16_instructions", lambda: True)
     monkeypatch.setenv("CORL_BENCH_AUTOCAST_PROBE_S", "0.01")
@@ -458,7 +458,7 @@ def test_auto_precision_probe_leaves_the_agent_untouched(monkeypatch):
 def test_precision_choice_follows_the_setting_in_force(monkeypatch):
     """A planner built at fp32 and switched to 'auto' uses the machine's measured choice, made once
     per setting, not the choice forced at construction."""
-    from cod import precision
+    from corl_bench.nn import precision
 
     calls = []
 
