@@ -140,7 +140,7 @@ def test_fast_contact_check_equals_metaworlds_own(name):
     episode that grasps, and the episode (observations, rewards, success) is bit-identical with
     Meta-World's own loop over contacts."""
     from corl_bench.collect.policies import PolicySpec, make_policy
-    from corl_bench.envs import touching_object_fast
+    from corl_bench.suites.metaworld import touching_object_fast
 
     task = corl_bench.get_task(name)
 
@@ -171,3 +171,66 @@ def test_fast_contact_check_equals_metaworlds_own(name):
     assert agree and all(agree)
     assert touched > 0, "the episode never touched the object: the check was not exercised"
     np.testing.assert_array_equal(fast_rows, slow_rows)
+
+
+
+
+def _pendulum_suite():
+    import gymnasium as gym
+
+    from corl_bench.suites import Suite, TaskSpec
+    from corl_bench.suites.base import SeededEpisodes
+
+    class PendulumEnv(SeededEpisodes):
+        def __init__(self, task, seed):
+            super().__init__(task, seed)
+            self._env = gym.make("Pendulum-v1", g=task.param["g"], max_episode_steps=None,
+                                 disable_env_checker=True).unwrapped
+            self.action_space, self.observation_space = self._env.action_space, self._env.observation_space
+
+        def reset(self, *, seed=None, options=None):
+            obs, info = self._env.reset(seed=self._next_seed(seed))
+            return obs.astype(np.float32), dict(info, episode_seed=self.current_seed)
+
+        def step(self, action):
+            obs, r, term, _tr, info = self._env.step(np.asarray(action, np.float32))
+            self.t += 1
+            return obs.astype(np.float32), float(r), bool(term), self.t >= self.max_episode_steps, dict(info)
+
+    class PendulumGravity(Suite):
+        name, metric = "pendulum-gravity", "return"
+
+        def tasks(self):
+            return [TaskSpec(f"pendulum-g{g}", self.name, 3, 1, (g / 10,), "return", max_episode_steps=20,
+                             params=(("g", float(g)),)) for g in (5, 10)]
+
+        def make_env(self, task, seed):
+            return PendulumEnv(task, seed)
+
+    return PendulumGravity()
+
+
+def test_a_new_suite_is_one_module(tmp_path, monkeypatch):
+    """Registering one `Suite` makes its tasks known everywhere: the registry, envs, collection,
+    loading and streams."""
+    from corl_bench import suites
+    from corl_bench.collect import collect_dataset
+    from corl_bench.data.loaders import load_dataset
+
+    monkeypatch.setattr(suites, "_SUITES", dict(suites._SUITES))  # leave the real registry as it was
+    suites.register_suite(_pendulum_suite())
+    assert list_tasks("pendulum-gravity") == ["pendulum-g5", "pendulum-g10"]
+    env = corl_bench.get_task("pendulum-g10").make_env(seed=3)
+    o1, _ = env.reset()
+    o2, _ = corl_bench.get_task("pendulum-g10").make_env(seed=3).reset()
+    assert np.array_equal(o1, o2)  # seeded per episode like every suite
+    path = collect_dataset("pendulum-g5", "random", episodes=3, root=tmp_path, progress=False)
+    ds = load_dataset("pendulum-g5", "random", root=tmp_path)
+    assert path.exists() and len(ds) == 60 and ds.actions.shape == (60, 1) and ds.num_episodes == 3
+    stream = corl_bench.make_stream("pendulum-g5,pendulum-g10", root=tmp_path, quality="random")
+    assert [e.task.name for e in stream] == ["pendulum-g5", "pendulum-g10"]
+    with pytest.raises(UnknownNameError, match="pendulum-gravity"):
+        list_tasks("pendulum-gravit")
+    suites.register_suite(_pendulum_suite(), replace=True)
+    with pytest.raises(ValueError, match="already registered"):
+        suites.register_suite(_pendulum_suite())

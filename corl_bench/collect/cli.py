@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench.data.cache import QUALITIES
+from corl_bench.suites import list_suites
 
 #: A chunk (the unit an interrupt can lose) is sized to about this many seconds of rollouts.
 CHUNK_SECONDS = 10.0
@@ -47,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--env", action="append", metavar="TASK",
                       help="task name (v1/v2 Meta-World names map to v3); repeat or comma-separate for several")
     what.add_argument("--all", action="store_true", help="every registered task (filtered by --suite if given)")
-    what.add_argument("--suite", choices=("metaworld", "ant-dir", "cheetah-dir"), help="every task of a suite")
+    what.add_argument("--suite", choices=list_suites(), help="every task of a suite")
     what.add_argument("--stream", help="every task of a named stream (cw10, cw4, ant-dir-4, ...), "
                                        "with the stream's quality unless --quality is given")
     what.add_argument("--quality", choices=QUALITIES, help="expert (default), medium or random")

@@ -40,6 +40,7 @@ from corl_bench.envs import episode_seed
 from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale_temporaries
 from corl_bench.machine import git_revision
 from corl_bench.naming import unknown_name_error
+from corl_bench.suites import get_suite
 from corl_bench.tasks import TaskSpec, get_task
 
 log = logging.getLogger(__name__)
@@ -50,16 +51,12 @@ COLLECTOR_VERSION = 1
 
 
 def default_episodes(task: str | TaskSpec, quality: str) -> int:
-    """The paper's episode counts: expert 5000 (Meta-World) or 1000 (Ant-dir, Cheetah-dir);
-    medium 2000; random 1000 (not in the paper)."""
+    """The paper's episode counts, from the task's suite: expert 5000 (Meta-World) or 1000 (Ant-dir,
+    Cheetah-dir); medium 2000; random 1000 (not in the paper)."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
-    if quality == "expert":
-        return 5000 if spec.suite == "metaworld" else 1000
-    if quality == "medium":
-        return 2000
-    if quality == "random":
-        return 1000
-    raise unknown_name_error("quality", quality, QUALITIES)
+    if quality not in QUALITIES:
+        raise unknown_name_error("quality", quality, QUALITIES)
+    return get_suite(spec.suite).default_episodes(quality)
 
 
 def default_policy(task: str | TaskSpec, quality: str) -> str:

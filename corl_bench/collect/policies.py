@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from corl_bench.suites import get_suite
 from corl_bench.tasks import TaskSpec, get_task
 
 POLICY_KINDS = ("scripted", "sac", "random")
@@ -77,29 +78,27 @@ class PolicySpec:
 
 
 def has_scripted_policy(task: str | TaskSpec) -> bool:
-    """True where Meta-World ships a scripted expert for the task (all 50 v3 tasks)."""
+    """True where the task's suite ships a scripted expert for it (all 50 Meta-World v3 tasks)."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
-    if spec.suite != "metaworld":
-        return False
-    from metaworld.policies import ENV_POLICY_MAP
-
-    return spec.param["env_name"] in ENV_POLICY_MAP
+    return get_suite(spec.suite).scripted_policy_name(spec) is not None
 
 
 def scripted_policy_name(task: str) -> str:
-    from metaworld.policies import ENV_POLICY_MAP
-
-    cls = ENV_POLICY_MAP[get_task(task).param["env_name"]]
-    return f"{cls.__module__}.{cls.__name__}"
+    spec = get_task(task)
+    name = get_suite(spec.suite).scripted_policy_name(spec)
+    if name is None:
+        raise ValueError(f"suite {spec.suite!r} has no scripted expert for {spec.name}")
+    return name
 
 
 class ScriptedPolicy:
-    """Meta-World's hand-written expert for a task; its per-step warnings are silenced."""
+    """The suite's hand-written expert for a task (Meta-World's); its per-step warnings are silenced."""
 
     def __init__(self, task: TaskSpec) -> None:
-        from metaworld.policies import ENV_POLICY_MAP
-
-        self._policy = ENV_POLICY_MAP[task.param["env_name"]]()
+        policy = get_suite(task.suite).scripted_policy(task)
+        if policy is None:
+            raise ValueError(f"suite {task.suite!r} has no scripted expert for {task.name}")
+        self._policy = policy
 
     def reset(self, rng: np.random.Generator) -> None:
         pass  # stateless
