@@ -172,7 +172,7 @@ def test_corl_collect_bad_arguments_fail_in_one_line_before_any_work(argv, expec
 def test_help_of_every_command_shows_its_defaults():
     text = collect_parser().format_help()
     for opt, default in (("--seed", "(default: 0)"), ("--workers", "(default: 1)"),
-                         ("--calibration-episodes", "(default: 40)")):
+                         ("--calibration-episodes", "(default: 30")):
         assert opt in text and default in text
     assert "--chunk-size" in text and "about 10 s of rollouts" in " ".join(text.split())
     assert "180 MB" in " ".join(text.split())

@@ -124,3 +124,19 @@ def test_committed_expert_cards_recollect_to_their_sha256(task, capsys):
     if f"{task}/expert" not in _committed_entries():
         pytest.skip(f"no committed card for {task}/expert")
     assert data_main(["reproduce", task, "expert", "--cards", str(CARDS)]) == 0, capsys.readouterr()
+
+
+def test_the_default_medium_command_makes_the_committed_card(tmp_path):
+    """`corl-collect --env hammer-v3 --quality medium --episodes 50`, without any calibration flag,
+    gives the committed card's bytes: the default calibration is the one the cards used."""
+    from corl_bench.collect.cli import main as collect_main
+    from corl_bench.data.format import read_dataset
+
+    e = _committed_entries().get("hammer-v3/medium")
+    if e is None:
+        pytest.skip("no committed card for hammer-v3/medium")
+    assert collect_main(["--env", "hammer-v3", "--quality", "medium", "--episodes", "50", "--out", str(tmp_path),
+                         "--no-progress"]) in (0, None)
+    ds = read_dataset(tmp_path / "hammer-v3" / "medium.hdf5")
+    assert ds.metadata["sha256"] == e["sha256"]
+    assert "--calibration-episodes 30" in ds.metadata["command"]

@@ -13,6 +13,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+from corl_bench.collect.medium import CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
 
@@ -74,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--ray-address", help="Ray cluster address (default: start a local cluster)")
     how.add_argument("--no-progress", action="store_true", help="no progress bars")
     med = p.add_argument_group("medium data from the scripted expert")
-    med.add_argument("--calibration-episodes", type=int, default=40,
-                     help="episodes per bisection step of the perturbation calibration (default: 40)")
+    med.add_argument("--calibration-episodes", type=int, default=CALIBRATION_EPISODES,
+                     help="episodes per bisection step of the perturbation calibration (default: "
+                          f"{CALIBRATION_EPISODES}, what the committed medium cards used)")
     med.add_argument("--strength", type=float, help="use this perturbation strength in [0, 1] (no calibration)")
     sac = p.add_argument_group("SAC (stable-baselines3)")
     sac.add_argument("--sac-steps", type=int, default=1_000_000, help="training env steps (default: 1000000)")

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from corl_bench.collect.medium import DEFAULT_BAND, calibrate_strength
+from corl_bench.collect.medium import CALIBRATION_EPISODES, DEFAULT_BAND, calibrate_strength
 from corl_bench.collect.policies import POLICY_KINDS, PolicySpec, has_scripted_policy, make_policy
 from corl_bench.collect.rollout import CHUNK_KEYS, SETTINGS_KEY, load_chunk, rollout_chunk, save_chunk
 from corl_bench.data.cache import QUALITIES, dataset_lock, dataset_path, datasets_dir
@@ -46,7 +46,6 @@ from corl_bench.tasks import TaskSpec, get_task
 log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK_SIZE = 25
-CALIBRATION_EPISODES = 40
 COLLECTOR_VERSION = 1
 
 
@@ -303,7 +302,7 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     one gets `DatasetLockedError`). OS errors (full or read-only disk) raise `CollectionError` in
     one line, keeping the saved chunks.
 
-    policy_options: chunk_size (25); calibration_episodes (40), band ((0.3, 0.8)) and strength
+    policy_options: chunk_size (25); calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
     sac_save_buffer (True), sac_learning_starts, sac_tasks (train one goal-conditioned SAC over
     these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
@@ -504,8 +503,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
             if progress:
                 print(f"calibrating the medium perturbation of {task.name} on {n} episodes ...", file=sys.stderr)
             cal = calibrate_strength(env, base, seed, episodes=n, band=band)  # type: ignore[arg-type]
-        if n_cal != CALIBRATION_EPISODES:
-            extra["calibration_episodes"] = n_cal
+        extra["calibration_episodes"] = n_cal  # always in the recorded command: it decides the bytes
         metadata["calibration"] = cal
         return PolicySpec("scripted", task.name, perturbation=float(cal["strength"])), extra
 

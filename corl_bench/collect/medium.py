@@ -21,6 +21,7 @@ from corl_bench.envs import episode_seed
 
 log = logging.getLogger(__name__)
 
+CALIBRATION_EPISODES = 30  # episodes per bisection step; what every committed medium card used
 DEFAULT_BAND = (0.3, 0.8)
 
 
