@@ -189,7 +189,7 @@ def _pendulum_suite():
             self.action_space, self.observation_space = self._env.action_space, self._env.observation_space
 
         def reset(self, *, seed=None, options=None):
-            obs, info = self._env.reset(seed=self._next_seed(seed))
+            obs, info = self._env.reset(seed=self.next_seed(seed))
             return obs.astype(np.float32), dict(info, episode_seed=self.current_seed)
 
         def step(self, action):

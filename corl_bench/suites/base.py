@@ -101,7 +101,8 @@ class SeededEpisodes(gym.Env):
         self.t = 0
         self.max_episode_steps = task.max_episode_steps
 
-    def _next_seed(self, seed: int | None) -> int:
+    def next_seed(self, seed: int | None) -> int:
+        """Start an episode: the seed given, else `episode_seed(base_seed, k)` for the k-th episode."""
         s = episode_seed(self.base_seed, self.episode) if seed is None else int(seed)
         self.episode += 1
         self.current_seed = s

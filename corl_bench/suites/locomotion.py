@@ -49,7 +49,7 @@ class DirectionalLocomotionEnv(SeededEpisodes):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        s = self._next_seed(seed)
+        s = self.next_seed(seed)
         obs, info = self._env.reset(seed=s)
         info = dict(info)
         info["episode_seed"] = s

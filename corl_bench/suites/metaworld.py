@@ -99,7 +99,7 @@ class MetaWorldEnv(SeededEpisodes):
         return self._env
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        s = self._next_seed(seed)
+        s = self.next_seed(seed)
         self.variation = int(np.random.default_rng(s).integers(len(self._mt1.train_tasks)))
         with quiet_metaworld():
             self._env.set_task(self._mt1.train_tasks[self.variation])
