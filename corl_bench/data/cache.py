@@ -8,6 +8,8 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from corl_bench.data.errors import DatasetLockedError
+
 QUALITIES = ("expert", "medium", "random")
 
 
@@ -50,8 +52,6 @@ def dataset_lock(target: str | os.PathLike, doing: str = "writing") -> Iterator[
     """Hold the per-dataset lock of `target` (an OS-level file lock, released even if the process is
     killed) while writing it; raises `DatasetLockedError` at once if another process holds it."""
     from filelock import FileLock, Timeout
-
-    from corl_bench.data.format import DatasetLockedError
 
     target = Path(target)
     path = lock_path(target)

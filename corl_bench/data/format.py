@@ -24,7 +24,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from corl_bench.data.cache import QUALITIES, datasets_dir
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.data.errors import DatasetError, DatasetNotFoundError
 from corl_bench.fsutil import atomic_path
 from corl_bench.jsonutil import json_default
 
@@ -36,18 +38,6 @@ METADATA_CHECKSUM_ATTR = "metadata_sha256"
 _READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, AttributeError, IndexError)
 
 
-class DatasetError(RuntimeError):
-    """A dataset file that cannot be used: missing, corrupted, truncated or of another version."""
-
-
-class DatasetNotFoundError(DatasetError, FileNotFoundError):
-    """No dataset at the expected place; the message names the command that makes it."""
-
-
-class DatasetLockedError(DatasetError):
-    """Another process is writing this dataset (it holds the dataset's lock)."""
-
-
 def _known_task(name: Any) -> bool:
     from corl_bench.tasks import list_tasks
 
@@ -57,8 +47,6 @@ def _known_task(name: Any) -> bool:
 def rebuild_hint(metadata: dict[str, Any] | None, path: str | os.PathLike | None = None) -> str:
     """The `corl-collect` command that rebuilds a dataset, from its metadata when readable, else from
     its place in the cache layout; `--out` names where it is when that is not the default cache."""
-    from corl_bench.data.cache import QUALITIES, datasets_dir
-
     meta = metadata if isinstance(metadata, dict) else {}
     p = Path(path) if path is not None else None
     task, quality = meta.get("task"), meta.get("quality")
