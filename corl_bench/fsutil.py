@@ -1,5 +1,6 @@
-"""Filesystem helpers shared by the writers: atomic writes (write, fsync, rename), unique temporary
-names, removal of temporaries left by killed processes, and OS errors as one line.
+"""Filesystem helpers shared by the writers: atomic writes (write, fsync, rename), installing a
+finished file durably, unique temporary names, removal of temporaries left by killed processes,
+and OS errors as one line.
 
 A temporary is named `.<name>.<pid>.<token>.tmp[<suffix>]` beside its target, so two writers never
 share one and a later run can tell whose it was (and whether that process is still alive).
@@ -15,7 +16,8 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "describe_os_error", "pid_alive",
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "describe_os_error", "install_file",
+           "pid_alive",
            "remove_stale_temporaries", "temp_path"]
 
 
@@ -84,6 +86,26 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write `text` (UTF-8) to `path` atomically (temporary file, fsync, rename)."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def install_file(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Move a finished file (a verified download, say) onto `dst` as durably as `atomic_path`
+    writes: fsync it, rename it into place, fsync the folder; across filesystems it is copied
+    through a temporary beside `dst` instead, so `dst` is never half there."""
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        _fsync_file(src)
+        os.replace(src, dst)
+        _fsync_dir(dst.parent)
+    except OSError as exc:
+        if exc.errno != errno.EXDEV:
+            raise _named(exc, dst) from exc
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
+        src.unlink()
 
 
 def pid_alive(pid: int) -> bool:

@@ -576,3 +576,24 @@ def test_checkpoints_and_run_files_are_fsynced_before_their_rename(tmp_path, mon
     res.write_summary(tmp_path / "run", {"wall_time_s": 1.0})
     assert events[:2] == ["fsync", "replace"]
     assert not [p for p in tmp_path.rglob("*.tmp*")]  # no temporaries left
+
+
+def test_install_file_moves_and_falls_back_to_a_copy_across_filesystems(tmp_path, monkeypatch):
+    from corl_bench import fsutil
+
+    src, dst = tmp_path / "staged.bin", tmp_path / "d" / "final.bin"
+    src.write_bytes(b"abc")
+    fsutil.install_file(src, dst)
+    assert dst.read_bytes() == b"abc" and not src.exists()
+    src.write_bytes(b"second")
+    real_replace = os.replace
+
+    def cross_device(a, b):
+        if Path(a) == src:
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        return real_replace(a, b)
+
+    monkeypatch.setattr(fsutil.os, "replace", cross_device)
+    fsutil.install_file(src, dst)
+    assert dst.read_bytes() == b"second" and not src.exists()
+    assert [p.name for p in dst.parent.iterdir()] == ["final.bin"]  # no temporary left behind

@@ -33,7 +33,7 @@ from typing import Any
 from corl_bench.data.cache import QUALITIES, dataset_lock, dataset_path, datasets_dir, list_cached
 from corl_bench.data.cards import MANIFEST_FORMAT, MANIFEST_NAME, dataset_key, file_sha256, read_manifest, write_cards
 from corl_bench.data.format import DatasetError, read_dataset
-from corl_bench.fsutil import pid_alive
+from corl_bench.fsutil import install_file, pid_alive
 
 log = logging.getLogger(__name__)
 
@@ -241,8 +241,7 @@ def _verify_and_install(staged: Path, entry: dict[str, Any], card: Path | None, 
         c = _card_sha(card)
         if c is not None and c != entry["sha256"]:
             raise DatasetError(f"{name}: the card says sha256 {str(c)[:12]}..., the manifest {entry['sha256'][:12]}...")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(staged, target)
+    install_file(staged, target)
 
 
 def pull_dataset(source: str, task: str, quality: str = "expert", *, root: str | os.PathLike | None = None,
@@ -285,7 +284,7 @@ def pull_dataset(source: str, task: str, quality: str = "expert", *, root: str |
                     side = _download(repo, f"{key}{suffix}", rev, ep, token, stage, force=True)
                 except DatasetError:  # optional files
                     continue
-                os.replace(side, target.with_name(target.stem + suffix))
+                install_file(side, target.with_name(target.stem + suffix))
     return target
 
 
