@@ -2,10 +2,11 @@
 
 Runs each algorithm's `smoke` preset on a real two-task stream (4 scripted-expert episodes of
 push-v3 and window-close-v3, collected here) for 6 steps per task, and keeps what a behaviour-
-preserving change must not alter: the evaluation matrix, p_i(start) and every logged loss, as
-exact float64 values. `--check` reruns and compares bit for bit, naming the first difference.
-Floats differ between CPU models (vector instruction sets), so record and check on one machine;
-the file names the machine it was recorded on and `--check` refuses another one.
+preserving change must not alter: the evaluation matrix, p_i(start) and every step's logs (the
+loss and whatever else the algorithm reports), as exact float64 values. `--check` reruns and
+compares bit for bit, naming the first difference. Floats differ between CPU models (vector
+instruction sets), so record and check on one machine; the file names the machine it was
+recorded on and `--check` refuses another one.
 
     python benchmarks/golden.py --record golden.json
     python benchmarks/golden.py --check golden.json       # exit 1 on any difference
@@ -29,17 +30,23 @@ STREAM = "push-v3,window-close-v3"
 
 
 def golden_of(algo: str, data_root: str, out: Path) -> dict[str, Any]:
-    """The smoke run's matrix, start values and losses (floats, in order)."""
+    """The smoke run's matrix, start values and every update's logs (floats, in order)."""
+    import dataclasses
+
     from corl_bench import results
+    from corl_bench.harness import runner
     from corl_bench.harness.runner import RunConfig, run
+
+    # every step's logs, not every 10th: a behaviour-preserving change must keep each of them
+    runner.PROTOCOLS["smoke"] = dataclasses.replace(runner.PROTOCOLS["smoke"], log_every=1)
 
     cfg = RunConfig(algo=algo, stream=STREAM, seed=0, preset="smoke", steps_per_task=6, eval_episodes=1,
                     evals_per_task=2, data_root=data_root, out=str(out))
     d = run(cfg, progress=False)
     r = results.read_run(d)
-    losses = [float(e["loss"]) for e in map(json.loads, (d / "log.jsonl").read_text().splitlines())
-              if e.get("event") == "update"]
-    return {"matrix": r.matrix.tolist(), "start": None if r.start is None else r.start.tolist(), "losses": losses}
+    updates = [{k: v for k, v in e.items() if k != "event"}
+               for e in map(json.loads, (d / "log.jsonl").read_text().splitlines()) if e.get("event") == "update"]
+    return {"matrix": r.matrix.tolist(), "start": None if r.start is None else r.start.tolist(), "updates": updates}
 
 
 def first_difference(want: Any, got: Any, where: str = "") -> str | None:
@@ -92,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             got[algo] = golden_of(algo, str(root), Path(tmp) / "runs")
             line: dict[str, Any] = {"algo": algo, "seconds": round(time.perf_counter() - t0, 1),
-                                    "losses": len(got[algo]["losses"])}
+                                    "updates": len(got[algo]["updates"])}
             if want is not None:
                 diff = first_difference(want["algorithms"].get(algo), got[algo], algo)
                 line["status"] = "identical" if diff is None else f"DIFFERENT {diff}"

@@ -113,6 +113,10 @@ class Algorithm(ABC):
         return 0
 
 
+class CompositionError(ValueError):
+    """An `a+b` algorithm name whose parts cannot be combined; the message says why."""
+
+
 @dataclass(frozen=True)
 class AlgorithmSpec:
     """A registry entry: the class (or its import path) and the config overrides of this variant."""
@@ -197,7 +201,19 @@ def list_algorithms(available_only: bool = True) -> list[str]:
 
 
 def get_algorithm(name: str) -> AlgorithmSpec:
-    """The registry entry for `name`; an unknown name suggests close ones."""
+    """The registry entry for `name`; an unknown name suggests close ones. `a+b+...` composes
+    registered algorithms: the first part whose class has a `compose(name, specs)` classmethod
+    decides how, or refuses with the reason (`CompositionError`)."""
+    if "+" in name:
+        parts = [p.strip() for p in name.split("+")]
+        if any(not p for p in parts):
+            raise CompositionError(f"{name!r}: an empty part; compose registered names like ewc+agem")
+        specs = [get_algorithm(p) for p in parts]
+        composers = [getattr(spec.load(), "compose", None) for spec in specs]
+        compose = next((c for c in composers if c is not None), None)
+        if compose is None:
+            raise CompositionError(f"{name}: none of {', '.join(parts)} composes with other algorithms")
+        return compose(name, specs)
     specs = _all_specs()
     if not specs:
         raise LookupError(f"no algorithm is registered, so {name!r} cannot be found: the registry is filled "

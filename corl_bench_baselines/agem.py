@@ -30,7 +30,7 @@ from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
 
-from .bc import Batch, BCConfig, BCLearner
+from .bc import Batch, BCConfig, BCLearner, BCPlugin
 
 
 def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -48,14 +48,15 @@ class AGEMConfig(BCConfig):
     memory_batch_size: int = doc_field(128, "Memory rows for each reference gradient (CW: 128).")
 
 
-class AGEM(BCLearner):
-    """BC whose gradient never points against the episodic memory's gradient."""
+class AGEMPlugin(BCPlugin):
+    """A-GEM: the gradient never points against the episodic memory's gradient."""
 
+    name = "agem"
     Config = AGEMConfig
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.memory = RehearsalBuffer(self.config.memory_fraction, "random", seed=self.seed)
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
+        self.memory = RehearsalBuffer(self.config.memory_fraction, "random", seed=learner.seed)
         self.last_memory_batch: Batch | None = None
 
     @property
@@ -64,25 +65,24 @@ class AGEM(BCLearner):
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        out = super().preset_overrides()
-        out["smoke"] = {**out["smoke"], "memory_batch_size": 16}
-        return out
+        return {"smoke": {"memory_batch_size": 16}}
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         self.memory.add(i, data)
 
     def memory_batch(self) -> Batch:
-        s = self.memory.sample_uniform(self.config.memory_batch_size, self.np_rng)
-        return self.make_batch(s["observations"], s["actions"], s["task"])
+        s = self.memory.sample_uniform(self.config.memory_batch_size, self.learner.np_rng)
+        return self.learner.make_batch(s["observations"], s["actions"], s["task"])
 
     def after_backward(self, batch: Batch) -> dict[str, float]:
         if not self.memory.tasks:
             return {}
-        params = [p for p in self.policy.parameters() if p.grad is not None]
+        learner = self.learner
+        params = [p for p in learner.policy.parameters() if p.grad is not None]
         g = torch.cat([p.grad.reshape(-1) for p in params])
         mb = self.memory_batch()
         self.last_memory_batch = mb
-        ref_loss = self.bc_loss(self.forward_train(self.policy_input(mb.obs, mb.task), mb.task), mb)
+        ref_loss = learner.bc_loss(learner.forward_train(learner.policy_input(mb.obs, mb.task), mb.task), mb)
         g_ref = torch.cat([x.reshape(-1) for x in torch.autograd.grad(ref_loss, params)])
         dot = float(torch.dot(g, g_ref))
         g_new, projected = project_gradient(g, g_ref)
@@ -99,3 +99,11 @@ class AGEM(BCLearner):
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.memory.load_state_dict(state["memory"])
+
+
+class AGEM(BCLearner):
+    """BC whose gradient never points against the episodic memory's gradient."""
+
+    Config = AGEMConfig
+    plugins = (AGEMPlugin,)
+    composable = True

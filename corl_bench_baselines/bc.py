@@ -45,14 +45,14 @@ import copy
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from corl_bench.algorithms import Algorithm, StreamInfo
+from corl_bench.algorithms import Algorithm, AlgorithmSpec, CompositionError, StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset, TaskNormalizers
 
@@ -154,11 +154,93 @@ def _seeds(seed: int, n: int) -> list[int]:
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
 
 
+# ---------------------------------------------------------------------------------------- plugins
+class BCPlugin:
+    """A continual-learning method as a plugin of the BC learner: it sees the learner's hooks
+    (the same names as `BCLearner`'s), keeps its own state, and reads its settings from the
+    learner's config, whose extra fields it declares with `Config` (a `BCConfig` subclass).
+    Plugins compose: `ewc+agem` is the BC learner running both, in that order."""
+
+    #: Registry-facing name of the method (the key of its state in the checkpoint).
+    name: ClassVar[str] = ""
+    #: `BCConfig` plus this method's own fields.
+    Config: ClassVar[type] = BCConfig
+    #: True for a method that decides which rows of a step are replayed (at most one per learner).
+    replays: ClassVar[bool] = False
+
+    def __init__(self, learner: BCLearner) -> None:
+        self.learner = learner
+
+    @property
+    def config(self) -> Any:
+        return self.learner.config
+
+    @classmethod
+    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
+        """This method's field overrides per preset, merged over the learner's."""
+        return {}
+
+    @property
+    def kept_data_fraction(self) -> float:
+        """Fraction of each finished task's episodes this method keeps."""
+        return 0.0
+
+    def on_begin_task(self, i: int, data: OfflineDataset) -> None:
+        pass
+
+    def on_end_task(self, i: int, data: OfflineDataset) -> None:
+        pass
+
+    def on_resume_task(self, i: int, data: OfflineDataset) -> None:
+        pass
+
+    def before_update(self) -> None:
+        pass
+
+    def replay_rows(self) -> int:
+        return 0
+
+    def replay_batches(self, n: int) -> list[Batch]:
+        raise NotImplementedError(f"{type(self).__name__} replays nothing")
+
+    def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
+        return None
+
+    def after_backward(self, batch: Batch) -> dict[str, float]:
+        return {}
+
+    def after_step(self) -> None:
+        pass
+
+    def extra_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def _own_fields(config_cls: type) -> list[dataclasses.Field]:
+    base = {f.name for f in dataclasses.fields(BCConfig)}
+    return [f for f in dataclasses.fields(config_cls) if f.name not in base]
+
+
+def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        new = dataclasses.field(default_factory=f.default_factory, metadata=f.metadata)  # type: ignore[misc]
+    else:
+        new = dataclasses.field(default=f.default, metadata=f.metadata)
+    return f.name, f.type, new
+
+
 # ---------------------------------------------------------------------------------------- learner
 class BCLearner(Algorithm):
     """Deterministic MLP behaviour cloning with hooks for continual-learning methods."""
 
     Config = BCConfig
+    #: The plugins this learner runs, in order (see `BCPlugin`); a plugin-only method is just this.
+    plugins: ClassVar[tuple[type[BCPlugin], ...]] = ()
+    #: Whether `compose` may combine this algorithm with others: plain BC and plugin-only methods.
+    composable: ClassVar[bool] = False
 
     def __init__(self, info: StreamInfo, config: BCConfig, *, device: str = "cpu", seed: int = 0) -> None:
         super().__init__(info, config, device=device, seed=seed)
@@ -181,6 +263,7 @@ class BCLearner(Algorithm):
         self.data: dict[int, OfflineDataset] = {}
         self._resume_tasks: set[int] = set()
         self.last_batch: Batch | None = None
+        self.plugin_objects = [p(self) for p in self.plugins]
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:
@@ -193,12 +276,16 @@ class BCLearner(Algorithm):
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
         """Field overrides of each preset over the Config defaults (the defaults are `cpu`)."""
-        return {
+        out: dict[str, dict[str, Any]] = {
             "smoke": {"steps_per_task": 20, "batch_size": 16, "hidden_sizes": (32, 32)},
             "cpu": {},
             "paper": {"steps_per_task": 100_000, "batch_size": 32, "hidden_sizes": (512, 512, 512, 512),
                       "lr": 1e-4},
         }
+        for plugin in cls.plugins:
+            for preset, kw in plugin.preset_overrides().items():
+                out[preset] = {**out.get(preset, {}), **kw}
+        return out
 
     @classmethod
     def presets(cls) -> dict[str, Any]:
@@ -209,35 +296,56 @@ class BCLearner(Algorithm):
     # --------------------------------------------------------------------- task hooks
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i` starts (not when it is re-attached after a resume)."""
+        for p in self.plugin_objects:
+            p.on_begin_task(i, data)
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i` ends, with its data, before the data is released."""
+        for p in self.plugin_objects:
+            p.on_end_task(i, data)
 
     def on_resume_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i`'s data is handed back after `load_state_dict`."""
+        for p in self.plugin_objects:
+            p.on_resume_task(i, data)
 
     # ------------------------------------------------------------------- update hooks
     def before_update(self) -> None:
         """Called at the start of every update, before the batch is drawn."""
+        for p in self.plugin_objects:
+            p.before_update()
 
     def replay_rows(self) -> int:
         """How many of this step's `batch_size` rows come from `replay_batches` (default none)."""
-        return 0
+        return sum(p.replay_rows() for p in self.plugin_objects if p.replays)
 
     def replay_batches(self, n: int) -> list[Batch]:
         """`n` replayed rows (as one or more `Batch`es) for this step."""
+        for p in self.plugin_objects:
+            if p.replays:
+                return p.replay_batches(n)
         raise NotImplementedError(f"{type(self).__name__} asked for {n} replay rows but replays nothing")
 
     def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
         """A term added to the BC loss (regularizers, VCL's KL); None for none."""
-        return None
+        total = None
+        for p in self.plugin_objects:
+            term = p.penalty(batch, pred)
+            if term is not None:
+                total = term if total is None else total + term
+        return total
 
     def after_backward(self, batch: Batch) -> dict[str, float]:
         """Adjust `.grad` of the parameters before the optimizer step; returns extra logs."""
-        return {}
+        logs: dict[str, float] = {}
+        for p in self.plugin_objects:
+            logs.update(p.after_backward(batch))
+        return logs
 
     def after_step(self) -> None:
         """Called right after the optimizer step."""
+        for p in self.plugin_objects:
+            p.after_step()
 
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output during training (VCL samples weights here)."""
@@ -248,13 +356,24 @@ class BCLearner(Algorithm):
         return self.policy(x)
 
     def extra_state(self) -> dict[str, Any]:
-        """What a subclass adds to `state_dict()` (tensors, arrays and plain values only)."""
-        return {}
+        """What a subclass adds to `state_dict()` (tensors, arrays and plain values only); the
+        plugins' states, each under its name."""
+        return {"plugins": {p.name: p.extra_state() for p in self.plugin_objects}} if self.plugin_objects else {}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what `extra_state` returned."""
+        for p in self.plugin_objects:
+            p.load_extra_state(state["plugins"][p.name])
 
     # ------------------------------------------------------------------- helpers
+    def plugin(self, name: str) -> BCPlugin:
+        """The running plugin called `name` (e.g. `algo.plugin("ewc").importance`)."""
+        for p in self.plugin_objects:
+            if p.name == name:
+                return p
+        raise KeyError(f"{type(self).__name__} runs no plugin {name!r}; it runs "
+                       f"{[p.name for p in self.plugin_objects] or 'none'}")
+
     def make_batch(self, observations: np.ndarray, actions: np.ndarray, task: np.ndarray | int) -> Batch:
         """A `Batch` from raw observations and actions of the given task(s)."""
         task = np.array(np.broadcast_to(np.asarray(task, np.int64), (len(observations),)))
@@ -377,8 +496,11 @@ class BCLearner(Algorithm):
     @property
     def kept_data_fraction(self) -> float:
         """Fraction of each finished task's episodes kept for later tasks (the memory budget):
-        none for plain BC and the regularizers; 1.0 for a joint learner, which holds all data."""
-        return 1.0 if self.trains_jointly else 0.0
+        none for plain BC and the regularizers; 1.0 for a joint learner, which holds all data; the
+        sum of its plugins' memories otherwise."""
+        if self.trains_jointly:
+            return 1.0
+        return float(min(1.0, sum(p.kept_data_fraction for p in self.plugin_objects)))
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -413,8 +535,61 @@ class BCLearner(Algorithm):
             self.on_resume_task(i, self.data[i])
 
 
+    # ------------------------------------------------------------------ composition
+    @classmethod
+    def compose(cls, name: str, specs: list[AlgorithmSpec]) -> AlgorithmSpec:
+        """The registry entry of `name` = "a+b+...": the BC learner running the plugins of every
+        part, in order, with one config holding every part's fields. Refused with the reason when a
+        part is not a plugin-only BC method, two parts both choose the replayed rows, or two parts
+        declare the same config field."""
+        classes = [spec.load() for spec in specs]
+        composable = "finetune and the plugin methods (l2, ewc, mas, agem, il-rehearsal)"
+        for spec, c in zip(specs, classes):
+            if not (isinstance(c, type) and issubclass(c, BCLearner)):
+                why = ("is not a behaviour-cloning method: the continual-learning plugins ride on the BC learner "
+                       "only, for now")
+            elif issubclass(c, Multitask):
+                why = "trains on every task at once: there is nothing earlier to protect"
+            elif not c.composable:
+                why = "changes the learner itself (its network or its training), not through the plugin hooks"
+            else:
+                continue
+            raise CompositionError(f"{name}: {spec.name} {why}; what composes: {composable}")
+        plugins: list[type[BCPlugin]] = []
+        for spec, c in zip(specs, classes):
+            for p in c.plugins:
+                if p in plugins:
+                    raise CompositionError(f"{name}: {spec.name} is named twice")
+                plugins.append(p)
+        replayers = [p.name for p in plugins if p.replays]
+        if len(replayers) > 1:
+            raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
+                                   "combine at most one replay method with others")
+        seen: dict[str, str] = {}
+        fields = []
+        for p in plugins:
+            for f in _own_fields(p.Config):
+                if f.name in seen:
+                    raise CompositionError(f"{name}: {seen[f.name]} and {p.name} both have the setting {f.name!r} "
+                                           "(two methods of the same kind)")
+                seen[f.name] = p.name
+                fields.append(_copy_field(f))
+        title = "".join(part.title().replace("-", "") for part in name.split("+"))
+        config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(BCConfig,), frozen=True,
+                                            namespace={"__module__": __name__})
+        learner = type(title, (BCLearner,), {"plugins": tuple(plugins), "Config": config, "composable": True,
+                                             "__module__": __name__,
+                                             "__doc__": f"BC + {' + '.join(p.name for p in plugins)} (composed)"})
+        overrides: dict[str, Any] = {}
+        for spec in specs:
+            overrides.update(spec.overrides)
+        return AlgorithmSpec(name, learner, overrides, f"BC + {' + '.join(p.name for p in plugins) or 'nothing'}")
+
+
 class Finetune(BCLearner):
     """BC trained on each task in turn, nothing against forgetting (the lower bound)."""
+
+    composable = True
 
 
 class Multitask(BCLearner):

@@ -43,7 +43,7 @@ from torch.func import functional_call, grad, jacrev, vmap
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 
-from .bc import Batch, BCConfig, BCLearner
+from .bc import Batch, BCConfig, BCLearner, BCPlugin
 
 
 # ----------------------------------------------------------------------------------- importances
@@ -126,36 +126,35 @@ class MASConfig(ImportanceConfig):
                                        "(CW used 1e4 for SAC).")
 
 
-# --------------------------------------------------------------------------------------- learners
-class ParameterRegularizer(BCLearner):
-    """BC + lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on."""
+# ---------------------------------------------------------------------------------------- plugins
+class ParameterRegularizerPlugin(BCPlugin):
+    """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is."""
 
     Config = L2Config
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.anchor = {n: p.detach().clone() for n, p in self.policy.named_parameters()}
-        self.importance = {n: torch.zeros_like(p) for n, p in self.policy.named_parameters()}
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
+        policy = learner.policy
+        self.anchor = {n: p.detach().clone() for n, p in policy.named_parameters()}
+        self.importance = {n: torch.zeros_like(p) for n, p in policy.named_parameters()}
         self.consolidated = 0   # tasks whose importances are in `self.importance`
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        out = super().preset_overrides()
-        out["smoke"] = {**out["smoke"], "importance_samples": 64, "importance_chunk": 32}
-        out["paper"] = {**out["paper"], "importance_samples": 10_000}
-        return out
+        return {"smoke": {"importance_samples": 64, "importance_chunk": 32}, "paper": {"importance_samples": 10_000}}
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
     def importance_batch(self, i: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor]:
         """Policy inputs and normalized target actions of `importance_samples` rows of task i."""
-        s = data.sample_transitions(self.config.importance_samples, self.np_rng)
-        b = self.make_batch(s["observations"], s["actions"], i)
-        return self.policy_input(b.obs, b.task), b.act
+        learner = self.learner
+        s = data.sample_transitions(self.config.importance_samples, learner.np_rng)
+        b = learner.make_batch(s["observations"], s["actions"], i)
+        return learner.policy_input(b.obs, b.task), b.act
 
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
-        self.anchor = {n: p.detach().clone() for n, p in self.policy.named_parameters()}
+        self.anchor = {n: p.detach().clone() for n, p in self.learner.policy.named_parameters()}
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         new = self.compute_importance(i, data)
@@ -166,7 +165,7 @@ class ParameterRegularizer(BCLearner):
     def regularization(self) -> torch.Tensor:
         """sum_j w_j (theta_j - theta*_j)^2 (without lambda)."""
         terms = [(self.importance[n] * (p - self.anchor[n]) ** 2).sum()
-                 for n, p in self.policy.named_parameters()]
+                 for n, p in self.learner.policy.named_parameters()]
         return torch.stack(terms).sum()
 
     def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
@@ -180,40 +179,72 @@ class ParameterRegularizer(BCLearner):
                 "consolidated": self.consolidated}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
-        dev = self.torch_device
+        dev = self.learner.torch_device
         self.anchor = {n: torch.as_tensor(v, device=dev).clone() for n, v in state["anchor"].items()}
         self.importance = {n: torch.as_tensor(v, device=dev).clone() for n, v in state["importance"].items()}
         self.consolidated = int(state["consolidated"])
 
 
-class L2(ParameterRegularizer):
-    """BC + L2 pull towards the parameters at the start of the task (w = 1 per earlier task)."""
+class L2Plugin(ParameterRegularizerPlugin):
+    """L2 pull towards the parameters at the start of the task (w = 1 per earlier task)."""
 
+    name = "l2"
     Config = L2Config
 
+    @classmethod
+    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
+        return {}
+
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        return {n: torch.ones_like(p) for n, p in self.policy.named_parameters()}
+        return {n: torch.ones_like(p) for n, p in self.learner.policy.named_parameters()}
 
 
-class EWC(ParameterRegularizer):
-    """BC + elastic weight consolidation (diagonal Fisher of the BC likelihood)."""
+class EWCPlugin(ParameterRegularizerPlugin):
+    """Elastic weight consolidation (diagonal Fisher of the BC likelihood)."""
 
+    name = "ewc"
     Config = EWCConfig
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
         x, a = self.importance_batch(i, data)
-        return fisher_diagonal(self.policy, x, a, kind=self.config.fisher, chunk=self.config.importance_chunk)
+        return fisher_diagonal(self.learner.policy, x, a, kind=self.config.fisher, chunk=self.config.importance_chunk)
 
 
-class MAS(ParameterRegularizer):
-    """BC + memory aware synapses (sensitivity of the squared output norm)."""
+class MASPlugin(ParameterRegularizerPlugin):
+    """Memory aware synapses (sensitivity of the squared output norm)."""
 
+    name = "mas"
     Config = MASConfig
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
         x, _ = self.importance_batch(i, data)
-        return mas_importance(self.policy, x, chunk=self.config.importance_chunk)
+        return mas_importance(self.learner.policy, x, chunk=self.config.importance_chunk)
+
+
+# --------------------------------------------------------------------------------------- learners
+class L2(BCLearner):
+    """BC + L2 pull towards the parameters at the start of the task (w = 1 per earlier task)."""
+
+    Config = L2Config
+    plugins = (L2Plugin,)
+    composable = True
+
+
+class EWC(BCLearner):
+    """BC + elastic weight consolidation (diagonal Fisher of the BC likelihood)."""
+
+    Config = EWCConfig
+    plugins = (EWCPlugin,)
+    composable = True
+
+
+class MAS(BCLearner):
+    """BC + memory aware synapses (sensitivity of the squared output norm)."""
+
+    Config = MASConfig
+    plugins = (MASPlugin,)
+    composable = True
 
 
 __all__ = ["L2", "EWC", "MAS", "L2Config", "EWCConfig", "MASConfig", "fisher_diagonal", "mas_importance",
-           "ParameterRegularizer"]
+           "ParameterRegularizerPlugin", "L2Plugin", "EWCPlugin", "MASPlugin"]

@@ -25,7 +25,7 @@ from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
 
-from .bc import Batch, BCConfig, BCLearner
+from .bc import Batch, BCConfig, BCLearner, BCPlugin
 
 
 @dataclass(frozen=True)
@@ -36,15 +36,18 @@ class ILRehearsalConfig(BCConfig):
     rehearsal_where: str = doc_field("random", "Which episodes are kept: random, head or tail of the list.")
 
 
-class ILRehearsal(BCLearner):
-    """BC with CoD's rehearsal buffer and schedule."""
+class RehearsalPlugin(BCPlugin):
+    """CoD's experience rehearsal on the BC learner: every upsilon-th step of a later task is a
+    whole batch of one earlier task's kept episodes."""
 
+    name = "il-rehearsal"
     Config = ILRehearsalConfig
+    replays = True
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
         c = self.config
-        self.buffer = RehearsalBuffer(c.rehearsal_fraction, c.rehearsal_where, seed=self.seed)
+        self.buffer = RehearsalBuffer(c.rehearsal_fraction, c.rehearsal_where, seed=learner.seed)
         self.schedule = RehearsalSchedule(c.rehearsal_every)
         self.last_rehearsal_task = -1   # task of this step's rehearsal batch, -1 when not rehearsing
 
@@ -54,15 +57,17 @@ class ILRehearsal(BCLearner):
 
     def replay_rows(self) -> int:
         self.last_rehearsal_task = -1
-        if self.schedule.is_rehearsal_step(self.step_in_task, self.task, self.buffer):
+        learner = self.learner
+        if self.schedule.is_rehearsal_step(learner.step_in_task, learner.task, self.buffer):
             return self.config.batch_size
         return 0
 
     def replay_batches(self, n: int) -> list[Batch]:
-        k = self.schedule.choose_task(self.task, self.buffer, self.np_rng)
+        learner = self.learner
+        k = self.schedule.choose_task(learner.task, self.buffer, learner.np_rng)
         self.last_rehearsal_task = k
-        s = self.buffer[k].sample_transitions(n, self.np_rng)
-        return [self.make_batch(s["observations"], s["actions"], k)]
+        s = self.buffer[k].sample_transitions(n, learner.np_rng)
+        return [learner.make_batch(s["observations"], s["actions"], k)]
 
     def after_backward(self, batch: Batch) -> dict[str, float]:
         return {"rehearsal_task": float(self.last_rehearsal_task)}
@@ -75,3 +80,11 @@ class ILRehearsal(BCLearner):
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.buffer.load_state_dict(state["buffer"])
+
+
+class ILRehearsal(BCLearner):
+    """BC with CoD's rehearsal buffer and schedule."""
+
+    Config = ILRehearsalConfig
+    plugins = (RehearsalPlugin,)
+    composable = True

@@ -177,18 +177,19 @@ def test_ewc_importances_accumulate_over_tasks():
     info = make_info()
     algo = tiny(EWC, info, steps_per_task=3)
     computed = []
-    original = algo.compute_importance
+    ewc = algo.plugin("ewc")
+    original = ewc.compute_importance
 
     def spy(i, data):
         out = original(i, data)
         computed.append({k: v.clone() for k, v in out.items()})
         return out
 
-    algo.compute_importance = spy
+    ewc.compute_importance = spy
     run_task(algo, 0, make_task_data(0))
     run_task(algo, 1, make_task_data(1))
     assert len(computed) == 2
-    for k, v in algo.importance.items():
+    for k, v in ewc.importance.items():
         torch.testing.assert_close(v, computed[0][k] + computed[1][k])
     assert all(float(v.sum()) > 0 for v in computed[1].values())
 
@@ -202,7 +203,7 @@ def test_l2_penalty_zero_at_anchor_and_gradient():
     assert algo.penalty(None, None) is not None
     algo.begin_task(1, None, make_task_data(1))
     for n, p in algo.policy.named_parameters():   # theta* is the start of the task
-        assert torch.equal(algo.anchor[n], p.detach())
+        assert torch.equal(algo.plugin("l2").anchor[n], p.detach())
     assert float(algo.penalty(None, None).detach()) == 0.0
     gen = torch.Generator().manual_seed(0)
     deltas = {}
@@ -216,12 +217,12 @@ def test_l2_penalty_zero_at_anchor_and_gradient():
     params = list(algo.policy.parameters())
     grads = torch.autograd.grad(pen, params)
     for (n, p), g in zip(algo.policy.named_parameters(), grads):
-        torch.testing.assert_close(g, 2 * lam * (p.detach() - algo.anchor[n]), rtol=1e-4, atol=1e-8)
+        torch.testing.assert_close(g, 2 * lam * (p.detach() - algo.plugin("l2").anchor[n]), rtol=1e-4, atol=1e-8)
     # importances add up: after two tasks every L2 weight is 2
     for _ in range(2):
         algo.update()
     algo.end_task(1, None, make_task_data(1))
-    assert all(torch.all(w == 2.0) for w in algo.importance.values())
+    assert all(torch.all(w == 2.0) for w in algo.plugin("l2").importance.values())
 
 
 def test_no_penalty_on_first_task():
@@ -316,8 +317,9 @@ def test_agem_learner_gradient_never_conflicts_with_memory():
     d0 = make_task_data(0, sign=1.0)
     run_task(algo, 0, d0)
     # half of the 6 episodes (50 steps each), whole episodes from task 0's data
-    assert algo.memory.tasks == [0] and algo.memory[0].num_episodes == 3 and algo.memory.num_transitions == 150
-    kept = algo.memory[0].observations
+    memory = algo.plugin("agem").memory
+    assert memory.tasks == [0] and memory[0].num_episodes == 3 and memory.num_transitions == 150
+    kept = memory[0].observations
     assert np.abs(kept[:, None, :] - d0.observations[None, :, :]).max(-1).min(1).max() == 0.0
     step = algo.optimizer.step
     seen = []
@@ -325,7 +327,7 @@ def test_agem_learner_gradient_never_conflicts_with_memory():
     def checked_step(*args, **kwargs):
         params = [p for p in algo.policy.parameters() if p.grad is not None]
         g = torch.cat([p.grad.reshape(-1) for p in params])
-        mb = algo.last_memory_batch
+        mb = algo.plugin("agem").last_memory_batch
         ref = algo.bc_loss(algo.policy(algo.policy_input(mb.obs, mb.task)), mb)
         g_ref = torch.cat([x.reshape(-1) for x in torch.autograd.grad(ref, params)])
         seen.append(float(torch.dot(g, g_ref)) / float(g.norm() * g_ref.norm()))
@@ -355,11 +357,11 @@ def test_every_method_that_keeps_old_data_shares_one_memory_budget():
     d = make_task_data(0, episodes=20)
     agem.begin_task(0, None, d)
     agem.end_task(0, None, d)
-    assert agem.memory.num_transitions == 5 * 50  # 25% of 20 episodes
+    assert agem.plugin("agem").memory.num_transitions == 5 * 50  # 25% of 20 episodes
     reh = tiny(ILRehearsal, info, rehearsal_fraction=0.25)
     reh.begin_task(0, None, d)
     reh.end_task(0, None, d)
-    assert reh.buffer.num_transitions == agem.memory.num_transitions  # the same budget, the same rule
+    assert reh.plugin("il-rehearsal").buffer.num_transitions == agem.plugin("agem").memory.num_transitions
 
 
 # ------------------------------------------------------------------------------------------ VCL
@@ -425,13 +427,13 @@ def test_il_rehearsal_draws_scheduled_batches_from_previous_tasks_only():
                 k = int(log["rehearsal_task"])
                 assert 0 <= k < i and tasks == {k}
                 assert set(marker) == {k}                       # rows really are task k's data
-                buf = algo.buffer[k].observations
+                buf = algo.plugin("il-rehearsal").buffer[k].observations
                 dist = np.abs(raw[:, None, :] - buf[None, :, :]).max(-1).min(1)
                 assert dist.max() < 1e-4                        # ... and from its buffer
             else:
                 assert log["rehearsal_task"] == -1.0 and tasks == {i} and set(marker) == {i}
         algo.end_task(i, None, data[i])
-        assert algo.buffer[i].num_episodes == 3                 # ceil(0.34 * 6) episodes kept
+        assert algo.plugin("il-rehearsal").buffer[i].num_episodes == 3                 # ceil(0.34 * 6) episodes kept
     # both previous tasks get rehearsed during task 2
     algo2 = tiny(ILRehearsal, info, steps_per_task=40, rehearsal_every=2, batch_size=4)
     for i in range(2):
@@ -549,3 +551,56 @@ def test_update_before_begin_task_after_resume_is_an_error():
     other.load_state_dict(algo.state_dict())
     with pytest.raises(RuntimeError):
         other.update()
+
+
+# ---------------------------------------------------------------------------------- composition
+def test_plugins_compose_and_finetune_plus_a_method_is_that_method(tmp_path):
+    """`ewc+agem` is the BC learner with both plugins (both penalty and projection act, both
+    states are checkpointed); `finetune+ewc` trains bit for bit like `ewc`."""
+    info = make_info(num_tasks=2)
+    d0, d1 = make_task_data(0, episodes=6), make_task_data(1, episodes=6)
+
+    def build(name, **kw):
+        spec = get_algorithm(name)
+        return spec.build(info, dataclasses.replace(spec.make_config("smoke"), steps_per_task=5, **kw), seed=4)
+
+    plain, composed = build("ewc"), build("finetune+ewc")
+    assert [p.name for p in composed.plugin_objects] == ["ewc"]
+    for algo in (plain, composed):
+        run_task(algo, 0, d0)
+    assert run_task(plain, 1, d1) == run_task(composed, 1, d1)
+    both = build("ewc+agem", reg_lambda=5.0, memory_batch_size=8)
+    assert type(both.config).__name__ == "EwcAgemConfig" and both.kept_data_fraction == 0.1
+    run_task(both, 0, d0)
+    logs = run_task(both, 1, d1)
+    assert all("penalty" in log and "agem_dot" in log for log in logs)
+    state = save_checkpoint(tmp_path / "c.pt", {"algo": both.state_dict()})
+    again = build("ewc+agem", reg_lambda=5.0, memory_batch_size=8)
+    again.load_state_dict(load_checkpoint(state)["algo"])
+    assert again.plugin("agem").memory.num_transitions == both.plugin("agem").memory.num_transitions > 0
+    assert all(torch.equal(a, b) for a, b in zip(again.plugin("ewc").importance.values(),
+                                                  both.plugin("ewc").importance.values()))
+    assert "importance_samples" in get_algorithm("mas+il-rehearsal").make_config("cpu").__dataclass_fields__
+
+
+@pytest.mark.parametrize("name, reason", [
+    ("cod+ewc", "cod is not a behaviour-cloning method"),
+    ("packnet+agem", "packnet changes the learner itself"),
+    ("multitask+ewc", "multitask trains on every task at once"),
+    ("l2+ewc", "l2 and ewc both have the setting 'reg_lambda'"),
+    ("ewc+ewc", "ewc is named twice"),
+    ("il-rehearsal+dgr", "dgr changes the learner itself"),
+    ("ewc+", "an empty part"),
+])
+def test_invalid_compositions_are_refused_with_the_reason(name, reason):
+    from corl_bench.algorithms import CompositionError
+
+    with pytest.raises(CompositionError, match=reason):
+        get_algorithm(name)
+
+
+def test_an_unknown_part_suggests_names():
+    from corl_bench.naming import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="agem"):
+        get_algorithm("ewc+agen")

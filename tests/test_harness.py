@@ -561,3 +561,15 @@ def test_one_config_convention_frozen_and_unknown_keys_refused():
         from_dict(type(cod_config), {**record, "guidence": 1.0})
     with pytest.raises(ValueError, match="RunConfig has no field 'stream_name'"):
         from_dict(RunConfig, {**to_dict(RunConfig()), "stream_name": "cw10"})
+
+
+def test_a_composed_algorithm_runs_and_a_bad_one_is_one_line(data_root, tmp_path):
+    d = run(_cfg(data_root, tmp_path, algo="ewc+agem"), progress=False)
+    r = results.read_run(d)
+    assert r.complete and r.algo == "ewc+agem" and d.parent.name == "ewc+agem"
+    cfg = json.loads((d / "config.json").read_text())
+    assert {"reg_lambda", "fisher", "memory_fraction"} <= set(cfg["algo_config"]) and cfg["kept_data_fraction"] == 0.1
+    exe = [sys.executable, "-m", "corl_bench.harness.cli"]
+    bad = subprocess.run([*exe, "--algo", "cod+ewc", "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "cod is not a behaviour-cloning method" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()

@@ -39,7 +39,8 @@ Then: corl-report runs/ --out report/   (runs under runs/reference/ serve as CW 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-run", description=__doc__, epilog=EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", default=None, help="algorithm name(s), comma-separated (see --list; default: finetune)")
+    p.add_argument("--algo", default=None, help="algorithm name(s), comma-separated (see --list; default: "
+                                                "finetune); join plugin methods with + to combine them, e.g. ewc+agem")
     p.add_argument("--stream", default=None, help="stream name(s), comma-separated with ';' between streams, "
                    "one task name (a one-task stream), or task names joined by commas for a custom stream "
                    "(default: cw10)")
@@ -214,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
                 except (ImportError, AttributeError):
                     mark = "  (not available in this install)"
                 print(f"  {name:18s} {spec.description}{mark}")
+            composable = [n for n in list_algorithms() if getattr(get_algorithm(n).load(), "composable", False)]
+            print(f"  compositions: join names with '+', e.g. ewc+agem or l2+il-rehearsal "
+                  f"(composable: {', '.join(composable)})")
             print("streams:")
             for name, (tasks, q, setting, desc) in NAMED_STREAMS.items():
                 print(f"  {name:16s} {len(tasks):2d} tasks, {q}, {setting}: {desc}")
