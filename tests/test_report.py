@@ -746,6 +746,7 @@ def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| 1 | 0.05 | 0.75 | -0.70 |" in out and f"| mean | 0.08 | 0.73 | {diff.mean():+.2f} [" in out
     assert "| cod-norehearsal | 0.90 | 0.90 | 0.90 |" in out  # right after each task's own training
+    assert "| cod-norehearsal | 0.87 | 0.60 | 0.00 |" in out  # F_i per task, mean over seeds
     _paired_run(tmp_path / "other", "cod", 0, PAIRED_A[0], eval_base=100)
     _paired_run(tmp_path / "other", "cod-norehearsal", 0, PAIRED_B[0])
     with pytest.raises(res.PairingError, match="different goals"):

@@ -123,8 +123,8 @@ def _f(x: float) -> str:
 
 
 def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
-    """Markdown: one table per quantity (a row per seed, then the mean and its t interval), and each
-    task's success right after its own training for both algorithms."""
+    """Markdown: one table per quantity (a row per seed, then the mean and its t interval), then
+    each task's success right after its own training and its forgetting, for both algorithms."""
     a_name, b_name = pairs[0].a.algo, pairs[0].b.algo
     streams = sorted({p.stream for p in pairs})
     out = [f"**{a_name} against {b_name}, paired by seed** ({', '.join(streams)}; {len(pairs)} seed(s); "
@@ -136,9 +136,14 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
     tasks = pairs[0].a.tasks
-    out += ["*Success right after its own training* (p_i(i), mean over seeds)", "",
-            "| task | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
-    for name, runs in ((a_name, [p.a for p in pairs]), (b_name, [p.b for p in pairs])):
-        own = np.mean([M.own_training_per_task(r.matrix) for r in runs], axis=0)
-        out.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in own) + " |")
-    return "\n".join(out) + "\n"
+    per_task = (("Success right after its own training", "p_i(i)", M.own_training_per_task),
+                ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",
+                 M.forgetting_per_task))
+    for title, what, fn in per_task:
+        out += [f"*{title}* ({what}, mean over seeds)", "",
+                "| task | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+        for name, runs in ((a_name, [p.a for p in pairs]), (b_name, [p.b for p in pairs])):
+            vals = np.mean([fn(r.matrix) for r in runs], axis=0)
+            out.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+        out.append("")
+    return "\n".join(out)
