@@ -362,6 +362,8 @@ class BCLearner(Algorithm):
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what `extra_state` returned."""
+        if self.plugin_objects and "plugins" not in state and len(self.plugin_objects) == 1:
+            state = {"plugins": {self.plugin_objects[0].name: state}}  # a checkpoint from before plugins
         for p in self.plugin_objects:
             p.load_extra_state(state["plugins"][p.name])
 

@@ -604,3 +604,16 @@ def test_an_unknown_part_suggests_names():
 
     with pytest.raises(UnknownNameError, match="agem"):
         get_algorithm("ewc+agen")
+
+
+def test_a_checkpoint_from_before_plugins_still_loads():
+    """Checkpoints of ewc/agem/il-rehearsal written before the plugins held the method's state flat
+    in `extra`; they load into the plugin."""
+    info = make_info(num_tasks=2)
+    a = tiny(ILRehearsal, info, steps_per_task=3)
+    run_task(a, 0, make_task_data(0))
+    state = a.state_dict()
+    state["extra"] = state["extra"]["plugins"]["il-rehearsal"]  # the old layout
+    b = tiny(ILRehearsal, info, steps_per_task=3)
+    b.load_state_dict(state)
+    assert b.plugin("il-rehearsal").buffer.num_transitions == a.plugin("il-rehearsal").buffer.num_transitions > 0
