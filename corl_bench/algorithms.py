@@ -15,12 +15,12 @@ import importlib
 import logging
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from corl_bench.config import apply_overrides
+from corl_bench.entrypoints import group_entry_points
 from corl_bench.naming import unknown_name_error
 
 if TYPE_CHECKING:
@@ -166,7 +166,7 @@ def _load_entry_points() -> None:
     if _ENTRY_POINTS_LOADED:
         return
     _ENTRY_POINTS_LOADED = True
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
+    for ep in group_entry_points(ENTRY_POINT_GROUP):
         if ep.name in _REGISTRY:
             continue
         try:

@@ -524,13 +524,27 @@ def test_core_names_no_downstream_package():
 
 
 def test_every_builtin_algorithm_comes_from_an_entry_point():
-    from importlib.metadata import entry_points
+    from corl_bench.entrypoints import group_entry_points
 
-    declared = {ep.name: ep.value for ep in entry_points(group=registry.ENTRY_POINT_GROUP)}
+    declared = {ep.name: ep.value for ep in group_entry_points(registry.ENTRY_POINT_GROUP)}
     for name in ("finetune", "ewc", "agem", "packnet", "cril", "cod", "cod-norehearsal", "cod-rcr", "mtdiff"):
         assert name in declared, f"{name} is not declared in pyproject.toml's entry points (reinstall?)"
         assert declared[name].split(".")[0] in ("cod", "corl_bench_baselines")
     assert registry.get_algorithm("cod-norehearsal").overrides == {"rehearsal": False}
+
+
+def test_a_stale_egg_info_does_not_hide_the_installed_entry_points(tmp_path, monkeypatch):
+    """A source tree with an old `corl_bench.egg-info` (no algorithm entry points) first on the path
+    must not empty the registry, as `importlib.metadata.entry_points` would (it keeps the first
+    distribution of each name)."""
+    stale = tmp_path / "corl_bench.egg-info"
+    stale.mkdir()
+    (stale / "PKG-INFO").write_text("Metadata-Version: 2.1\nName: corl-bench\nVersion: 0.0.1\n")
+    (stale / "entry_points.txt").write_text("[console_scripts]\ncorl-run = corl_bench.harness.cli:main\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
+    monkeypatch.setattr(registry, "_REGISTRY", {})
+    assert {"finetune", "cod", "ewc"} <= set(registry.list_algorithms(available_only=False))
 
 
 def test_empty_registry_says_install(monkeypatch):

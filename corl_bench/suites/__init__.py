@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import importlib
 import logging
-from importlib.metadata import entry_points
 
+from corl_bench.entrypoints import group_entry_points
 from corl_bench.naming import unknown_name_error
 from corl_bench.suites.base import EPISODE_STEPS, Suite, TaskSpec, episode_seed
 
@@ -48,7 +48,7 @@ def _load() -> None:
         module, _, attr = target.partition(":")
         suite = getattr(importlib.import_module(module), attr)
         _SUITES[suite.name] = suite
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
+    for ep in group_entry_points(ENTRY_POINT_GROUP):
         try:
             suite = ep.load()
         except Exception as exc:  # a broken plugin must not break the built-in suites
