@@ -12,7 +12,6 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
-from corl_bench.suites import get_suite
 from corl_bench.suites.base import episode_seed
 
 if TYPE_CHECKING:
@@ -23,6 +22,4 @@ __all__ = ["episode_seed", "make_env"]
 
 def make_env(task: TaskSpec, seed: int = 0, **kwargs: Any) -> gym.Env:
     """The environment of `task`, seeded with `seed` (see the module docstring)."""
-    if kwargs:
-        raise TypeError(f"make_env got unexpected options {sorted(kwargs)}")
-    return get_suite(task.suite).make_env(task, seed)
+    return task.make_env(seed, **kwargs)

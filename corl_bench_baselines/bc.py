@@ -264,6 +264,8 @@ class BCLearner(Algorithm):
         self._resume_tasks: set[int] = set()
         self.last_batch: Batch | None = None
         self.plugin_objects = [p(self) for p in self.plugins]
+        #: the one plugin that chooses replayed rows, if any (`compose` allows at most one)
+        self.replayer = next((p for p in self.plugin_objects if p.replays), None)
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:
@@ -317,13 +319,12 @@ class BCLearner(Algorithm):
 
     def replay_rows(self) -> int:
         """How many of this step's `batch_size` rows come from `replay_batches` (default none)."""
-        return sum(p.replay_rows() for p in self.plugin_objects if p.replays)
+        return 0 if self.replayer is None else self.replayer.replay_rows()
 
     def replay_batches(self, n: int) -> list[Batch]:
         """`n` replayed rows (as one or more `Batch`es) for this step."""
-        for p in self.plugin_objects:
-            if p.replays:
-                return p.replay_batches(n)
+        if self.replayer is not None:
+            return self.replayer.replay_batches(n)
         raise NotImplementedError(f"{type(self).__name__} asked for {n} replay rows but replays nothing")
 
     def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:

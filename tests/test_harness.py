@@ -203,6 +203,14 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root, tmp_path):
         registry._REGISTRY.pop("test-nan", None)
 
 
+def _registry_from_path(path, monkeypatch):
+    """Put `path` (holding distribution metadata) first on sys.path and make the registry re-read
+    the entry points on its next lookup."""
+    monkeypatch.syspath_prepend(str(path))
+    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
+    monkeypatch.setattr(registry, "_REGISTRY", {})
+
+
 def test_entry_point_plugin_registers(tmp_path, monkeypatch):
     """A tiny installed distribution declaring the `corl_bench.algorithms` entry point."""
     site = tmp_path / "site"
@@ -216,9 +224,7 @@ def test_entry_point_plugin_registers(tmp_path, monkeypatch):
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: tiny-corl-plugin\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text("[corl_bench.algorithms]\ntiny-plugin = tiny_corl_plugin:SPEC\n")
-    monkeypatch.syspath_prepend(str(site))
-    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
-    monkeypatch.setattr(registry, "_REGISTRY", {})
+    _registry_from_path(site, monkeypatch)
     assert "tiny-plugin" in registry.list_algorithms()
     spec = registry.get_algorithm("tiny-plugin")
     assert spec.name == "tiny-plugin" and spec.make_config("smoke").steps_per_task == 3
@@ -541,9 +547,7 @@ def test_a_stale_egg_info_does_not_hide_the_installed_entry_points(tmp_path, mon
     stale.mkdir()
     (stale / "PKG-INFO").write_text("Metadata-Version: 2.1\nName: corl-bench\nVersion: 0.0.1\n")
     (stale / "entry_points.txt").write_text("[console_scripts]\ncorl-run = corl_bench.harness.cli:main\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(registry, "_ENTRY_POINTS_LOADED", False)
-    monkeypatch.setattr(registry, "_REGISTRY", {})
+    _registry_from_path(tmp_path, monkeypatch)
     assert {"finetune", "cod", "ewc"} <= set(registry.list_algorithms(available_only=False))
 
 

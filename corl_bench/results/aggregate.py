@@ -49,12 +49,6 @@ def warn(msg: str) -> None:
     print(f"corl-report: warning: {msg}", file=sys.stderr)
 
 
-def _overrides_of(r: RunResult) -> tuple[str, ...]:
-    rc = r.config.get("run_config")
-    ov = rc.get("overrides") if isinstance(rc, Mapping) else None
-    return tuple(sorted(str(o) for o in ov)) if isinstance(ov, (list, tuple)) else ()
-
-
 def _qualities_of(r: RunResult) -> list[str | None]:
     q = r.config.get("qualities")
     if isinstance(q, list) and len(q) == r.n_tasks:
@@ -80,7 +74,7 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     steps)`, `alpha (data 50 ep/task)`)."""
     groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
-        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), _overrides_of(r),
+        key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), r.overrides,
                _data_episodes_of(r))
         g = groups.get(key)
         if g is None:

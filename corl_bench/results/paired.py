@@ -58,10 +58,6 @@ class PairedSummary:
     confidence: float
 
 
-def _overrides(r: RunResult) -> tuple[str, ...]:
-    return tuple(r.config.get("run_config", {}).get("overrides") or ())
-
-
 def _check_pair(a: RunResult, b: RunResult) -> None:
     where = f"{a.stream} seed {a.seed}"
     if a.tasks != b.tasks:
@@ -81,7 +77,7 @@ def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]
     PairingError when a pair's goals or data differ, ValueError when no pair exists."""
     by_key: dict[tuple[str, str, int, str], RunResult] = {}
     for r in runs:
-        if r.algo in (algo_a, algo_b) and not _overrides(r):
+        if r.algo in (algo_a, algo_b) and not r.overrides:
             by_key[(r.stream, r.preset, r.seed, r.algo)] = r
     pairs = []
     for (stream, preset, seed, algo), ra in sorted(by_key.items()):

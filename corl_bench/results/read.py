@@ -99,6 +99,13 @@ class RunResult:
         return str(self.config["preset"])
 
     @property
+    def overrides(self) -> tuple[str, ...]:
+        """The run's `--set` overrides (sorted), () when none or unreadable."""
+        rc = self.config.get("run_config")
+        ov = rc.get("overrides") if isinstance(rc, Mapping) else None
+        return tuple(sorted(str(o) for o in ov)) if isinstance(ov, (list, tuple)) else ()
+
+    @property
     def tasks(self) -> list[str]:
         return list(self.config["tasks"])
 
