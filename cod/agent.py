@@ -57,9 +57,10 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
-from corl_bench.data.dataset import TaskNormalizers
+from corl_bench.learner import PluginHost, TaskIO, derive_seeds
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
+from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
@@ -202,13 +203,25 @@ def _paper() -> CoDConfig:
     return CoDConfig()
 
 
-class CoD(Algorithm):
+class CoD(PluginHost, Algorithm):
     """Continual Diffuser: task-conditioned diffusion planning with experience rehearsal."""
 
     Config = CoDConfig
+    model = "diffusion"
+    composable = True
 
     @classmethod
     def presets(cls) -> dict[str, CoDConfig]:
+        base = CoD.own_presets()
+        if cls.Config is CoDConfig or not cls.plugins:
+            return base
+        extra = cls.plugin_preset_overrides()  # a composition (cod+ewc): the plugins' fields join each preset
+        return {name: cls.Config(**{**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)},
+                                    **extra.get(name, {})}) for name, cfg in base.items()}
+
+    @classmethod
+    def own_presets(cls) -> dict[str, CoDConfig]:
+        """The planner's presets (`paper`, `authors`, `cpu`, `smoke`) as `CoDConfig`s."""
         paper = _paper()
         return {
             "paper": paper,
@@ -239,7 +252,7 @@ class CoD(Algorithm):
         if config.state_condition:
             self.cond_in += self.obs_dim
         check_width(config.dim, transition_dim)
-        s_np, s_train, s_sample, s_init = np.random.SeedSequence(seed).generate_state(4)
+        s_np, s_train, s_sample, s_init = derive_seeds(seed, 4)
         self.rng = np.random.default_rng(int(s_np))
         self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))
         self.sample_gen = torch.Generator(device=self.dev).manual_seed(int(s_sample))
@@ -261,15 +274,11 @@ class CoD(Algorithm):
         self._autocast: dict[tuple[str, str], dict[str, bool]] = {}  # (precision, shapes key) -> choice
         self.autocast  # noqa: B018 -- choose (and for 'auto' measure) now, not in the first update
 
-        self.conditions = np.asarray(info.conditions, np.float32)
-        self.action_low = np.asarray(info.action_low, np.float32)
-        self.action_high = np.asarray(info.action_high, np.float32)
-        self.normalizers = TaskNormalizers(self.num_tasks, self.obs_dim, self.act_dim)
+        self.io = TaskIO(info)
+        self.normalizers = self.io.normalizers
+        self.conditions = self.io.conditions
         self.return_scale = np.ones(self.num_tasks, np.float32)
         self.return_best = np.ones(self.num_tasks, np.float32)
-        width = self.obs_dim + self.act_dim
-        self.data_low = np.full((self.num_tasks, width), -np.inf, np.float32)
-        self.data_high = np.full((self.num_tasks, width), np.inf, np.float32)
         self.buffer = RehearsalBuffer(config.rehearsal_fraction, where=config.rehearsal_where, seed=seed)
         self.schedule = RehearsalSchedule(config.rehearsal_every)
         self.uses_rehearsal = config.rehearsal and not config.multitask and not config.lora
@@ -283,6 +292,7 @@ class CoD(Algorithm):
         self._queue: np.ndarray | None = None  # per evaluation episode: queued plan actions (actions_per_plan > 1)
         self._queue_pos = np.zeros(0, np.int64)
         self.optimizer = self._make_optimizer(self.opt_scope)
+        self.init_plugins()
 
     def _network_widths(self) -> tuple[int, int, int, int]:
         """(U-Net channels, observed-state channels, action channels, condition width) of the
@@ -337,18 +347,9 @@ class CoD(Algorithm):
     def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
         """Attach task `i`'s data, fit its normalizer; begin_task of the task in progress (the
         harness's resume, before or after `load_state_dict`) only re-attaches the data."""
-        if data.obs_dim != self.obs_dim or data.act_dim != self.act_dim:
-            raise ValueError(f"task {i} data has dims ({data.obs_dim}, {data.act_dim}), the stream "
-                             f"({self.obs_dim}, {self.act_dim})")
-        if not 0 <= i < self.num_tasks:
-            raise IndexError(f"task index {i} outside the stream's {self.num_tasks} tasks")
+        self.io.check_data(i, data)
         data.window_starts(self.config.horizon)  # fails early when no episode is long enough
-        self.normalizers.set(i, data.normalizer())
-        idx = np.array([i])
-        for fn in (np.min, np.max):
-            row = np.concatenate([self.normalizers.normalize_obs(fn(data.observations, 0)[None], idx),
-                                  self.normalizers.normalize_act(fn(data.actions, 0)[None], idx)], -1)[0]
-            (self.data_low if fn is np.min else self.data_high)[i] = row
+        self.io.fit(i, data.normalizer(), data)
         ep_ret = data.episode_index["return"]
         self.return_scale[i] = max(float(np.abs(data.returns_to_go).max()), 1e-8)
         self.return_best[i] = float(ep_ret.max())
@@ -359,14 +360,17 @@ class CoD(Algorithm):
             return
         self.datasets = {i: data}
         if resuming:
+            self.run_plugins("on_resume_task", i, data)
             return
         self.task, self.task_open, self.step_in_task = i, True, 0
         if self.config.lora and i >= 1:
             self._set_optimizer_scope(f"slot:{i - 1}")
         elif self.config.lora:
             self._set_optimizer_scope("base")
+        self.run_plugins("on_begin_task", i, data)
 
     def end_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
+        self.run_plugins("on_end_task", i, data)
         if self.uses_rehearsal:
             self.buffer.add(i, data)
         if self.global_step < self.config.ema_start:
@@ -383,6 +387,7 @@ class CoD(Algorithm):
         if not self.datasets:
             raise RuntimeError("update() before begin_task()")
         cfg = self.config
+        self.run_plugins("before_update")
         rehearse = (self.uses_rehearsal
                     and self.schedule.is_rehearsal_step(self.step_in_task, self.task, self.buffer))
         source = self.schedule.choose_task(self.task, self.buffer, self.rng) if rehearse else self.task
@@ -398,15 +403,24 @@ class CoD(Algorithm):
                 loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self._slots(tasks))
             (loss / cfg.grad_accum).backward()
             total += float(loss.detach())
+        pen = self.plugin_penalty()  # once per optimizer step, beside the accumulated diffusion loss
+        if pen is not None:
+            pen.backward()
+        logs = self.plugin_after_backward()
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(cfg, self.step_in_task)
         self.optimizer.step()
+        self.run_plugins("after_step")
         self.step_in_task += 1
         self.global_step += 1
         self._ema_step()
-        return {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
-                "batch_task": float(-1 if cfg.multitask else source),
-                "rehearsal_transitions": float(self.buffer.num_transitions)}
+        out = {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
+               "batch_task": float(-1 if cfg.multitask else source),
+               "rehearsal_transitions": float(self.buffer.num_transitions)}
+        if pen is not None:
+            out["penalty"] = float(pen.detach())
+        out.update({k: float(v) for k, v in logs.items()})
+        return out
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         """The first action of a fresh plan for every row (the paper's replanning at every step)."""
@@ -416,12 +430,9 @@ class CoD(Algorithm):
     def plan(self, obs: np.ndarray, task_index: np.ndarray, k: int) -> np.ndarray:
         """The first `k` actions [B, k, act] of a plan made from each row's observation,
         unnormalized and clipped to the action box."""
-        obs = np.asarray(obs, np.float32)
-        ti = np.asarray(task_index, np.int64).reshape(-1)
-        if obs.ndim != 2 or obs.shape != (len(ti), self.obs_dim):
-            raise ValueError(f"obs must be [B, {self.obs_dim}] with B = len(task_index), got {obs.shape}")
+        obs, ti = self.io.observations(obs, task_index)
         cfg = self.config
-        first = torch.from_numpy(self.normalizers.normalize_obs(obs, ti)).to(self.dev)
+        first = torch.from_numpy(self.io.normalize_obs(obs, ti)).to(self.dev)
         cond = self._eval_condition(ti)
         if cfg.state_condition:
             cond = torch.cat([cond, first], dim=-1)
@@ -431,8 +442,7 @@ class CoD(Algorithm):
                                          slots=self._slots(ti),
                                          autocast=self._bf16("sample"), **self._x0_bounds(ti))
         act_n = self._plan_actions(plan, k).float().cpu().numpy()
-        act = self.normalizers.unnormalize_act(act_n.reshape(-1, self.act_dim), np.repeat(ti, k))
-        return np.clip(act, self.action_low, self.action_high).astype(np.float32).reshape(len(ti), k, -1)
+        return self.io.actions(act_n.reshape(-1, self.act_dim), np.repeat(ti, k)).reshape(len(ti), k, -1)
 
     def act_episodes(self, obs: np.ndarray, task_index: np.ndarray, episodes: np.ndarray) -> np.ndarray:
         """With `actions_per_plan` k > 1, each evaluation episode executes k actions of a plan
@@ -477,6 +487,12 @@ class CoD(Algorithm):
         else:
             data = self.buffer[source] if rehearse else self.datasets[source]
             parts = [(source, data.sample_sequences(cfg.batch_size, cfg.horizon, self.rng))]
+        return self._window_batch(parts)
+
+    def _window_batch(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, torch.Tensor,
+                                                                               np.ndarray]:
+        """Sampled windows of (task, sequences) parts -> normalized windows, conditions, row tasks."""
+        cfg = self.config
         tasks = np.concatenate([np.full(len(p["observations"]), t, np.int64) for t, p in parts])
         obs = np.concatenate([p["observations"] for _, p in parts])
         act = np.concatenate([p["actions"] for _, p in parts])
@@ -501,8 +517,8 @@ class CoD(Algorithm):
         """Per-row bounds of the x0 estimates (the task's normalized data range), if enabled."""
         if not self.config.clip_denoised:
             return {}
-        return {"x0_low": torch.from_numpy(self.data_low[ti]).to(self.dev),
-                "x0_high": torch.from_numpy(self.data_high[ti]).to(self.dev)}
+        return {"x0_low": torch.from_numpy(self.io.data_low[ti]).to(self.dev),
+                "x0_high": torch.from_numpy(self.io.data_high[ti]).to(self.dev)}
 
     def _slots(self, tasks: np.ndarray) -> torch.Tensor | None:
         """LoRA slot of each row: task j >= 1 uses slot j - 1, task 0 the base alone."""
@@ -546,6 +562,72 @@ class CoD(Algorithm):
         for pe, p in zip(self.ema.module.parameters(), self.net.parameters(), strict=True):
             p.copy_(pe)
 
+    # ------------------------------------------------------ the plugins' view
+    @property
+    def network(self) -> torch.nn.Module:
+        """The trained network: the U-Net (live weights; the EMA copy is what is evaluated)."""
+        return self.net
+
+    @property
+    def torch_device(self) -> torch.device:
+        return self.dev
+
+    @property
+    def kept_data_fraction(self) -> float:
+        """The rehearsal buffer's share of each finished task's episodes (0 without rehearsal),
+        plus whatever the plugins keep (e.g. A-GEM's memory in cod+agem)."""
+        own = float(self.config.rehearsal_fraction) if self.uses_rehearsal else 0.0
+        return float(min(1.0, own + self.plugins_kept_fraction()))
+
+    def _loss_rows(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, ...]:
+        """(x0, cond, t, noise) of sampled windows, the condition as the training step builds it
+        (never dropped), the timesteps and noise drawn from the training generator."""
+        x0, cond, tasks = self._window_batch(parts)
+        if self.config.state_condition:
+            cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
+        t = torch.randint(0, self.config.diffusion_steps, (x0.shape[0],), device=self.dev, generator=self.train_gen)
+        noise = torch.randn(x0.shape, device=self.dev, generator=self.train_gen, dtype=x0.dtype)
+        return x0, cond, t, noise, tasks
+
+    def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
+                   chunk: int) -> dict[str, torch.Tensor]:
+        """EWC's and MAS's importances of the U-Net on `samples` windows of task i, each noised at
+        a random step: 'fisher', the empirical diagonal Fisher of the denoising loss (the training
+        objective read as a Gaussian likelihood, mean of squared per-window gradients), or 'mas',
+        the sensitivity of the squared norm of the network's output. 'fisher-exact' needs a
+        policy with a Gaussian output and is refused here."""
+        if kind not in ("fisher", "mas"):
+            raise ValueError(f"importance {kind!r} is not defined for the diffusion planner: 'fisher' (empirical, "
+                             "of the denoising loss) or 'mas'; set fisher=empirical")
+        if self.net.lora_slots:
+            raise ValueError("importances of a LoRA planner are not supported: its base is frozen after task 0")
+        x0, cond, t, noise, _ = self._loss_rows([(i, data.sample_sequences(samples, self.config.horizon, self.rng))])
+        net, diffusion = self.net, self.diffusion
+
+        def row_value(params, buffers, x0_i, cond_i, t_i, noise_i):
+            def model(*args):
+                return torch.func.functional_call(net, (params, buffers), args)
+            one = torch.ones(1, device=x0_i.device)
+            if kind == "fisher":
+                return diffusion.loss_at(x0_i[None], cond_i[None], one, t_i[None], noise_i[None], model=model)
+            xt = diffusion.noised(x0_i[None], t_i[None], noise_i[None])
+            return (model(xt, t_i[None], cond_i[None], one, None).float() ** 2).sum()
+
+        return mean_squared_grads(row_value, net, (x0, cond, t, noise), chunk=chunk, absolute=kind == "mas")
+
+    def memory_loss(self, memory: RehearsalBuffer, n: int) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """The denoising loss of the live U-Net on `n` windows drawn from `memory`, each row's task
+        chosen uniformly among the memory's tasks (A-GEM's reference gradient)."""
+        tasks = memory.tasks
+        counts = self.rng.multinomial(n, np.full(len(tasks), 1 / len(tasks)))
+        parts = [(t, memory[t].sample_sequences(int(c), self.config.horizon, self.rng))
+                 for t, c in zip(tasks, counts, strict=True) if c > 0]
+        x0, cond, t, noise, rows = self._loss_rows(parts)
+        with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
+            loss = self.diffusion.loss_at(x0, cond, torch.ones(len(x0), device=self.dev), t, noise,
+                                          self._slots(rows))
+        return loss, (x0, cond, rows)
+
     # --------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
         def tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -558,11 +640,9 @@ class CoD(Algorithm):
             "ema": tensors(self.ema.state_dict()),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "opt_scope": self.opt_scope,
-            "normalizers": self.normalizers.state_dict(),
+            **self.io.state_dict(),
             "return_scale": self.return_scale.copy(),
             "return_best": self.return_best.copy(),
-            "data_low": self.data_low.copy(),
-            "data_high": self.data_high.copy(),
             "buffer": self.buffer.state_dict(),
             "rng": copy.deepcopy(self.rng.bit_generator.state),
             "train_gen": self.train_gen.get_state().clone(),
@@ -571,6 +651,7 @@ class CoD(Algorithm):
             "task_open": self.task_open,
             "step_in_task": self.step_in_task,
             "global_step": self.global_step,
+            **({"plugins": self.plugins_state()} if self.plugin_objects else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -587,17 +668,17 @@ class CoD(Algorithm):
         self.opt_scope = state["opt_scope"]
         self.optimizer = self._make_optimizer(self.opt_scope)
         self.optimizer.load_state_dict(state["optimizer"])
-        self.normalizers.load_state_dict(state["normalizers"])
+        self.io.load_state_dict(state)
         self.return_scale = np.asarray(state["return_scale"], np.float32).copy()
         self.return_best = np.asarray(state["return_best"], np.float32).copy()
-        self.data_low = np.asarray(state["data_low"], np.float32).copy()
-        self.data_high = np.asarray(state["data_high"], np.float32).copy()
         self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = copy.deepcopy(state["rng"])
         self.train_gen.set_state(state["train_gen"].cpu())
         self.sample_gen.set_state(state["sample_gen"].cpu())
         self.task, self.task_open = int(state["task"]), bool(state["task_open"])
         self.step_in_task, self.global_step = int(state["step_in_task"]), int(state["global_step"])
+        if self.plugin_objects:
+            self.load_plugins_state(state["plugins"])
         if not self.task_open:
             self.datasets = {}
         elif not self.config.multitask:

@@ -30,7 +30,7 @@ from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
 
-from .bc import Batch, BCConfig, BCLearner, BCPlugin
+from .bc import BCConfig, BCLearner, BCPlugin
 
 
 def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -54,10 +54,10 @@ class AGEMPlugin(BCPlugin):
     name = "agem"
     Config = AGEMConfig
 
-    def __init__(self, learner: BCLearner) -> None:
+    def __init__(self, learner: Any) -> None:
         super().__init__(learner)
         self.memory = RehearsalBuffer(self.config.memory_fraction, "random", seed=learner.seed)
-        self.last_memory_batch: Batch | None = None
+        self.last_memory_batch: Any = None   # the rows of the last reference gradient (tests read it)
 
     @property
     def kept_data_fraction(self) -> float:
@@ -70,19 +70,13 @@ class AGEMPlugin(BCPlugin):
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         self.memory.add(i, data)
 
-    def memory_batch(self) -> Batch:
-        s = self.memory.sample_uniform(self.config.memory_batch_size, self.learner.np_rng)
-        return self.learner.make_batch(s["observations"], s["actions"], s["task"])
-
-    def after_backward(self, batch: Batch) -> dict[str, float]:
+    def after_backward(self) -> dict[str, float]:
         if not self.memory.tasks:
             return {}
         learner = self.learner
-        params = [p for p in learner.policy.parameters() if p.grad is not None]
+        params = [p for p in learner.network.parameters() if p.grad is not None]
         g = torch.cat([p.grad.reshape(-1) for p in params])
-        mb = self.memory_batch()
-        self.last_memory_batch = mb
-        ref_loss = learner.bc_loss(learner.forward_train(learner.policy_input(mb.obs, mb.task), mb.task), mb)
+        ref_loss, self.last_memory_batch = learner.memory_loss(self.memory, self.config.memory_batch_size)
         g_ref = torch.cat([x.reshape(-1) for x in torch.autograd.grad(ref_loss, params)])
         dot = float(torch.dot(g, g_ref))
         g_new, projected = project_gradient(g, g_ref)

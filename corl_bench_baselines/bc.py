@@ -52,9 +52,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from corl_bench.algorithms import Algorithm, AlgorithmSpec, CompositionError, StreamInfo
+from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field
-from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset, TaskNormalizers
+from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
+from corl_bench.learner import Plugin, PluginHost, TaskIO, derive_seeds
+from corl_bench.nn.importance import fisher_diagonal, mas_importance
 
 if TYPE_CHECKING:
     from corl_bench.tasks import TaskSpec
@@ -150,52 +152,14 @@ class Batch:
                      torch.cat([b.task for b in batches]))
 
 
-def _seeds(seed: int, n: int) -> list[int]:
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
-
-
 # ---------------------------------------------------------------------------------------- plugins
-class BCPlugin:
-    """A continual-learning method as a plugin of the BC learner: it sees the learner's hooks
-    (the same names as `BCLearner`'s), keeps its own state, and reads its settings from the
-    learner's config, whose extra fields it declares with `Config` (a `BCConfig` subclass).
-    Plugins compose: `ewc+agem` is the BC learner running both, in that order."""
+class BCPlugin(Plugin):
+    """A plugin written with the BC learner's config (`Config` extends `BCConfig`; only the fields
+    beyond it are the plugin's own). Replay methods also implement `replay_rows` /
+    `replay_batches`, the BC learner's batch hooks; other hooks are the core's (`Plugin`)."""
 
-    #: Registry-facing name of the method (the key of its state in the checkpoint).
-    name: ClassVar[str] = ""
-    #: `BCConfig` plus this method's own fields.
     Config: ClassVar[type] = BCConfig
-    #: True for a method that decides which rows of a step are replayed (at most one per learner).
-    replays: ClassVar[bool] = False
-
-    def __init__(self, learner: BCLearner) -> None:
-        self.learner = learner
-
-    @property
-    def config(self) -> Any:
-        return self.learner.config
-
-    @classmethod
-    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        """This method's field overrides per preset, merged over the learner's."""
-        return {}
-
-    @property
-    def kept_data_fraction(self) -> float:
-        """Fraction of each finished task's episodes this method keeps."""
-        return 0.0
-
-    def on_begin_task(self, i: int, data: OfflineDataset) -> None:
-        pass
-
-    def on_end_task(self, i: int, data: OfflineDataset) -> None:
-        pass
-
-    def on_resume_task(self, i: int, data: OfflineDataset) -> None:
-        pass
-
-    def before_update(self) -> None:
-        pass
+    config_base: ClassVar[type] = BCConfig
 
     def replay_rows(self) -> int:
         return 0
@@ -203,56 +167,24 @@ class BCPlugin:
     def replay_batches(self, n: int) -> list[Batch]:
         raise NotImplementedError(f"{type(self).__name__} replays nothing")
 
-    def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
-        return None
-
-    def after_backward(self, batch: Batch) -> dict[str, float]:
-        return {}
-
-    def after_step(self) -> None:
-        pass
-
-    def extra_state(self) -> dict[str, Any]:
-        return {}
-
-    def load_extra_state(self, state: dict[str, Any]) -> None:
-        pass
-
-
-def _own_fields(config_cls: type) -> list[dataclasses.Field]:
-    base = {f.name for f in dataclasses.fields(BCConfig)}
-    return [f for f in dataclasses.fields(config_cls) if f.name not in base]
-
-
-def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
-    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        new = dataclasses.field(default_factory=f.default_factory, metadata=f.metadata)  # type: ignore[misc]
-    else:
-        new = dataclasses.field(default=f.default, metadata=f.metadata)
-    return f.name, f.type, new
-
 
 # ---------------------------------------------------------------------------------------- learner
-class BCLearner(Algorithm):
+class BCLearner(PluginHost, Algorithm):
     """Deterministic MLP behaviour cloning with hooks for continual-learning methods."""
 
     Config = BCConfig
-    #: The plugins this learner runs, in order (see `BCPlugin`); a plugin-only method is just this.
-    plugins: ClassVar[tuple[type[BCPlugin], ...]] = ()
-    #: Whether `compose` may combine this algorithm with others: plain BC and plugin-only methods.
-    composable: ClassVar[bool] = False
+    model = "bc"
 
     def __init__(self, info: StreamInfo, config: BCConfig, *, device: str = "cpu", seed: int = 0) -> None:
         super().__init__(info, config, device=device, seed=seed)
-        init_seed, noise_seed, np_seed = _seeds(seed, 3)
+        init_seed, noise_seed, np_seed = derive_seeds(seed, 3)
         self.torch_device = torch.device(device)
         self.np_rng = np.random.default_rng(np_seed)
         self.torch_gen = torch.Generator(device=self.torch_device)
         self.torch_gen.manual_seed(noise_seed)
-        self.normalizers = TaskNormalizers(info.num_tasks, info.obs_dim, info.act_dim)
-        self.conditions = torch.as_tensor(np.asarray(info.conditions, np.float32), device=self.torch_device)
-        self.action_low = np.asarray(info.action_low, np.float32)
-        self.action_high = np.asarray(info.action_high, np.float32)
+        self.io = TaskIO(info)
+        self.normalizers = self.io.normalizers
+        self.conditions = torch.as_tensor(self.io.conditions, device=self.torch_device)
         init_gen = torch.Generator().manual_seed(init_seed)
         self.policy = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen).to(self.torch_device)
         self.optimizer = self.build_optimizer()
@@ -263,7 +195,7 @@ class BCLearner(Algorithm):
         self.data: dict[int, OfflineDataset] = {}
         self._resume_tasks: set[int] = set()
         self.last_batch: Batch | None = None
-        self.plugin_objects = [p(self) for p in self.plugins]
+        self.init_plugins()
         #: the one plugin that chooses replayed rows, if any (`compose` allows at most one)
         self.replayer = next((p for p in self.plugin_objects if p.replays), None)
 
@@ -284,10 +216,13 @@ class BCLearner(Algorithm):
             "paper": {"steps_per_task": 100_000, "batch_size": 32, "hidden_sizes": (512, 512, 512, 512),
                       "lr": 1e-4},
         }
-        for plugin in cls.plugins:
-            for preset, kw in plugin.preset_overrides().items():
-                out[preset] = {**out.get(preset, {}), **kw}
+        for preset, kw in cls.plugin_preset_overrides().items():
+            out[preset] = {**out.get(preset, {}), **kw}
         return out
+
+    @classmethod
+    def plugin_root(cls) -> type[PluginHost]:
+        return BCLearner
 
     @classmethod
     def presets(cls) -> dict[str, Any]:
@@ -298,24 +233,20 @@ class BCLearner(Algorithm):
     # --------------------------------------------------------------------- task hooks
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i` starts (not when it is re-attached after a resume)."""
-        for p in self.plugin_objects:
-            p.on_begin_task(i, data)
+        self.run_plugins("on_begin_task", i, data)
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i` ends, with its data, before the data is released."""
-        for p in self.plugin_objects:
-            p.on_end_task(i, data)
+        self.run_plugins("on_end_task", i, data)
 
     def on_resume_task(self, i: int, data: OfflineDataset) -> None:
         """Called when task `i`'s data is handed back after `load_state_dict`."""
-        for p in self.plugin_objects:
-            p.on_resume_task(i, data)
+        self.run_plugins("on_resume_task", i, data)
 
     # ------------------------------------------------------------------- update hooks
     def before_update(self) -> None:
         """Called at the start of every update, before the batch is drawn."""
-        for p in self.plugin_objects:
-            p.before_update()
+        self.run_plugins("before_update")
 
     def replay_rows(self) -> int:
         """How many of this step's `batch_size` rows come from `replay_batches` (default none)."""
@@ -329,24 +260,15 @@ class BCLearner(Algorithm):
 
     def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
         """A term added to the BC loss (regularizers, VCL's KL); None for none."""
-        total = None
-        for p in self.plugin_objects:
-            term = p.penalty(batch, pred)
-            if term is not None:
-                total = term if total is None else total + term
-        return total
+        return self.plugin_penalty()
 
     def after_backward(self, batch: Batch) -> dict[str, float]:
         """Adjust `.grad` of the parameters before the optimizer step; returns extra logs."""
-        logs: dict[str, float] = {}
-        for p in self.plugin_objects:
-            logs.update(p.after_backward(batch))
-        return logs
+        return self.plugin_after_backward()
 
     def after_step(self) -> None:
         """Called right after the optimizer step."""
-        for p in self.plugin_objects:
-            p.after_step()
+        self.run_plugins("after_step")
 
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output during training (VCL samples weights here)."""
@@ -359,23 +281,41 @@ class BCLearner(Algorithm):
     def extra_state(self) -> dict[str, Any]:
         """What a subclass adds to `state_dict()` (tensors, arrays and plain values only); the
         plugins' states, each under its name."""
-        return {"plugins": {p.name: p.extra_state() for p in self.plugin_objects}} if self.plugin_objects else {}
+        return {"plugins": self.plugins_state()} if self.plugin_objects else {}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what `extra_state` returned."""
         if self.plugin_objects and "plugins" not in state and len(self.plugin_objects) == 1:
             state = {"plugins": {self.plugin_objects[0].name: state}}  # a checkpoint from before plugins
-        for p in self.plugin_objects:
-            p.load_extra_state(state["plugins"][p.name])
+        if self.plugin_objects:
+            self.load_plugins_state(state["plugins"])
+
+    # ------------------------------------------------------------------- the plugins' view
+    @property
+    def network(self) -> nn.Module:
+        """The trained network: the policy."""
+        return self.policy
+
+    def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
+                   chunk: int) -> dict[str, torch.Tensor]:
+        """EWC's and MAS's importances of the policy on `samples` transitions of task i: the
+        Fisher of the unit-variance Gaussian policy (empirical or exact), or MAS's sensitivity."""
+        s = data.sample_transitions(samples, self.np_rng)
+        b = self.make_batch(s["observations"], s["actions"], i)
+        x = self.policy_input(b.obs, b.task)
+        if kind == "mas":
+            return mas_importance(self.policy, x, chunk=chunk)
+        if kind not in ("fisher", "fisher-exact"):
+            raise ValueError(f"unknown importance {kind!r}: fisher, fisher-exact or mas")
+        return fisher_diagonal(self.policy, x, b.act, kind="empirical" if kind == "fisher" else "exact", chunk=chunk)
+
+    def memory_loss(self, memory: Any, n: int) -> tuple[torch.Tensor, Batch]:
+        """The BC loss of the current policy on `n` transitions drawn uniformly from `memory`."""
+        s = memory.sample_uniform(n, self.np_rng)
+        mb = self.make_batch(s["observations"], s["actions"], s["task"])
+        return self.bc_loss(self.forward_train(self.policy_input(mb.obs, mb.task), mb.task), mb), mb
 
     # ------------------------------------------------------------------- helpers
-    def plugin(self, name: str) -> BCPlugin:
-        """The running plugin called `name` (e.g. `algo.plugin("ewc").importance`)."""
-        for p in self.plugin_objects:
-            if p.name == name:
-                return p
-        raise KeyError(f"{type(self).__name__} runs no plugin {name!r}; it runs "
-                       f"{[p.name for p in self.plugin_objects] or 'none'}")
 
     def make_batch(self, observations: np.ndarray, actions: np.ndarray, task: np.ndarray | int) -> Batch:
         """A `Batch` from raw observations and actions of the given task(s)."""
@@ -430,11 +370,7 @@ class BCLearner(Algorithm):
 
     # ------------------------------------------------------------------ Algorithm
     def begin_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
-        if not 0 <= i < self.info.num_tasks:
-            raise IndexError(f"task index {i} outside the stream's {self.info.num_tasks} tasks")
-        if data.obs_dim != self.info.obs_dim or data.act_dim != self.info.act_dim:
-            raise ValueError(f"task {i}'s data has obs/act dims {data.obs_dim}/{data.act_dim}, the stream "
-                             f"{self.info.obs_dim}/{self.info.act_dim}")
+        self.io.check_data(i, data)
         if i in self._resume_tasks:
             self._resume_tasks.discard(i)
             self.data[i] = data
@@ -444,7 +380,7 @@ class BCLearner(Algorithm):
             self.data.clear()
             self.active_tasks = []
         self.data[i] = data
-        self.normalizers.set(i, self.task_normalizer(data))
+        self.io.fit(i, self.task_normalizer(data))
         self.task = i
         self.step_in_task = 0
         if i not in self.active_tasks:
@@ -481,17 +417,10 @@ class BCLearner(Algorithm):
         self.data.pop(i, None)
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, np.float32)
-        if obs.ndim != 2 or obs.shape[1] != self.info.obs_dim:
-            raise ValueError(f"act expects observations [B, {self.info.obs_dim}], got {obs.shape}")
-        ti = np.array(np.broadcast_to(np.asarray(task_index, np.int64).reshape(-1), (len(obs),)))
-        if len(ti) and (ti.min() < 0 or ti.max() >= self.info.num_tasks):
-            raise IndexError(f"task_index outside 0..{self.info.num_tasks - 1}")
-        on = torch.as_tensor(self.normalizers.normalize_obs(obs, ti), device=self.torch_device)
+        obs, ti = self.io.observations(obs, task_index)
+        on = torch.as_tensor(self.io.normalize_obs(obs, ti), device=self.torch_device)
         t = torch.as_tensor(ti, device=self.torch_device)
-        pred = self.predict_normalized(on, t).cpu().numpy()
-        actions = self.normalizers.unnormalize_act(pred, ti)
-        return np.clip(actions, self.action_low, self.action_high).astype(np.float32)
+        return self.io.actions(self.predict_normalized(on, t).cpu().numpy(), ti)
 
     def num_parameters(self) -> int:
         return int(sum(p.numel() for p in self.policy.parameters() if p.requires_grad))
@@ -512,7 +441,7 @@ class BCLearner(Algorithm):
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "np_rng": copy.deepcopy(self.np_rng.bit_generator.state),
             "torch_gen": self.torch_gen.get_state().clone(),
-            "normalizers": self.normalizers.state_dict(),
+            **self.io.state_dict(ranges=False),
             "task": self.task,
             "step_in_task": self.step_in_task,
             "total_steps": self.total_steps,
@@ -525,7 +454,7 @@ class BCLearner(Algorithm):
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.np_rng.bit_generator.state = copy.deepcopy(state["np_rng"])
         self.torch_gen.set_state(state["torch_gen"].clone())
-        self.normalizers.load_state_dict(state["normalizers"])
+        self.io.load_state_dict(state)
         self.task = int(state["task"])
         self.step_in_task = int(state["step_in_task"])
         self.total_steps = int(state["total_steps"])
@@ -538,57 +467,6 @@ class BCLearner(Algorithm):
             self.on_resume_task(i, self.data[i])
 
 
-    # ------------------------------------------------------------------ composition
-    @classmethod
-    def compose(cls, name: str, specs: list[AlgorithmSpec]) -> AlgorithmSpec:
-        """The registry entry of `name` = "a+b+...": the BC learner running the plugins of every
-        part, in order, with one config holding every part's fields. Refused with the reason when a
-        part is not a plugin-only BC method, two parts both choose the replayed rows, or two parts
-        declare the same config field."""
-        classes = [spec.load() for spec in specs]
-        composable = "finetune and the plugin methods (l2, ewc, mas, agem, il-rehearsal)"
-        for spec, c in zip(specs, classes):
-            if not (isinstance(c, type) and issubclass(c, BCLearner)):
-                why = ("is not a behaviour-cloning method: the continual-learning plugins ride on the BC learner "
-                       "only, for now")
-            elif issubclass(c, Multitask):
-                why = "trains on every task at once: there is nothing earlier to protect"
-            elif not c.composable:
-                why = "changes the learner itself (its network or its training), not through the plugin hooks"
-            else:
-                continue
-            raise CompositionError(f"{name}: {spec.name} {why}; what composes: {composable}")
-        plugins: list[type[BCPlugin]] = []
-        for spec, c in zip(specs, classes):
-            for p in c.plugins:
-                if p in plugins:
-                    raise CompositionError(f"{name}: {spec.name} is named twice")
-                plugins.append(p)
-        replayers = [p.name for p in plugins if p.replays]
-        if len(replayers) > 1:
-            raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
-                                   "combine at most one replay method with others")
-        seen: dict[str, str] = {}
-        fields = []
-        for p in plugins:
-            for f in _own_fields(p.Config):
-                if f.name in seen:
-                    raise CompositionError(f"{name}: {seen[f.name]} and {p.name} both have the setting {f.name!r} "
-                                           "(two methods of the same kind)")
-                seen[f.name] = p.name
-                fields.append(_copy_field(f))
-        title = "".join(part.title().replace("-", "") for part in name.split("+"))
-        config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(BCConfig,), frozen=True,
-                                            namespace={"__module__": __name__})
-        learner = type(title, (BCLearner,), {"plugins": tuple(plugins), "Config": config, "composable": True,
-                                             "__module__": __name__,
-                                             "__doc__": f"BC + {' + '.join(p.name for p in plugins)} (composed)"})
-        overrides: dict[str, Any] = {}
-        for spec in specs:
-            overrides.update(spec.overrides)
-        return AlgorithmSpec(name, learner, overrides, f"BC + {' + '.join(p.name for p in plugins) or 'nothing'}")
-
-
 class Finetune(BCLearner):
     """BC trained on each task in turn, nothing against forgetting (the lower bound)."""
 
@@ -597,6 +475,8 @@ class Finetune(BCLearner):
 
 class Multitask(BCLearner):
     """BC trained on all tasks at once, every row's task drawn uniformly (the upper bound)."""
+
+    joint = True
 
     @property
     def trains_jointly(self) -> bool:

@@ -83,7 +83,7 @@ def _presets_as(config_cls: type, **fixed: Any) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(CoDConfig)}
     out = {}
     for name in ("smoke", "cpu", "paper"):
-        base = CoD.presets()[name]
+        base = CoD.own_presets()[name]
         out[name] = config_cls(**{**{k: getattr(base, k) for k in names}, **fixed})
     return out
 
@@ -115,6 +115,7 @@ class DecisionDiffuser(CoD):
     """Decision Diffuser trained on each task in turn (DD-w/o rehearsal)."""
 
     Config = DecisionDiffuserConfig
+    composable = False  # a second network (inverse dynamics) beside the U-Net: no plugin sees it yet
 
     @classmethod
     def presets(cls) -> dict[str, DecisionDiffuserConfig]:
@@ -222,6 +223,7 @@ class MTDiff(CoD):
     """Multi-task diffusion planner with task prompts (MTDIFF in the CoD paper)."""
 
     Config = MTDiffConfig
+    joint = True
 
     @classmethod
     def presets(cls) -> dict[str, MTDiffConfig]:

@@ -37,64 +37,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import nn
-from torch.func import functional_call, grad, jacrev, vmap
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.nn.importance import fisher_diagonal, mas_importance
 
-from .bc import Batch, BCConfig, BCLearner, BCPlugin
-
-
-# ----------------------------------------------------------------------------------- importances
-def _per_sample(fn, module: nn.Module, inputs: tuple[torch.Tensor, ...], chunk: int):
-    """Run `vmap(fn)` over rows of `inputs` in chunks; yields dicts name -> [chunk, *shape]."""
-    params = {n: p.detach() for n, p in module.named_parameters()}
-    buffers = {n: b.detach() for n, b in module.named_buffers()}
-    batched = vmap(fn, in_dims=(None, None) + (0,) * len(inputs))
-    n = inputs[0].shape[0]
-    for s in range(0, n, chunk):
-        yield batched(params, buffers, *(x[s:s + chunk] for x in inputs))
-
-
-def fisher_diagonal(module: nn.Module, x: torch.Tensor, a: torch.Tensor, *, kind: str = "empirical",
-                    chunk: int = 64) -> dict[str, torch.Tensor]:
-    """Diagonal Fisher of a unit-variance Gaussian policy `N(module(x), I)` over rows of (x, a).
-
-    empirical: mean_i (d/dtheta 0.5 ||f(x_i) - a_i||^2)^2;  exact: mean_i sum_d (df_d(x_i)/dtheta)^2.
-    """
-    if kind not in ("empirical", "exact"):
-        raise ValueError(f"fisher must be 'empirical' or 'exact', got {kind!r}")
-    total = {n: torch.zeros_like(p) for n, p in module.named_parameters()}
-
-    def output(params, buffers, xi):
-        return functional_call(module, (params, buffers), (xi[None],))[0]
-
-    if kind == "empirical":
-        def nll(params, buffers, xi, ai):
-            return 0.5 * ((output(params, buffers, xi) - ai) ** 2).sum()
-
-        for g in _per_sample(grad(nll), module, (x, a), chunk):
-            for n in total:
-                total[n] += (g[n] ** 2).sum(0)
-    else:
-        for jac in _per_sample(jacrev(output), module, (x,), chunk):
-            for n in total:
-                total[n] += (jac[n] ** 2).sum((0, 1))
-    return {n: v / x.shape[0] for n, v in total.items()}
-
-
-def mas_importance(module: nn.Module, x: torch.Tensor, *, chunk: int = 64) -> dict[str, torch.Tensor]:
-    """MAS importance: mean_i |d ||f(x_i)||^2 / d theta|."""
-    total = {n: torch.zeros_like(p) for n, p in module.named_parameters()}
-
-    def sq_norm(params, buffers, xi):
-        return (functional_call(module, (params, buffers), (xi[None],)) ** 2).sum()
-
-    for g in _per_sample(grad(sq_norm), module, (x,), chunk):
-        for n in total:
-            total[n] += g[n].abs().sum(0)
-    return {n: v / x.shape[0] for n, v in total.items()}
+from .bc import BCConfig, BCLearner, BCPlugin
 
 
 # ---------------------------------------------------------------------------------------- configs
@@ -128,15 +76,18 @@ class MASConfig(ImportanceConfig):
 
 # ---------------------------------------------------------------------------------------- plugins
 class ParameterRegularizerPlugin(BCPlugin):
-    """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is."""
+    """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is.
+
+    Model-agnostic: theta is the learner's `network` (the BC policy or the planner's U-Net) and
+    the importances come from the learner's `importance`, so `cod+ewc` is the same method."""
 
     Config = L2Config
 
-    def __init__(self, learner: BCLearner) -> None:
+    def __init__(self, learner: Any) -> None:
         super().__init__(learner)
-        policy = learner.policy
-        self.anchor = {n: p.detach().clone() for n, p in policy.named_parameters()}
-        self.importance = {n: torch.zeros_like(p) for n, p in policy.named_parameters()}
+        network = learner.network
+        self.anchor = {n: p.detach().clone() for n, p in network.named_parameters()}
+        self.importance = {n: torch.zeros_like(p) for n, p in network.named_parameters()}
         self.consolidated = 0   # tasks whose importances are in `self.importance`
 
     @classmethod
@@ -146,15 +97,8 @@ class ParameterRegularizerPlugin(BCPlugin):
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
-    def importance_batch(self, i: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy inputs and normalized target actions of `importance_samples` rows of task i."""
-        learner = self.learner
-        s = data.sample_transitions(self.config.importance_samples, learner.np_rng)
-        b = learner.make_batch(s["observations"], s["actions"], i)
-        return learner.policy_input(b.obs, b.task), b.act
-
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
-        self.anchor = {n: p.detach().clone() for n, p in self.learner.policy.named_parameters()}
+        self.anchor = {n: p.detach().clone() for n, p in self.learner.network.named_parameters()}
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         new = self.compute_importance(i, data)
@@ -165,10 +109,10 @@ class ParameterRegularizerPlugin(BCPlugin):
     def regularization(self) -> torch.Tensor:
         """sum_j w_j (theta_j - theta*_j)^2 (without lambda)."""
         terms = [(self.importance[n] * (p - self.anchor[n]) ** 2).sum()
-                 for n, p in self.learner.policy.named_parameters()]
+                 for n, p in self.learner.network.named_parameters()]
         return torch.stack(terms).sum()
 
-    def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
+    def penalty(self) -> torch.Tensor | None:
         if self.consolidated == 0:
             return None
         return self.config.reg_lambda * self.regularization()
@@ -196,18 +140,18 @@ class L2Plugin(ParameterRegularizerPlugin):
         return {}
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        return {n: torch.ones_like(p) for n, p in self.learner.policy.named_parameters()}
+        return {n: torch.ones_like(p) for n, p in self.learner.network.named_parameters()}
 
 
 class EWCPlugin(ParameterRegularizerPlugin):
-    """Elastic weight consolidation (diagonal Fisher of the BC likelihood)."""
+    """Elastic weight consolidation (diagonal Fisher of the learner's training likelihood)."""
 
     name = "ewc"
     Config = EWCConfig
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        x, a = self.importance_batch(i, data)
-        return fisher_diagonal(self.learner.policy, x, a, kind=self.config.fisher, chunk=self.config.importance_chunk)
+        kind = "fisher" if self.config.fisher == "empirical" else "fisher-exact"
+        return self.learner.importance(kind, i, data, self.config.importance_samples, self.config.importance_chunk)
 
 
 class MASPlugin(ParameterRegularizerPlugin):
@@ -217,8 +161,7 @@ class MASPlugin(ParameterRegularizerPlugin):
     Config = MASConfig
 
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        x, _ = self.importance_batch(i, data)
-        return mas_importance(self.learner.policy, x, chunk=self.config.importance_chunk)
+        return self.learner.importance("mas", i, data, self.config.importance_samples, self.config.importance_chunk)
 
 
 # --------------------------------------------------------------------------------------- learners

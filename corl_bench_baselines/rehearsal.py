@@ -43,6 +43,9 @@ class RehearsalPlugin(BCPlugin):
     name = "il-rehearsal"
     Config = ILRehearsalConfig
     replays = True
+    models = ("bc",)
+    models_why = ("it replays transitions into the BC policy's batch; the planner rehearses with its own buffer "
+                  "(cod, against cod-norehearsal)")
 
     def __init__(self, learner: BCLearner) -> None:
         super().__init__(learner)
@@ -69,7 +72,7 @@ class RehearsalPlugin(BCPlugin):
         s = self.buffer[k].sample_transitions(n, learner.np_rng)
         return [learner.make_batch(s["observations"], s["actions"], k)]
 
-    def after_backward(self, batch: Batch) -> dict[str, float]:
+    def after_backward(self) -> dict[str, float]:
         return {"rehearsal_task": float(self.last_rehearsal_task)}
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:

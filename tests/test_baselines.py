@@ -584,7 +584,13 @@ def test_plugins_compose_and_finetune_plus_a_method_is_that_method(tmp_path):
 
 
 @pytest.mark.parametrize("name, reason", [
-    ("cod+ewc", "cod is not a behaviour-cloning method"),
+    ("cod+il-rehearsal", "il-rehearsal does not fit the diffusion learner: it replays transitions"),
+    ("cod-multitask+ewc", "cod-multitask trains on every task at once"),
+    ("mtdiff+ewc", "mtdiff trains on every task at once"),
+    ("dd-norehearsal+agem", "dd-norehearsal changes the learner itself"),
+    ("cod+finetune", "cod and finetune are two learners"),
+    ("cod-lora+ewc", "cod-lora freezes the shared weights"),
+    ("cod+cod-norehearsal", "cod and cod-norehearsal are two learners"),
     ("packnet+agem", "packnet changes the learner itself"),
     ("multitask+ewc", "multitask trains on every task at once"),
     ("l2+ewc", "l2 and ewc both have the setting 'reg_lambda'"),
@@ -617,3 +623,25 @@ def test_a_checkpoint_from_before_plugins_still_loads():
     b = tiny(ILRehearsal, info, steps_per_task=3)
     b.load_state_dict(state)
     assert b.plugin("il-rehearsal").buffer.num_transitions == a.plugin("il-rehearsal").buffer.num_transitions > 0
+
+
+def test_task_io_checks_observations_and_clips_actions():
+    from corl_bench.data.dataset import GaussianNormalizer
+    from corl_bench.learner import TaskIO
+
+    info = make_info(num_tasks=2)
+    io = TaskIO(info)
+    o, a = info.obs_dim, info.act_dim
+    io.fit(1, GaussianNormalizer(np.zeros(o, np.float32), np.ones(o, np.float32), np.full(a, 0.5, np.float32),
+                                 np.full(a, 2.0, np.float32)))
+    obs, ti = io.observations(np.zeros((3, o)), 1)
+    assert obs.dtype == np.float32 and ti.tolist() == [1, 1, 1]  # one index is every row's
+    with pytest.raises(IndexError, match="task_index outside"):
+        io.observations(np.zeros((2, o)), [0, 2])
+    with pytest.raises(ValueError, match="act expects observations"):
+        io.observations(np.zeros((2, o + 1)), [0, 1])
+    with pytest.raises(ValueError, match="2 entries for 3 observations"):
+        io.observations(np.zeros((3, o)), [0, 1])
+    act = io.actions(np.array([[0.0] * a, [10.0] * a], np.float32), np.array([1, 1]))
+    np.testing.assert_array_equal(act[0], np.clip(np.full(a, 0.5), info.action_low, info.action_high))
+    np.testing.assert_array_equal(act[1], np.asarray(info.action_high, np.float32))

@@ -622,3 +622,82 @@ def test_lr_schedule_warms_up_decays_per_task_and_reaches_the_optimizer():
         agent.update()
         seen.append(agent.optimizer.param_groups[0]["lr"])
     assert seen == pytest.approx([lr_at(agent.config, s) for s in range(4)])
+
+
+# ---------------------------------------------------------------- plugins on the planner (learner core)
+def _composed(name: str, info: StreamInfo, seed: int = 1, **kw):
+    spec = get_algorithm(name)
+    cfg = dataclasses.replace(spec.make_config("smoke"), horizon=8, dim=8, precision="fp32", **kw)
+    return spec.build(info, cfg, seed=seed)
+
+
+def test_cod_plus_ewc_consolidates_penalizes_and_resumes_exactly(tmp_path):
+    """`cod+ewc`: after task 0 the U-Net has a non-zero Fisher and the anchor of task 1's start;
+    task 1's steps log the penalty, whose gradient reaches the live weights; a checkpoint taken in
+    task 1 continues bit for bit."""
+    info = make_info(3)
+    datas = [make_dataset(seed=i) for i in range(3)]
+    a = _composed("cod+ewc", info, reg_lambda=50.0, importance_samples=16, importance_chunk=8)
+    assert [p.name for p in a.plugin_objects] == ["ewc"] and a.kept_data_fraction == a.config.rehearsal_fraction
+    assert all("penalty" not in lg for lg in _run_task(a, 0, datas[0], 4))
+    ewc = a.plugin("ewc")
+    assert ewc.consolidated == 1 and sum(float(v.sum()) for v in ewc.importance.values()) > 0
+    a.begin_task(1, None, datas[1])
+    assert all(torch.equal(ewc.anchor[n], p.detach()) for n, p in a.net.named_parameters())
+    logs = [a.update() for _ in range(2)]
+    assert all(lg["penalty"] > 0 for lg in logs[1:])
+    state = save_checkpoint(tmp_path / "c.pt", {"algo": a.state_dict()})
+    b = _composed("cod+ewc", info, seed=7, reg_lambda=50.0, importance_samples=16, importance_chunk=8)
+    b.begin_task(1, None, datas[1])
+    b.load_state_dict(load_checkpoint(state)["algo"])
+    assert [a.update() for _ in range(3)] == [b.update() for _ in range(3)]
+
+
+def test_cod_fisher_is_the_mean_squared_per_window_gradient_of_the_denoising_loss():
+    """The vmapped importance equals a plain loop: one window at a time, `loss_at` with the same
+    timestep and noise, autograd, squared (or absolute for MAS), averaged."""
+    info = make_info(2)
+    data = make_dataset(seed=3)
+    for kind in ("fisher", "mas"):
+        agent = CoD(info, tiny(), seed=2)
+        agent.begin_task(0, None, data)
+        state = agent.rng.bit_generator.state, agent.train_gen.get_state()
+        got = agent.importance(kind, 0, data, 6, 4)
+        agent.rng.bit_generator.state, _ = state
+        agent.train_gen.set_state(state[1])
+        x0, cond, t, noise, _ = agent._loss_rows([(0, data.sample_sequences(6, 8, agent.rng))])
+        want = {n: torch.zeros_like(p) for n, p in agent.net.named_parameters()}
+        for k in range(6):
+            one = torch.ones(1)
+            if kind == "fisher":
+                value = agent.diffusion.loss_at(x0[k:k + 1], cond[k:k + 1], one, t[k:k + 1], noise[k:k + 1])
+            else:
+                xt = agent.diffusion.noised(x0[k:k + 1], t[k:k + 1], noise[k:k + 1])
+                value = (agent.net(xt, t[k:k + 1], cond[k:k + 1], one, None) ** 2).sum()
+            grads = torch.autograd.grad(value, list(agent.net.parameters()))
+            for (n, _), g in zip(agent.net.named_parameters(), grads, strict=True):
+                want[n] += (g.abs() if kind == "mas" else g ** 2) / 6
+        scale = max(float(v.abs().max()) for v in want.values())
+        for n in want:  # conv biases before a one-channel GroupNorm have zero gradient up to rounding
+            torch.testing.assert_close(got[n], want[n], rtol=1e-4, atol=1e-5 * scale)
+    with pytest.raises(ValueError, match="not defined for the diffusion planner"):
+        agent.importance("fisher-exact", 0, data, 4, 4)
+
+
+def test_cod_plus_agem_projects_against_the_memory_and_keeps_both_memories():
+    info = make_info(2)
+    datas = [make_dataset(seed=i) for i in range(2)]
+    a = _composed("cod-norehearsal+agem", info, memory_batch_size=6)
+    assert a.kept_data_fraction == a.config.memory_fraction  # rehearsal off: A-GEM's memory only
+    both = _composed("cod+agem", info)
+    assert both.kept_data_fraction == pytest.approx(both.config.rehearsal_fraction + both.config.memory_fraction)
+    _run_task(a, 0, datas[0], 3)
+    logs = _run_task(a, 1, datas[1], 6)
+    assert all("agem_dot" in lg for lg in logs)
+    x0, _, rows = a.plugin("agem").last_memory_batch
+    assert x0.shape == (6, 8, OBS + ACT) and set(rows.tolist()) == {0}   # windows of task 0, from the memory
+
+
+def test_a_planner_without_plugins_keeps_its_checkpoint_format():
+    agent = CoD(make_info(2), tiny(), seed=0)
+    assert "plugins" not in agent.state_dict() and agent.plugin_objects == []

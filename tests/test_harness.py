@@ -20,7 +20,7 @@ import torch
 
 from corl_bench import algorithms as registry
 from corl_bench import results
-from corl_bench.algorithms import Algorithm, list_algorithms
+from corl_bench.algorithms import Algorithm, get_algorithm, list_algorithms
 from corl_bench.config import doc_field
 from corl_bench.harness.checkpoint import load_checkpoint
 from corl_bench.harness.runner import RunConfig, TrainingDiverged, resume, run
@@ -581,6 +581,36 @@ def test_one_config_convention_frozen_and_unknown_keys_refused():
         from_dict(RunConfig, {**to_dict(RunConfig()), "stream_name": "cw10"})
 
 
+def _composition_table() -> list[tuple[str, str, bool]]:
+    """(learner, plugin, allowed) of every cell of the composition table in docs/baselines.md."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "baselines.md").read_text()
+    block = text.split("<!-- compositions:begin -->")[1].split("<!-- compositions:end -->")[0]
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in block.strip().splitlines()]
+    learners = [h.split(" ")[0] for h in rows[0][1:]]
+    return [(learner, row[0], cell.startswith("yes")) for row in rows[2:]
+            for learner, cell in zip(learners, row[1:], strict=True)]
+
+
+@pytest.mark.parametrize("learner, plugin, allowed", _composition_table())
+def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root, tmp_path):
+    """Each `yes` of the documented table trains and evaluates end to end through the harness, with
+    the plugin's hook visibly at work on the second task; each `no` is refused with a reason."""
+    from corl_bench.algorithms import CompositionError
+
+    name = f"{learner}+{plugin}"
+    if not allowed:
+        with pytest.raises(CompositionError, match=f"{plugin} does not fit"):
+            get_algorithm(name)
+        return
+    d = run(_cfg(data_root, tmp_path, algo=name, steps_per_task=4, evals_per_task=1), progress=False)
+    r = results.read_run(d)
+    assert r.complete and r.algo == name and np.isfinite(r.matrix).all()
+    logs = [json.loads(line) for line in (d / "log.jsonl").read_text().splitlines()]
+    second = [e for e in logs if e.get("event") == "update" and e.get("task") == 1]
+    mark = {"l2": "penalty", "ewc": "penalty", "mas": "penalty", "agem": "agem_dot", "il-rehearsal": "rehearsal_task"}
+    assert second and all(mark[plugin] in e for e in second)
+
+
 def test_a_composed_algorithm_runs_and_a_bad_one_is_one_line(data_root, tmp_path):
     d = run(_cfg(data_root, tmp_path, algo="ewc+agem"), progress=False)
     r = results.read_run(d)
@@ -588,6 +618,7 @@ def test_a_composed_algorithm_runs_and_a_bad_one_is_one_line(data_root, tmp_path
     cfg = json.loads((d / "config.json").read_text())
     assert {"reg_lambda", "fisher", "memory_fraction"} <= set(cfg["algo_config"]) and cfg["kept_data_fraction"] == 0.1
     exe = [sys.executable, "-m", "corl_bench.harness.cli"]
-    bad = subprocess.run([*exe, "--algo", "cod+ewc", "--out", str(tmp_path / "x")], capture_output=True, text=True)
-    assert bad.returncode == 2 and "cod is not a behaviour-cloning method" in bad.stderr
+    bad = subprocess.run([*exe, "--algo", "cod+il-rehearsal", "--out", str(tmp_path / "x")], capture_output=True,
+                         text=True)
+    assert bad.returncode == 2 and "il-rehearsal does not fit the diffusion learner" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()

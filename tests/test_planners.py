@@ -181,7 +181,7 @@ def test_mtdiff_task_reaches_the_planner_only_through_its_prompt_and_normalizer(
     a0 = plan(zeros)
     assert not np.allclose(plan(ones), a0)
     for arr in (mt.prompts, mt.normalizers.obs_mean, mt.normalizers.obs_std, mt.normalizers.act_mean,
-                mt.normalizers.act_std, mt.return_scale, mt.return_best, mt.data_low, mt.data_high):
+                mt.normalizers.act_std, mt.return_scale, mt.return_best, mt.io.data_low, mt.io.data_high):
         arr[1] = arr[0]
     assert np.array_equal(plan(ones), a0)
     mt.prompts[1] += 1.0

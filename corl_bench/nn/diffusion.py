@@ -33,6 +33,7 @@ Deviations from the authors' code:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -118,9 +119,20 @@ class GaussianDiffusion(nn.Module):
         b = x0.shape[0]
         t = torch.randint(0, self.num_steps, (b,), device=x0.device, generator=generator)
         noise = torch.randn(x0.shape, device=x0.device, generator=generator, dtype=x0.dtype)
+        return self.loss_at(x0, cond, cond_mask, t, noise, slots)
+
+    def noised(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """x_t of the forward process at steps `t` with `noise`, the observed first state inpainted."""
         xt = self.sqrt_ab[t][:, None, None] * x0 + self.sqrt_1m_ab[t][:, None, None] * noise
-        xt = inpaint(xt, x0[:, 0, : self.obs_dim])
-        out = self.model(xt, t, cond, cond_mask, slots).float()
+        return inpaint(xt, x0[:, 0, : self.obs_dim])
+
+    def loss_at(self, x0: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor, t: torch.Tensor,
+                noise: torch.Tensor, slots: torch.Tensor | None = None, model: Any = None) -> torch.Tensor:
+        """`loss` at given timesteps and noise; `model` replaces the network (a functional call,
+        for per-sample gradients)."""
+        b = x0.shape[0]
+        xt = self.noised(x0, t, noise)
+        out = (model or self.model)(xt, t, cond, cond_mask, slots).float()
         target = noise if self.prediction == "eps" else x0
         weight = torch.ones_like(x0[0])
         weight[0, : self.obs_dim] = 0.0

@@ -1,0 +1,369 @@
+"""The learner core: what every trainable model of the project shares, and its plugin hooks.
+
+Two models stand on it: the behaviour-cloning policy (`corl_bench_baselines.bc.BCLearner`) and
+the diffusion planner (`cod.agent.CoD`). Both take from here
+- `derive_seeds`: the one way a run's seed becomes the learner's independent streams;
+- `TaskIO`: the stream's per-task input and output (per-task normalizers, condition vectors, the
+  action box, each task's normalized data range) and the one act path: check the observations,
+  normalize them, and turn the model's normalized actions into clipped actions;
+- `PluginHost`: continual-learning methods as `Plugin`s that see the learner's hooks, keep their
+  own state under their name in the checkpoint, and compose on the command line (`ewc+agem`,
+  `cod+ewc`) through `PluginHost.compose`, which refuses an invalid composition with its reason.
+
+A plugin reaches the learner only through the names of the `Learner` protocol below, so one
+plugin (EWC, L2, MAS, A-GEM) runs on either model; a plugin that needs one model's batches
+(IL-rehearsal's replayed BC rows) says so in `Plugin.models`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+import torch
+
+from corl_bench.algorithms import AlgorithmSpec, CompositionError, StreamInfo
+from corl_bench.data.dataset import GaussianNormalizer, TaskNormalizers
+
+if TYPE_CHECKING:
+    from corl_bench.data.dataset import OfflineDataset
+    from corl_bench.rehearsal import RehearsalBuffer
+
+
+def derive_seeds(seed: int, n: int) -> list[int]:
+    """`n` independent 32-bit seeds from a run's seed (numpy's `SeedSequence`), one per stream of
+    randomness a learner keeps (initialization, training noise, sampling, data order)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
+
+
+# ------------------------------------------------------------------------------------ task I/O
+class TaskIO:
+    """Per-task input/output of a stream: normalizers, conditions, action box, data ranges.
+
+    `fit(i, normalizer, data)` at the start of task i; `observations(obs, task_index)` checks
+    and normalizes what `act` receives; `actions(normalized, task_index)` unnormalizes with each
+    row's task and clips to the action box. The data range (each channel of `[obs | act]` in the
+    task's normalized units) is what the planner clips its x0 estimates to."""
+
+    def __init__(self, info: StreamInfo) -> None:
+        self.num_tasks, self.obs_dim, self.act_dim = info.num_tasks, info.obs_dim, info.act_dim
+        self.normalizers = TaskNormalizers(info.num_tasks, info.obs_dim, info.act_dim)
+        self.conditions = np.asarray(info.conditions, np.float32)
+        self.action_low = np.asarray(info.action_low, np.float32)
+        self.action_high = np.asarray(info.action_high, np.float32)
+        width = info.obs_dim + info.act_dim
+        self.data_low = np.full((info.num_tasks, width), -np.inf, np.float32)
+        self.data_high = np.full((info.num_tasks, width), np.inf, np.float32)
+
+    def check_data(self, i: int, data: OfflineDataset) -> None:
+        """Refuse task data that does not belong to task `i` of this stream (index, widths)."""
+        if not 0 <= i < self.num_tasks:
+            raise IndexError(f"task index {i} outside the stream's {self.num_tasks} tasks")
+        if data.obs_dim != self.obs_dim or data.act_dim != self.act_dim:
+            raise ValueError(f"task {i}'s data has obs/act dims {data.obs_dim}/{data.act_dim}, the stream "
+                             f"{self.obs_dim}/{self.act_dim}")
+
+    def fit(self, i: int, normalizer: GaussianNormalizer, data: OfflineDataset | None = None) -> None:
+        """Task `i`'s normalizer, and with `data` its per-channel range in normalized units."""
+        self.normalizers.set(i, normalizer)
+        if data is None:
+            return
+        idx = np.array([i])
+        for fn, out in ((np.min, self.data_low), (np.max, self.data_high)):
+            out[i] = np.concatenate([self.normalizers.normalize_obs(fn(data.observations, 0)[None], idx),
+                                     self.normalizers.normalize_act(fn(data.actions, 0)[None], idx)], -1)[0]
+
+    def normalize_obs(self, obs: np.ndarray, task: np.ndarray) -> np.ndarray:
+        return self.normalizers.normalize_obs(obs, task)
+
+    def normalize_act(self, act: np.ndarray, task: np.ndarray) -> np.ndarray:
+        return self.normalizers.normalize_act(act, task)
+
+    def observations(self, obs: np.ndarray, task_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(obs as float32 [B, obs_dim], task index int64 [B]) checked: one task per row (a
+        single index is broadcast), every index a task of the stream."""
+        obs = np.asarray(obs, np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"act expects observations [B, {self.obs_dim}], got {obs.shape}")
+        ti = np.asarray(task_index, np.int64).reshape(-1)
+        if len(ti) == 1 and len(obs) != 1:
+            ti = np.repeat(ti, len(obs))
+        if len(ti) != len(obs):
+            raise ValueError(f"task_index has {len(ti)} entries for {len(obs)} observations")
+        if len(ti) and (ti.min() < 0 or ti.max() >= self.num_tasks):
+            raise IndexError(f"task_index outside 0..{self.num_tasks - 1}")
+        return obs, np.ascontiguousarray(ti)
+
+    def actions(self, normalized: np.ndarray, task_index: np.ndarray) -> np.ndarray:
+        """Normalized actions [B, act] of rows of tasks `task_index` [B] -> clipped actions."""
+        act = self.normalizers.unnormalize_act(np.asarray(normalized, np.float32), np.asarray(task_index))
+        return np.clip(act, self.action_low, self.action_high).astype(np.float32)
+
+    def state_dict(self, ranges: bool = True) -> dict[str, Any]:
+        out: dict[str, Any] = {"normalizers": self.normalizers.state_dict()}
+        if ranges:
+            out.update(data_low=self.data_low.copy(), data_high=self.data_high.copy())
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.normalizers.load_state_dict(state["normalizers"])
+        if "data_low" in state:
+            self.data_low = np.asarray(state["data_low"], np.float32).copy()
+            self.data_high = np.asarray(state["data_high"], np.float32).copy()
+
+
+# ------------------------------------------------------------------------------------- plugins
+class Learner(Protocol):
+    """What a plugin may use of the learner it rides on (both models provide all of it)."""
+
+    config: Any
+    seed: int
+    task: int                 # the task being trained (the last one begun)
+    step_in_task: int         # updates since it began
+    torch_device: torch.device
+
+    @property
+    def network(self) -> torch.nn.Module:
+        """The trained network (its parameters are what regularizers hold and A-GEM projects)."""
+        ...
+
+    def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
+                   chunk: int) -> dict[str, torch.Tensor]:
+        """Per-parameter importance of task i, keyed like `network.named_parameters()`:
+        'fisher' (empirical diagonal Fisher of the training loss), 'fisher-exact' (under the
+        model's own Gaussian, where it has one) or 'mas' (sensitivity of the squared output norm),
+        each the mean over `samples` rows of task i's data, `chunk` per-sample gradients at a time."""
+        ...
+
+    def memory_loss(self, memory: RehearsalBuffer, n: int) -> tuple[torch.Tensor, Any]:
+        """(differentiable training loss of the current network on `n` rows drawn uniformly from
+        `memory`, those rows): A-GEM's reference gradient."""
+        ...
+
+
+class Plugin:
+    """A continual-learning method as a plugin of a learner (`PluginHost`).
+
+    It sees the learner's hooks, keeps its own state (`extra_state`, saved under `name`), and
+    reads its settings from the learner's config, whose extra fields it declares in `Config`
+    (a dataclass; with `config_base` set, only the fields beyond that base are the plugin's)."""
+
+    #: Registry-facing name of the method (the key of its state in the checkpoint).
+    name: ClassVar[str] = ""
+    #: A dataclass holding this method's fields (plus those of `config_base`, if set).
+    Config: ClassVar[type | None] = None
+    #: The learner config `Config` extends, whose fields are not this plugin's own.
+    config_base: ClassVar[type | None] = None
+    #: The models (`PluginHost.model`) this plugin can ride on.
+    models: ClassVar[tuple[str, ...]] = ("bc", "diffusion")
+    #: Why not on the other models (shown when a composition is refused).
+    models_why: ClassVar[str] = ""
+    #: True for a method that decides which rows of a step are replayed (at most one per learner).
+    replays: ClassVar[bool] = False
+
+    def __init__(self, learner: Any) -> None:
+        self.learner = learner
+
+    @property
+    def config(self) -> Any:
+        return self.learner.config
+
+    @classmethod
+    def own_fields(cls) -> list[dataclasses.Field]:
+        if cls.Config is None:
+            return []
+        base = {f.name for f in dataclasses.fields(cls.config_base)} if cls.config_base else set()
+        return [f for f in dataclasses.fields(cls.Config) if f.name not in base]
+
+    @classmethod
+    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
+        """This method's field overrides per preset, merged over the learner's."""
+        return {}
+
+    @property
+    def kept_data_fraction(self) -> float:
+        """Fraction of each finished task's episodes this method keeps."""
+        return 0.0
+
+    # hooks, in the order one task and one update call them
+    def on_begin_task(self, i: int, data: OfflineDataset) -> None:
+        """Task i starts (not when its data is handed back after a resume)."""
+
+    def on_resume_task(self, i: int, data: OfflineDataset) -> None:
+        """Task i's data is handed back after `load_state_dict`."""
+
+    def before_update(self) -> None:
+        """First thing in every update, before the batch is drawn."""
+
+    def penalty(self) -> torch.Tensor | None:
+        """A term added to the step's training loss (None: none)."""
+        return None
+
+    def after_backward(self) -> dict[str, float]:
+        """Between `backward()` and the optimizer step: may change `.grad`; returns extra logs."""
+        return {}
+
+    def after_step(self) -> None:
+        """Right after the optimizer step."""
+
+    def on_end_task(self, i: int, data: OfflineDataset) -> None:
+        """Task i ends, with its data, before the learner releases it."""
+
+    def extra_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        new = dataclasses.field(default_factory=f.default_factory, metadata=f.metadata)  # type: ignore[misc]
+    else:
+        new = dataclasses.field(default=f.default, metadata=f.metadata)
+    return f.name, f.type, new
+
+
+class PluginHost:
+    """Mixin of a learner that runs `plugins` (a tuple of `Plugin` classes, in order).
+
+    A learner class sets `model` (which plugins fit it), `composable` (whether `compose` may use
+    it as a part) and, for a plugin-only method, `plugins`. `init_plugins()` at the end of the
+    constructor makes the plugin objects; `run_plugins(hook)` calls a hook of each."""
+
+    #: The plugins this learner runs, in order.
+    plugins: ClassVar[tuple[type[Plugin], ...]] = ()
+    #: Whether `compose` may combine this algorithm with others.
+    composable: ClassVar[bool] = False
+    #: The model plugins see ("bc" or "diffusion"); `Plugin.models` must name it.
+    model: ClassVar[str] = ""
+    #: A class that trains on every task at once (there is nothing earlier to protect).
+    joint: ClassVar[bool] = False
+
+    plugin_objects: list[Plugin]
+
+    def init_plugins(self) -> None:
+        self.plugin_objects = [p(self) for p in self.plugins]
+
+    def plugin(self, name: str) -> Plugin:
+        """The running plugin called `name` (e.g. `algo.plugin("ewc").importance`)."""
+        for p in self.plugin_objects:
+            if p.name == name:
+                return p
+        raise KeyError(f"{type(self).__name__} runs no plugin {name!r}; it runs "
+                       f"{[p.name for p in self.plugin_objects] or 'none'}")
+
+    def run_plugins(self, hook: str, *args: Any) -> None:
+        for p in self.plugin_objects:
+            getattr(p, hook)(*args)
+
+    def plugin_penalty(self) -> torch.Tensor | None:
+        """The sum of the plugins' penalties (None when none adds one)."""
+        total = None
+        for p in self.plugin_objects:
+            term = p.penalty()
+            if term is not None:
+                total = term if total is None else total + term
+        return total
+
+    def plugin_after_backward(self) -> dict[str, float]:
+        logs: dict[str, float] = {}
+        for p in self.plugin_objects:
+            logs.update(p.after_backward())
+        return logs
+
+    def plugins_state(self) -> dict[str, Any]:
+        return {p.name: p.extra_state() for p in self.plugin_objects}
+
+    def load_plugins_state(self, state: dict[str, Any]) -> None:
+        for p in self.plugin_objects:
+            p.load_extra_state(state[p.name])
+
+    def plugins_kept_fraction(self) -> float:
+        return float(sum(p.kept_data_fraction for p in self.plugin_objects))
+
+    @classmethod
+    def plugin_preset_overrides(cls) -> dict[str, dict[str, Any]]:
+        """The plugins' preset overrides merged in order: {preset: {field: value}}."""
+        out: dict[str, dict[str, Any]] = {}
+        for plugin in cls.plugins:
+            for preset, kw in plugin.preset_overrides().items():
+                out[preset] = {**out.get(preset, {}), **kw}
+        return out
+
+    # ------------------------------------------------------------------ composition
+    #: Shown in a refusal: which registry names compose.
+    COMPOSABLE_NAMES: ClassVar[str] = ("a learner (finetune, cod, cod-norehearsal, cod-rcr) plus any "
+                                       "of the plugin methods l2, ewc, mas, agem (and il-rehearsal on BC)")
+
+    @classmethod
+    def compose(cls, name: str, specs: list[AlgorithmSpec]) -> AlgorithmSpec:
+        """The registry entry of `name` = "a+b+...": one learner (the part without plugins of its
+        own; BC when every part is a plugin method) running the plugins of every other part, in
+        order, with one config holding every part's fields. Refused with the reason when a part is
+        not composable, trains on all tasks at once, two learners are named, a plugin does not fit
+        the learner, two parts both choose the replayed rows, or two parts share a setting."""
+        classes = [spec.load() for spec in specs]
+        for spec, c in zip(specs, classes):
+            if not (isinstance(c, type) and issubclass(c, PluginHost)):
+                why = "is not built on the learner core's plugin hooks"
+            elif c.joint or spec.overrides.get("multitask"):
+                why = "trains on every task at once: there is nothing earlier to protect"
+            elif spec.overrides.get("lora"):
+                why = ("freezes the shared weights after task 0 and trains per-task adapters: nothing shared is "
+                       "left to protect")
+            elif not c.composable:
+                why = "changes the learner itself (its network or its training), not through the plugin hooks"
+            else:
+                continue
+            raise CompositionError(f"{name}: {spec.name} {why}; what composes: {cls.COMPOSABLE_NAMES}")
+        learners = [(s, c) for s, c in zip(specs, classes) if not c.plugins]
+        if len(learners) > 1:
+            raise CompositionError(f"{name}: {' and '.join(s.name for s, _ in learners)} are two learners; "
+                                   "name one learner and plugin methods")
+        if learners:
+            base_spec, base = learners[0]
+        else:  # only plugin methods: they ride on the BC learner they were written for
+            base_spec, base = None, classes[0].plugin_root()
+        plugins: list[type[Plugin]] = list(base.plugins)
+        for spec, c in zip(specs, classes):
+            for p in c.plugins:
+                if p in plugins:
+                    raise CompositionError(f"{name}: {spec.name} is named twice")
+                if base.model not in p.models:
+                    raise CompositionError(f"{name}: {spec.name} does not fit the {base.model} learner"
+                                           f"{': ' + p.models_why if p.models_why else ''}")
+                plugins.append(p)
+        replayers = [p.name for p in plugins if p.replays]
+        if len(replayers) > 1:
+            raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
+                                   "combine at most one replay method with others")
+        base_fields = {f.name for f in dataclasses.fields(base.Config)}
+        seen: dict[str, str] = {}
+        fields = []
+        for p in plugins:
+            for f in p.own_fields():
+                if f.name in seen or f.name in base_fields:
+                    other = seen.get(f.name, base_spec.name if base_spec else "the learner")
+                    raise CompositionError(f"{name}: {other} and {p.name} both have the setting {f.name!r} "
+                                           "(two methods of the same kind)")
+                seen[f.name] = p.name
+                fields.append(_copy_field(f))
+        title = "".join(part.title().replace("-", "") for part in name.split("+"))
+        config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(base.Config,), frozen=True,
+                                            namespace={"__module__": base.__module__})
+        described = " + ".join(p.name for p in plugins) or "nothing"
+        learner = type(title, (base,), {"plugins": tuple(plugins), "Config": config, "composable": True,
+                                        "__module__": base.__module__,
+                                        "__doc__": f"{base.__name__} + {described} (composed)"})
+        overrides: dict[str, Any] = {}
+        for spec in specs:
+            overrides.update(spec.overrides)
+        root = base_spec.name if base_spec else "BC"
+        return AlgorithmSpec(name, learner, overrides, f"{root} + {described}")
+
+    @classmethod
+    def plugin_root(cls) -> type[PluginHost]:
+        """The learner a plugin-only composition runs on (the BC learner overrides this)."""
+        return cls
