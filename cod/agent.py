@@ -248,7 +248,7 @@ class CoD(PluginHost, Algorithm):
         super().__init__(info, config, device=device, seed=seed)
         self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
-        transition_dim, diffusion_obs, diffusion_act, self.cond_in = self._network_widths()
+        transition_dim, diffusion_obs, diffusion_act, self.cond_in = self.network_widths()
         if config.state_condition:
             self.cond_in += self.obs_dim
         check_width(config.dim, transition_dim)
@@ -294,7 +294,7 @@ class CoD(PluginHost, Algorithm):
         self.optimizer = self._make_optimizer(self.opt_scope)
         self.init_plugins()
 
-    def _network_widths(self) -> tuple[int, int, int, int]:
+    def network_widths(self) -> tuple[int, int, int, int]:
         """(U-Net channels, observed-state channels, action channels, condition width) of the
         network the constructor builds; planners built on CoD override this one hook."""
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
@@ -393,8 +393,11 @@ class CoD(PluginHost, Algorithm):
         source = self.schedule.choose_task(self.task, self.buffer, self.rng) if rehearse else self.task
         self.optimizer.zero_grad(set_to_none=True)
         total = 0.0
+        windows = []
         for _ in range(cfg.grad_accum):
-            x0, cond, tasks = self._batch(source, rehearse)
+            full, cond, tasks = self.training_batch(source, rehearse)
+            windows.append(full)
+            x0 = self.diffused(full)
             if cfg.state_condition:
                 cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
             keep = (torch.rand(x0.shape[0], device=self.dev, generator=self.train_gen)
@@ -420,7 +423,7 @@ class CoD(PluginHost, Algorithm):
         if pen is not None:
             out["penalty"] = float(pen.detach())
         out.update({k: float(v) for k, v in logs.items()})
-        return out
+        return self.auxiliary_step(windows, out)
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         """The first action of a fresh plan for every row (the paper's replanning at every step)."""
@@ -433,15 +436,15 @@ class CoD(PluginHost, Algorithm):
         obs, ti = self.io.observations(obs, task_index)
         cfg = self.config
         first = torch.from_numpy(self.io.normalize_obs(obs, ti)).to(self.dev)
-        cond = self._eval_condition(ti)
+        cond = self.eval_condition(ti)
         if cfg.state_condition:
             cond = torch.cat([cond, first], dim=-1)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
                                          grid=cfg.sampling_grid, temperature=cfg.temperature,
                                          slots=self._slots(ti),
-                                         autocast=self._bf16("sample"), **self._x0_bounds(ti))
-        act_n = self._plan_actions(plan, k).float().cpu().numpy()
+                                         autocast=self._bf16("sample"), **self.x0_bounds(ti))
+        act_n = self.plan_actions(plan, k).float().cpu().numpy()
         return self.io.actions(act_n.reshape(-1, self.act_dim), np.repeat(ti, k)).reshape(len(ti), k, -1)
 
     def act_episodes(self, obs: np.ndarray, task_index: np.ndarray, episodes: np.ndarray) -> np.ndarray:
@@ -461,7 +464,7 @@ class CoD(PluginHost, Algorithm):
         self._queue_pos[episodes] += 1
         return out
 
-    def _plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
+    def plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
         """The normalized actions [B, k, act] to execute from a plan [B, H, D]: its first k actions
         (planners that diffuse states only override this, e.g. with inverse dynamics)."""
         return plan[:, :k, self.obs_dim:]
@@ -476,8 +479,10 @@ class CoD(PluginHost, Algorithm):
         self._queue_pos[mask] = k
 
     # ------------------------------------------------------------- helpers
-    def _batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        """One micro-batch: normalized windows [B, H, D], conditions [B, c], task of each row."""
+    # ------------------------------------------- hooks of planners built on this one (cod/planners.py)
+    def training_batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """One micro-batch: normalized [obs | act] windows [B, H, D], conditions [B, c], task of
+        each row (a planner with another condition, e.g. MTDiff's prompts, overrides this)."""
         cfg = self.config
         if cfg.multitask:
             tasks_avail = sorted(self.datasets)
@@ -488,6 +493,15 @@ class CoD(PluginHost, Algorithm):
             data = self.buffer[source] if rehearse else self.datasets[source]
             parts = [(source, data.sample_sequences(cfg.batch_size, cfg.horizon, self.rng))]
         return self._window_batch(parts)
+
+    def diffused(self, windows: torch.Tensor) -> torch.Tensor:
+        """What the U-Net diffuses of normalized [obs | act] windows (all of it; DD: the states)."""
+        return windows
+
+    def auxiliary_step(self, windows: list[torch.Tensor], logs: dict[str, float]) -> dict[str, float]:
+        """After the optimizer step, with the step's [obs | act] windows: train whatever else the
+        planner has (DD's inverse dynamics) and return the step's logs."""
+        return logs
 
     def _window_batch(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, torch.Tensor,
                                                                                np.ndarray]:
@@ -506,14 +520,14 @@ class CoD(PluginHost, Algorithm):
         return (torch.from_numpy(x0).to(self.dev), torch.from_numpy(np.ascontiguousarray(cond)).to(self.dev),
                 tasks)
 
-    def _eval_condition(self, ti: np.ndarray) -> torch.Tensor:
+    def eval_condition(self, ti: np.ndarray) -> torch.Tensor:
         if self.config.condition == "return":
             c = (self.config.return_target * self.return_best[ti] / self.return_scale[ti])[:, None]
         else:
             c = self.conditions[ti]
         return torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(self.dev)
 
-    def _x0_bounds(self, ti: np.ndarray) -> dict[str, torch.Tensor]:
+    def x0_bounds(self, ti: np.ndarray) -> dict[str, torch.Tensor]:
         """Per-row bounds of the x0 estimates (the task's normalized data range), if enabled."""
         if not self.config.clip_denoised:
             return {}
@@ -582,7 +596,8 @@ class CoD(PluginHost, Algorithm):
     def _loss_rows(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, ...]:
         """(x0, cond, t, noise) of sampled windows, the condition as the training step builds it
         (never dropped), the timesteps and noise drawn from the training generator."""
-        x0, cond, tasks = self._window_batch(parts)
+        full, cond, tasks = self._window_batch(parts)
+        x0 = self.diffused(full)
         if self.config.state_condition:
             cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
         t = torch.randint(0, self.config.diffusion_steps, (x0.shape[0],), device=self.dev, generator=self.train_gen)

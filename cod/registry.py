@@ -1,4 +1,4 @@
-"""CoD's registry entries (one agent, five variants), published through the
+"""CoD's registry entries (one agent, five variants, and the two planners built on it), published through the
 `corl_bench.algorithms` entry points declared in `pyproject.toml`."""
 
 from __future__ import annotations
@@ -15,3 +15,6 @@ COD_MULTITASK = AlgorithmSpec("cod-multitask", _T, {"multitask": True},
 COD_LORA = AlgorithmSpec("cod-lora", _T, {"lora": True}, "CoD base frozen after task 0, per-task LoRA adapters")
 COD_RCR = AlgorithmSpec("cod-rcr", _T, {"condition": "return"},
                         "CoD with a return condition instead of the task condition")
+DD_NOREHEARSAL = AlgorithmSpec("dd-norehearsal", "cod.planners:DecisionDiffuser", {},
+                               "Decision Diffuser trained sequentially")
+MTDIFF = AlgorithmSpec("mtdiff", "cod.planners:MTDiff", {}, "Multi-task diffusion planner with task prompts")

@@ -26,6 +26,3 @@ DGR = AlgorithmSpec("dgr", f"{_P}.generative:DGR", {}, "Deep generative replay (
 TDGR = AlgorithmSpec("tdgr", f"{_P}.generative:TDGR", {}, "Trajectory-based deep generative replay")
 CRIL = AlgorithmSpec("cril", f"{_P}.generative:CRIL", {},
                      "Continual RL via generated start states and learned dynamics")
-DD_NOREHEARSAL = AlgorithmSpec("dd-norehearsal", f"{_P}.planners:DecisionDiffuser", {},
-                               "Decision Diffuser trained sequentially")
-MTDIFF = AlgorithmSpec("mtdiff", f"{_P}.planners:MTDiff", {}, "Multi-task diffusion planner with task prompts")

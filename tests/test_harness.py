@@ -529,6 +529,23 @@ def test_core_names_no_downstream_package():
     assert not offenders, offenders
 
 
+def test_the_two_model_packages_do_not_import_each_other():
+    """`cod` and `corl_bench_baselines` both stand on the learner core and `corl_bench.nn`; neither
+    imports the other (a composition like cod+ewc is made by the core from registry entries)."""
+    import ast
+
+    top = Path(registry.__file__).parents[1]
+    offenders = []
+    for package, other in (("cod", "corl_bench_baselines"), ("corl_bench_baselines", "cod")):
+        for path in (top / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+                offenders += [f"{package}/{path.name}:{node.lineno} {n}" for n in names
+                              if n == other or n.startswith(other + ".")]
+    assert not offenders, offenders
+
+
 def test_every_builtin_algorithm_comes_from_an_entry_point():
     from corl_bench.entrypoints import group_entry_points
 

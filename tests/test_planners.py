@@ -1,4 +1,4 @@
-"""Tests of the diffusion planners DD-w/o rehearsal and MTDiff (`corl_bench_baselines.planners`).
+"""Tests of the diffusion planners DD-w/o rehearsal and MTDiff (`cod.planners`).
 
 What could break and what catches it: a Decision Diffuser that still diffuses actions or is not
 conditioned on the return-to-go (network widths, the training batch's states and conditions read
@@ -18,10 +18,10 @@ import pytest
 import torch
 from helpers import stream_info
 
+from cod.planners import DecisionDiffuser, DecisionDiffuserConfig, MTDiff, MTDiffConfig
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
-from corl_bench_baselines.planners import DecisionDiffuser, DecisionDiffuserConfig, MTDiff, MTDiffConfig
 
 OBS, ACT = 3, 2
 B_MAT = np.array([[0.5, 0.0], [0.0, 0.5], [0.3, -0.3]])
@@ -92,7 +92,9 @@ def test_dd_diffuses_states_only_conditioned_on_the_return_to_go():
     length = 12
     data = encoded(length=length)
     dd.begin_task(0, None, data)
-    x0, cond, tasks = dd._batch(0, False)
+    full, cond, tasks = dd.training_batch(0, False)
+    x0 = dd.diffused(full)
+    assert full.shape[-1] == OBS + ACT and torch.equal(x0, full[..., :OBS])
     assert x0.shape == (dd.config.batch_size, dd.config.horizon, OBS) and np.all(tasks == 0)
     raw = x0[:, 0].numpy() * dd.normalizers.obs_std[0] + dd.normalizers.obs_mean[0]
     episode, t0 = np.rint(raw[:, 0]), np.rint(raw[:, 1])
@@ -100,7 +102,7 @@ def test_dd_diffuses_states_only_conditioned_on_the_return_to_go():
     scale = 6 * length                              # the largest |return-to-go| of the data
     assert np.allclose(cond.numpy()[:, 0], rtg / scale, atol=1e-5)
     plan_first = torch.from_numpy(dd.normalizers.normalize_obs(data.observations[:4], np.zeros(4, np.int64)))
-    plan = dd.ema_diffusion.sample(plan_first, dd._eval_condition(np.zeros(4, np.int64)), dd.config.horizon,
+    plan = dd.ema_diffusion.sample(plan_first, dd.eval_condition(np.zeros(4, np.int64)), dd.config.horizon,
                                    dd.sample_gen, steps=1)
     assert plan.shape == (4, dd.config.horizon, OBS) and torch.allclose(plan[:, 0], plan_first)
 
@@ -152,7 +154,7 @@ def test_mtdiff_prompts_are_segments_of_the_best_episodes_and_follow_each_row():
         rows = (episode * 12 + t).astype(int)                        # back to dataset rows
         assert np.allclose(obs[..., 2], data[i].observations[rows, 2], atol=1e-5)
     assert not np.allclose(mt.prompts[0], mt.prompts[1])
-    x0, cond, tasks = mt._batch(-1, False)
+    x0, cond, tasks = mt.training_batch(-1, False)
     assert set(tasks.tolist()) == {0, 1}
     for row in range(len(tasks)):
         p = cond[row, : mt.prompt_dim].numpy()

@@ -13,8 +13,11 @@ Written for this project from the papers; no code was copied.
 Both are the CoD agent (`cod.agent.CoD`) with a different network input and condition: the
 U-Net (`corl_bench.nn.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
 guidance, inpainting of the observed first state, EMA, per-task normalizers, x0 clipping to the
-task's data range and the optional rehearsal are CoD's own. Each overrides CoD's one network hook,
-`_network_widths`, so CoD's constructor builds the U-Net with the right input and condition widths.
+task's data range and the optional rehearsal are CoD's own. Each uses the planner's public hooks
+(documented in `cod.agent.CoD`): `network_widths` (CoD's constructor builds the U-Net with the
+right input and condition widths), `training_batch` and `eval_condition` (MTDiff's prompts),
+`diffused`, `x0_bounds`, `plan_actions` and `auxiliary_step` (DD's states-only windows and its
+inverse dynamics, trained on the windows of each step).
 
 DecisionDiffuser (`dd-norehearsal`). Diffusion over windows of *states only* [s_t..s_{t+H-1}],
 conditioned on the return-to-go of the window start (CoD-RCR's condition: divided by the largest
@@ -45,8 +48,6 @@ Deliberate deviations:
   Adam optimizer; the reported `loss` is diffusion + inverse dynamics.
 - MTDiff's prompts come from the training data of the task (its best episodes), not from a
   separate set of demonstrations.
-- The network CoD's constructor builds is built once more with the right shapes (a few seconds
-  at the paper size); a network hook in `cod.agent.CoD` would avoid that.
 """
 
 from __future__ import annotations
@@ -63,8 +64,7 @@ import torch.nn.functional as F
 from cod.agent import CoD, CoDConfig
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
-
-from .bc import MLP
+from corl_bench.nn.mlp import MLP
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
@@ -133,9 +133,8 @@ class DecisionDiffuser(CoD):
         self.inverse_dynamics = MLP(2 * self.obs_dim, self.act_dim, tuple(config.inv_hidden_sizes), "relu", False,
                                     gen).to(self.dev)
         self.inv_optimizer = torch.optim.Adam(self.inverse_dynamics.parameters(), lr=config.inv_lr)
-        self._windows: list[torch.Tensor] = []
 
-    def _network_widths(self) -> tuple[int, int, int, int]:
+    def network_widths(self) -> tuple[int, int, int, int]:
         """States only (every channel inpaintable, no action channels), a scalar return condition."""
         return self.obs_dim, self.obs_dim, 0, 1
 
@@ -143,10 +142,9 @@ class DecisionDiffuser(CoD):
         return super().num_parameters() + sum(p.numel() for p in self.inverse_dynamics.parameters())
 
     # ------------------------------------------------------------------ training
-    def _batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        x0, cond, tasks = super()._batch(source, rehearse)
-        self._windows.append(x0)
-        return x0[..., : self.obs_dim].contiguous(), cond, tasks
+    def diffused(self, windows: torch.Tensor) -> torch.Tensor:
+        """The states of the window: DD diffuses no actions."""
+        return windows[..., : self.obs_dim].contiguous()
 
     def inverse_dynamics_loss(self, windows: torch.Tensor) -> torch.Tensor:
         """MSE of a_t predicted from (s_t, s_{t+1}) over every consecutive pair of normalized
@@ -156,29 +154,27 @@ class DecisionDiffuser(CoD):
         target = windows[:, :-1, o:].reshape(-1, self.act_dim)
         return F.mse_loss(self.inverse_dynamics(pairs), target)
 
-    def update(self) -> dict[str, float]:
-        self._windows = []
-        logs = super().update()
+    def auxiliary_step(self, windows: list[torch.Tensor], logs: dict[str, float]) -> dict[str, float]:
+        """One Adam step of the inverse dynamics on every consecutive pair of the step's windows."""
         self.inv_optimizer.zero_grad(set_to_none=True)
-        inv_loss = self.inverse_dynamics_loss(torch.cat(self._windows))
+        inv_loss = self.inverse_dynamics_loss(torch.cat(windows))
         inv_loss.backward()
         self.inv_optimizer.step()
-        self._windows = []
         logs["diffusion_loss"] = logs["loss"]
         logs["inv_loss"] = float(inv_loss.detach())
         logs["loss"] = logs["diffusion_loss"] + logs["inv_loss"]
         return logs
 
     # ------------------------------------------------------------------ acting
-    def _x0_bounds(self, ti: np.ndarray) -> dict[str, torch.Tensor]:
-        return {k: v[:, : self.obs_dim].contiguous() for k, v in super()._x0_bounds(ti).items()}
+    def x0_bounds(self, ti: np.ndarray) -> dict[str, torch.Tensor]:
+        return {k: v[:, : self.obs_dim].contiguous() for k, v in super().x0_bounds(ti).items()}
 
     @torch.no_grad()
     def predict_actions_normalized(self, s: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """Inverse dynamics on normalized states [B, obs] -> normalized actions [B, act]."""
         return self.inverse_dynamics(torch.cat([s, s_next], dim=-1))
 
-    def _plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
+    def plan_actions(self, plan: torch.Tensor, k: int) -> torch.Tensor:
         """The plan holds states only: action j comes from inverse dynamics on (s_j, s_j+1)."""
         s = plan.float()
         b = s.shape[0]
@@ -246,9 +242,9 @@ class MTDiff(CoD):
         c = self.config
         return c.prompt_segments * c.prompt_length * (self.obs_dim + self.act_dim)
 
-    def _network_widths(self) -> tuple[int, int, int, int]:
+    def network_widths(self) -> tuple[int, int, int, int]:
         """CoD's [obs | act] windows; the condition is the prompt (plus the return when conditioned on it)."""
-        transition, observed, actions, _ = super()._network_widths()
+        transition, observed, actions, _ = super().network_widths()
         return transition, observed, actions, self.prompt_dim + (1 if self.config.condition == "return" else 0)
 
     # ------------------------------------------------------------------ prompts
@@ -284,12 +280,12 @@ class MTDiff(CoD):
         p = torch.from_numpy(np.ascontiguousarray(self.prompts[tasks, k])).to(self.dev)
         return torch.cat([p, cond], dim=-1) if self.config.condition == "return" else p
 
-    def _batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        x0, cond, tasks = super()._batch(source, rehearse)
+    def training_batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        x0, cond, tasks = super().training_batch(source, rehearse)
         return x0, self.prompt_condition(tasks, cond, random=True), tasks
 
-    def _eval_condition(self, ti: np.ndarray) -> torch.Tensor:
-        return self.prompt_condition(ti, super()._eval_condition(ti), random=False)
+    def eval_condition(self, ti: np.ndarray) -> torch.Tensor:
+        return self.prompt_condition(ti, super().eval_condition(ti), random=False)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
