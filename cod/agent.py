@@ -57,7 +57,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
-from corl_bench.learner import PluginHost, TaskIO, derive_seeds
+from corl_bench.learner import PluginHost, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
 from corl_bench.nn.importance import mean_squared_grads
@@ -69,7 +69,7 @@ if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
     from corl_bench.tasks import TaskSpec
 
-STATE_FORMAT = 1
+STATE_FORMAT = 2  # 2: the task book's counters (1, which kept task/task_open/global_step, still loads)
 
 
 @dataclass(frozen=True)
@@ -283,11 +283,7 @@ class CoD(PluginHost, Algorithm):
         self.schedule = RehearsalSchedule(config.rehearsal_every)
         self.uses_rehearsal = config.rehearsal and not config.multitask and not config.lora
 
-        self.datasets: dict[int, OfflineDataset] = {}
-        self.task = -1
-        self.task_open = False
-        self.step_in_task = 0
-        self.global_step = 0
+        self.book = TaskBook(joint=bool(config.multitask))
         self.opt_scope = "all"  # "all", "base" or "slot:<s>"
         self._queue: np.ndarray | None = None  # per evaluation episode: queued plan actions (actions_per_plan > 1)
         self._queue_pos = np.zeros(0, np.int64)
@@ -344,25 +340,37 @@ class CoD(PluginHost, Algorithm):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.net.parameters())
 
+    # ------------------------------------------------------------ the task book's counters
+    @property
+    def task(self) -> int:
+        """The task being trained (the last one begun)."""
+        return self.book.task
+
+    @property
+    def step_in_task(self) -> int:
+        return self.book.step_in_task
+
+    @property
+    def global_step(self) -> int:
+        """Updates since the stream began (the EMA warm-up counts these)."""
+        return self.book.total_steps
+
+    @property
+    def datasets(self) -> dict[int, OfflineDataset]:
+        """The data of the tasks in progress (every begun task's for the multitask variant)."""
+        return self.book.data
+
     def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
-        """Attach task `i`'s data, fit its normalizer; begin_task of the task in progress (the
-        harness's resume, before or after `load_state_dict`) only re-attaches the data."""
+        """Attach task `i`'s data, fit its normalizer and data range; for a task in progress (a
+        resume, before or after `load_state_dict`) only re-attach the data (`TaskBook`)."""
         self.io.check_data(i, data)
         data.window_starts(self.config.horizon)  # fails early when no episode is long enough
-        self.io.fit(i, data.normalizer(), data)
-        ep_ret = data.episode_index["return"]
-        self.return_scale[i] = max(float(np.abs(data.returns_to_go).max()), 1e-8)
-        self.return_best[i] = float(ep_ret.max())
-        resuming = self.task_open and (i == self.task or self.config.multitask and i in self.datasets)
-        if self.config.multitask:
-            self.datasets[i] = data
-            self.task, self.task_open = max(self.task, i), True
-            return
-        self.datasets = {i: data}
-        if resuming:
+        if not self.book.begin(i, data):
             self.run_plugins("on_resume_task", i, data)
             return
-        self.task, self.task_open, self.step_in_task = i, True, 0
+        self.io.fit(i, data.normalizer(), data)
+        self.return_scale[i] = max(float(np.abs(data.returns_to_go).max()), 1e-8)
+        self.return_best[i] = float(data.episode_index["return"].max())
         if self.config.lora and i >= 1:
             self._set_optimizer_scope(f"slot:{i - 1}")
         elif self.config.lora:
@@ -377,15 +385,10 @@ class CoD(PluginHost, Algorithm):
             self._copy_live_to_ema()
         if self.config.lora:
             self._copy_ema_to_live()
-        if not self.config.multitask:
-            self.task_open = False
-            self.datasets = {}
-        elif i == max(self.datasets, default=-1):
-            self.task_open = False
+        self.book.end(i)
 
     def update(self) -> dict[str, float]:
-        if not self.datasets:
-            raise RuntimeError("update() before begin_task()")
+        self.book.check_ready()
         cfg = self.config
         self.run_plugins("before_update")
         rehearse = (self.uses_rehearsal
@@ -414,8 +417,7 @@ class CoD(PluginHost, Algorithm):
             group["lr"] = lr_at(cfg, self.step_in_task)
         self.optimizer.step()
         self.run_plugins("after_step")
-        self.step_in_task += 1
-        self.global_step += 1
+        self.book.step()
         self._ema_step()
         out = {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
                "batch_task": float(-1 if cfg.multitask else source),
@@ -662,15 +664,16 @@ class CoD(PluginHost, Algorithm):
             "rng": copy.deepcopy(self.rng.bit_generator.state),
             "train_gen": self.train_gen.get_state().clone(),
             "sample_gen": self.sample_gen.get_state().clone(),
-            "task": self.task,
-            "task_open": self.task_open,
-            "step_in_task": self.step_in_task,
-            "global_step": self.global_step,
+            **self.book.state_dict(),
             **({"plugins": self.plugins_state()} if self.plugin_objects else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("format") != STATE_FORMAT:
+        if state.get("format") == 1:  # before the task book: one open task, or every begun one (multitask)
+            open_tasks = (list(range(int(state["task"]) + 1)) if self.config.multitask else [int(state["task"])])
+            state = {**state, "total_steps": state["global_step"],
+                     "active_tasks": open_tasks if state["task_open"] else []}
+        elif state.get("format") != STATE_FORMAT:
             raise ValueError(f"unknown CoD state format {state.get('format')!r}")
         saved = from_dict(type(self.config), state["config"])  # a checkpoint of another variant is refused
         arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition", "state_condition",
@@ -690,11 +693,8 @@ class CoD(PluginHost, Algorithm):
         self.rng.bit_generator.state = copy.deepcopy(state["rng"])
         self.train_gen.set_state(state["train_gen"].cpu())
         self.sample_gen.set_state(state["sample_gen"].cpu())
-        self.task, self.task_open = int(state["task"]), bool(state["task_open"])
-        self.step_in_task, self.global_step = int(state["step_in_task"]), int(state["global_step"])
+        self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
         if self.plugin_objects:
             self.load_plugins_state(state["plugins"])
-        if not self.task_open:
-            self.datasets = {}
-        elif not self.config.multitask:
-            self.datasets = {k: v for k, v in self.datasets.items() if k == self.task}
+        for i in sorted(self.datasets):
+            self.run_plugins("on_resume_task", i, self.datasets[i])

@@ -3,6 +3,7 @@
 Two models stand on it: the behaviour-cloning policy (`corl_bench_baselines.bc.BCLearner`) and
 the diffusion planner (`cod.agent.CoD`). Both take from here
 - `derive_seeds`: the one way a run's seed becomes the learner's independent streams;
+- `TaskBook`: which tasks are in progress, the step counters and the one resume protocol;
 - `TaskIO`: the stream's per-task input and output (per-task normalizers, condition vectors, the
   action box, each task's normalized data range) and the one act path: check the observations,
   normalize them, and turn the model's normalized actions into clipped actions;
@@ -111,6 +112,69 @@ class TaskIO:
         if "data_low" in state:
             self.data_low = np.asarray(state["data_low"], np.float32).copy()
             self.data_high = np.asarray(state["data_high"], np.float32).copy()
+
+
+# -------------------------------------------------------------------------------- task book
+class TaskBook:
+    """A learner's task bookkeeping and its one resume protocol.
+
+    `begin(i, data)` returns True when task i starts now (the learner then fits its normalizer
+    and runs `on_begin_task`), False when task i is in progress and only gets its data back (a
+    resume; the learner then runs `on_resume_task`). Both orders of a resume work: the harness's
+    (`begin_task` on a fresh learner, then `load_state_dict`, which overwrites everything the
+    begin set up and keeps the data) and the reverse (`load_state_dict`, then `begin_task` of the
+    tasks in progress, which `awaiting` lists until their data is back). A sequential learner
+    holds one task's data at a time; a joint one (`joint`) every begun task's."""
+
+    def __init__(self, joint: bool) -> None:
+        self.joint = joint
+        self.task = -1             # the task being trained (the last one begun)
+        self.step_in_task = 0      # updates since it began
+        self.total_steps = 0       # updates since the stream began
+        self.active: list[int] = []                    # begun and not yet ended
+        self.data: dict[int, OfflineDataset] = {}     # the data of active tasks, handed in by begin
+        self.awaiting: set[int] = set()                # active tasks whose data a resume still needs
+
+    def begin(self, i: int, data: OfflineDataset) -> bool:
+        if i in self.awaiting:
+            self.awaiting.discard(i)
+            self.data[i] = data
+            return False
+        if not self.joint:
+            self.data.clear()
+            self.active = []
+        self.data[i] = data
+        self.task, self.step_in_task = i, 0
+        if i not in self.active:
+            self.active.append(i)
+        return True
+
+    def end(self, i: int) -> None:
+        if i in self.active:
+            self.active.remove(i)
+        self.data.pop(i, None)
+
+    def check_ready(self) -> None:
+        """Refuse an update before every task in progress has its data."""
+        if not self.data or self.awaiting:
+            raise RuntimeError("update() before begin_task() handed this task's data to the learner")
+
+    def step(self) -> None:
+        self.step_in_task += 1
+        self.total_steps += 1
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"task": self.task, "step_in_task": self.step_in_task, "total_steps": self.total_steps,
+                "active_tasks": list(self.active)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the counters; data handed over by `begin` before this call is kept for tasks
+        still in progress, the others' is awaited."""
+        self.task, self.step_in_task = int(state["task"]), int(state["step_in_task"])
+        self.total_steps = int(state["total_steps"])
+        self.active = [int(t) for t in state["active_tasks"]]
+        self.data = {i: d for i, d in self.data.items() if i in self.active}
+        self.awaiting = set(self.active) - set(self.data)
 
 
 # ------------------------------------------------------------------------------------- plugins

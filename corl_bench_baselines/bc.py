@@ -54,7 +54,7 @@ from torch import nn
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
-from corl_bench.learner import Plugin, PluginHost, TaskIO, derive_seeds
+from corl_bench.learner import Plugin, PluginHost, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
 
@@ -143,16 +143,30 @@ class BCLearner(PluginHost, Algorithm):
         init_gen = torch.Generator().manual_seed(init_seed)
         self.policy = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen).to(self.torch_device)
         self.optimizer = self.build_optimizer()
-        self.task = -1                 # index of the task being trained (the last one begun)
-        self.step_in_task = 0          # updates since that task began
-        self.total_steps = 0
-        self.active_tasks: list[int] = []       # begun and not yet ended
-        self.data: dict[int, OfflineDataset] = {}
-        self._resume_tasks: set[int] = set()
+        self.book = TaskBook(joint=self.trains_jointly)
         self.last_batch: Batch | None = None
         self.init_plugins()
         #: the one plugin that chooses replayed rows, if any (`compose` allows at most one)
         self.replayer = next((p for p in self.plugin_objects if p.replays), None)
+
+    # ------------------------------------------------------------ the task book's counters
+    @property
+    def task(self) -> int:
+        """The task being trained (the last one begun)."""
+        return self.book.task
+
+    @property
+    def step_in_task(self) -> int:
+        return self.book.step_in_task
+
+    @property
+    def total_steps(self) -> int:
+        return self.book.total_steps
+
+    @property
+    def data(self) -> dict[int, OfflineDataset]:
+        """The data of the tasks in progress."""
+        return self.book.data
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:
@@ -326,25 +340,14 @@ class BCLearner(PluginHost, Algorithm):
     # ------------------------------------------------------------------ Algorithm
     def begin_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
         self.io.check_data(i, data)
-        if i in self._resume_tasks:
-            self._resume_tasks.discard(i)
-            self.data[i] = data
+        if not self.book.begin(i, data):
             self.on_resume_task(i, data)
             return
-        if not self.trains_jointly:
-            self.data.clear()
-            self.active_tasks = []
-        self.data[i] = data
         self.io.fit(i, self.task_normalizer(data))
-        self.task = i
-        self.step_in_task = 0
-        if i not in self.active_tasks:
-            self.active_tasks.append(i)
         self.on_begin_task(i, data)
 
     def update(self) -> dict[str, float]:
-        if not self.data or self._resume_tasks:
-            raise RuntimeError("update() before begin_task() handed this task's data to the learner")
+        self.book.check_ready()
         self.before_update()
         batch = self.compose_batch()
         self.last_batch = batch
@@ -357,8 +360,7 @@ class BCLearner(PluginHost, Algorithm):
         logs = dict(self.after_backward(batch))
         self.optimizer.step()
         self.after_step()
-        self.step_in_task += 1
-        self.total_steps += 1
+        self.book.step()
         out = {"loss": float(loss.detach()), "bc_loss": float(bc.detach())}
         if pen is not None:
             out["penalty"] = float(pen.detach())
@@ -367,9 +369,7 @@ class BCLearner(PluginHost, Algorithm):
 
     def end_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
         self.on_end_task(i, data)
-        if i in self.active_tasks:
-            self.active_tasks.remove(i)
-        self.data.pop(i, None)
+        self.book.end(i)
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         obs, ti = self.io.observations(obs, task_index)
@@ -397,10 +397,7 @@ class BCLearner(PluginHost, Algorithm):
             "np_rng": copy.deepcopy(self.np_rng.bit_generator.state),
             "torch_gen": self.torch_gen.get_state().clone(),
             **self.io.state_dict(ranges=False),
-            "task": self.task,
-            "step_in_task": self.step_in_task,
-            "total_steps": self.total_steps,
-            "active_tasks": list(self.active_tasks),
+            **self.book.state_dict(),
             "extra": self.extra_state(),
         }
 
@@ -410,13 +407,7 @@ class BCLearner(PluginHost, Algorithm):
         self.np_rng.bit_generator.state = copy.deepcopy(state["np_rng"])
         self.torch_gen.set_state(state["torch_gen"].clone())
         self.io.load_state_dict(state)
-        self.task = int(state["task"])
-        self.step_in_task = int(state["step_in_task"])
-        self.total_steps = int(state["total_steps"])
-        self.active_tasks = [int(t) for t in state["active_tasks"]]
-        # data handed over by begin_task before this call (the harness's resume order) is kept
-        self.data = {i: d for i, d in self.data.items() if i in self.active_tasks}
-        self._resume_tasks = set(self.active_tasks) - set(self.data)
+        self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
         self.load_extra_state(state["extra"])
         for i in sorted(self.data):
             self.on_resume_task(i, self.data[i])

@@ -645,3 +645,32 @@ def test_task_io_checks_observations_and_clips_actions():
     act = io.actions(np.array([[0.0] * a, [10.0] * a], np.float32), np.array([1, 1]))
     np.testing.assert_array_equal(act[0], np.clip(np.full(a, 0.5), info.action_low, info.action_high))
     np.testing.assert_array_equal(act[1], np.asarray(info.action_high, np.float32))
+
+
+def test_task_book_is_one_resume_protocol_for_both_orders():
+    """`TaskBook`: a begin of a new task resets the counters; after `load_state_dict` the tasks in
+    progress await their data (update refused) and their begin only re-attaches it; data handed in
+    before the load (the harness's order) is kept; a joint book holds every begun task."""
+    from corl_bench.learner import TaskBook
+
+    d0, d1 = make_task_data(0), make_task_data(1)
+    a = TaskBook(joint=False)
+    assert a.begin(0, d0) and a.active == [0]
+    a.step()
+    a.end(0)
+    assert a.begin(1, d1) and (a.task, a.step_in_task, a.total_steps, a.active) == (1, 0, 1, [1])
+    a.step()
+    state = a.state_dict()
+    reverse = TaskBook(joint=False)
+    reverse.load_state_dict(state)
+    assert reverse.awaiting == {1}
+    with pytest.raises(RuntimeError, match="before begin_task"):
+        reverse.check_ready()
+    assert reverse.begin(1, d1) is False and reverse.data[1] is d1 and reverse.step_in_task == 1
+    reverse.check_ready()
+    harness = TaskBook(joint=False)
+    assert harness.begin(1, d1)
+    harness.load_state_dict(state)
+    assert harness.data == {1: d1} and not harness.awaiting and harness.total_steps == 2
+    joint = TaskBook(joint=True)
+    assert joint.begin(0, d0) and joint.begin(1, d1) and sorted(joint.data) == [0, 1]
