@@ -701,3 +701,23 @@ def test_cod_plus_agem_projects_against_the_memory_and_keeps_both_memories():
 def test_a_planner_without_plugins_keeps_its_checkpoint_format():
     agent = CoD(make_info(2), tiny(), seed=0)
     assert "plugins" not in agent.state_dict() and agent.plugin_objects == []
+
+
+def test_a_format_1_checkpoint_still_loads():
+    """Checkpoints written before the task book (format 1: task, task_open, global_step) resume
+    into the same training as the current format."""
+    info = make_info(2)
+    datas = [make_dataset(seed=i) for i in range(2)]
+    a = CoD(info, tiny(), seed=1)
+    _run_task(a, 0, datas[0], 3)
+    a.begin_task(1, None, datas[1])
+    a.update()
+    state = a.state_dict()
+    old = {k: v for k, v in state.items() if k not in ("total_steps", "active_tasks")}
+    old.update(format=1, task_open=True, global_step=state["total_steps"])
+    b, c = CoD(info, tiny(), seed=5), CoD(info, tiny(), seed=5)
+    for agent, st in ((b, state), (c, old)):
+        agent.begin_task(1, None, datas[1])
+        agent.load_state_dict(st)
+    assert [b.update() for _ in range(2)] == [c.update() for _ in range(2)]
+    assert (c.global_step, c.book.active) == (b.global_step, [1])
