@@ -685,7 +685,7 @@ class CoD(PluginHost, Algorithm):
         self.ema.load_state_dict(state["ema"])
         self.opt_scope = state["opt_scope"]
         self.optimizer = self._make_optimizer(self.opt_scope)
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never alias the caller's tensors
         self.io.load_state_dict(state)
         self.return_scale = np.asarray(state["return_scale"], np.float32).copy()
         self.return_best = np.asarray(state["return_best"], np.float32).copy()
