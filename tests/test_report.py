@@ -754,3 +754,31 @@ def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
     assert res.main(["--paired", "cod,finetune", str(tmp_path)]) == 2
     assert "no seed has runs of both cod and finetune" in capsys.readouterr().err
     assert res.main(["--paired", "cod", str(tmp_path)]) == 2
+
+
+def _grid_run(root, seed, R, every, frac, overrides=()):
+    d = _paired_run(Path(root) / f"e{every}-f{frac}-{'-'.join(overrides)}", "cod", seed, R)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["algo_config"] = {"rehearsal_every": every, "rehearsal_fraction": frac, "lr": 3e-4}
+    cfg["run_config"] = {"overrides": list(overrides)}
+    res.write_config(d, cfg)
+    return d
+
+
+def test_sensitivity_grid_cells_from_each_runs_recorded_config(tmp_path, capsys):
+    """`--grid cod:rehearsal_every,rehearsal_fraction`: each cell the mean of its seeds, the
+    defaults' cell (no overrides) marked, a run that set another field left out."""
+    _grid_run(tmp_path, 0, PAIRED_A[0], 2, 0.1)
+    _grid_run(tmp_path, 1, PAIRED_A[1], 2, 0.1)
+    _grid_run(tmp_path, 0, PAIRED_B[0], 10, 0.01, ("rehearsal_every=10", "rehearsal_fraction=0.01"))
+    _grid_run(tmp_path, 0, PAIRED_B[1], 2, 0.1, ("lr=0.1",))  # another experiment
+    assert res.main(["--grid", "cod:rehearsal_every,rehearsal_fraction", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    p_a = (np.mean(PAIRED_A[0][-1]) + np.mean(PAIRED_A[1][-1])) / 2
+    assert f"| 2 | - | {p_a:.2f} (2)* |" in out and f"| 10 | {np.mean(PAIRED_B[0][-1]):.2f} (1) | - |" in out
+    f_a = (0.10 + 0.05) / 2   # forgetting before the last, seeds 0 and 1 of PAIRED_A
+    assert f"| 2 | - | {f_a:.2f} (2)* |" in out and "| 10 | 0.75 (1) | - |" in out
+    assert res.main(["--grid", "cod:rehearsal_every", str(tmp_path)]) == 2
+    assert "ALGO:ROW_FIELD,COLUMN_FIELD" in capsys.readouterr().err
+    assert res.main(["--grid", "cod:rehearsal_every,no_such_field", str(tmp_path)]) == 2
+    assert "no config field 'no_such_field'" in capsys.readouterr().err

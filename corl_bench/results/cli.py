@@ -24,6 +24,7 @@ from corl_bench.results.aggregate import (
     warn,
 )
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
+from corl_bench.results.grid import grid_cells, grid_markdown, parse_grid
 from corl_bench.results.normalize import data_return_range
 from corl_bench.results.paired import pair_runs, paired_markdown
 from corl_bench.results.plots import plot_curves, plot_matrix
@@ -107,7 +108,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "data within a seed): forgetting before the last task, P and success right after each "
                         "task's own training, with each seed's difference A - B and a Student-t interval at "
                         "--confidence, e.g. --paired cod,cod-norehearsal results/cw4")
+    p.add_argument("--grid", metavar="ALGO:ROW,COL", default=None,
+                   help="instead of the leaderboard, the sensitivity grid of one algorithm over two config "
+                        "fields (each cell: P, forgetting before the last task and success right after each "
+                        "task's training, mean over the seeds run there), e.g. "
+                        "--grid cod:rehearsal_every,rehearsal_fraction results/cw4")
     return p
+
+
+def grid_report(args: argparse.Namespace, root: Path | None = None) -> str:
+    """The markdown of `--grid ALGO:ROW,COL` over the runs named by `args`."""
+    algo, row, col = parse_grid(args.grid)
+    run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
+                                        for p in args.runs])
+    runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    return grid_markdown(grid_cells(runs, algo, row, col), algo, row, col)
 
 
 def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
@@ -219,6 +234,8 @@ def marked_table(marker_args: str, root: Path | None = None) -> str:
     args = build_parser().parse_args(shlex.split(marker_args))
     if args.paired:
         return paired_report(args, root)
+    if args.grid:
+        return grid_report(args, root)
     rep = build_report(args, root)
     tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
     return "\n".join(tables.values())
@@ -268,6 +285,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error("give run directories (or --check-docs / --update-docs)")
         if args.paired:
             sys.stdout.write(paired_report(args))
+            return 0
+        if args.grid:
+            sys.stdout.write(grid_report(args))
             return 0
         rep = build_report(args)
     except (RunFormatError, FileNotFoundError, ValueError) as exc:
