@@ -17,9 +17,9 @@ import pytest
 import yaml
 
 from corl_bench.collect import collect_dataset
-from corl_bench.data.cli import main as data_main
 from corl_bench.data.format import DatasetError, read_dataset, read_metadata
 from corl_bench.data.loaders import load_dataset
+from corl_bench.data_cli import main as data_main
 
 
 class FakeHub:

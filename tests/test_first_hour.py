@@ -176,7 +176,7 @@ def test_help_of_every_command_shows_its_defaults():
         assert opt in text and default in text
     assert "--chunk-size" in text and "about 10 s of rollouts" in " ".join(text.split())
     assert "180 MB" in " ".join(text.split())
-    for exe in (["corl_bench.results"], ["corl_bench.harness.cli"], ["corl_bench.data.cli"],
+    for exe in (["corl_bench.results"], ["corl_bench.harness.cli"], ["corl_bench.data_cli"],
                 ["corl_bench.collect.cli"], ["corl_bench.quickstart"]):
         h = subprocess.run([sys.executable, "-m", *exe, "--help"], capture_output=True, text=True)
         assert h.returncode == 0 and "(default: None)" not in h.stdout and "(default: False)" not in h.stdout, exe

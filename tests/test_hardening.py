@@ -23,7 +23,6 @@ from corl_bench.collect import collect_dataset
 from corl_bench.collect import collector as collector_mod
 from corl_bench.collect.cli import main as collect_main
 from corl_bench.collect.collector import CollectionError, SettingsMismatchError
-from corl_bench.data.cli import main as data_main
 from corl_bench.data.format import (
     METADATA_CHECKSUM_ATTR,
     DatasetError,
@@ -36,6 +35,7 @@ from corl_bench.data.format import (
     write_dataset,
 )
 from corl_bench.data.loaders import load_dataset
+from corl_bench.data_cli import main as data_main
 from corl_bench.envs import episode_seed
 from corl_bench.fsutil import remove_stale_temporaries
 from tests.conftest import make_synthetic

@@ -546,6 +546,60 @@ def test_the_two_model_packages_do_not_import_each_other():
     assert not offenders, offenders
 
 
+def test_no_import_runs_up_the_floors():
+    """Every import of corl_bench, cod and corl_bench_baselines (module level or inside a function)
+    goes to the importer's floor or below, by the floors table of docs/architecture.md, and the
+    table places every module."""
+    import ast
+    import re
+
+    top = Path(registry.__file__).parents[1]
+    table = (top / "docs" / "architecture.md").read_text().split("## The floors, from the bottom up")[1]
+    floors: dict[str, int] = {}
+    for line in table.split("\n\n")[1].splitlines()[2:]:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        for tok in re.findall(r"`([^`]+)`", cells[1]):
+            floors[tok if tok.startswith(("corl_bench/", "cod/", "corl_bench_baselines/", "benchmarks/"))
+                   else "corl_bench/" + tok] = int(cells[0])
+
+    def floor_of(rel: str) -> int | None:
+        hits = [e for e in floors if rel == e or (e.endswith("/") and rel.startswith(e))]
+        return floors[max(hits, key=len)] if hits else None
+
+    def module_file(mod: str) -> str | None:
+        p = top / mod.replace(".", "/")
+        for cand in (p.with_suffix(".py"), p / "__init__.py"):
+            if cand.exists():
+                return str(cand.relative_to(top))
+        return None
+
+    up, unplaced = [], set()
+    for pkg in ("corl_bench", "cod", "corl_bench_baselines"):
+        for path in sorted((top / pkg).rglob("*.py")):
+            rel = str(path.relative_to(top))
+            if rel == "corl_bench/__init__.py":  # the package's public names, from every floor
+                continue
+            here = floor_of(rel)
+            if here is None:
+                unplaced.add(rel)
+                continue
+            for node in ast.walk(ast.parse(path.read_text(), filename=rel)):
+                mods = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                        [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+                        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+                for m in mods:
+                    ours = m.split(".")[0] in ("corl_bench", "cod", "corl_bench_baselines")
+                    target = module_file(m) if ours else None
+                    if target is None or target == "corl_bench/__init__.py":
+                        continue
+                    there = floor_of(target)
+                    if there is None:
+                        unplaced.add(target)
+                    elif there > here:
+                        up.append(f"{rel}:{node.lineno} (floor {here}) imports {m} (floor {there})")
+    assert not up and not unplaced, (up, sorted(unplaced))
+
+
 def test_every_builtin_algorithm_comes_from_an_entry_point():
     from corl_bench.entrypoints import group_entry_points
 

@@ -9,9 +9,9 @@ import pytest
 minari = pytest.importorskip("minari", reason='Minari is optional: pip install "corl-bench[minari]"')
 
 from corl_bench.collect import collect_dataset  # noqa: E402
-from corl_bench.data.cli import main as data_main  # noqa: E402
 from corl_bench.data.format import read_dataset  # noqa: E402
 from corl_bench.data.minari_io import METADATA_KEY, export_minari, import_minari  # noqa: E402
+from corl_bench.data_cli import main as data_main  # noqa: E402
 from corl_bench.envs import episode_seed  # noqa: E402
 
 

@@ -13,7 +13,7 @@ import pytest
 from corl_bench.collect import collect_dataset
 from corl_bench.collect.cli import build_parser as collect_parser
 from corl_bench.data.cards import read_manifest, write_cards
-from corl_bench.data.cli import main as data_main
+from corl_bench.data_cli import main as data_main
 
 REPO = Path(__file__).resolve().parents[1]
 CARDS = REPO / "data_cards"
