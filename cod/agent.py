@@ -57,7 +57,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
-from corl_bench.learner import PluginHost, TaskBook, TaskIO, derive_seeds
+from corl_bench.learner import LearnerCore, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
 from corl_bench.nn.importance import mean_squared_grads
@@ -203,7 +203,7 @@ def _paper() -> CoDConfig:
     return CoDConfig()
 
 
-class CoD(PluginHost, Algorithm):
+class CoD(LearnerCore, Algorithm):
     """Continual Diffuser: task-conditioned diffusion planning with experience rehearsal."""
 
     Config = CoDConfig
@@ -340,26 +340,6 @@ class CoD(PluginHost, Algorithm):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.net.parameters())
 
-    # ------------------------------------------------------------ the task book's counters
-    @property
-    def task(self) -> int:
-        """The task being trained (the last one begun)."""
-        return self.book.task
-
-    @property
-    def step_in_task(self) -> int:
-        return self.book.step_in_task
-
-    @property
-    def global_step(self) -> int:
-        """Updates since the stream began (the EMA warm-up counts these)."""
-        return self.book.total_steps
-
-    @property
-    def datasets(self) -> dict[int, OfflineDataset]:
-        """The data of the tasks in progress (every begun task's for the multitask variant)."""
-        return self.book.data
-
     def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
         """Attach task `i`'s data, fit its normalizer and data range; for a task in progress (a
         resume, before or after `load_state_dict`) only re-attach the data (`TaskBook`)."""
@@ -381,7 +361,7 @@ class CoD(PluginHost, Algorithm):
         self.run_plugins("on_end_task", i, data)
         if self.uses_rehearsal:
             self.buffer.add(i, data)
-        if self.global_step < self.config.ema_start:
+        if self.total_steps < self.config.ema_start:
             self._copy_live_to_ema()
         if self.config.lora:
             self._copy_ema_to_live()
@@ -487,12 +467,12 @@ class CoD(PluginHost, Algorithm):
         each row (a planner with another condition, e.g. MTDiff's prompts, overrides this)."""
         cfg = self.config
         if cfg.multitask:
-            tasks_avail = sorted(self.datasets)
+            tasks_avail = sorted(self.data)
             counts = self.rng.multinomial(cfg.batch_size, np.full(len(tasks_avail), 1 / len(tasks_avail)))
-            parts = [(t, self.datasets[t].sample_sequences(int(n), cfg.horizon, self.rng))
+            parts = [(t, self.data[t].sample_sequences(int(n), cfg.horizon, self.rng))
                      for t, n in zip(tasks_avail, counts, strict=True) if n > 0]
         else:
-            data = self.buffer[source] if rehearse else self.datasets[source]
+            data = self.buffer[source] if rehearse else self.data[source]
             parts = [(source, data.sample_sequences(cfg.batch_size, cfg.horizon, self.rng))]
         return self._window_batch(parts)
 
@@ -561,9 +541,9 @@ class CoD(PluginHost, Algorithm):
             self.optimizer = self._make_optimizer(scope)
 
     def _ema_step(self) -> None:
-        if self.global_step % self.config.ema_every:
+        if self.total_steps % self.config.ema_every:
             return
-        if self.global_step < self.config.ema_start:
+        if self.total_steps < self.config.ema_start:
             self._copy_live_to_ema()
         else:
             self.ema.update_parameters(self.net)
@@ -696,5 +676,5 @@ class CoD(PluginHost, Algorithm):
         self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
         if self.plugin_objects:
             self.load_plugins_state(state["plugins"])
-        for i in sorted(self.datasets):
-            self.run_plugins("on_resume_task", i, self.datasets[i])
+        for i in sorted(self.data):
+            self.run_plugins("on_resume_task", i, self.data[i])

@@ -7,6 +7,7 @@ the diffusion planner (`cod.agent.CoD`). Both take from here
 - `TaskIO`: the stream's per-task input and output (per-task normalizers, condition vectors, the
   action box, each task's normalized data range) and the one act path: check the observations,
   normalize them, and turn the model's normalized actions into clipped actions;
+- `LearnerCore`: what both models inherit, the plugin host with the task book's counters;
 - `PluginHost`: continual-learning methods as `Plugin`s that see the learner's hooks, keep their
   own state under their name in the checkpoint, and compose on the command line (`ewc+agem`,
   `cod+ewc`) through `PluginHost.compose`, which refuses an invalid composition with its reason.
@@ -431,3 +432,30 @@ class PluginHost:
     def plugin_root(cls) -> type[PluginHost]:
         """The learner a plugin-only composition runs on (the BC learner overrides this)."""
         return cls
+
+
+class LearnerCore(PluginHost):
+    """The learner core both models inherit: the plugin host plus the task book's counters
+    (`book` is made in the model's constructor: `TaskBook(joint=...)`)."""
+
+    book: TaskBook
+
+    @property
+    def task(self) -> int:
+        """The task being trained (the last one begun)."""
+        return self.book.task
+
+    @property
+    def step_in_task(self) -> int:
+        """Updates since that task began."""
+        return self.book.step_in_task
+
+    @property
+    def total_steps(self) -> int:
+        """Updates since the stream began (CoD's EMA warm-up counts these)."""
+        return self.book.total_steps
+
+    @property
+    def data(self) -> dict[int, OfflineDataset]:
+        """The data of the tasks in progress (every begun task's for a joint learner)."""
+        return self.book.data

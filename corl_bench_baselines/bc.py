@@ -54,7 +54,7 @@ from torch import nn
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
-from corl_bench.learner import Plugin, PluginHost, TaskBook, TaskIO, derive_seeds
+from corl_bench.learner import LearnerCore, Plugin, PluginHost, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
 
@@ -124,7 +124,7 @@ class BCPlugin(Plugin):
 
 
 # ---------------------------------------------------------------------------------------- learner
-class BCLearner(PluginHost, Algorithm):
+class BCLearner(LearnerCore, Algorithm):
     """Deterministic MLP behaviour cloning with hooks for continual-learning methods."""
 
     Config = BCConfig
@@ -148,25 +148,6 @@ class BCLearner(PluginHost, Algorithm):
         self.init_plugins()
         #: the one plugin that chooses replayed rows, if any (`compose` allows at most one)
         self.replayer = next((p for p in self.plugin_objects if p.replays), None)
-
-    # ------------------------------------------------------------ the task book's counters
-    @property
-    def task(self) -> int:
-        """The task being trained (the last one begun)."""
-        return self.book.task
-
-    @property
-    def step_in_task(self) -> int:
-        return self.book.step_in_task
-
-    @property
-    def total_steps(self) -> int:
-        return self.book.total_steps
-
-    @property
-    def data(self) -> dict[int, OfflineDataset]:
-        """The data of the tasks in progress."""
-        return self.book.data
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:

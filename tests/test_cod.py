@@ -599,7 +599,7 @@ def test_resume_with_load_state_dict_before_begin_task(variant):
     b.load_state_dict(a.state_dict())
     for i in tasks:  # re-attaching the data of the task(s) in progress keeps the counters
         b.begin_task(i, None, datas[i])
-    assert (b.step_in_task, b.global_step) == (a.step_in_task, a.global_step) == (3, 3)
+    assert (b.step_in_task, b.total_steps) == (a.step_in_task, a.total_steps) == (3, 3)
     assert [a.update() for _ in range(3)] == [b.update() for _ in range(3)]
 
 
@@ -720,4 +720,4 @@ def test_a_format_1_checkpoint_still_loads():
         agent.begin_task(1, None, datas[1])
         agent.load_state_dict(st)
     assert [b.update() for _ in range(2)] == [c.update() for _ in range(2)]
-    assert (c.global_step, c.book.active) == (b.global_step, [1])
+    assert (c.total_steps, c.book.active) == (b.total_steps, [1])
