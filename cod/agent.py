@@ -396,7 +396,7 @@ class CoD(LearnerCore, Algorithm):
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(cfg, self.step_in_task)
         self.optimizer.step()
-        self.run_plugins("after_step")
+        step_logs = self.plugin_after_step()
         self.book.step()
         self._ema_step()
         out = {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
@@ -404,7 +404,7 @@ class CoD(LearnerCore, Algorithm):
                "rehearsal_transitions": float(self.buffer.num_transitions)}
         if pen is not None:
             out["penalty"] = float(pen.detach())
-        out.update({k: float(v) for k, v in logs.items()})
+        out.update({k: float(v) for k, v in {**logs, **step_logs}.items()})
         return self.auxiliary_step(windows, out)
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:

@@ -251,6 +251,10 @@ class Plugin:
         """Fraction of each finished task's episodes this method keeps."""
         return 0.0
 
+    def num_parameters(self) -> int:
+        """Parameters of the networks this method adds (a generator, a dynamics model)."""
+        return 0
+
     # hooks, in the order one task and one update call them
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
         """Task i starts (not when its data is handed back after a resume)."""
@@ -269,8 +273,9 @@ class Plugin:
         """Between `backward()` and the optimizer step: may change `.grad`; returns extra logs."""
         return {}
 
-    def after_step(self) -> None:
-        """Right after the optimizer step."""
+    def after_step(self) -> dict[str, float] | None:
+        """Right after the optimizer step (a generative replay trains its generator here); may
+        return extra logs."""
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         """Task i ends, with its data, before the learner releases it."""
@@ -338,6 +343,12 @@ class PluginHost:
             logs.update(p.after_backward())
         return logs
 
+    def plugin_after_step(self) -> dict[str, float]:
+        logs: dict[str, float] = {}
+        for p in self.plugin_objects:
+            logs.update(p.after_step() or {})
+        return logs
+
     def plugins_state(self) -> dict[str, Any]:
         return {p.name: p.extra_state() for p in self.plugin_objects}
 
@@ -359,8 +370,9 @@ class PluginHost:
 
     # ------------------------------------------------------------------ composition
     #: Shown in a refusal: which registry names compose.
-    COMPOSABLE_NAMES: ClassVar[str] = ("a learner (finetune, cod, cod-norehearsal, cod-rcr) plus any "
-                                       "of the plugin methods l2, ewc, mas, agem (and il-rehearsal on BC)")
+    COMPOSABLE_NAMES: ClassVar[str] = ("a learner (finetune, cod, cod-norehearsal, cod-rcr) plus any of the "
+                                       "plugin methods l2, ewc, mas, agem (and il-rehearsal, dgr, tdgr, cril "
+                                       "on BC)")
 
     @classmethod
     def compose(cls, name: str, specs: list[AlgorithmSpec]) -> AlgorithmSpec:

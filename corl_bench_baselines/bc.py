@@ -216,9 +216,10 @@ class BCLearner(LearnerCore, Algorithm):
         """Adjust `.grad` of the parameters before the optimizer step; returns extra logs."""
         return self.plugin_after_backward()
 
-    def after_step(self) -> None:
-        """Called right after the optimizer step."""
-        self.run_plugins("after_step")
+    def after_step(self) -> dict[str, float] | None:
+        """Called right after the optimizer step; returns extra logs (a generative replay's
+        generator step, for one)."""
+        return self.plugin_after_step()
 
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output during training (VCL samples weights here)."""
@@ -340,12 +341,12 @@ class BCLearner(LearnerCore, Algorithm):
         loss.backward()
         logs = dict(self.after_backward(batch))
         self.optimizer.step()
-        self.after_step()
+        step_logs = self.after_step() or {}
         self.book.step()
         out = {"loss": float(loss.detach()), "bc_loss": float(bc.detach())}
         if pen is not None:
             out["penalty"] = float(pen.detach())
-        out.update({k: float(v) for k, v in logs.items()})
+        out.update({k: float(v) for k, v in {**logs, **step_logs}.items()})
         return out
 
     def end_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
@@ -359,7 +360,8 @@ class BCLearner(LearnerCore, Algorithm):
         return self.io.actions(self.predict_normalized(on, t).cpu().numpy(), ti)
 
     def num_parameters(self) -> int:
-        return int(sum(p.numel() for p in self.policy.parameters() if p.requires_grad))
+        own = sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
+        return int(own + sum(p.num_parameters() for p in self.plugin_objects))
 
     @property
     def kept_data_fraction(self) -> float:

@@ -90,7 +90,7 @@ from corl_bench.data.dataset import OfflineDataset
 from corl_bench.nn.diffusion import GaussianDiffusion
 from corl_bench.nn.unet import SinusoidalPosEmb, TemporalUnet
 
-from .bc import MLP, Batch, BCConfig, BCLearner
+from .bc import MLP, Batch, BCConfig, BCLearner, BCPlugin
 
 GENERATION_CHUNK = 512  # windows per sampling call when a pool is generated
 
@@ -260,22 +260,65 @@ class CRILConfig(GenerativeReplayConfig):
 
 
 # -------------------------------------------------------------------------------------- learner
-class GenerativeReplay(BCLearner):
-    """What DGR, t-DGR and CRIL share: a state generator trained beside the learner, a replay pool
-    of labelled generated states (previous tasks only) mixed into the BC batches, and the
-    generator's own replay pool. Subclasses say what the generator sees (`generator_windows`)
-    and how the pools are made (`build_pools`)."""
+class GenerativeReplayPlugin(BCPlugin):
+    """What DGR, t-DGR and CRIL share, as a plugin of the BC learner: a state generator trained
+    beside the learner (one step after each learner step), a replay pool of labelled generated
+    states (previous tasks only) mixed into the BC batches, and the generator's own replay pool.
+    Subclasses say what the generator sees (`generator_windows`) and how the pools are made
+    (`build_pools`)."""
 
     Config = GenerativeReplayConfig
+    replays = True
+    models = ("bc",)
+    models_why = "it labels its generated states with the BC policy's actions"
     gen_horizon: int = 1
+
+    # the learner's names this plugin uses
+    @property
+    def info(self) -> StreamInfo:
+        return self.learner.info
+
+    @property
+    def seed(self) -> int:
+        return self.learner.seed
+
+    @property
+    def task(self) -> int:
+        return self.learner.task
+
+    @property
+    def data(self) -> dict[int, OfflineDataset]:
+        return self.learner.data
+
+    @property
+    def np_rng(self) -> np.random.Generator:
+        return self.learner.np_rng
+
+    @property
+    def torch_device(self) -> torch.device:
+        return self.learner.torch_device
+
+    @property
+    def normalizers(self) -> Any:
+        return self.learner.normalizers
+
+    @property
+    def conditions(self) -> torch.Tensor:
+        return self.learner.conditions
+
+    def predict_normalized(self, obs: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return self.learner.predict_normalized(obs, task)
+
+    def make_batch(self, observations: np.ndarray, actions: np.ndarray, task: np.ndarray | int) -> Batch:
+        return self.learner.make_batch(observations, actions, task)
 
     def _previous_rows(self, pool_task: np.ndarray, n: int) -> np.ndarray:
         """`n` pool rows drawn uniformly among those of tasks before the current one."""
         prev = np.flatnonzero(pool_task < self.task)
         return prev[self.np_rng.integers(0, len(prev), size=n)]
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
         c = self.config
         d, a, n = self.info.obs_dim, self.info.act_dim, self.info.num_tasks
         init_seed, train_seed, sample_seed = _seed_list(self.seed, 17, 3)
@@ -375,11 +418,9 @@ class GenerativeReplay(BCLearner):
     def before_update(self) -> None:
         self.last_replay_tasks = np.zeros(0, np.int64)
 
-    def update(self) -> dict[str, float]:
-        out = super().update()
-        out.update(self.train_models())
-        out["replay_rows"] = float(len(self.last_replay_tasks))
-        return out
+    def after_step(self) -> dict[str, float]:
+        """After the learner's step: one step of each replay model, and the step's replayed rows."""
+        return {**self.train_models(), "replay_rows": float(len(self.last_replay_tasks))}
 
     def train_models(self) -> dict[str, float]:
         """One step of each replay model (here the generator); returns their logs."""
@@ -438,27 +479,28 @@ class GenerativeReplay(BCLearner):
             setattr(self, k, np.asarray(state[k], np.int64).copy())
 
     def num_parameters(self) -> int:
-        return super().num_parameters() + sum(p.numel() for p in self.generator.parameters())
+        return sum(p.numel() for p in self.generator.parameters())
 
 
 # ------------------------------------------------------------------------------------ DGR, t-DGR
-class DGR(GenerativeReplay):
+class DGRPlugin(GenerativeReplayPlugin):
     """Deep generative replay: a task-conditioned diffusion model of state windows, labelled by the
     previous learner."""
 
+    name = "dgr"
     Config = DGRConfig
 
-    def __init__(self, info: StreamInfo, config: DGRConfig, *, device: str = "cpu", seed: int = 0) -> None:
-        self.gen_horizon = int(config.gen_horizon)
-        super().__init__(info, config, device=device, seed=seed)
+    def __init__(self, learner: BCLearner) -> None:
+        self.gen_horizon = int(learner.config.gen_horizon)
+        super().__init__(learner)
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        out = super().preset_overrides()
-        out["smoke"] = {**out["smoke"], "gen_horizon": 4, "gen_dim": 8, "gen_dim_mults": (1,),
+        out: dict[str, dict[str, Any]] = {}
+        out["smoke"] = {"gen_horizon": 4, "gen_dim": 8, "gen_dim_mults": (1,),
                         "gen_diffusion_steps": 2, "gen_sampling_steps": 2, "gen_batch_size": 8,
                         "gen_ema_start": 0, "pool_windows_per_task": 8, "time_embed_dim": 4}
-        out["paper"] = {**out["paper"], "gen_horizon": 16, "gen_dim": 128, "gen_dim_mults": (1, 2, 4, 8),
+        out["paper"] = {"gen_horizon": 16, "gen_dim": 128, "gen_dim_mults": (1, 2, 4, 8),
                         "gen_diffusion_steps": 1000, "gen_sampler": "ddpm", "gen_lr": 1e-4,
                         "gen_ema_start": 2000, "pool_windows_per_task": 1024}
         return out
@@ -498,21 +540,23 @@ class DGR(GenerativeReplay):
         self.replay_task = np.repeat(self.gen_pool_task, self.gen_horizon)
 
 
-class TDGR(DGR):
+class TDGRPlugin(DGRPlugin):
     """t-DGR: DGR whose generator is conditioned on the trajectory timestep."""
 
+    name = "tdgr"
     Config = TDGRConfig
 
 
 # ----------------------------------------------------------------------------------------- CRIL
-class CRIL(GenerativeReplay):
+class CRILPlugin(GenerativeReplayPlugin):
     """Generated start states rolled out by the previous learner through a learned dynamics model."""
 
+    name = "cril"
     Config = CRILConfig
     gen_horizon = 1
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
         c = self.config
         d, a = self.info.obs_dim, self.info.act_dim
         (dyn_seed,) = _seed_list(self.seed, 23, 1)
@@ -527,12 +571,12 @@ class CRIL(GenerativeReplay):
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        out = super().preset_overrides()
-        out["smoke"] = {**out["smoke"], "gen_dim": 8, "gen_diffusion_steps": 2, "gen_sampling_steps": 2,
+        out: dict[str, dict[str, Any]] = {}
+        out["smoke"] = {"gen_dim": 8, "gen_diffusion_steps": 2, "gen_sampling_steps": 2,
                         "gen_batch_size": 8, "gen_ema_start": 0, "dyn_hidden_sizes": (32,), "dyn_batch_size": 16,
                         "rollout_horizon": 5, "rollouts_per_task": 4}
-        out["cpu"] = {**out["cpu"], "rollout_horizon": 50}
-        out["paper"] = {**out["paper"], "gen_dim": 128, "gen_diffusion_steps": 1000, "gen_sampler": "ddpm",
+        out["cpu"] = {"rollout_horizon": 50}
+        out["paper"] = {"gen_dim": 128, "gen_diffusion_steps": 1000, "gen_sampler": "ddpm",
                         "gen_lr": 1e-4, "gen_ema_start": 2000, "dyn_hidden_sizes": (512, 512, 512, 512),
                         "dyn_lr": 1e-4, "dyn_batch_size": 32, "rollouts_per_task": 64}
         return out
@@ -665,5 +709,30 @@ class CRIL(GenerativeReplay):
 
     def num_parameters(self) -> int:
         return super().num_parameters() + sum(p.numel() for p in self.dynamics.parameters())
+
+
+# ------------------------------------------------------------------------------------- learners
+class DGR(BCLearner):
+    """BC + deep generative replay (a diffusion model of state windows, labelled by the learner)."""
+
+    Config = DGRConfig
+    plugins = (DGRPlugin,)
+    composable = True
+
+
+class TDGR(BCLearner):
+    """BC + t-DGR (DGR with a generator conditioned on the trajectory timestep)."""
+
+    Config = TDGRConfig
+    plugins = (TDGRPlugin,)
+    composable = True
+
+
+class CRIL(BCLearner):
+    """BC + CRIL (generated start states rolled out through a learned dynamics model)."""
+
+    Config = CRILConfig
+    plugins = (CRILPlugin,)
+    composable = True
 
 

@@ -595,7 +595,10 @@ def test_plugins_compose_and_finetune_plus_a_method_is_that_method(tmp_path):
     ("multitask+ewc", "multitask trains on every task at once"),
     ("l2+ewc", "l2 and ewc both have the setting 'reg_lambda'"),
     ("ewc+ewc", "ewc is named twice"),
-    ("il-rehearsal+dgr", "dgr changes the learner itself"),
+    ("il-rehearsal+dgr", "il-rehearsal and dgr both choose the replayed rows"),
+    ("dgr+tdgr", "dgr and tdgr both choose the replayed rows"),
+    ("cod+cril", "cril does not fit the diffusion learner: it labels its generated states with the BC policy"),
+    ("vcl+ewc", "vcl changes the learner itself"),
     ("ewc+", "an empty part"),
 ])
 def test_invalid_compositions_are_refused_with_the_reason(name, reason):

@@ -76,6 +76,12 @@ def smoke(cls, info: StreamInfo, seed: int = 0, **overrides):
     return cls(info, dataclasses.replace(cls.presets()["smoke"], **overrides), seed=seed)
 
 
+def rp(algo):
+    """The generative-replay plugin the learner runs (its generator, pools and models)."""
+    (plugin,) = algo.plugin_objects
+    return plugin
+
+
 def train(algo, i: int, data: OfflineDataset, steps: int, end: bool = True) -> list[dict[str, float]]:
     algo.begin_task(i, None, data)
     logs = [algo.update() for _ in range(steps)]
@@ -107,7 +113,7 @@ def test_dgr_generated_states_match_the_data_distribution():
     data = skewed_data()
     algo = smoke(DGR, make_info(2), gen_horizon=2, **FAST_GEN)
     train(algo, 0, data, steps=400, end=False)
-    gen = algo.generate_states(0, 256).reshape(-1, OBS)
+    gen = rp(algo).generate_states(0, 256).reshape(-1, OBS)
     obs = data.observations
     lo, hi = obs.min(0), obs.max(0)
     assert np.all(gen >= lo - 1e-4) and np.all(gen <= hi + 1e-4)
@@ -125,18 +131,18 @@ def test_tdgr_samples_at_a_timestep_match_the_data_at_that_timestep():
     algo = smoke(TDGR, make_info(2), gen_horizon=2, time_embed_dim=16, **FAST_GEN)
     train(algo, 0, data, steps=400, end=False)
     obs, ts = data.observations, data.timesteps
-    h = algo.gen_horizon
+    h = rp(algo).gen_horizon
 
     def data_mean(t0: int) -> np.ndarray:  # mean window of the data starting at timestep t0
         return np.stack([obs[ts == t0 + k].mean(0) for k in range(h)])[:, :2]
 
     for near, far in [(2, 14), (14, 2), (6, 11)]:
-        gen = algo.generate_states(0, 128, np.full(128, near)).mean(0)[:, :2]
+        gen = rp(algo).generate_states(0, 128, np.full(128, near)).mean(0)[:, :2]
         err_near = np.abs(gen - data_mean(near)).mean()
         err_far = np.abs(gen - data_mean(far)).mean()
         assert err_near < 0.25 * err_far, (near, far, err_near, err_far)
     with pytest.raises(ValueError):
-        algo.generate_states(0, 4)  # a time-conditioned generator needs the timestep
+        rp(algo).generate_states(0, 4)  # a time-conditioned generator needs the timestep
 
 
 # ---------------------------------------------------------------------------------------- replay
@@ -152,9 +158,9 @@ def test_replay_is_drawn_only_for_previous_tasks_at_the_configured_ratio(cls):
         assert algo.replay_rows() == 0
         logs = algo.update()
         assert logs["replay_rows"] == 0
-        assert np.all(algo.last_batch.task.numpy() == 0) and np.all(algo.last_gen_batch_tasks == 0)
+        assert np.all(algo.last_batch.task.numpy() == 0) and np.all(rp(algo).last_gen_batch_tasks == 0)
     algo.end_task(0, None, task_data(0))
-    assert set(algo.replay_task.tolist()) == {0} and set(algo.gen_pool_task.tolist()) == {0}
+    assert set(rp(algo).replay_task.tolist()) == {0} and set(rp(algo).gen_pool_task.tolist()) == {0}
     seen = set()
     for i in (1, 2):
         algo.begin_task(i, None, task_data(i))
@@ -164,34 +170,34 @@ def test_replay_is_drawn_only_for_previous_tasks_at_the_configured_ratio(cls):
             assert len(tasks) == c.batch_size and logs["replay_rows"] == n_rep
             assert np.all(tasks[: c.batch_size - n_rep] == i)       # the current task's rows
             assert np.all(tasks[c.batch_size - n_rep:] < i)         # replay: previous tasks only
-            gen_tasks = algo.last_gen_batch_tasks
+            gen_tasks = rp(algo).last_gen_batch_tasks
             assert np.sum(gen_tasks < i) == n_gen_rep and np.all(gen_tasks <= i)
             if cls is CRIL:  # the dynamics model's batches too
-                dyn_tasks = algo.last_dyn_batch_tasks
+                dyn_tasks = rp(algo).last_dyn_batch_tasks
                 assert np.sum(dyn_tasks < i) == round(c.replay_ratio * c.dyn_batch_size) and np.all(dyn_tasks <= i)
             if i == 2:
                 seen |= set(tasks[tasks < i].tolist())
         algo.end_task(i, None, task_data(i))
-        assert set(algo.replay_task.tolist()) == set(range(i + 1))  # the pool for the next task
+        assert set(rp(algo).replay_task.tolist()) == set(range(i + 1))  # the pool for the next task
     assert seen == {0, 1}
     if cls is CRIL:
-        assert len(algo.replay_next) == len(algo.replay_task)  # the dynamics replay: (s, a, s') of the pool
+        assert len(rp(algo).replay_next) == len(rp(algo).replay_task)  # the dynamics replay: (s, a, s') of the pool
 
 
 def test_dgr_pool_labels_are_the_learners_at_the_end_of_the_task_and_stay_frozen():
     algo = smoke(TDGR, make_info(3))
     c = algo.config
     train(algo, 0, task_data(0), steps=5)
-    assert algo.gen_pool.shape == (c.pool_windows_per_task, c.gen_horizon, OBS)
-    assert len(algo.replay_obs) == c.pool_windows_per_task * c.gen_horizon
-    labels = algo.label(algo.replay_obs, 0)
-    assert np.array_equal(algo.replay_act, labels)
+    assert rp(algo).gen_pool.shape == (c.pool_windows_per_task, c.gen_horizon, OBS)
+    assert len(rp(algo).replay_obs) == c.pool_windows_per_task * c.gen_horizon
+    labels = rp(algo).label(rp(algo).replay_obs, 0)
+    assert np.array_equal(rp(algo).replay_act, labels)
     # t-DGR's windows start at timesteps spread over the whole episode (length 20, horizon 4)
-    assert algo.gen_pool_time.min() == 0 and algo.gen_pool_time.max() == 20 - c.gen_horizon
-    pool = (algo.replay_obs.copy(), algo.replay_act.copy())
+    assert rp(algo).gen_pool_time.min() == 0 and rp(algo).gen_pool_time.max() == 20 - c.gen_horizon
+    pool = (rp(algo).replay_obs.copy(), rp(algo).replay_act.copy())
     train(algo, 1, task_data(1), steps=10, end=False)
-    assert np.array_equal(algo.replay_obs, pool[0]) and np.array_equal(algo.replay_act, pool[1])
-    assert not np.allclose(algo.label(pool[0], 0), pool[1])  # the learner moved on; the labels did not
+    assert np.array_equal(rp(algo).replay_obs, pool[0]) and np.array_equal(rp(algo).replay_act, pool[1])
+    assert not np.allclose(rp(algo).label(pool[0], 0), pool[1])  # the learner moved on; the labels did not
 
 
 # ------------------------------------------------------------------------------------------ CRIL
@@ -217,9 +223,9 @@ def test_cril_dynamics_model_predicts_held_out_transitions_better_than_a_constan
     algo = smoke(CRIL, make_info(2), dyn_hidden_sizes=(64, 64), dyn_batch_size=64, dyn_lr=3e-3)
     algo.begin_task(0, None, train_data)
     for _ in range(600):
-        algo.dynamics_step()  # the dynamics part of every update()
+        rp(algo).dynamics_step()  # the dynamics part of every update()
     q = held_out.qlearning_dataset()
-    pred = algo.predict_next(q["observations"], q["actions"], 0)
+    pred = rp(algo).predict_next(q["observations"], q["actions"], 0)
     mse_model = np.mean((pred - q["next_observations"]) ** 2)
     constant = train_data.qlearning_dataset()["next_observations"].mean(0)
     mse_constant = np.mean((constant - q["next_observations"]) ** 2)
@@ -232,16 +238,17 @@ def test_cril_rollouts_fill_the_pools_consistently_and_stay_in_range():
     data = linear_system(0, episodes=6)
     train(algo, 0, data, steps=5)
     per_task = c.rollouts_per_task * c.rollout_horizon
-    assert len(algo.replay_obs) == per_task and len(algo.replay_next) == per_task
-    assert algo.gen_pool.shape == (c.rollouts_per_task, 1, OBS)
-    s = algo.replay_obs.reshape(c.rollouts_per_task, c.rollout_horizon, OBS)
-    nxt = algo.replay_next.reshape(c.rollouts_per_task, c.rollout_horizon, OBS)
+    assert len(rp(algo).replay_obs) == per_task and len(rp(algo).replay_next) == per_task
+    assert rp(algo).gen_pool.shape == (c.rollouts_per_task, 1, OBS)
+    s = rp(algo).replay_obs.reshape(c.rollouts_per_task, c.rollout_horizon, OBS)
+    nxt = rp(algo).replay_next.reshape(c.rollouts_per_task, c.rollout_horizon, OBS)
     assert np.array_equal(s[:, 1:], nxt[:, :-1])          # each rollout is one chain of the dynamics model
-    assert np.array_equal(s[:, 0], algo.gen_pool[:, 0])   # ... from the generated start states
-    assert np.allclose(algo.replay_act, algo.label(algo.replay_obs, 0), atol=1e-6)  # the learner's actions
-    assert np.all(algo.replay_obs >= algo.state_low[0] - 1e-5) and np.all(algo.replay_obs <= algo.state_high[0] + 1e-5)
+    assert np.array_equal(s[:, 0], rp(algo).gen_pool[:, 0])   # ... from the generated start states
+    g = rp(algo)
+    assert np.allclose(g.replay_act, g.label(g.replay_obs, 0), atol=1e-6)  # the learner's actions
+    assert np.all(g.replay_obs >= g.state_low[0] - 1e-5) and np.all(g.replay_obs <= g.state_high[0] + 1e-5)
     train(algo, 1, linear_system(1, episodes=6), steps=3)
-    assert len(algo.replay_obs) == 2 * per_task and np.array_equal(np.bincount(algo.replay_task), [per_task] * 2)
+    assert len(g.replay_obs) == 2 * per_task and np.array_equal(np.bincount(g.replay_task), [per_task] * 2)
 
 
 # ----------------------------------------------------------------------------------- checkpoints
@@ -267,9 +274,23 @@ def test_state_dict_round_trip_continues_identically(cls, tmp_path):
         assert la == b.update() == r.update()
     a.end_task(1, None, task_data(1))
     b.end_task(1, None, task_data(1))
-    assert np.array_equal(a.replay_obs, b.replay_obs) and np.array_equal(a.replay_act, b.replay_act)
+    assert np.array_equal(rp(a).replay_obs, rp(b).replay_obs) and np.array_equal(rp(a).replay_act, rp(b).replay_act)
     assert np.array_equal(a.act(obs, tasks), b.act(obs, tasks))
     c = smoke(cls, info, seed=3)
     train(c, 0, task_data(0), steps=4)
     train(c, 1, task_data(1), steps=6)
-    assert np.array_equal(a.replay_obs, c.replay_obs)  # and the resumed run is the unbroken one
+    assert np.array_equal(rp(a).replay_obs, rp(c).replay_obs)  # and the resumed run is the unbroken one
+
+
+def test_a_generative_replay_composes_with_a_regularizer():
+    """`dgr+ewc`: the BC learner runs both plugins; the generator trains after every step (its
+    loss in the logs), EWC's penalty joins once task 0 is consolidated, both states are saved."""
+    info = make_info(2)
+    spec = get_algorithm("dgr+ewc")
+    algo = spec.build(info, dataclasses.replace(spec.make_config("smoke"), importance_samples=16), seed=0)
+    assert [p.name for p in algo.plugin_objects] == ["dgr", "ewc"]
+    train(algo, 0, task_data(0), steps=3)
+    logs = train(algo, 1, task_data(1), steps=3, end=False)
+    assert all("gen_loss" in lg and "penalty" in lg and lg["replay_rows"] > 0 for lg in logs)
+    assert set(algo.state_dict()["extra"]["plugins"]) == {"dgr", "ewc"}
+    assert algo.num_parameters() > sum(p.numel() for p in algo.policy.parameters())  # the generator counts
