@@ -22,6 +22,7 @@ examples:
   corl-run --algo cod --stream ant-dir-4 --sweep rehearsal_every=2,10,14 --sweep rehearsal_fraction=0.01,0.1
   corl-run --algo finetune --stream cw10 --seeds 0,1,2 --reference   # + single-task reference runs (CW FT)
   corl-run --algo finetune --stream faucet-close-v3       # one task is a stream too
+  corl-run --algo cod+ewc --stream cw4                     # a composition: CoD with EWC on its U-Net
   corl-run --algo finetune,agem --stream cw10 --seeds 0,1,2 --publish results/   # copy results into results/
   corl-run --resume runs/cw10/finetune/cpu-seed0           # continue a killed run
   corl-run --list                                          # algorithms, streams, presets
@@ -40,7 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="corl-run", description=__doc__, epilog=EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", default=None, help="algorithm name(s), comma-separated (see --list; default: "
-                                                "finetune); join plugin methods with + to combine them, e.g. ewc+agem")
+                                                "finetune); join a learner and plugin methods with + to combine "
+                                                "them, e.g. ewc+agem, cod+ewc, dgr+mas")
     p.add_argument("--stream", default=None, help="stream name(s), comma-separated with ';' between streams, "
                    "one task name (a one-task stream), or task names joined by commas for a custom stream "
                    "(default: cw10)")
