@@ -23,6 +23,12 @@ each computed at the end of its task on `importance_samples` of that task's tran
 Every parameter is shared (one output head, the task condition appended to the input), so every
 parameter is regularized.
 
+The plugins are model-agnostic: theta is the learner's `network` and the importances come from
+its `importance(kind, ...)`, so on the diffusion planner (`cod+ewc`, `cod+mas`, `cod+l2`) theta is
+the U-Net, EWC's Fisher is the empirical Fisher of the denoising loss over `importance_samples`
+windows (each noised at a random step), and MAS's sensitivity is that of the U-Net's output at
+those noised windows (see `cod.agent.CoD.importance`). The lambdas are the BC defaults there too.
+
 Deliberate deviations from Continual World: a BC learner instead of SAC, so there is no critic
 to leave unregularized; lambda defaults re-chosen for a per-element MSE loss in normalized
 action units (CW's 1e5 / 1e4 / 1e4 were tuned for SAC's actor loss): L2 1e-2, EWC 400 (t-DGR's
@@ -55,7 +61,8 @@ class L2Config(BCConfig):
 @dataclass(frozen=True)
 class ImportanceConfig(BCConfig):
     reg_lambda: float = doc_field(1.0, "Penalty weight lambda on sum_j w_j (theta_j - theta*_j)^2.")
-    importance_samples: int = doc_field(1024, "Transitions of the finished task used for its importances.")
+    importance_samples: int = doc_field(1024, "Rows of the finished task used for its importances (transitions for "
+                                                  "the BC policy, windows for the planner).")
     importance_chunk: int = doc_field(64, "Per-sample gradients computed this many rows at a time (memory).")
 
 
@@ -64,8 +71,9 @@ class EWCConfig(ImportanceConfig):
     reg_lambda: float = doc_field(400.0, "Penalty weight lambda on sum_j F_j (theta_j - theta*_j)^2 "
                                          "(t-DGR's value; CW used 1e4 for SAC).")
     fisher: str = doc_field("empirical", "Fisher diagonal: 'empirical' (squared per-sample gradient of the "
-                                         "NLL with the data's actions) or 'exact' (expectation under the "
-                                         "model's unit-variance Gaussian).")
+                                         "training loss read as a Gaussian NLL with the data's targets) or "
+                                         "'exact' (BC only: expectation under the policy's unit-variance "
+                                         "Gaussian).")
 
 
 @dataclass(frozen=True)
