@@ -295,6 +295,20 @@ def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
     return f.name, f.type, new
 
 
+def refusal(spec: AlgorithmSpec) -> str | None:
+    """Why the registry entry `spec` cannot be a part of an `a+b` composition (None: it can)."""
+    c = spec.load()
+    if not (isinstance(c, type) and issubclass(c, PluginHost)):
+        return "is not built on the learner core's plugin hooks"
+    if c.joint or spec.overrides.get("multitask"):
+        return "trains on every task at once: there is nothing earlier to protect"
+    if spec.overrides.get("lora"):
+        return "freezes the shared weights after task 0 and trains per-task adapters: nothing shared is left to protect"
+    if not c.composable:
+        return "changes the learner itself (its network or its training), not through the plugin hooks"
+    return None
+
+
 class PluginHost:
     """Mixin of a learner that runs `plugins` (a tuple of `Plugin` classes, in order).
 
@@ -382,19 +396,10 @@ class PluginHost:
         not composable, trains on all tasks at once, two learners are named, a plugin does not fit
         the learner, two parts both choose the replayed rows, or two parts share a setting."""
         classes = [spec.load() for spec in specs]
-        for spec, c in zip(specs, classes):
-            if not (isinstance(c, type) and issubclass(c, PluginHost)):
-                why = "is not built on the learner core's plugin hooks"
-            elif c.joint or spec.overrides.get("multitask"):
-                why = "trains on every task at once: there is nothing earlier to protect"
-            elif spec.overrides.get("lora"):
-                why = ("freezes the shared weights after task 0 and trains per-task adapters: nothing shared is "
-                       "left to protect")
-            elif not c.composable:
-                why = "changes the learner itself (its network or its training), not through the plugin hooks"
-            else:
-                continue
-            raise CompositionError(f"{name}: {spec.name} {why}; what composes: {cls.COMPOSABLE_NAMES}")
+        for spec in specs:
+            why = refusal(spec)
+            if why:
+                raise CompositionError(f"{name}: {spec.name} {why}; what composes: {cls.COMPOSABLE_NAMES}")
         learners = [(s, c) for s, c in zip(specs, classes) if not c.plugins]
         if len(learners) > 1:
             raise CompositionError(f"{name}: {' and '.join(s.name for s, _ in learners)} are two learners; "

@@ -217,9 +217,11 @@ def main(argv: list[str] | None = None) -> int:
                 except (ImportError, AttributeError):
                     mark = "  (not available in this install)"
                 print(f"  {name:18s} {spec.description}{mark}")
-            composable = [n for n in list_algorithms() if getattr(get_algorithm(n).load(), "composable", False)]
-            print(f"  compositions: join names with '+', e.g. ewc+agem or l2+il-rehearsal "
-                  f"(composable: {', '.join(composable)})")
+            from corl_bench.learner import refusal
+
+            composable = [n for n in list_algorithms() if refusal(get_algorithm(n)) is None]
+            print(f"  compositions: one learner and plugin methods joined with '+', e.g. ewc+agem, cod+ewc or "
+                  f"dgr+mas (composable: {', '.join(composable)}; docs/baselines.md has the table)")
             print("streams:")
             for name, (tasks, q, setting, desc) in NAMED_STREAMS.items():
                 print(f"  {name:16s} {len(tasks):2d} tasks, {q}, {setting}: {desc}")
