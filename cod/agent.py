@@ -292,7 +292,7 @@ class CoD(LearnerCore, Algorithm):
 
     def network_widths(self) -> tuple[int, int, int, int]:
         """(U-Net channels, observed-state channels, action channels, condition width) of the
-        network the constructor builds; planners built on CoD override this one hook."""
+        network the constructor builds (a planner hook: DD and MTDiff change the widths)."""
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
         return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
 

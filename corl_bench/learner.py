@@ -13,8 +13,8 @@ the diffusion planner (`cod.agent.CoD`). Both take from here
   `cod+ewc`) through `PluginHost.compose`, which refuses an invalid composition with its reason.
 
 A plugin reaches the learner only through the names of the `Learner` protocol below, so one
-plugin (EWC, L2, MAS, A-GEM) runs on either model; a plugin that needs one model's batches
-(IL-rehearsal's replayed BC rows) says so in `Plugin.models`.
+plugin (EWC, L2, MAS, A-GEM) runs on either model; a plugin that needs one model's batches or
+policy (IL-rehearsal's replayed BC rows, the generative replays' labels) says so in `Plugin.models`.
 """
 
 from __future__ import annotations
@@ -44,9 +44,10 @@ class TaskIO:
     """Per-task input/output of a stream: normalizers, conditions, action box, data ranges.
 
     `fit(i, normalizer, data)` at the start of task i; `observations(obs, task_index)` checks
-    and normalizes what `act` receives; `actions(normalized, task_index)` unnormalizes with each
-    row's task and clips to the action box. The data range (each channel of `[obs | act]` in the
-    task's normalized units) is what the planner clips its x0 estimates to."""
+    what `act` receives, `normalize_obs` / `normalize_act` put rows in their task's units, and
+    `actions(normalized, task_index)` unnormalizes with each row's task and clips to the action
+    box. The data range (each channel of `[obs | act]` in the task's normalized units) is what the
+    planner clips its x0 estimates to."""
 
     def __init__(self, info: StreamInfo) -> None:
         self.num_tasks, self.obs_dim, self.act_dim = info.num_tasks, info.obs_dim, info.act_dim
