@@ -84,7 +84,6 @@ import torch
 import torch.nn.functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.nn.diffusion import GaussianDiffusion
@@ -273,62 +272,23 @@ class GenerativeReplayPlugin(BCPlugin):
     models_why = "it labels its generated states with the BC policy's actions"
     gen_horizon: int = 1
 
-    # the learner's names this plugin uses
-    @property
-    def info(self) -> StreamInfo:
-        return self.learner.info
-
-    @property
-    def seed(self) -> int:
-        return self.learner.seed
-
-    @property
-    def task(self) -> int:
-        return self.learner.task
-
-    @property
-    def data(self) -> dict[int, OfflineDataset]:
-        return self.learner.data
-
-    @property
-    def np_rng(self) -> np.random.Generator:
-        return self.learner.np_rng
-
-    @property
-    def torch_device(self) -> torch.device:
-        return self.learner.torch_device
-
-    @property
-    def normalizers(self) -> Any:
-        return self.learner.normalizers
-
-    @property
-    def conditions(self) -> torch.Tensor:
-        return self.learner.conditions
-
-    def predict_normalized(self, obs: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return self.learner.predict_normalized(obs, task)
-
-    def make_batch(self, observations: np.ndarray, actions: np.ndarray, task: np.ndarray | int) -> Batch:
-        return self.learner.make_batch(observations, actions, task)
-
     def _previous_rows(self, pool_task: np.ndarray, n: int) -> np.ndarray:
         """`n` pool rows drawn uniformly among those of tasks before the current one."""
-        prev = np.flatnonzero(pool_task < self.task)
-        return prev[self.np_rng.integers(0, len(prev), size=n)]
+        prev = np.flatnonzero(pool_task < self.learner.task)
+        return prev[self.learner.np_rng.integers(0, len(prev), size=n)]
 
     def __init__(self, learner: BCLearner) -> None:
         super().__init__(learner)
         c = self.config
-        d, a, n = self.info.obs_dim, self.info.act_dim, self.info.num_tasks
-        init_seed, train_seed, sample_seed = _seed_list(self.seed, 17, 3)
+        d, a, n = self.learner.info.obs_dim, self.learner.info.act_dim, self.learner.info.num_tasks
+        init_seed, train_seed, sample_seed = _seed_list(self.learner.seed, 17, 3)
         self.generator = StateGenerator(
-            d, self.info.cond_dim, horizon=self.gen_horizon, dim=c.gen_dim, dim_mults=tuple(c.gen_dim_mults),
+            d, self.learner.info.cond_dim, horizon=self.gen_horizon, dim=c.gen_dim, dim_mults=tuple(c.gen_dim_mults),
             diffusion_steps=c.gen_diffusion_steps, time_embed_dim=self.time_embed_dim(),
-            ema_decay=c.gen_ema_decay, ema_start=c.gen_ema_start, init_seed=init_seed, device=self.torch_device)
+            ema_decay=c.gen_ema_decay, ema_start=c.gen_ema_start, init_seed=init_seed, device=self.learner.torch_device)
         self.gen_optimizer = torch.optim.Adam(self.generator.parameters(), lr=c.gen_lr)
-        self.gen_train_gen = torch.Generator(device=self.torch_device).manual_seed(train_seed)
-        self.gen_sample_gen = torch.Generator(device=self.torch_device).manual_seed(sample_seed)
+        self.gen_train_gen = torch.Generator(device=self.learner.torch_device).manual_seed(train_seed)
+        self.gen_sample_gen = torch.Generator(device=self.learner.torch_device).manual_seed(sample_seed)
         # normalized data range of each task's states (generator clipping, rollout clipping)
         self.state_low = np.full((n, d), -np.inf, np.float32)
         self.state_high = np.full((n, d), np.inf, np.float32)
@@ -358,10 +318,10 @@ class GenerativeReplayPlugin(BCPlugin):
 
     # ---------------------------------------------------------------------------- helpers
     def _tensor(self, x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.ascontiguousarray(x), device=self.torch_device)
+        return torch.as_tensor(np.ascontiguousarray(x), device=self.learner.torch_device)
 
     def _replay_count(self, batch: int, pool_tasks: np.ndarray) -> int:
-        if len(pool_tasks) == 0 or not np.any(pool_tasks < self.task):
+        if len(pool_tasks) == 0 or not np.any(pool_tasks < self.learner.task):
             return 0
         return int(min(batch, round(self.config.replay_ratio * batch)))
 
@@ -373,27 +333,27 @@ class GenerativeReplayPlugin(BCPlugin):
             m = min(GENERATION_CHUNK, n - s)
             rows = np.full(m, task, np.int64)
             t = None if timesteps is None else self._tensor(np.asarray(timesteps[s:s + m], np.int64))
-            cond = self.generator.condition(self.conditions[self._tensor(rows)], t)
+            cond = self.generator.condition(self.learner.conditions[self._tensor(rows)], t)
             bounds = {}
             if c.gen_clip and np.isfinite(self.state_low[task]).all():
                 bounds = {"low": self._tensor(self.state_low[rows]), "high": self._tensor(self.state_high[rows])}
             x = self.generator.sample(cond, self.gen_sample_gen, sampler=c.gen_sampler, steps=c.gen_sampling_steps,
                                       eta=c.gen_eta, **bounds)
             out.append(x.float().cpu().numpy())
-        return np.concatenate(out) if out else np.zeros((0, self.gen_horizon, self.info.obs_dim), np.float32)
+        return np.concatenate(out) if out else np.zeros((0, self.gen_horizon, self.learner.info.obs_dim), np.float32)
 
     def generate_states(self, task: int, n: int, timesteps: np.ndarray | None = None) -> np.ndarray:
         """`n` generated windows [n, gen_horizon, d] of task `task` in raw (unnormalized) units."""
         x = self.generate_normalized(task, n, timesteps)
-        nz = self.normalizers.get(task)
+        nz = self.learner.normalizers.get(task)
         return (x * nz.obs_std + nz.obs_mean).astype(np.float32)
 
     def label(self, states: np.ndarray, task: int) -> np.ndarray:
         """The learner's normalized actions for normalized states [n, d] of task `task`."""
         if len(states) == 0:
-            return np.zeros((0, self.info.act_dim), np.float32)
+            return np.zeros((0, self.learner.info.act_dim), np.float32)
         t = self._tensor(np.full(len(states), task, np.int64))
-        return self.predict_normalized(self._tensor(states.astype(np.float32)), t).cpu().numpy()
+        return self.learner.predict_normalized(self._tensor(states.astype(np.float32)), t).cpu().numpy()
 
     # ------------------------------------------------------------------------ BC hooks
     def replay_rows(self) -> int:
@@ -407,7 +367,7 @@ class GenerativeReplayPlugin(BCPlugin):
 
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
         self.last_replay_tasks = np.zeros(0, np.int64)
-        norm = self.normalizers.get(i)
+        norm = self.learner.normalizers.get(i)
         self.state_low[i] = (data.observations.min(0) - norm.obs_mean) / norm.obs_std
         self.state_high[i] = (data.observations.max(0) - norm.obs_mean) / norm.obs_std
         self.max_episode_length[i] = int(data.episode_index["length"].max())
@@ -432,9 +392,9 @@ class GenerativeReplayPlugin(BCPlugin):
         n_rep = self._replay_count(b, self.gen_pool_task)
         parts_x, parts_task, parts_time = [], [], []
         if n_rep < b:
-            raw, t0 = self.generator_windows(self.data[self.task], b - n_rep)
-            rows = np.full(len(raw), self.task, np.int64)
-            parts_x.append(self.normalizers.normalize_obs(raw, rows))
+            raw, t0 = self.generator_windows(self.learner.data[self.learner.task], b - n_rep)
+            rows = np.full(len(raw), self.learner.task, np.int64)
+            parts_x.append(self.learner.normalizers.normalize_obs(raw, rows))
             parts_task.append(rows)
             parts_time.append(np.asarray(t0, np.int64))
         if n_rep:
@@ -445,7 +405,8 @@ class GenerativeReplayPlugin(BCPlugin):
         tasks = np.concatenate(parts_task)
         self.last_gen_batch_tasks = tasks
         x0 = self._tensor(np.concatenate(parts_x).astype(np.float32))
-        cond = self.generator.condition(self.conditions[self._tensor(tasks)], self._tensor(np.concatenate(parts_time)))
+        times = self._tensor(np.concatenate(parts_time))
+        cond = self.generator.condition(self.learner.conditions[self._tensor(tasks)], times)
         self.gen_optimizer.zero_grad(set_to_none=True)
         loss = self.generator.loss(x0, cond, self.gen_train_gen)
         loss.backward()
@@ -513,7 +474,7 @@ class DGRPlugin(GenerativeReplayPlugin):
         super().on_begin_task(i, data)
 
     def generator_windows(self, data: OfflineDataset, n: int) -> tuple[np.ndarray, np.ndarray]:
-        s = data.sample_sequences(n, self.gen_horizon, self.np_rng)
+        s = data.sample_sequences(n, self.gen_horizon, self.learner.np_rng)
         return s["observations"], s["timesteps"][:, 0]
 
     def pool_timesteps(self, task: int, n: int) -> np.ndarray:
@@ -535,7 +496,7 @@ class DGRPlugin(GenerativeReplayPlugin):
         self.gen_pool = np.concatenate(windows).astype(np.float32)
         self.gen_pool_task = np.concatenate(tasks)
         self.gen_pool_time = np.concatenate(times)
-        self.replay_obs = self.gen_pool.reshape(-1, self.info.obs_dim).copy()
+        self.replay_obs = self.gen_pool.reshape(-1, self.learner.info.obs_dim).copy()
         self.replay_act = np.concatenate(labels).astype(np.float32)
         self.replay_task = np.repeat(self.gen_pool_task, self.gen_horizon)
 
@@ -558,11 +519,11 @@ class CRILPlugin(GenerativeReplayPlugin):
     def __init__(self, learner: BCLearner) -> None:
         super().__init__(learner)
         c = self.config
-        d, a = self.info.obs_dim, self.info.act_dim
-        (dyn_seed,) = _seed_list(self.seed, 23, 1)
+        d, a = self.learner.info.obs_dim, self.learner.info.act_dim
+        (dyn_seed,) = _seed_list(self.learner.seed, 23, 1)
         gen = torch.Generator().manual_seed(dyn_seed)
-        self.dynamics = MLP(d + a + self.info.cond_dim, d, tuple(c.dyn_hidden_sizes), "relu", False,
-                            gen).to(self.torch_device)
+        self.dynamics = MLP(d + a + self.learner.info.cond_dim, d, tuple(c.dyn_hidden_sizes), "relu", False,
+                            gen).to(self.learner.torch_device)
         self.dyn_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=c.dyn_lr)
         # the dynamics model's replay is the learner's (s, a) pool plus the next state of each row
         self.replay_next = np.zeros((0, d), np.float32)
@@ -584,12 +545,12 @@ class CRILPlugin(GenerativeReplayPlugin):
     # ------------------------------------------------------------------ start states
     def generator_windows(self, data: OfflineDataset, n: int) -> tuple[np.ndarray, np.ndarray]:
         starts = data.episode_index["start"]
-        rows = starts[self.np_rng.integers(0, len(starts), size=n)]
+        rows = starts[self.learner.np_rng.integers(0, len(starts), size=n)]
         return data.observations[rows][:, None, :], np.zeros(n, np.int64)
 
     # ---------------------------------------------------------------------- dynamics
     def dynamics_input(self, obs: torch.Tensor, act: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return torch.cat([obs, act, self.conditions[task]], dim=-1)
+        return torch.cat([obs, act, self.learner.conditions[task]], dim=-1)
 
     def predict_next_normalized(self, obs: torch.Tensor, act: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """s' (normalized) = s + dynamics([s | a | condition]) for normalized s, a."""
@@ -598,9 +559,9 @@ class CRILPlugin(GenerativeReplayPlugin):
     @torch.no_grad()
     def predict_next(self, observations: np.ndarray, actions: np.ndarray, task: int) -> np.ndarray:
         """Raw next states predicted for raw states and actions of task `task`."""
-        b = self.make_batch(observations, actions, task)
+        b = self.learner.make_batch(observations, actions, task)
         nxt = self.predict_next_normalized(b.obs, b.act, b.task).cpu().numpy()
-        nz = self.normalizers.get(task)
+        nz = self.learner.normalizers.get(task)
         return (nxt * nz.obs_std + nz.obs_mean).astype(np.float32)
 
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
@@ -629,12 +590,12 @@ class CRILPlugin(GenerativeReplayPlugin):
         n_rep = self._replay_count(b, self.replay_task)
         obs, act, nxt, tasks = [], [], [], []
         if n_rep < b:
-            s = self.data[self.task].sample_transitions(b - n_rep, self.np_rng)
-            keep = self._has_next[self.task][s["rows"]]
-            rows = np.full(int(keep.sum()), self.task, np.int64)
-            obs.append(self.normalizers.normalize_obs(s["observations"][keep], rows))
-            nxt.append(self.normalizers.normalize_obs(s["next_observations"][keep], rows))
-            act.append(self.normalizers.normalize_act(s["actions"][keep], rows))
+            s = self.learner.data[self.learner.task].sample_transitions(b - n_rep, self.learner.np_rng)
+            keep = self._has_next[self.learner.task][s["rows"]]
+            rows = np.full(int(keep.sum()), self.learner.task, np.int64)
+            obs.append(self.learner.normalizers.normalize_obs(s["observations"][keep], rows))
+            nxt.append(self.learner.normalizers.normalize_obs(s["next_observations"][keep], rows))
+            act.append(self.learner.normalizers.normalize_act(s["actions"][keep], rows))
             tasks.append(rows)
         if n_rep:
             idx = self._previous_rows(self.replay_task, n_rep)
@@ -665,7 +626,7 @@ class CRILPlugin(GenerativeReplayPlugin):
         s = self._tensor(start.astype(np.float32))
         states, actions, nexts = [], [], []
         for _ in range(h):
-            a = self.predict_normalized(s, t)
+            a = self.learner.predict_normalized(s, t)
             s_next = torch.maximum(torch.minimum(self.predict_next_normalized(s, a, t), high), low)
             states.append(s)
             actions.append(a)
