@@ -8,16 +8,19 @@ Written for this project from the paper and the description of the authors' code
 
 What it does: a task-conditioned diffusion planner (`corl_bench.nn.unet.TemporalUnet`, `corl_bench.nn.diffusion`)
 over `[obs | act]` windows, trained on each task's offline data in turn, with experience
-rehearsal through the project's one shared implementation (`corl_bench.rehearsal`): after task i
-a fraction xi of its episodes is kept, and while training task j > 0 every upsilon-th optimizer
-step draws its batch from one previous task chosen uniformly, with that task's condition and
-normalizer. EMA weights (`torch.optim.swa_utils.AveragedModel`) are evaluated. `act()` replans at
-every call: it samples a window whose first state is the observation and returns its first action.
+rehearsal: the learner core's rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`, the one
+IL-rehearsal runs too) keeps a fraction xi of each finished task's episodes, and while training
+task j > 0 every upsilon-th optimizer step draws its batch from one previous task chosen
+uniformly, with that task's condition and normalizer. The core's `update()` orders each step;
+this model supplies the denoising loss (`backward`). EMA weights (`corl_bench.nn.ema.WarmupEMA`)
+are evaluated. `act()` replans at every call: it samples a window whose first state is the
+observation and returns its first action.
 
-Variants (registry names -> config): `cod`; `cod-norehearsal` (rehearsal=False: Diffuser trained
-sequentially); `cod-multitask` (multitask=True: every update samples all tasks' data, each row
-with its own condition; `trains_jointly`); `cod-lora` (lora=True: the base is frozen after task 0,
-task j >= 1 trains only its own rank-`lora_rank` adapters in the down, middle and up blocks);
+Variants (registry names -> config): `cod`; `cod-norehearsal` (rehearsal=False: the planner without
+the rehearsal plugin, Diffuser trained sequentially); `cod-multitask` (multitask=True: every
+update samples all tasks' data, each row with its own condition; `trains_jointly`); `cod-lora`
+(lora=True: the base is frozen after task 0, task j >= 1 trains only its own rank-`lora_rank`
+adapters in the down, middle and up blocks);
 `cod-rcr` (condition="return": the condition embedding sees the scaled return-to-go of the window
 start instead of the task vector).
 
@@ -53,23 +56,24 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from corl_bench.algorithms import Algorithm, StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
 from corl_bench.learner import LearnerCore, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
+from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
-from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, RehearsalSchedule
+from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
     from corl_bench.tasks import TaskSpec
 
-STATE_FORMAT = 2  # 2: the task book's counters (1, which kept task/task_open/global_step, still loads)
+STATE_FORMAT = 3  # 3: the rehearsal buffer in the plugins' state; 2: the task book's counters (1 and 2 still load)
+_REHEARSAL = {f.name: f.default for f in dataclasses.fields(RehearsalConfig)}  # the plugin's defaults
 
 
 @dataclass(frozen=True)
@@ -110,11 +114,13 @@ class CoDConfig:
     ema_decay: float = doc_field(0.995, "EMA decay of the evaluated weights")
     ema_every: int = doc_field(10, "optimizer steps between EMA updates")
     ema_start: int = doc_field(2000, "global step before which the EMA copies the live weights")
-    rehearsal: bool = doc_field(True, "experience rehearsal (ignored with multitask or lora)")
-    rehearsal_every: int = doc_field(2, "upsilon: every upsilon-th step of task j > 0 rehearses")
-    rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each task's episodes kept (the "
-                                          "benchmark's one memory budget by default, 10%)")
-    rehearsal_where: str = doc_field("random", "which episodes are kept: random, head or tail")
+    rehearsal: bool = doc_field(True, "run the rehearsal plugin (ignored with multitask or lora)")
+    rehearsal_every: int = doc_field(_REHEARSAL["rehearsal_every"],
+                                     "upsilon: every upsilon-th step of task j > 0 rehearses")
+    rehearsal_fraction: float = doc_field(_REHEARSAL["rehearsal_fraction"],
+                                          "xi: fraction of each task's episodes kept (the benchmark's one memory "
+                                          "budget by default, 10%)")
+    rehearsal_where: str = doc_field(_REHEARSAL["rehearsal_where"], "which episodes are kept: random, head or tail")
     multitask: bool = doc_field(False, "train on every task's data at once (Multitask CoD)")
     lora: bool = doc_field(False, "freeze the base after task 0; per-task LoRA adapters (CoD-LoRA)")
     lora_rank: int = doc_field(64, "rank of each LoRA adapter")
@@ -209,6 +215,9 @@ class CoD(LearnerCore, Algorithm):
     Config = CoDConfig
     model = "diffusion"
     composable = True
+    builtin_plugins = (RehearsalPlugin,)
+    builtin_why = ("the planner runs the rehearsal plugin itself, as its config says: cod is the planner with it, "
+                   "cod-norehearsal without (set rehearsal_every, rehearsal_fraction, rehearsal_where on cod)")
 
     @classmethod
     def presets(cls) -> dict[str, CoDConfig]:
@@ -253,7 +262,7 @@ class CoD(LearnerCore, Algorithm):
             self.cond_in += self.obs_dim
         check_width(config.dim, transition_dim)
         s_np, s_train, s_sample, s_init = derive_seeds(seed, 4)
-        self.rng = np.random.default_rng(int(s_np))
+        self.np_rng = np.random.default_rng(int(s_np))
         self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))
         self.sample_gen = torch.Generator(device=self.dev).manual_seed(int(s_sample))
 
@@ -263,7 +272,7 @@ class CoD(LearnerCore, Algorithm):
             if config.lora and self.num_tasks > 1:
                 net.add_lora(self.num_tasks - 1, config.lora_rank)
         self.net = net.to(self.dev)
-        self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
+        self.ema = WarmupEMA(self.net, config.ema_decay, every=config.ema_every, copy_below=config.ema_start)
         self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act, config.diffusion_steps,
                                            config.prediction, config.action_weight).to(self.dev)
         self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
@@ -279,8 +288,6 @@ class CoD(LearnerCore, Algorithm):
         self.conditions = self.io.conditions
         self.return_scale = np.ones(self.num_tasks, np.float32)
         self.return_best = np.ones(self.num_tasks, np.float32)
-        self.buffer = RehearsalBuffer(config.rehearsal_fraction, where=config.rehearsal_where, seed=seed)
-        self.schedule = RehearsalSchedule(config.rehearsal_every)
         self.uses_rehearsal = config.rehearsal and not config.multitask and not config.lora
 
         self.book = TaskBook(joint=bool(config.multitask))
@@ -289,6 +296,14 @@ class CoD(LearnerCore, Algorithm):
         self._queue_pos = np.zeros(0, np.int64)
         self.optimizer = self._make_optimizer(self.opt_scope)
         self.init_plugins()
+
+    def init_plugins(self) -> None:
+        """The composed plugins, then the rehearsal plugin where this variant rehearses (`cod` is
+        the planner with it; `cod-norehearsal`, multitask and LoRA run without)."""
+        super().init_plugins()
+        self.rehearsal = RehearsalPlugin(self) if self.uses_rehearsal else None
+        if self.rehearsal is not None:
+            self.plugin_objects.append(self.rehearsal)
 
     def network_widths(self) -> tuple[int, int, int, int]:
         """(U-Net channels, observed-state channels, action channels, condition width) of the
@@ -346,7 +361,7 @@ class CoD(LearnerCore, Algorithm):
         self.io.check_data(i, data)
         data.window_starts(self.config.horizon)  # fails early when no episode is long enough
         if not self.book.begin(i, data):
-            self.run_plugins("on_resume_task", i, data)
+            self.on_resume_task(i, data)
             return
         self.io.fit(i, data.normalizer(), data)
         self.return_scale[i] = max(float(np.abs(data.returns_to_go).max()), 1e-8)
@@ -355,30 +370,26 @@ class CoD(LearnerCore, Algorithm):
             self._set_optimizer_scope(f"slot:{i - 1}")
         elif self.config.lora:
             self._set_optimizer_scope("base")
-        self.run_plugins("on_begin_task", i, data)
+        self.on_begin_task(i, data)
 
     def end_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
-        self.run_plugins("on_end_task", i, data)
-        if self.uses_rehearsal:
-            self.buffer.add(i, data)
+        self.on_end_task(i, data)   # the rehearsal plugin, last, keeps xi of the task's episodes
         if self.total_steps < self.config.ema_start:
-            self._copy_live_to_ema()
+            self.ema.copy_live_to_ema()
         if self.config.lora:
-            self._copy_ema_to_live()
+            self.ema.copy_ema_to_live()
         self.book.end(i)
 
-    def update(self) -> dict[str, float]:
-        self.book.check_ready()
+    def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], list[torch.Tensor]]:
+        """`grad_accum` micro-batches of the denoising loss (of `source`'s data when the rehearsal
+        plugin names it, else the current task's), then the plugins' penalty, each backpropagated."""
         cfg = self.config
-        self.run_plugins("before_update")
-        rehearse = (self.uses_rehearsal
-                    and self.schedule.is_rehearsal_step(self.step_in_task, self.task, self.buffer))
-        source = self.schedule.choose_task(self.task, self.buffer, self.rng) if rehearse else self.task
-        self.optimizer.zero_grad(set_to_none=True)
+        rehearse = source is not None
+        task, data = source if source is not None else (self.task, self.data[self.task])
         total = 0.0
         windows = []
         for _ in range(cfg.grad_accum):
-            full, cond, tasks = self.training_batch(source, rehearse)
+            full, cond, tasks = self.training_batch(task, data)
             windows.append(full)
             x0 = self.diffused(full)
             if cfg.state_condition:
@@ -392,20 +403,21 @@ class CoD(LearnerCore, Algorithm):
         pen = self.plugin_penalty()  # once per optimizer step, beside the accumulated diffusion loss
         if pen is not None:
             pen.backward()
-        logs = self.plugin_after_backward()
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr_at(cfg, self.step_in_task)
-        self.optimizer.step()
-        step_logs = self.plugin_after_step()
-        self.book.step()
-        self._ema_step()
+        kept = self.rehearsal.buffer.num_transitions if self.rehearsal is not None else 0
         out = {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
-               "batch_task": float(-1 if cfg.multitask else source),
-               "rehearsal_transitions": float(self.buffer.num_transitions)}
+               "batch_task": float(-1 if cfg.multitask else task), "rehearsal_transitions": float(kept)}
         if pen is not None:
             out["penalty"] = float(pen.detach())
-        out.update({k: float(v) for k, v in {**logs, **step_logs}.items()})
-        return self.auxiliary_step(windows, out)
+        return out, windows
+
+    def learning_rate(self) -> float:
+        return lr_at(self.config, self.step_in_task)
+
+    def after_optimizer_step(self) -> None:
+        self.ema.step(self.total_steps)
+
+    def finish_update(self, step: list[torch.Tensor], logs: dict[str, float]) -> dict[str, float]:
+        return self.auxiliary_step(step, logs)
 
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         """The first action of a fresh plan for every row (the paper's replanning at every step)."""
@@ -462,18 +474,19 @@ class CoD(LearnerCore, Algorithm):
 
     # ------------------------------------------------------------- helpers
     # ------------------------------------------- hooks of planners built on this one (cod/planners.py)
-    def training_batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        """One micro-batch: normalized [obs | act] windows [B, H, D], conditions [B, c], task of
-        each row (a planner with another condition, e.g. MTDiff's prompts, overrides this)."""
+    def training_batch(self, task: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """One micro-batch of `data` (task `task`'s, or its kept episodes when rehearsing; every
+        task in progress for multitask): normalized [obs | act] windows [B, H, D], conditions
+        [B, c], task of each row (a planner with another condition, e.g. MTDiff's prompts,
+        overrides this)."""
         cfg = self.config
         if cfg.multitask:
             tasks_avail = sorted(self.data)
-            counts = self.rng.multinomial(cfg.batch_size, np.full(len(tasks_avail), 1 / len(tasks_avail)))
-            parts = [(t, self.data[t].sample_sequences(int(n), cfg.horizon, self.rng))
+            counts = self.np_rng.multinomial(cfg.batch_size, np.full(len(tasks_avail), 1 / len(tasks_avail)))
+            parts = [(t, self.data[t].sample_sequences(int(n), cfg.horizon, self.np_rng))
                      for t, n in zip(tasks_avail, counts, strict=True) if n > 0]
         else:
-            data = self.buffer[source] if rehearse else self.data[source]
-            parts = [(source, data.sample_sequences(cfg.batch_size, cfg.horizon, self.rng))]
+            parts = [(task, data.sample_sequences(cfg.batch_size, cfg.horizon, self.np_rng))]
         return self._window_batch(parts)
 
     def diffused(self, windows: torch.Tensor) -> torch.Tensor:
@@ -540,24 +553,6 @@ class CoD(LearnerCore, Algorithm):
             self.opt_scope = scope
             self.optimizer = self._make_optimizer(scope)
 
-    def _ema_step(self) -> None:
-        if self.total_steps % self.config.ema_every:
-            return
-        if self.total_steps < self.config.ema_start:
-            self._copy_live_to_ema()
-        else:
-            self.ema.update_parameters(self.net)
-
-    @torch.no_grad()
-    def _copy_live_to_ema(self) -> None:
-        for pe, p in zip(self.ema.module.parameters(), self.net.parameters(), strict=True):
-            pe.copy_(p)
-
-    @torch.no_grad()
-    def _copy_ema_to_live(self) -> None:
-        for pe, p in zip(self.ema.module.parameters(), self.net.parameters(), strict=True):
-            p.copy_(pe)
-
     # ------------------------------------------------------ the plugins' view
     @property
     def network(self) -> torch.nn.Module:
@@ -570,10 +565,9 @@ class CoD(LearnerCore, Algorithm):
 
     @property
     def kept_data_fraction(self) -> float:
-        """The rehearsal buffer's share of each finished task's episodes (0 without rehearsal),
-        plus whatever the plugins keep (e.g. A-GEM's memory in cod+agem)."""
-        own = float(self.config.rehearsal_fraction) if self.uses_rehearsal else 0.0
-        return float(min(1.0, own + self.plugins_kept_fraction()))
+        """What the plugins keep of each finished task's episodes: the rehearsal buffer's share (0
+        without rehearsal), plus e.g. A-GEM's memory in cod+agem."""
+        return float(min(1.0, self.plugins_kept_fraction()))
 
     def _loss_rows(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, ...]:
         """(x0, cond, t, noise) of sampled windows, the condition as the training step builds it
@@ -598,7 +592,7 @@ class CoD(LearnerCore, Algorithm):
                              "of the denoising loss) or 'mas'; set fisher=empirical")
         if self.net.lora_slots:
             raise ValueError("importances of a LoRA planner are not supported: its base is frozen after task 0")
-        x0, cond, t, noise, _ = self._loss_rows([(i, data.sample_sequences(samples, self.config.horizon, self.rng))])
+        x0, cond, t, noise, _ = self._loss_rows([(i, data.sample_sequences(samples, self.config.horizon, self.np_rng))])
         net, diffusion = self.net, self.diffusion
 
         def row_value(params, buffers, x0_i, cond_i, t_i, noise_i):
@@ -616,8 +610,8 @@ class CoD(LearnerCore, Algorithm):
         """The denoising loss of the live U-Net on `n` windows drawn from `memory`, each row's task
         chosen uniformly among the memory's tasks (A-GEM's reference gradient)."""
         tasks = memory.tasks
-        counts = self.rng.multinomial(n, np.full(len(tasks), 1 / len(tasks)))
-        parts = [(t, memory[t].sample_sequences(int(c), self.config.horizon, self.rng))
+        counts = self.np_rng.multinomial(n, np.full(len(tasks), 1 / len(tasks)))
+        parts = [(t, memory[t].sample_sequences(int(c), self.config.horizon, self.np_rng))
                  for t, c in zip(tasks, counts, strict=True) if c > 0]
         x0, cond, t, noise, rows = self._loss_rows(parts)
         with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
@@ -634,14 +628,13 @@ class CoD(LearnerCore, Algorithm):
             "format": STATE_FORMAT,
             "config": to_dict(self.config),
             "model": tensors(self.net.state_dict()),
-            "ema": tensors(self.ema.state_dict()),
+            "ema": self.ema.state_dict(),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "opt_scope": self.opt_scope,
             **self.io.state_dict(),
             "return_scale": self.return_scale.copy(),
             "return_best": self.return_best.copy(),
-            "buffer": self.buffer.state_dict(),
-            "rng": copy.deepcopy(self.rng.bit_generator.state),
+            "rng": copy.deepcopy(self.np_rng.bit_generator.state),
             "train_gen": self.train_gen.get_state().clone(),
             "sample_gen": self.sample_gen.get_state().clone(),
             **self.book.state_dict(),
@@ -649,12 +642,14 @@ class CoD(LearnerCore, Algorithm):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("format") == 1:  # before the task book: one open task, or every begun one (multitask)
+        if state.get("format") not in (1, 2, STATE_FORMAT):
+            raise ValueError(f"unknown CoD state format {state.get('format')!r}")
+        if state["format"] == 1:  # before the task book: one open task, or every begun one (multitask)
             open_tasks = (list(range(int(state["task"]) + 1)) if self.config.multitask else [int(state["task"])])
             state = {**state, "total_steps": state["global_step"],
                      "active_tasks": open_tasks if state["task_open"] else []}
-        elif state.get("format") != STATE_FORMAT:
-            raise ValueError(f"unknown CoD state format {state.get('format')!r}")
+        if state["format"] in (1, 2) and self.rehearsal is not None:  # the buffer was the planner's own
+            state = {**state, "plugins": {**state.get("plugins", {}), self.rehearsal.name: {"buffer": state["buffer"]}}}
         saved = from_dict(type(self.config), state["config"])  # a checkpoint of another variant is refused
         arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition", "state_condition",
                 "prediction")
@@ -669,12 +664,11 @@ class CoD(LearnerCore, Algorithm):
         self.io.load_state_dict(state)
         self.return_scale = np.asarray(state["return_scale"], np.float32).copy()
         self.return_best = np.asarray(state["return_best"], np.float32).copy()
-        self.buffer.load_state_dict(state["buffer"])
-        self.rng.bit_generator.state = copy.deepcopy(state["rng"])
+        self.np_rng.bit_generator.state = copy.deepcopy(state["rng"])
         self.train_gen.set_state(state["train_gen"].cpu())
         self.sample_gen.set_state(state["sample_gen"].cpu())
         self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
         if self.plugin_objects:
             self.load_plugins_state(state["plugins"])
         for i in sorted(self.data):
-            self.run_plugins("on_resume_task", i, self.data[i])
+            self.on_resume_task(i, self.data[i])

@@ -13,9 +13,10 @@ Written for this project from the papers; no code was copied.
 Both are the CoD agent (`cod.agent.CoD`) with a different network input and condition: the
 U-Net (`corl_bench.nn.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
 guidance, inpainting of the observed first state, EMA, per-task normalizers, x0 clipping to the
-task's data range and the optional rehearsal are CoD's own. Each uses the planner's public hooks
-(documented in `cod.agent.CoD`): `network_widths` (CoD's constructor builds the U-Net with the
-right input and condition widths), `training_batch` and `eval_condition` (MTDiff's prompts),
+task's data range and the optional rehearsal (the core's rehearsal plugin) are CoD's own. Each
+uses the planner's public hooks (documented in `cod.agent.CoD`): `network_widths` (CoD's
+constructor builds the U-Net with the right input and condition widths), `training_batch` and
+`eval_condition` (MTDiff's prompts),
 `diffused`, `x0_bounds`, `plan_actions` and `auxiliary_step` (DD's states-only windows and its
 inverse dynamics, trained on the windows of each step).
 
@@ -276,12 +277,13 @@ class MTDiff(CoD):
     def prompt_condition(self, tasks: np.ndarray, cond: torch.Tensor, *, random: bool) -> torch.Tensor:
         """[prompt of each row's task | CoD's condition if return-conditioned]."""
         tasks = np.asarray(tasks, np.int64)  # a task not begun yet has the zero prompt (evaluation before training)
-        k = self.rng.integers(0, self.config.prompts_per_task, size=len(tasks)) if random else np.zeros(len(tasks), int)
+        n = self.config.prompts_per_task
+        k = self.np_rng.integers(0, n, size=len(tasks)) if random else np.zeros(len(tasks), int)
         p = torch.from_numpy(np.ascontiguousarray(self.prompts[tasks, k])).to(self.dev)
         return torch.cat([p, cond], dim=-1) if self.config.condition == "return" else p
 
-    def training_batch(self, source: int, rehearse: bool) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        x0, cond, tasks = super().training_batch(source, rehearse)
+    def training_batch(self, task: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        x0, cond, tasks = super().training_batch(task, data)
         return x0, self.prompt_condition(tasks, cond, random=True), tasks
 
     def eval_condition(self, ti: np.ndarray) -> torch.Tensor:

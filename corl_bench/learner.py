@@ -7,14 +7,20 @@ the diffusion planner (`cod.agent.CoD`). Both take from here
 - `TaskIO`: the stream's per-task input and output (per-task normalizers, condition vectors, the
   action box, each task's normalized data range) and the one act path: check the observations,
   normalize them, and turn the model's normalized actions into clipped actions;
-- `LearnerCore`: what both models inherit, the plugin host with the task book's counters;
+- `LearnerCore`: what both models inherit: the plugin host with the task book's counters, the
+  default task and update hooks, and the one `update()`: the order in which every model draws its
+  batch, steps its optimizer and calls the plugins (a model supplies only `backward`);
+- `corl_bench.nn.ema.WarmupEMA`: the evaluated weights of a model that keeps an EMA (the planner,
+  the generative replays' generators);
 - `PluginHost`: continual-learning methods as `Plugin`s that see the learner's hooks, keep their
   own state under their name in the checkpoint, and compose on the command line (`ewc+agem`,
   `cod+ewc`) through `PluginHost.compose`, which refuses an invalid composition with its reason.
 
 A plugin reaches the learner only through the names of the `Learner` protocol below, so one
-plugin (EWC, L2, MAS, A-GEM) runs on either model; a plugin that needs one model's batches or
-policy (IL-rehearsal's replayed BC rows, the generative replays' labels) says so in `Plugin.models`.
+plugin (rehearsal, EWC, L2, MAS, A-GEM) runs on either model: `cod` is the planner with the
+rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`), `il-rehearsal` the BC policy with the
+same plugin. A plugin that needs one model's batches or policy (the generative replays' labelled
+BC rows) says so in `Plugin.models`.
 """
 
 from __future__ import annotations
@@ -30,7 +36,6 @@ from corl_bench.data.dataset import GaussianNormalizer, TaskNormalizers
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
-    from corl_bench.rehearsal import RehearsalBuffer
 
 
 def derive_seeds(seed: int, n: int) -> list[int]:
@@ -188,6 +193,7 @@ class Learner(Protocol):
     task: int                 # the task being trained (the last one begun)
     step_in_task: int         # updates since it began
     torch_device: torch.device
+    np_rng: np.random.Generator   # the learner's data-order generator (batches, rehearsal choices)
 
     @property
     def network(self) -> torch.nn.Module:
@@ -202,9 +208,9 @@ class Learner(Protocol):
         each the mean over `samples` rows of task i's data, `chunk` per-sample gradients at a time."""
         ...
 
-    def memory_loss(self, memory: RehearsalBuffer, n: int) -> tuple[torch.Tensor, Any]:
+    def memory_loss(self, memory: Any, n: int) -> tuple[torch.Tensor, Any]:
         """(differentiable training loss of the current network on `n` rows drawn uniformly from
-        `memory`, those rows): A-GEM's reference gradient."""
+        `memory`, a `corl_bench.rehearsal.RehearsalBuffer`, those rows): A-GEM's reference gradient."""
         ...
 
 
@@ -217,6 +223,8 @@ class Plugin:
 
     #: Registry-facing name of the method (the key of its state in the checkpoint).
     name: ClassVar[str] = ""
+    #: Keys its state had in older checkpoints (still read).
+    former_names: ClassVar[tuple[str, ...]] = ()
     #: A dataclass holding this method's fields (plus those of `config_base`, if set).
     Config: ClassVar[type | None] = None
     #: The learner config `Config` extends, whose fields are not this plugin's own.
@@ -225,7 +233,8 @@ class Plugin:
     models: ClassVar[tuple[str, ...]] = ("bc", "diffusion")
     #: Why not on the other models (shown when a composition is refused).
     models_why: ClassVar[str] = ""
-    #: True for a method that decides which rows of a step are replayed (at most one per learner).
+    #: True for a method that decides which rows of a step are replayed (at most one per learner):
+    #: through `batch_source` (rehearsal) or the BC learner's `replay_rows` (generative replays).
     replays: ClassVar[bool] = False
 
     def __init__(self, learner: Any) -> None:
@@ -265,6 +274,11 @@ class Plugin:
 
     def before_update(self) -> None:
         """First thing in every update, before the batch is drawn."""
+
+    def batch_source(self) -> tuple[int, OfflineDataset] | None:
+        """Where this step's whole batch comes from instead of the current task's data: (task,
+        data the learner samples with that task's condition and normalizer), or None."""
+        return None
 
     def penalty(self) -> torch.Tensor | None:
         """A term added to the step's training loss (None: none)."""
@@ -325,6 +339,10 @@ class PluginHost:
     model: ClassVar[str] = ""
     #: A class that trains on every task at once (there is nothing earlier to protect).
     joint: ClassVar[bool] = False
+    #: Plugins the learner attaches itself, as its own config says (CoD's rehearsal), and why a
+    #: composition may not add them again.
+    builtin_plugins: ClassVar[tuple[type[Plugin], ...]] = ()
+    builtin_why: ClassVar[str] = ""
 
     plugin_objects: list[Plugin]
 
@@ -352,6 +370,14 @@ class PluginHost:
                 total = term if total is None else total + term
         return total
 
+    def plugin_batch_source(self) -> tuple[int, OfflineDataset] | None:
+        """The first plugin's `batch_source` that names one (at most one plugin replays)."""
+        for p in self.plugin_objects:
+            source = p.batch_source()
+            if source is not None:
+                return source
+        return None
+
     def plugin_after_backward(self) -> dict[str, float]:
         logs: dict[str, float] = {}
         for p in self.plugin_objects:
@@ -369,7 +395,8 @@ class PluginHost:
 
     def load_plugins_state(self, state: dict[str, Any]) -> None:
         for p in self.plugin_objects:
-            p.load_extra_state(state[p.name])
+            key = next((k for k in (p.name, *p.former_names) if k in state), p.name)
+            p.load_extra_state(state[key])
 
     def plugins_kept_fraction(self) -> float:
         return float(sum(p.kept_data_fraction for p in self.plugin_objects))
@@ -410,15 +437,20 @@ class PluginHost:
         else:  # only plugin methods: they ride on the BC learner they were written for
             base_spec, base = None, classes[0].plugin_root()
         plugins: list[type[Plugin]] = list(base.plugins)
+        part_of = {p: base_spec.name if base_spec else p.name for p in plugins}  # plugin -> the part naming it
         for spec, c in zip(specs, classes):
             for p in c.plugins:
+                if p in base.builtin_plugins:
+                    raise CompositionError(f"{name}: {spec.name} does not fit the {base.model} learner: "
+                                           f"{base.builtin_why}")
                 if p in plugins:
                     raise CompositionError(f"{name}: {spec.name} is named twice")
                 if base.model not in p.models:
                     raise CompositionError(f"{name}: {spec.name} does not fit the {base.model} learner"
                                            f"{': ' + p.models_why if p.models_why else ''}")
                 plugins.append(p)
-        replayers = [p.name for p in plugins if p.replays]
+                part_of[p] = spec.name
+        replayers = [part_of[p] for p in plugins if p.replays]
         if len(replayers) > 1:
             raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
                                    "combine at most one replay method with others")
@@ -429,9 +461,9 @@ class PluginHost:
             for f in p.own_fields():
                 if f.name in seen or f.name in base_fields:
                     other = seen.get(f.name, base_spec.name if base_spec else "the learner")
-                    raise CompositionError(f"{name}: {other} and {p.name} both have the setting {f.name!r} "
+                    raise CompositionError(f"{name}: {other} and {part_of[p]} both have the setting {f.name!r} "
                                            "(two methods of the same kind)")
-                seen[f.name] = p.name
+                seen[f.name] = part_of[p]
                 fields.append(_copy_field(f))
         title = "".join(part.title().replace("-", "") for part in name.split("+"))
         config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(base.Config,), frozen=True,
@@ -453,10 +485,84 @@ class PluginHost:
 
 
 class LearnerCore(PluginHost):
-    """The learner core both models inherit: the plugin host plus the task book's counters
-    (`book` is made in the model's constructor: `TaskBook(joint=...)`)."""
+    """The learner core both models inherit: the plugin host, the task book's counters (`book` is
+    made in the model's constructor: `TaskBook(joint=...)`), the task and update hooks and the one
+    `update()`. A model implements `backward(source)`; it may override `learning_rate`,
+    `after_optimizer_step` (an EMA) and `finish_update`."""
 
     book: TaskBook
+    optimizer: torch.optim.Optimizer
+
+    # ---------------------------------------------------------------- hooks (a method may override)
+    def on_begin_task(self, i: int, data: OfflineDataset) -> None:
+        """Task `i` starts (not when it is re-attached after a resume): the plugins' hook."""
+        self.run_plugins("on_begin_task", i, data)
+
+    def on_resume_task(self, i: int, data: OfflineDataset) -> None:
+        """Task `i`'s data is handed back after `load_state_dict`: the plugins' hook."""
+        self.run_plugins("on_resume_task", i, data)
+
+    def on_end_task(self, i: int, data: OfflineDataset) -> None:
+        """Task `i` ends, with its data, before it is released: the plugins' hook."""
+        self.run_plugins("on_end_task", i, data)
+
+    def before_update(self) -> None:
+        """The start of every update, before the batch is drawn (PackNet prunes here)."""
+        self.run_plugins("before_update")
+
+    def after_backward(self, step: Any) -> dict[str, float]:
+        """Between backward and the optimizer step, with what `backward` returned for the step:
+        may change `.grad` (A-GEM projects, PackNet masks); returns extra logs."""
+        return self.plugin_after_backward()
+
+    def after_step(self) -> dict[str, float] | None:
+        """Right after the optimizer step (a generative replay trains its generator here)."""
+        return self.plugin_after_step()
+
+    # ---------------------------------------------------------------------------- the update
+    def update(self) -> dict[str, float]:
+        """One optimizer step, in the one order every model and plugin sees:
+
+            before_update()                   # plugins, PackNet's pruning
+            source = plugin_batch_source()    # rehearsal: the whole batch from an earlier task
+            zero_grad; logs, step = backward(source)   # the model: batch, loss + penalty, backward
+            after_backward(step)              # A-GEM's projection, PackNet's masks
+            learning rate; optimizer.step(); after_step()
+            book.step(); after_optimizer_step()        # the counters, then the EMA
+        """
+        self.book.check_ready()
+        self.before_update()
+        source = self.plugin_batch_source()
+        self.optimizer.zero_grad(set_to_none=True)
+        logs, step = self.backward(source)
+        extra = dict(self.after_backward(step))
+        lr = self.learning_rate()
+        if lr is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+        self.optimizer.step()
+        extra.update(self.after_step() or {})
+        self.book.step()
+        self.after_optimizer_step()
+        logs.update({k: float(v) for k, v in extra.items()})
+        return self.finish_update(step, logs)
+
+    def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], Any]:
+        """Draw this step's batch (from `source` when a plugin names one, else the task in
+        progress), add the plugins' penalty to the loss and backpropagate; returns the step's logs
+        and what `after_backward` and `finish_update` get (the BC batch, the planner's windows)."""
+        raise NotImplementedError(f"{type(self).__name__} implements no backward()")
+
+    def learning_rate(self) -> float | None:
+        """This step's learning rate (None: leave the optimizer's as it is)."""
+        return None
+
+    def after_optimizer_step(self) -> None:
+        """After the step counters advance (the planner's EMA)."""
+
+    def finish_update(self, step: Any, logs: dict[str, float]) -> dict[str, float]:
+        """The step's logs, after anything the model trains beside its network (DD's inverse dynamics)."""
+        return logs
 
     @property
     def task(self) -> int:

@@ -1,8 +1,10 @@
-"""Experience rehearsal shared by CoD, IL-rehearsal and A-GEM: one buffer, one schedule, one budget.
+"""Experience rehearsal shared by CoD, IL-rehearsal and A-GEM: one buffer, one schedule, one budget,
+and one plugin (`RehearsalPlugin`) that both models of the learner core run.
 
 After task i, a fraction xi of task i's episodes is kept (memory really bounded: only those
 rows are copied). While training task j > 0, every upsilon-th gradient step draws its batch
 from the buffer of one previous task, chosen uniformly, carrying that task's condition.
+`cod` is the diffusion planner with this plugin, `il-rehearsal` the BC policy with it.
 
 `MEMORY_FRACTION` (the paper's xi = 10% of each task's episodes) is the one default memory
 budget of every method that keeps old data, so that methods are compared at equal memory;
@@ -16,7 +18,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from corl_bench.config import doc_field
 from corl_bench.data.dataset import EPISODE_KEYS, OfflineDataset
+from corl_bench.learner import Plugin
 
 if TYPE_CHECKING:
     from corl_bench.algorithms import Algorithm
@@ -142,3 +146,53 @@ class RehearsalSchedule:
         if not prev:
             raise ValueError(f"no rehearsal buffer before task {task_index}")
         return int(prev[rng.integers(len(prev))])
+
+
+@dataclass(frozen=True)
+class RehearsalConfig:
+    """The rehearsal plugin's settings (the paper's defaults: upsilon 2, xi 10%, random episodes)."""
+
+    rehearsal_every: int = doc_field(2, "upsilon: every upsilon-th step of a task after the first rehearses.")
+    rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each finished task's episodes kept "
+                                                           "(the shared memory budget).")
+    rehearsal_where: str = doc_field("random", "Which episodes are kept: random, head or tail of the list.")
+
+
+class RehearsalPlugin(Plugin):
+    """The Continual Diffuser's experience rehearsal, on any learner of the core: after each task
+    the buffer keeps a fraction xi of its episodes; every upsilon-th step of a later task draws
+    its whole batch from the kept episodes of one earlier task, chosen uniformly
+    (`batch_source`), with that task's condition and normalizer."""
+
+    name = "rehearsal"
+    former_names = ("il-rehearsal",)   # the key of its state in checkpoints written before it was shared
+    Config = RehearsalConfig
+    replays = True
+
+    def __init__(self, learner: Any) -> None:
+        super().__init__(learner)
+        c = self.config
+        self.buffer = RehearsalBuffer(c.rehearsal_fraction, c.rehearsal_where, seed=learner.seed)
+        self.schedule = RehearsalSchedule(c.rehearsal_every)
+        self.last_task = -1   # the task this step rehearses, -1 when it does not
+
+    @property
+    def kept_data_fraction(self) -> float:
+        return float(self.config.rehearsal_fraction)
+
+    def batch_source(self) -> tuple[int, OfflineDataset] | None:
+        learner = self.learner
+        self.last_task = -1
+        if not self.schedule.is_rehearsal_step(learner.step_in_task, learner.task, self.buffer):
+            return None
+        self.last_task = self.schedule.choose_task(learner.task, self.buffer, learner.np_rng)
+        return self.last_task, self.buffer[self.last_task]
+
+    def on_end_task(self, i: int, data: OfflineDataset) -> None:
+        self.buffer.add(i, data)
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"buffer": self.buffer.state_dict()}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.buffer.load_state_dict(state["buffer"])

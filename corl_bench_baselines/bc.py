@@ -5,21 +5,24 @@ Replay Method for Continual Learning in Decision Making", CoLLAs 2024): a determ
 trained with MSE on the dataset's actions, the task one-hot appended to the observation.
 Reference implementation: github.com/WilliamYue37/t-DGR (PyTorch).
 
-`BCLearner` owns the only training loop of the baselines. One `update()` is:
+`BCLearner` is the BC model on the learner core (`corl_bench.learner.LearnerCore`), whose one
+`update()` orders every step; this model supplies the batch and the loss (`backward`):
 
     before_update()                         # e.g. PackNet prunes when the retrain phase starts
-    batch = compose_batch()                 # current-task rows + replay_batches(replay_rows())
+    source = plugin_batch_source()          # rehearsal: the whole batch from an earlier task
+    batch = compose_batch(source)           # else current-task rows + replay_batches(replay_rows())
     loss = MSE(policy(batch)) + penalty()   # L2 / EWC / MAS / VCL add their term here
     loss.backward(); after_backward()       # A-GEM projects, PackNet masks gradients
     optimizer.step(); after_step()          # PackNet restores frozen weights bit for bit
 
 A method is a subclass that overrides a few of these hooks, plus `on_begin_task` /
 `on_end_task` (anchors, importances, memories, pruning) and `extra_state` / `load_extra_state`
-for what it adds to the checkpoint. Replay methods (IL-rehearsal here; DGR, t-DGR and CRIL in
-`generative.py`) override `replay_rows()` (how many rows of this step's batch are replayed) and
-`replay_batches(n)` (those rows, as `Batch`es in normalized units, each row carrying its own task
-index so it gets its own condition); `predict_normalized` and `frozen_copy` let a replay method
-label generated states with the previous learner.
+for what it adds to the checkpoint. IL-rehearsal is this model with the core's rehearsal plugin
+(`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the step's batch source.
+Generative replays (DGR, t-DGR and CRIL in `generative.py`) override `replay_rows()` (how many rows
+of this step's batch are replayed) and `replay_batches(n)` (those rows, as `Batch`es in normalized
+units, each row carrying its own task index so it gets its own condition); `predict_normalized`
+and `frozen_copy` let a replay method label generated states with the previous learner.
 
 Units: observations are normalized with the per-task Gaussian normalizer of the row's task
 (`TaskNormalizers`), the task's condition vector (`StreamInfo.conditions`) is appended, and the
@@ -57,6 +60,7 @@ from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
 from corl_bench.learner import LearnerCore, Plugin, PluginHost, TaskBook, TaskIO, derive_seeds
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
+from corl_bench.rehearsal import RehearsalPlugin
 
 __all__ = ["ACTIVATIONS", "MLP", "init_linear_", "make_linear", "BCConfig", "BCLearner", "BCPlugin", "Batch",
            "Finetune", "Multitask"]
@@ -111,7 +115,8 @@ class Batch:
 class BCPlugin(Plugin):
     """A plugin written with the BC learner's config (`Config` extends `BCConfig`; only the fields
     beyond it are the plugin's own). Replay methods also implement `replay_rows` /
-    `replay_batches`, the BC learner's batch hooks; other hooks are the core's (`Plugin`)."""
+    `replay_batches`, and PackNet `forward_eval`, the BC learner's own hooks; other hooks are the
+    core's (`Plugin`)."""
 
     Config: ClassVar[type] = BCConfig
     config_base: ClassVar[type] = BCConfig
@@ -121,6 +126,11 @@ class BCPlugin(Plugin):
 
     def replay_batches(self, n: int) -> list[Batch]:
         raise NotImplementedError(f"{type(self).__name__} replays nothing")
+
+    def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor | None:
+        """The policy's output for acting, when this method changes it (PackNet's per-task weight
+        views); None: the plain forward pass."""
+        return None
 
 
 # ---------------------------------------------------------------------------------------- learner
@@ -146,8 +156,11 @@ class BCLearner(LearnerCore, Algorithm):
         self.book = TaskBook(joint=self.trains_jointly)
         self.last_batch: Batch | None = None
         self.init_plugins()
-        #: the one plugin that chooses replayed rows, if any (`compose` allows at most one)
-        self.replayer = next((p for p in self.plugin_objects if p.replays), None)
+        #: the one plugin that mixes replayed rows into the batch (a generative replay), if any
+        #: (`compose` allows at most one replay method)
+        self.replayer = next((p for p in self.plugin_objects if p.replays and isinstance(p, BCPlugin)), None)
+        #: the plugin that names whole batches of kept data (rehearsal), if any
+        self.rehearser = next((p for p in self.plugin_objects if isinstance(p, RehearsalPlugin)), None)
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:
@@ -180,24 +193,8 @@ class BCLearner(LearnerCore, Algorithm):
         return {p: cls.Config(**{k: v for k, v in kw.items() if k in names})
                 for p, kw in cls.preset_overrides().items()}
 
-    # --------------------------------------------------------------------- task hooks
-    def on_begin_task(self, i: int, data: OfflineDataset) -> None:
-        """Called when task `i` starts (not when it is re-attached after a resume)."""
-        self.run_plugins("on_begin_task", i, data)
-
-    def on_end_task(self, i: int, data: OfflineDataset) -> None:
-        """Called when task `i` ends, with its data, before the data is released."""
-        self.run_plugins("on_end_task", i, data)
-
-    def on_resume_task(self, i: int, data: OfflineDataset) -> None:
-        """Called when task `i`'s data is handed back after `load_state_dict`."""
-        self.run_plugins("on_resume_task", i, data)
-
     # ------------------------------------------------------------------- update hooks
-    def before_update(self) -> None:
-        """Called at the start of every update, before the batch is drawn."""
-        self.run_plugins("before_update")
-
+    # (the task hooks, before_update, after_backward and after_step are the core's: LearnerCore)
     def replay_rows(self) -> int:
         """How many of this step's `batch_size` rows come from `replay_batches` (default none)."""
         return 0 if self.replayer is None else self.replayer.replay_rows()
@@ -212,21 +209,17 @@ class BCLearner(LearnerCore, Algorithm):
         """A term added to the BC loss (regularizers, VCL's KL); None for none."""
         return self.plugin_penalty()
 
-    def after_backward(self, batch: Batch) -> dict[str, float]:
-        """Adjust `.grad` of the parameters before the optimizer step; returns extra logs."""
-        return self.plugin_after_backward()
-
-    def after_step(self) -> dict[str, float] | None:
-        """Called right after the optimizer step; returns extra logs (a generative replay's
-        generator step, for one)."""
-        return self.plugin_after_step()
-
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output during training (VCL samples weights here)."""
         return self.policy(x)
 
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        """The policy's output for acting (VCL: posterior mean; PackNet: the row's task mask)."""
+        """The policy's output for acting (VCL: posterior mean; the PackNet plugin: the row's task
+        view of the weights)."""
+        for p in self.plugin_objects:
+            out = p.forward_eval(x, task) if isinstance(p, BCPlugin) else None
+            if out is not None:
+                return out
         return self.policy(x)
 
     def extra_state(self) -> dict[str, Any]:
@@ -298,8 +291,14 @@ class BCLearner(LearnerCore, Algorithm):
         s = self.data[self.task].sample_transitions(n, self.np_rng)
         return self.make_batch(s["observations"], s["actions"], self.task)
 
-    def compose_batch(self) -> Batch:
+    def compose_batch(self, source: tuple[int, OfflineDataset] | None = None) -> Batch:
+        """This step's batch: all of it from `source` (task, data) when the rehearsal plugin names
+        one, else current-task rows plus the replay method's rows."""
         b = self.config.batch_size
+        if source is not None:
+            task, data = source
+            s = data.sample_transitions(b, self.np_rng)
+            return self.make_batch(s["observations"], s["actions"], task)
         n_rep = int(min(max(self.replay_rows(), 0), b))
         parts = []
         if n_rep < b:
@@ -328,26 +327,21 @@ class BCLearner(LearnerCore, Algorithm):
         self.io.fit(i, self.task_normalizer(data))
         self.on_begin_task(i, data)
 
-    def update(self) -> dict[str, float]:
-        self.book.check_ready()
-        self.before_update()
-        batch = self.compose_batch()
+    def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], Batch]:
+        """The BC loss (plus the penalty) on this step's batch, backpropagated."""
+        batch = self.compose_batch(source)
         self.last_batch = batch
-        self.optimizer.zero_grad(set_to_none=True)
         pred = self.forward_train(self.policy_input(batch.obs, batch.task), batch.task)
         bc = self.bc_loss(pred, batch)
         pen = self.penalty(batch, pred)
         loss = bc if pen is None else bc + pen
         loss.backward()
-        logs = dict(self.after_backward(batch))
-        self.optimizer.step()
-        step_logs = self.after_step() or {}
-        self.book.step()
         out = {"loss": float(loss.detach()), "bc_loss": float(bc.detach())}
         if pen is not None:
             out["penalty"] = float(pen.detach())
-        out.update({k: float(v) for k, v in {**logs, **step_logs}.items()})
-        return out
+        if self.rehearser is not None:   # which earlier task the batch came from, -1 for none
+            out["rehearsal_task"] = float(source[0] if source is not None else -1)
+        return out, batch
 
     def end_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
         self.on_end_task(i, data)

@@ -82,11 +82,11 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.nn.diffusion import GaussianDiffusion
+from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.unet import SinusoidalPosEmb, TemporalUnet
 
 from .bc import MLP, Batch, BCConfig, BCLearner, BCPlugin
@@ -126,7 +126,7 @@ class StateGenerator:
             torch.manual_seed(init_seed)
             net = TemporalUnet(state_dim, cond_dim + time_embed_dim, dim, tuple(dim_mults))
         self.net = net.to(self.device)
-        self.ema = AveragedModel(self.net, multi_avg_fn=get_ema_multi_avg_fn(ema_decay))
+        self.ema = WarmupEMA(self.net, ema_decay, copy_below=ema_start + 1)  # steps 1..ema_start copy
         self.diffusion = GaussianDiffusion(self.net, 0, state_dim, diffusion_steps).to(self.device)
         self.ema_diffusion = GaussianDiffusion(self.ema.module, 0, state_dim, diffusion_steps).to(self.device)
         self.time_emb = SinusoidalPosEmb(time_embed_dim) if time_embed_dim else None
@@ -150,12 +150,7 @@ class StateGenerator:
 
     def after_step(self) -> None:
         self.steps += 1
-        if self.steps <= self.ema_start:
-            with torch.no_grad():
-                for pe, p in zip(self.ema.module.parameters(), self.net.parameters(), strict=True):
-                    pe.copy_(p)
-        else:
-            self.ema.update_parameters(self.net)
+        self.ema.step(self.steps)
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator, *, sampler: str = "ddim", steps: int = 10,
@@ -170,7 +165,7 @@ class StateGenerator:
 
     def state_dict(self) -> dict[str, Any]:
         return {"net": {k: v.detach().clone() for k, v in self.net.state_dict().items()},
-                "ema": {k: v.detach().clone() for k, v in self.ema.state_dict().items()},
+                "ema": self.ema.state_dict(),
                 "steps": self.steps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:

@@ -16,6 +16,12 @@ after every optimizer step; Adam's moments are reset when a task begins and afte
 and earlier ones (later tasks' weights are zeroed), one forward pass per task present in the
 batch.
 
+PackNet is a plugin of the BC learner (`PackNetPlugin`): the masks work through the core's hooks
+(`before_update` prunes, `after_backward` masks gradients, `after_step` restores frozen entries)
+and the BC learner's `forward_eval` hook (each row's task view at `act`), so it composes with the
+other plugins (`packnet+ewc`, `packnet+agem`). It fits the BC policy only: the planner's act path
+samples a diffusion chain, which no per-row weight view reaches.
+
 Deliberate deviations from Continual World: a BC learner instead of SAC; the retrain phase is
 the last `retrain_fraction` of the task's own step budget (CW retrains 100k extra steps); one
 shared output head (the task condition is in the input), pruned like every other matrix.
@@ -32,7 +38,7 @@ from torch.func import functional_call
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 
-from .bc import Batch, BCConfig, BCLearner
+from .bc import BCConfig, BCLearner, BCPlugin
 
 
 @dataclass(frozen=True)
@@ -46,16 +52,20 @@ class PackNetConfig(BCConfig):
             raise ValueError(f"retrain_fraction must be in [0, 1), got {self.retrain_fraction}")
 
 
-class PackNet(BCLearner):
-    """Iterative magnitude pruning with per-task weight masks."""
+class PackNetPlugin(BCPlugin):
+    """Iterative magnitude pruning with per-task weight masks, on the BC policy."""
 
+    name = "packnet"
     Config = PackNetConfig
+    models = ("bc",)
+    models_why = "its per-task weight views act in the BC policy's forward pass (forward_eval)"
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, learner: BCLearner) -> None:
+        super().__init__(learner)
+        self.policy = learner.network
         params = dict(self.policy.named_parameters())
         self.prunable = [n for n, p in params.items() if p.ndim == 2]
-        self.owner = {n: torch.full(params[n].shape, -1, dtype=torch.int16, device=self.torch_device)
+        self.owner = {n: torch.full(params[n].shape, -1, dtype=torch.int16, device=learner.torch_device)
                       for n in self.prunable}
         self.pruned = False
         self._masks: dict[str, torch.Tensor | bool] = {}
@@ -67,18 +77,18 @@ class PackNet(BCLearner):
 
     # ----------------------------------------------------------------- masks
     def _refresh_masks(self) -> None:
-        """Which entries task `self.task` may change, and the values every other entry must keep."""
-        t = self.task
+        """Which entries the task being trained may change, and the values every other entry must keep."""
+        t = self.learner.task
         self._masks = {n: (self.owner[n] == t) if n in self.prunable else (t == 0)
                        for n, _ in self.policy.named_parameters()}
         self._snapshot = {n: p.detach().clone() for n, p in self.policy.named_parameters()}
 
     def _reset_optimizer_moments(self) -> None:
-        self.optimizer.state.clear()
+        self.learner.optimizer.state.clear()
 
     def prune(self) -> None:
         """Keep the largest 1/(N - t) of task t's weights in each matrix; free and zero the rest."""
-        t, n_tasks = self.task, self.info.num_tasks
+        t, n_tasks = self.learner.task, self.learner.info.num_tasks
         keep_fraction = 1.0 / (n_tasks - t)
         params = dict(self.policy.named_parameters())
         with torch.no_grad():
@@ -124,10 +134,11 @@ class PackNet(BCLearner):
         self._refresh_masks()
 
     def before_update(self) -> None:
-        if not self.pruned and self.task < self.info.num_tasks - 1 and self.step_in_task >= self.prune_step:
+        learner = self.learner
+        if not self.pruned and learner.task < learner.info.num_tasks - 1 and learner.step_in_task >= self.prune_step:
             self.prune()
 
-    def after_backward(self, batch: Batch) -> dict[str, float]:
+    def after_backward(self) -> dict[str, float]:
         for n, p in self.policy.named_parameters():
             m = self._masks[n]
             if m is False:
@@ -146,12 +157,12 @@ class PackNet(BCLearner):
                 p.copy_(torch.where(m, p, self._snapshot[n]))
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
-        if not self.pruned and i < self.info.num_tasks - 1:
+        if not self.pruned and i < self.learner.info.num_tasks - 1:
             self.prune()   # retrain_fraction 0 or a shorter run than steps_per_task: prune, no retrain
 
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         buffers = dict(self.policy.named_buffers())
-        out = torch.empty(x.shape[0], self.info.act_dim, dtype=x.dtype, device=x.device)
+        out = torch.empty(x.shape[0], self.learner.info.act_dim, dtype=x.dtype, device=x.device)
         for t in torch.unique(task).tolist():
             rows = task == t
             out[rows] = functional_call(self.policy, (self.task_view(int(t)), buffers), (x[rows],))
@@ -162,8 +173,16 @@ class PackNet(BCLearner):
         return {"owner": {n: o.clone() for n, o in self.owner.items()}, "pruned": self.pruned}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
-        self.owner = {n: torch.as_tensor(o, device=self.torch_device).clone().to(torch.int16)
+        self.owner = {n: torch.as_tensor(o, device=self.learner.torch_device).clone().to(torch.int16)
                       for n, o in state["owner"].items()}
         self.pruned = bool(state["pruned"])
-        if self.task >= 0:
+        if self.learner.task >= 0:
             self._refresh_masks()   # frozen entries equal their snapshot, so the current values are it
+
+
+class PackNet(BCLearner):
+    """BC with PackNet's per-task weight masks."""
+
+    Config = PackNetConfig
+    plugins = (PackNetPlugin,)
+    composable = True

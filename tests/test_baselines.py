@@ -237,16 +237,17 @@ def test_no_penalty_on_first_task():
 def test_packnet_freezes_previous_tasks_weights_and_actions():
     info = make_info(num_tasks=3)
     algo = tiny(PackNet, info, steps_per_task=40, retrain_fraction=0.25, batch_size=32)
+    pk = algo.plugin("packnet")
     d0, d1 = make_task_data(0), make_task_data(1)
     logs = run_task(algo, 0, d0)
     assert [log["retraining"] for log in logs] == [0.0] * 30 + [1.0] * 10
     params = dict(algo.policy.named_parameters())
-    for n in algo.prunable:
-        share = float((algo.owner[n] == 0).float().mean())
+    for n in pk.prunable:
+        share = float((pk.owner[n] == 0).float().mean())
         assert share == pytest.approx(1 / 3, abs=0.02)
-        assert torch.all(params[n][algo.owner[n] == -1] == 0)     # freed weights were zeroed
+        assert torch.all(params[n][pk.owner[n] == -1] == 0)     # freed weights were zeroed
     before = {n: p.detach().clone() for n, p in params.items()}
-    owner0 = {n: (algo.owner[n] == 0).clone() for n in algo.prunable}
+    owner0 = {n: (pk.owner[n] == 0).clone() for n in pk.prunable}
     probe = d0.observations[:20]
     act0 = algo.act(probe, np.zeros(20, int))
     step = algo.optimizer.step
@@ -254,7 +255,7 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
 
     def checked_step(*args, **kwargs):   # gradients never reach task 0's weights or the biases
         for n, p in algo.policy.named_parameters():
-            if n in algo.prunable:
+            if n in pk.prunable:
                 masked.append(bool(torch.all(p.grad[owner0[n]] == 0)))
             else:
                 masked.append(p.grad is None or bool(torch.all(p.grad == 0)))
@@ -266,15 +267,15 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
     assert logs[-1]["retraining"] == 1.0
     changed = False
     for n, p in algo.policy.named_parameters():
-        if n in algo.prunable:
+        if n in pk.prunable:
             assert torch.equal(p.detach()[owner0[n]], before[n][owner0[n]]), n
             changed |= not torch.equal(p.detach()[~owner0[n]], before[n][~owner0[n]])
         else:
             assert torch.equal(p.detach(), before[n]), n                # biases frozen after task 0
     assert changed, "task 1 trained nothing"
     np.testing.assert_array_equal(algo.act(probe, np.zeros(20, int)), act0)
-    for n in algo.prunable:
-        assert float((algo.owner[n] == 1).float().mean()) == pytest.approx(1 / 3, abs=0.02)
+    for n in pk.prunable:
+        assert float((pk.owner[n] == 1).float().mean()) == pytest.approx(1 / 3, abs=0.02)
     # rows of different tasks in one call get their own task's network; a batch of another size may
     # round differently (vectorized float sums, e.g. AVX-512 on Intel), so these compare within 1e-6
     mixed_obs = np.concatenate([probe[:5], d1.observations[:5]])
@@ -288,11 +289,12 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
 def test_packnet_last_task_keeps_everything():
     info = make_info(num_tasks=2)
     algo = tiny(PackNet, info, steps_per_task=10, retrain_fraction=0.5)
+    pk = algo.plugin("packnet")
     run_task(algo, 0, make_task_data(0))
     logs = run_task(algo, 1, make_task_data(1))
     assert all(log["retraining"] == 0.0 for log in logs)
-    for n in algo.prunable:
-        assert torch.all(algo.owner[n] >= 0)
+    for n in pk.prunable:
+        assert torch.all(pk.owner[n] >= 0)
 
 
 # ---------------------------------------------------------------------------------------- A-GEM
@@ -361,7 +363,7 @@ def test_every_method_that_keeps_old_data_shares_one_memory_budget():
     reh = tiny(ILRehearsal, info, rehearsal_fraction=0.25)
     reh.begin_task(0, None, d)
     reh.end_task(0, None, d)
-    assert reh.plugin("il-rehearsal").buffer.num_transitions == agem.plugin("agem").memory.num_transitions
+    assert reh.plugin("rehearsal").buffer.num_transitions == agem.plugin("agem").memory.num_transitions
 
 
 # ------------------------------------------------------------------------------------------ VCL
@@ -427,13 +429,13 @@ def test_il_rehearsal_draws_scheduled_batches_from_previous_tasks_only():
                 k = int(log["rehearsal_task"])
                 assert 0 <= k < i and tasks == {k}
                 assert set(marker) == {k}                       # rows really are task k's data
-                buf = algo.plugin("il-rehearsal").buffer[k].observations
+                buf = algo.plugin("rehearsal").buffer[k].observations
                 dist = np.abs(raw[:, None, :] - buf[None, :, :]).max(-1).min(1)
                 assert dist.max() < 1e-4                        # ... and from its buffer
             else:
                 assert log["rehearsal_task"] == -1.0 and tasks == {i} and set(marker) == {i}
         algo.end_task(i, None, data[i])
-        assert algo.plugin("il-rehearsal").buffer[i].num_episodes == 3                 # ceil(0.34 * 6) episodes kept
+        assert algo.plugin("rehearsal").buffer[i].num_episodes == 3                 # ceil(0.34 * 6) episodes kept
     # both previous tasks get rehearsed during task 2
     algo2 = tiny(ILRehearsal, info, steps_per_task=40, rehearsal_every=2, batch_size=4)
     for i in range(2):
@@ -584,14 +586,16 @@ def test_plugins_compose_and_finetune_plus_a_method_is_that_method(tmp_path):
 
 
 @pytest.mark.parametrize("name, reason", [
-    ("cod+il-rehearsal", "il-rehearsal does not fit the diffusion learner: it replays transitions"),
+    ("cod+il-rehearsal", "il-rehearsal does not fit the diffusion learner: the planner runs the rehearsal plugin"),
+    ("cod-norehearsal+il-rehearsal", "il-rehearsal does not fit the diffusion learner: the planner runs the"),
+    ("cod+packnet", "packnet does not fit the diffusion learner: its per-task weight views"),
     ("cod-multitask+ewc", "cod-multitask trains on every task at once"),
     ("mtdiff+ewc", "mtdiff trains on every task at once"),
     ("dd-norehearsal+agem", "dd-norehearsal changes the learner itself"),
     ("cod+finetune", "cod and finetune are two learners"),
     ("cod-lora+ewc", "cod-lora freezes the shared weights"),
     ("cod+cod-norehearsal", "cod and cod-norehearsal are two learners"),
-    ("packnet+agem", "packnet changes the learner itself"),
+    ("vcl+agem", "vcl changes the learner itself"),
     ("multitask+ewc", "multitask trains on every task at once"),
     ("l2+ewc", "l2 and ewc both have the setting 'reg_lambda'"),
     ("ewc+ewc", "ewc is named twice"),
@@ -615,17 +619,35 @@ def test_an_unknown_part_suggests_names():
         get_algorithm("ewc+agen")
 
 
-def test_a_checkpoint_from_before_plugins_still_loads():
-    """Checkpoints of ewc/agem/il-rehearsal written before the plugins held the method's state flat
-    in `extra`; they load into the plugin."""
+@pytest.mark.parametrize("layout", ["flat", "il-rehearsal key"])
+def test_a_checkpoint_from_before_plugins_still_loads(layout):
+    """Checkpoints of ewc/agem/il-rehearsal/packnet written before the plugins held the method's
+    state flat in `extra`, and il-rehearsal's written before its plugin was the shared rehearsal
+    one kept it under "il-rehearsal"; both load into the plugin."""
     info = make_info(num_tasks=2)
     a = tiny(ILRehearsal, info, steps_per_task=3)
     run_task(a, 0, make_task_data(0))
     state = a.state_dict()
-    state["extra"] = state["extra"]["plugins"]["il-rehearsal"]  # the old layout
+    own = state["extra"]["plugins"]["rehearsal"]
+    state["extra"] = own if layout == "flat" else {"plugins": {"il-rehearsal": own}}
     b = tiny(ILRehearsal, info, steps_per_task=3)
     b.load_state_dict(state)
-    assert b.plugin("il-rehearsal").buffer.num_transitions == a.plugin("il-rehearsal").buffer.num_transitions > 0
+    assert b.plugin("rehearsal").buffer.num_transitions == a.plugin("rehearsal").buffer.num_transitions > 0
+
+
+def test_a_packnet_checkpoint_from_before_its_plugin_resumes_bit_for_bit():
+    info = make_info(num_tasks=2)
+    a = tiny(PackNet, info, steps_per_task=8, retrain_fraction=0.5)
+    run_task(a, 0, make_task_data(0))
+    a.begin_task(1, None, make_task_data(1))
+    a.update()
+    state = a.state_dict()
+    state["extra"] = state["extra"]["plugins"]["packnet"]  # PackNet's masks, flat, as a learner of its own kept them
+    b = tiny(PackNet, info, steps_per_task=8, retrain_fraction=0.5)
+    b.begin_task(1, None, make_task_data(1))
+    b.load_state_dict(state)
+    assert all(torch.equal(b.plugin("packnet").owner[n], o) for n, o in a.plugin("packnet").owner.items())
+    assert [a.update() for _ in range(3)] == [b.update() for _ in range(3)]
 
 
 def test_task_io_checks_observations_and_clips_actions():

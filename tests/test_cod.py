@@ -269,9 +269,9 @@ def test_rehearsal_schedule_tasks_buffer_and_conditions():
     datas = [make_dataset(n_ep=8, seed=i, obs_shift=100.0 * (i + 1)) for i in range(3)]
     logs0 = _run_task(agent, 0, datas[0], 6)
     assert all(lg["rehearsal"] == 0 and lg["batch_task"] == 0 for lg in logs0)
-    buf = agent.buffer[0]  # xi of task 0's data: 2 of 8 episodes, a quarter of the transitions
+    buf = agent.rehearsal.buffer[0]  # xi of task 0's data: 2 of 8 episodes, a quarter of the transitions
     assert buf.num_episodes == 2 and buf.num_transitions == datas[0].num_transitions // 4
-    assert agent.buffer.tasks == [0]
+    assert agent.rehearsal.buffer.tasks == [0]
     logs1 = _run_task(agent, 1, datas[1], 12)
     assert [lg["rehearsal"] for lg in logs1] == [float((s + 1) % 3 == 0) for s in range(12)]
     assert [lg["batch_task"] for lg in logs1] == [0.0 if (s + 1) % 3 == 0 else 1.0 for s in range(12)]
@@ -286,7 +286,7 @@ def test_rehearsal_schedule_tasks_buffer_and_conditions():
         assert torch.allclose(cond, torch.from_numpy(info.conditions[k]).expand_as(cond))
         # normalized with that task's own normalizer (means differ by 100 between tasks)
         assert x0[..., :OBS].abs().mean() < 3.0
-    assert agent.buffer.num_transitions == sum(d.num_transitions // 4 for d in datas)
+    assert agent.rehearsal.buffer.num_transitions == sum(d.num_transitions // 4 for d in datas)
 
 
 def test_no_rehearsal_variant_and_multitask_sample_every_task():
@@ -298,7 +298,7 @@ def test_no_rehearsal_variant_and_multitask_sample_every_task():
     for i in range(3):
         logs = _run_task(agent, i, datas[i], 4)
         assert all(lg["rehearsal"] == 0 and lg["batch_task"] == i for lg in logs)
-    assert agent.buffer.num_transitions == 0
+    assert agent.rehearsal is None and agent.kept_data_fraction == 0.0
 
     mt = get_algorithm("cod-multitask").make_config("smoke")
     agent = CoD(info, dataclasses.replace(mt, batch_size=60, horizon=8), seed=0)
@@ -638,7 +638,8 @@ def test_cod_plus_ewc_consolidates_penalizes_and_resumes_exactly(tmp_path):
     info = make_info(3)
     datas = [make_dataset(seed=i) for i in range(3)]
     a = _composed("cod+ewc", info, reg_lambda=50.0, importance_samples=16, importance_chunk=8)
-    assert [p.name for p in a.plugin_objects] == ["ewc"] and a.kept_data_fraction == a.config.rehearsal_fraction
+    assert [p.name for p in a.plugin_objects] == ["ewc", "rehearsal"]
+    assert a.kept_data_fraction == a.config.rehearsal_fraction
     assert all("penalty" not in lg for lg in _run_task(a, 0, datas[0], 4))
     ewc = a.plugin("ewc")
     assert ewc.consolidated == 1 and sum(float(v.sum()) for v in ewc.importance.values()) > 0
@@ -661,11 +662,11 @@ def test_cod_fisher_is_the_mean_squared_per_window_gradient_of_the_denoising_los
     for kind in ("fisher", "mas"):
         agent = CoD(info, tiny(), seed=2)
         agent.begin_task(0, None, data)
-        state = agent.rng.bit_generator.state, agent.train_gen.get_state()
+        state = agent.np_rng.bit_generator.state, agent.train_gen.get_state()
         got = agent.importance(kind, 0, data, 6, 4)
-        agent.rng.bit_generator.state, _ = state
+        agent.np_rng.bit_generator.state, _ = state
         agent.train_gen.set_state(state[1])
-        x0, cond, t, noise, _ = agent._loss_rows([(0, data.sample_sequences(6, 8, agent.rng))])
+        x0, cond, t, noise, _ = agent._loss_rows([(0, data.sample_sequences(6, 8, agent.np_rng))])
         want = {n: torch.zeros_like(p) for n, p in agent.net.named_parameters()}
         for k in range(6):
             one = torch.ones(1)
@@ -698,14 +699,18 @@ def test_cod_plus_agem_projects_against_the_memory_and_keeps_both_memories():
     assert x0.shape == (6, 8, OBS + ACT) and set(rows.tolist()) == {0}   # windows of task 0, from the memory
 
 
-def test_a_planner_without_plugins_keeps_its_checkpoint_format():
-    agent = CoD(make_info(2), tiny(), seed=0)
-    assert "plugins" not in agent.state_dict() and agent.plugin_objects == []
+def test_the_rehearsal_buffer_is_the_plugins_state_and_a_planner_without_plugins_has_none():
+    state = CoD(make_info(2), tiny(), seed=0).state_dict()
+    assert "buffer" not in state and list(state["plugins"]) == ["rehearsal"]
+    bare = CoD(make_info(2), tiny(rehearsal=False), seed=0)
+    assert "plugins" not in bare.state_dict() and bare.plugin_objects == [] and bare.rehearsal is None
 
 
-def test_a_format_1_checkpoint_still_loads():
-    """Checkpoints written before the task book (format 1: task, task_open, global_step) resume
-    into the same training as the current format."""
+@pytest.mark.parametrize("fmt", [1, 2])
+def test_older_checkpoint_formats_still_load(fmt):
+    """Checkpoints written before the task book (format 1: task, task_open, global_step) and
+    before the rehearsal plugin (formats 1 and 2: the buffer at the top level) resume into the
+    same training as the current format."""
     info = make_info(2)
     datas = [make_dataset(seed=i) for i in range(2)]
     a = CoD(info, tiny(), seed=1)
@@ -713,11 +718,15 @@ def test_a_format_1_checkpoint_still_loads():
     a.begin_task(1, None, datas[1])
     a.update()
     state = a.state_dict()
-    old = {k: v for k, v in state.items() if k not in ("total_steps", "active_tasks")}
-    old.update(format=1, task_open=True, global_step=state["total_steps"])
+    old = {k: v for k, v in state.items() if k != "plugins"}
+    old.update(format=fmt, buffer=state["plugins"]["rehearsal"]["buffer"])
+    if fmt == 1:
+        old = {k: v for k, v in old.items() if k not in ("total_steps", "active_tasks")}
+        old.update(task_open=True, global_step=state["total_steps"])
     b, c = CoD(info, tiny(), seed=5), CoD(info, tiny(), seed=5)
     for agent, st in ((b, state), (c, old)):
         agent.begin_task(1, None, datas[1])
         agent.load_state_dict(st)
+    assert c.rehearsal.buffer.num_transitions == a.rehearsal.buffer.num_transitions > 0
     assert [b.update() for _ in range(2)] == [c.update() for _ in range(2)]
     assert (c.total_steps, c.book.active) == (b.total_steps, [1])

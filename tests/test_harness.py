@@ -679,7 +679,7 @@ def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root
     logs = [json.loads(line) for line in (d / "log.jsonl").read_text().splitlines()]
     second = [e for e in logs if e.get("event") == "update" and e.get("task") == 1]
     mark = {"l2": "penalty", "ewc": "penalty", "mas": "penalty", "agem": "agem_dot", "il-rehearsal": "rehearsal_task",
-            "dgr": "gen_loss", "tdgr": "gen_loss", "cril": "dyn_loss"}
+            "dgr": "gen_loss", "tdgr": "gen_loss", "cril": "dyn_loss", "packnet": "retraining"}
     assert second and all(mark[plugin] in e for e in second)
 
 

@@ -92,7 +92,7 @@ def test_dd_diffuses_states_only_conditioned_on_the_return_to_go():
     length = 12
     data = encoded(length=length)
     dd.begin_task(0, None, data)
-    full, cond, tasks = dd.training_batch(0, False)
+    full, cond, tasks = dd.training_batch(0, dd.data[0])
     x0 = dd.diffused(full)
     assert full.shape[-1] == OBS + ACT and torch.equal(x0, full[..., :OBS])
     assert x0.shape == (dd.config.batch_size, dd.config.horizon, OBS) and np.all(tasks == 0)
@@ -130,7 +130,7 @@ def test_dd_norehearsal_trains_tasks_in_turn_without_rehearsal():
         logs = [dd.update() for _ in range(4)]
         assert all(x["rehearsal"] == 0.0 and x["batch_task"] == i for x in logs)
         dd.end_task(i, None, data)
-        assert dd.buffer.num_transitions == 0
+        assert dd.rehearsal is None and dd.kept_data_fraction == 0.0
     obs = np.random.default_rng(0).normal(size=(4, OBS)).astype(np.float32)
     act = dd.act(obs, np.array([0, 1, 0, 1]))
     assert act.shape == (4, ACT) and np.all(np.abs(act) <= 1.0)
@@ -154,7 +154,7 @@ def test_mtdiff_prompts_are_segments_of_the_best_episodes_and_follow_each_row():
         rows = (episode * 12 + t).astype(int)                        # back to dataset rows
         assert np.allclose(obs[..., 2], data[i].observations[rows, 2], atol=1e-5)
     assert not np.allclose(mt.prompts[0], mt.prompts[1])
-    x0, cond, tasks = mt.training_batch(-1, False)
+    x0, cond, tasks = mt.training_batch(-1, None)
     assert set(tasks.tolist()) == {0, 1}
     for row in range(len(tasks)):
         p = cond[row, : mt.prompt_dim].numpy()
