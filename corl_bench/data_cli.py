@@ -9,6 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from corl_bench.cliutil import pipe_safe
 from corl_bench.data.cache import QUALITIES, dataset_path, datasets_dir, list_cached
 from corl_bench.data.format import DatasetError, read_dataset, read_metadata
 
@@ -365,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@pipe_safe
 def main(argv: list[str] | None = None) -> int:
     from corl_bench.fsutil import describe_os_error
 

@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from corl_bench.cliutil import pipe_safe
+
 DEFAULT_ALGOS = "cod,finetune,il-rehearsal,multitask"
 #: The quickstart's budget at the `cpu` preset: a third of the protocol's 3,000 steps per task, so the
 #: whole command (CoD included) ends in minutes on two cores. Other presets keep their own.
@@ -43,6 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+@pipe_safe
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
 

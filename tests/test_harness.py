@@ -683,6 +683,33 @@ def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root
     assert second and all(mark[plugin] in e for e in second)
 
 
+def test_a_progress_bar_written_to_a_log_file_is_plain_lines(monkeypatch):
+    import io
+
+    from corl_bench import cliutil
+
+    monkeypatch.setattr(cliutil, "LOG_INTERVAL_S", 0.0)
+    log = io.StringIO()   # not a terminal, as a background run's log file
+    bar = cliutil.progress_bar(5, desc="cod", unit="step", file=log)
+    for _ in range(5):
+        bar.update(1)
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) >= 2 and "5/5" in lines[-1] and lines[-1].startswith("cod")
+
+
+def test_a_listing_into_a_closed_pipe_ends_quietly():
+    """`corl-run --list | head`: the reader closes the pipe before the listing is written; the
+    command stops with the shell's SIGPIPE status and no traceback."""
+    from corl_bench.cliutil import SIGPIPE_STATUS
+
+    proc = subprocess.Popen([sys.executable, "-m", "corl_bench.harness.cli", "--list"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()   # before the child's first write: its imports take far longer than this
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == SIGPIPE_STATUS and err == ""
+
+
 def test_a_composed_algorithm_runs_and_a_bad_one_is_one_line(data_root, tmp_path):
     d = run(_cfg(data_root, tmp_path, algo="ewc+agem"), progress=False)
     r = results.read_run(d)

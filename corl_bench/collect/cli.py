@@ -13,6 +13,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+from corl_bench.cliutil import pipe_safe
 from corl_bench.collect.medium import CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
@@ -339,6 +340,7 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(RAY_MISSING)
 
 
+@pipe_safe
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

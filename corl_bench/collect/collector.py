@@ -142,9 +142,9 @@ class _Progress:
         self.done, self.successes, self.steps, self.t0 = done, successes, 0, time.time()
         self.show_success = suite == "metaworld"
         if enabled:
-            from tqdm.auto import tqdm
+            from corl_bench.cliutil import progress_bar
 
-            self.bar = tqdm(total=total, initial=done, unit="ep", desc=desc, dynamic_ncols=True, file=sys.stderr)
+            self.bar = progress_bar(total, initial=done, unit="ep", desc=desc)
 
     def episode(self, length: int, success: int) -> None:
         self.done += 1

@@ -117,10 +117,9 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
         def _on_training_start(self) -> None:
             self.bar = None
             if progress:
-                from tqdm.auto import tqdm
+                from corl_bench.cliutil import progress_bar
 
-                self.bar = tqdm(total=total, initial=self.model.num_timesteps, unit="step", desc="SAC",
-                                dynamic_ncols=True)
+                self.bar = progress_bar(total, initial=self.model.num_timesteps, unit="step", desc="SAC")
             self.t0 = time.time()
 
             self.last_saved = self.model.num_timesteps

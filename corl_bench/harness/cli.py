@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from corl_bench.cliutil import pipe_safe
 from corl_bench.config import describe
 
 if TYPE_CHECKING:
@@ -192,6 +193,7 @@ def _collect(missing: Sequence[MissingData], episodes: int, root: str | None, pr
         print(f"  {m.task}/{m.quality}: {path}")
 
 
+@pipe_safe
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from corl_bench.algorithms import get_algorithm, list_algorithms

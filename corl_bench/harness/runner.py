@@ -359,14 +359,14 @@ class Run:
 
     def train(self, progress: bool = True) -> Path:
         assert self.algo is not None
-        from tqdm.auto import tqdm
+        from corl_bench.cliutil import progress_bar
 
         algo = self.algo
         st = self.state
         total = self.n * self.steps_per_task
         t_start = time.perf_counter() - st["wall_time_s"]
-        bar = tqdm(total=total, initial=st["global_step"], disable=not progress, desc=f"{self.cfg.algo}",
-                   unit="step", dynamic_ncols=True, file=sys.stderr)
+        bar = progress_bar(total, initial=st["global_step"], disable=not progress, desc=f"{self.cfg.algo}",
+                           unit="step")
         last_eval = ""
         try:
             if st["phase"] == "start":

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench import metrics as M
+from corl_bench.cliutil import pipe_safe
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.results.aggregate import (
     Group,
@@ -272,6 +273,7 @@ def _docs(paths: Sequence[str], update: bool) -> int:
     return 1 if stale else 0
 
 
+@pipe_safe
 def main(argv: Sequence[str] | None = None) -> int:
     """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status."""
     parser = build_parser()

@@ -1,0 +1,70 @@
+"""What every command-line front end shares: a quiet end on a closed pipe, and progress bars
+that also read well in a log file.
+
+`corl-run --list | head` closes stdout before the listing ends; Python would then print a
+`BrokenPipeError` traceback (or "Exception ignored" at exit). `pipe_safe` wraps a `main(argv)`
+so that the command stops with exit status 141 (128 + SIGPIPE, what a shell reports for a
+program killed by SIGPIPE) and prints nothing more, as the Python documentation recommends.
+
+`progress_bar` is tqdm's bar on a terminal; written to a file or a pipe (a background run's
+log), tqdm's carriage returns would make one ever longer line, so there it prints one plain line
+at most every `LOG_INTERVAL_S` seconds instead.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from collections.abc import Callable
+from typing import IO, Any
+
+SIGPIPE_STATUS = 141
+#: Seconds between the lines of a progress bar written to a file or pipe.
+LOG_INTERVAL_S = 30.0
+
+
+def pipe_safe(main: Callable[..., int]) -> Callable[..., int]:
+    """`main` whose stdout may be closed by the reader (a pager, `head`) without a traceback."""
+
+    @functools.wraps(main)
+    def wrapper(*args: Any, **kwargs: Any) -> int:
+        try:
+            code = main(*args, **kwargs)
+            sys.stdout.flush()   # a pipe closed after the last write fails here, not at exit
+            return code
+        except BrokenPipeError:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())   # nothing left to flush at interpreter exit
+            return SIGPIPE_STATUS
+
+    return wrapper
+
+
+class _LineStream:
+    """A non-terminal stream for tqdm: each refresh becomes one line, without carriage returns."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        text = text.replace("\r", "").strip()
+        if text:
+            self.stream.write(text + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+def progress_bar(total: int, *, desc: str, unit: str, initial: int = 0, disable: bool = False,
+                 file: IO[str] | None = None) -> Any:
+    """A tqdm bar on `file` (stderr by default): live on a terminal, one line every
+    `LOG_INTERVAL_S` seconds elsewhere."""
+    from tqdm.auto import tqdm
+
+    stream = sys.stderr if file is None else file
+    if disable or (hasattr(stream, "isatty") and stream.isatty()):
+        return tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, file=stream,
+                    disable=disable)
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, ncols=100, file=_LineStream(stream),
+                mininterval=LOG_INTERVAL_S, maxinterval=LOG_INTERVAL_S * 4)
