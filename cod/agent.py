@@ -66,7 +66,7 @@ from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
-from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin
+from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin, check_rehearsal_settings
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
@@ -157,8 +157,7 @@ class CoDConfig:
             raise ValueError("batch_size, grad_accum and ema_every must be >= 1")
         if not 0 <= self.cond_dropout < 1:
             raise ValueError("cond_dropout must be in [0, 1)")
-        if self.rehearsal_where not in ("random", "head", "tail"):
-            raise ValueError(f"rehearsal_where must be random, head or tail, got {self.rehearsal_where!r}")
+        check_rehearsal_settings(self.rehearsal_every, self.rehearsal_fraction, self.rehearsal_where)
         if self.lora and self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
 

@@ -148,6 +148,16 @@ class RehearsalSchedule:
         return int(prev[rng.integers(len(prev))])
 
 
+def check_rehearsal_settings(every: int, fraction: float, where: str) -> None:
+    """Refuse rehearsal settings no buffer or schedule could use (every config that has them calls this)."""
+    if every < 1:
+        raise ValueError(f"rehearsal_every (upsilon) must be >= 1, got {every}")
+    if not 0 < fraction <= 1:
+        raise ValueError(f"rehearsal_fraction (xi) must be in (0, 1], got {fraction}")
+    if where not in ("random", "head", "tail"):
+        raise ValueError(f"rehearsal_where must be random, head or tail, got {where!r}")
+
+
 @dataclass(frozen=True)
 class RehearsalConfig:
     """The rehearsal plugin's settings (the paper's defaults: upsilon 2, xi 10%, random episodes)."""
@@ -156,6 +166,12 @@ class RehearsalConfig:
     rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each finished task's episodes kept "
                                                            "(the shared memory budget).")
     rehearsal_where: str = doc_field("random", "Which episodes are kept: random, head or tail of the list.")
+
+    def __post_init__(self) -> None:
+        check_rehearsal_settings(self.rehearsal_every, self.rehearsal_fraction, self.rehearsal_where)
+        later = getattr(super(), "__post_init__", None)   # a learner config this one is combined with
+        if later is not None:
+            later()
 
 
 class RehearsalPlugin(Plugin):

@@ -730,3 +730,17 @@ def test_older_checkpoint_formats_still_load(fmt):
     assert c.rehearsal.buffer.num_transitions == a.rehearsal.buffer.num_transitions > 0
     assert [b.update() for _ in range(2)] == [c.update() for _ in range(2)]
     assert (c.total_steps, c.book.active) == (b.total_steps, [1])
+
+
+@pytest.mark.parametrize("bad, match", [({"rehearsal_every": 0}, "upsilon"), ({"rehearsal_fraction": 0.0}, "xi"),
+                                        ({"rehearsal_fraction": 1.5}, "xi"),
+                                        ({"rehearsal_where": "mid"}, "head or tail")])
+def test_rehearsal_settings_are_checked_alike_on_both_models(bad, match):
+    """The planner's config and IL-rehearsal's refuse the same bad rehearsal settings, with one message."""
+    from corl_bench_baselines.rehearsal import ILRehearsalConfig
+
+    for config in (CoDConfig, ILRehearsalConfig):
+        with pytest.raises(ValueError, match=match):
+            config(**bad)
+    with pytest.raises(ValueError, match="batch_size"):   # the BC fields are still checked beside them
+        ILRehearsalConfig(batch_size=0)
