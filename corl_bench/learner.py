@@ -310,6 +310,22 @@ def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
     return f.name, f.type, new
 
 
+def _checked_by_every_part(base: type, plugins: list[type[Plugin]]) -> Any:
+    """The `__post_init__` of a composed config: the learner's own checks, then each plugin's
+    config built from its own fields (so `--set retrain_fraction=2` is refused in packnet+ewc as
+    in packnet)."""
+    learner_check = getattr(base.Config, "__post_init__", None)
+
+    def __post_init__(self: Any) -> None:
+        if learner_check is not None:
+            learner_check(self)
+        for p in plugins:
+            if p.Config is not None:
+                p.Config(**{f.name: getattr(self, f.name) for f in p.own_fields()})
+
+    return __post_init__
+
+
 def refusal(spec: AlgorithmSpec) -> str | None:
     """Why the registry entry `spec` cannot be a part of an `a+b` composition (None: it can)."""
     c = spec.load()
@@ -467,7 +483,8 @@ class PluginHost:
                 fields.append(_copy_field(f))
         title = "".join(part.title().replace("-", "") for part in name.split("+"))
         config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(base.Config,), frozen=True,
-                                            namespace={"__module__": base.__module__})
+                                            namespace={"__module__": base.__module__,
+                                                       "__post_init__": _checked_by_every_part(base, plugins)})
         described = " + ".join(p.name for p in plugins) or "nothing"
         learner = type(title, (base,), {"plugins": tuple(plugins), "Config": config, "composable": True,
                                         "__module__": base.__module__,

@@ -47,6 +47,12 @@ class AGEMConfig(BCConfig):
                                                         "episodic memory (the shared budget xi).")
     memory_batch_size: int = doc_field(128, "Memory rows for each reference gradient (CW: 128).")
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0 < self.memory_fraction <= 1 or self.memory_batch_size < 1:
+            raise ValueError(f"memory_fraction must be in (0, 1] and memory_batch_size >= 1, got "
+                             f"{self.memory_fraction} and {self.memory_batch_size}")
+
 
 class AGEMPlugin(BCPlugin):
     """A-GEM: the gradient never points against the episodic memory's gradient."""

@@ -57,6 +57,11 @@ class L2Config(BCConfig):
     reg_lambda: float = doc_field(1e-2, "Penalty weight lambda on sum_j w_j (theta_j - theta*_j)^2 "
                                         "(w_j = number of earlier tasks).")
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.reg_lambda < 0:
+            raise ValueError(f"reg_lambda must be >= 0, got {self.reg_lambda}")
+
 
 @dataclass(frozen=True)
 class ImportanceConfig(BCConfig):
@@ -64,6 +69,11 @@ class ImportanceConfig(BCConfig):
     importance_samples: int = doc_field(1024, "Rows of the finished task used for its importances (transitions for "
                                                   "the BC policy, windows for the planner).")
     importance_chunk: int = doc_field(64, "Per-sample gradients computed this many rows at a time (memory).")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.reg_lambda < 0 or self.importance_samples < 1 or self.importance_chunk < 1:
+            raise ValueError("reg_lambda must be >= 0, importance_samples and importance_chunk >= 1")
 
 
 @dataclass(frozen=True)
@@ -74,6 +84,11 @@ class EWCConfig(ImportanceConfig):
                                          "training loss read as a Gaussian NLL with the data's targets) or "
                                          "'exact' (BC only: expectation under the policy's unit-variance "
                                          "Gaussian).")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.fisher not in ("empirical", "exact"):
+            raise ValueError(f"fisher must be 'empirical' or 'exact', got {self.fisher!r}")
 
 
 @dataclass(frozen=True)

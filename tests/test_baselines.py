@@ -699,3 +699,19 @@ def test_task_book_is_one_resume_protocol_for_both_orders():
     assert harness.data == {1: d1} and not harness.awaiting and harness.total_steps == 2
     joint = TaskBook(joint=True)
     assert joint.begin(0, d0) and joint.begin(1, d1) and sorted(joint.data) == [0, 1]
+
+
+@pytest.mark.parametrize("name, bad, match", [
+    ("packnet", {"retrain_fraction": 1.5}, "retrain_fraction"),
+    ("packnet+ewc", {"retrain_fraction": 1.5}, "retrain_fraction"),
+    ("cod+agem", {"memory_fraction": 0.0}, "memory_fraction"),
+    ("l2+il-rehearsal", {"rehearsal_every": 0}, "upsilon"),
+    ("cod+ewc", {"fisher": "nope"}, "fisher"),
+    ("cod+ewc", {"sampler": "x"}, "sampler"),
+    ("ewc+agem", {"batch_size": 0}, "batch_size"),
+])
+def test_a_composed_config_is_checked_by_every_part(name, bad, match):
+    """`--set` on a composition is refused where the part owning the field would refuse it alone."""
+    cfg = get_algorithm(name).make_config("smoke")
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(cfg, **bad)
