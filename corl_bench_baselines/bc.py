@@ -15,10 +15,12 @@ Reference implementation: github.com/WilliamYue37/t-DGR (PyTorch).
     loss.backward(); after_backward()       # A-GEM projects, PackNet masks gradients
     optimizer.step(); after_step()          # PackNet restores frozen weights bit for bit
 
-A method is a subclass that overrides a few of these hooks, plus `on_begin_task` /
-`on_end_task` (anchors, importances, memories, pruning) and `extra_state` / `load_extra_state`
-for what it adds to the checkpoint. IL-rehearsal is this model with the core's rehearsal plugin
-(`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the step's batch source.
+A method is a plugin (`BCPlugin`, or the core's `Plugin` when it fits the planner too) that
+implements a few of these hooks, plus `on_begin_task` / `on_end_task` (anchors, importances,
+memories, pruning) and `extra_state` / `load_extra_state` for what it adds to the checkpoint;
+only VCL, whose network is another one, is a subclass. IL-rehearsal is this model with the
+core's rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the
+step's batch source.
 Generative replays (DGR, t-DGR and CRIL in `generative.py`) override `replay_rows()` (how many rows
 of this step's batch are replayed) and `replay_batches(n)` (those rows, as `Batch`es in normalized
 units, each row carrying its own task index so it gets its own condition); `predict_normalized`
