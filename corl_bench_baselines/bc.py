@@ -163,6 +163,9 @@ class BCLearner(LearnerCore, Algorithm):
         self.replayer = next((p for p in self.plugin_objects if p.replays and isinstance(p, BCPlugin)), None)
         #: the plugin that names whole batches of kept data (rehearsal), if any
         self.rehearser = next((p for p in self.plugin_objects if isinstance(p, RehearsalPlugin)), None)
+        #: the plugins that may change the policy's output at `act` (PackNet), found once, not per call
+        self.eval_views = [p for p in self.plugin_objects
+                           if isinstance(p, BCPlugin) and type(p).forward_eval is not BCPlugin.forward_eval]
 
     # ------------------------------------------------------------ construction hooks
     def build_policy(self, in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Module:
@@ -218,8 +221,8 @@ class BCLearner(LearnerCore, Algorithm):
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output for acting (VCL: posterior mean; the PackNet plugin: the row's task
         view of the weights)."""
-        for p in self.plugin_objects:
-            out = p.forward_eval(x, task) if isinstance(p, BCPlugin) else None
+        for p in self.eval_views:
+            out = p.forward_eval(x, task)
             if out is not None:
                 return out
         return self.policy(x)

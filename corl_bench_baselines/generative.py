@@ -120,7 +120,7 @@ class StateGenerator:
         if any((dim * m) % 8 for m in dim_mults):
             raise ValueError(f"generator widths dim * mult must be multiples of 8 (GroupNorm), got dim {dim}")
         self.state_dim, self.cond_dim, self.horizon = state_dim, cond_dim, horizon
-        self.time_embed_dim, self.ema_start = time_embed_dim, ema_start
+        self.time_embed_dim = time_embed_dim
         self.device = torch.device(device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(init_seed)
