@@ -17,36 +17,75 @@ Prints one JSON line per algorithm (name, seconds, number of values, status).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
 
 STREAM = "push-v3,window-close-v3"
+GOLDEN_DIR = Path(__file__).resolve().parent / "golden"
+
+
+def golden_config(algo: str, data_root: str, out: Path) -> Any:
+    """The run a golden file keeps: `algo`'s smoke preset, 6 steps per task, one episode per
+    evaluation, two evaluations per task (the harness test's smoke run is the same one)."""
+    from corl_bench.harness.runner import RunConfig
+
+    return RunConfig(algo=algo, stream=STREAM, seed=0, preset="smoke", steps_per_task=6, eval_episodes=1,
+                     evals_per_task=2, data_root=data_root, out=str(out))
+
+
+@contextlib.contextmanager
+def every_step_logged() -> Iterator[None]:
+    """Log every update of a smoke run, not every 10th: a behaviour-preserving change must keep
+    each of them. Logging does not change training; the preset is restored on exit."""
+    from corl_bench.harness import runner
+
+    before = runner.PROTOCOLS["smoke"]
+    runner.PROTOCOLS["smoke"] = dataclasses.replace(before, log_every=1)
+    try:
+        yield
+    finally:
+        runner.PROTOCOLS["smoke"] = before
+
+
+def golden_of_run(run_dir: Path) -> dict[str, Any]:
+    """A finished run's matrix, start values and every update's logs (floats, in order)."""
+    from corl_bench import results
+
+    r = results.read_run(run_dir)
+    updates = [{k: v for k, v in e.items() if k != "event"}
+               for e in map(json.loads, (Path(run_dir) / "log.jsonl").read_text().splitlines())
+               if e.get("event") == "update"]
+    return {"matrix": r.matrix.tolist(), "start": None if r.start is None else r.start.tolist(), "updates": updates}
 
 
 def golden_of(algo: str, data_root: str, out: Path) -> dict[str, Any]:
-    """The smoke run's matrix, start values and every update's logs (floats, in order)."""
-    import dataclasses
+    """Run `algo`'s golden smoke run and return what its golden file keeps."""
+    from corl_bench.harness.runner import run
 
-    from corl_bench import results
-    from corl_bench.harness import runner
-    from corl_bench.harness.runner import RunConfig, run
+    with every_step_logged():
+        return golden_of_run(run(golden_config(algo, data_root, out), progress=False))
 
-    # every step's logs, not every 10th: a behaviour-preserving change must keep each of them
-    runner.PROTOCOLS["smoke"] = dataclasses.replace(runner.PROTOCOLS["smoke"], log_every=1)
 
-    cfg = RunConfig(algo=algo, stream=STREAM, seed=0, preset="smoke", steps_per_task=6, eval_episodes=1,
-                    evals_per_task=2, data_root=data_root, out=str(out))
-    d = run(cfg, progress=False)
-    r = results.read_run(d)
-    updates = [{k: v for k, v in e.items() if k != "event"}
-               for e in map(json.loads, (d / "log.jsonl").read_text().splitlines()) if e.get("event") == "update"]
-    return {"matrix": r.matrix.tolist(), "start": None if r.start is None else r.start.tolist(), "updates": updates}
+def matching_files(folder: Path = GOLDEN_DIR) -> list[Path]:
+    """The golden files recorded on this CPU model with this torch version: only they prove
+    anything here (floats differ between vector instruction sets)."""
+    from corl_bench.machine import cpu_model
+
+    out = []
+    for f in sorted(folder.glob("*.json")):
+        doc = json.loads(f.read_text())
+        if doc["machine"] == cpu_model() and doc["torch"] == torch.__version__:
+            out.append(f)
+    return out
 
 
 def first_difference(want: Any, got: Any, where: str = "") -> str | None:

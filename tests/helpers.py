@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
 import numpy as np
 
 from corl_bench.algorithms import StreamInfo
@@ -13,3 +18,14 @@ def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.nd
     cond = np.eye(num_tasks, dtype=np.float32) if conditions is None else np.asarray(conditions, np.float32)
     return StreamInfo(obs_dim, act_dim, num_tasks, cond, np.full(act_dim, low, np.float32),
                       np.full(act_dim, high, np.float32), tuple(f"{prefix}{i}" for i in range(num_tasks)), metric)
+
+
+def golden() -> ModuleType:
+    """`benchmarks/golden.py` as a module (benchmarks/ is scripts, not a package)."""
+    if "corl_golden" not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / "golden.py"
+        spec = importlib.util.spec_from_file_location("corl_golden", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["corl_golden"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["corl_golden"]

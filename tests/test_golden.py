@@ -1,33 +1,22 @@
-"""Behaviour preserved to the bit: every registered algorithm's smoke run equals the golden file
-recorded on this CPU model and torch version (`benchmarks/golden.py`; docs/architecture.md).
+"""Behaviour preserved to the bit: the golden files of `benchmarks/golden.py` (docs/architecture.md).
 
+The bit-for-bit comparison itself runs inside the harness test of each algorithm's smoke run
+(`test_every_registered_algorithm_runs`), which is the golden run: one run serves both checks.
 Floats differ between vector instruction sets, so only a file recorded on this machine's CPU
-model proves anything here; with none, the test skips and says how to record one.
+model proves anything; with none, the comparison is not made and the test below says so.
 """
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
+import helpers
 import pytest
 import torch
 
 from corl_bench.machine import cpu_model
 
-ROOT = Path(__file__).resolve().parents[1]
-FILES = sorted((ROOT / "benchmarks" / "golden").glob("*.json"))
-
-
-def _matching() -> list[Path]:
-    out = []
-    for f in FILES:
-        doc = json.loads(f.read_text())
-        if doc["machine"] == cpu_model() and doc["torch"] == torch.__version__:
-            out.append(f)
-    return out
+FILES = sorted(helpers.golden().GOLDEN_DIR.glob("*.json"))
 
 
 def test_golden_files_name_their_machine_and_every_algorithm():
@@ -42,14 +31,27 @@ def test_golden_files_name_their_machine_and_every_algorithm():
             assert len(g["updates"]) == 12 and g["matrix"], algo
 
 
-@pytest.mark.parametrize("golden", _matching() or [None], ids=lambda f: f.name if f else "none-for-this-machine")
-def test_every_algorithm_reproduces_its_golden_run_to_the_bit(golden, tmp_path):
-    if golden is None:
+def test_a_golden_file_applies_to_this_machine():
+    """Say so (a skip, with the command) where no golden file was recorded on this CPU model:
+    the harness smoke runs then check completeness only, not bit-identity."""
+    if not helpers.golden().matching_files():
         pytest.skip(f"no golden file was recorded on {cpu_model()!r} with torch {torch.__version__}: "
                     "python benchmarks/golden.py --record benchmarks/golden/<machine>-<commit>.json")
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "golden.py"), "--check", str(golden)],
-                          capture_output=True, text=True, cwd=tmp_path, timeout=1800)
-    lines = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    different = [line for line in lines if line["status"] != "identical"]
-    assert proc.returncode == 0 and not different, different or proc.stderr[-2000:]
-    assert len(lines) == len(json.loads(golden.read_text())["algorithms"])
+
+
+def test_the_harness_smoke_run_is_the_golden_run():
+    """Both checks share one run only because it is the same run: the golden config, and logging
+    every step changes the protocol in nothing else and is undone afterwards."""
+    import dataclasses
+
+    from corl_bench.harness import runner
+
+    golden = helpers.golden()
+    cfg = golden.golden_config("finetune", "/data", "/out")
+    assert (cfg.stream, cfg.seed, cfg.preset, cfg.steps_per_task, cfg.eval_episodes, cfg.evals_per_task) == \
+        (golden.STREAM, 0, "smoke", 6, 1, 2)
+    before = runner.PROTOCOLS["smoke"]
+    with golden.every_step_logged():
+        during = runner.PROTOCOLS["smoke"]
+        assert during.log_every == 1 and dataclasses.replace(during, log_every=before.log_every) == before
+    assert runner.PROTOCOLS["smoke"] is before

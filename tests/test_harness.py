@@ -14,6 +14,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import helpers
 import numpy as np
 import pytest
 import torch
@@ -48,7 +49,15 @@ def _cfg(data_root, out, **kw):
 
 @pytest.mark.parametrize("algo", list_algorithms())
 def test_every_registered_algorithm_runs(algo, data_root, tmp_path):
-    d = run(_cfg(data_root, tmp_path, algo=algo), progress=False)
+    """The smoke run of each algorithm is whole; it is also the golden run, so where a golden file
+    was recorded on this CPU model it must equal it to the bit (tests/test_golden.py)."""
+    golden = helpers.golden()
+    with golden.every_step_logged():
+        d = run(golden.golden_config(algo, data_root, tmp_path), progress=False)
+    for f in golden.matching_files():
+        want = json.loads(f.read_text())["algorithms"][algo]
+        diff = golden.first_difference(want, golden.golden_of_run(d), algo)
+        assert diff is None, f"{f.name}: {diff}; if the change means to alter results, re-record the golden file"
     r = results.read_run(d)
     assert r.matrix.shape == (3, 2) and r.complete and np.isfinite(r.matrix).all()
     cfg = json.loads((d / "config.json").read_text())
@@ -438,7 +447,7 @@ def test_local_launcher_runs_in_parallel_with_the_results_of_one_at_a_time(data_
     from corl_bench.harness.launch import launch
 
     def configs(out):
-        return [_cfg(data_root, out, algo=a, steps_per_task=10) for a in ("finetune", "cod-norehearsal")]
+        return [_cfg(data_root, out, algo=a, steps_per_task=10) for a in ("finetune", "il-rehearsal")]
 
     seen: dict[str, list] = {"serial": [], "parallel": []}
     serial = launch(configs(tmp_path / "serial"), "local", progress=False, on_done=seen["serial"].append)
