@@ -114,7 +114,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         for key in ("task", "quality", "suite", "episodes", "transitions", "obs_dim", "act_dim", "seed",
                     "command", "sha256", "created"):
             print(f"  {key:12} {meta.get(key)}")
-        for key in ("statistics", "policy", "calibration", "sac_training", "collection", "versions"):
+        for key in ("statistics", "policy", "calibration", "successful_only", "sac_training", "collection",
+                    "versions"):
             if meta.get(key):
                 print(f"  {key:12} {json.dumps(meta[key])}")
     return 0

@@ -108,6 +108,32 @@ def test_workers_do_not_change_the_data(tmp_path):
     assert read_metadata(two)["collection"]["workers"] == 2
 
 
+def test_successful_only_keeps_the_first_successes_of_the_same_episodes(tmp_path, capsys):
+    """push-back's scripted expert fails about a third of its episodes: --successful-only rolls
+    episodes out in order until enough succeed and keeps exactly those episodes, byte for byte
+    the ones a plain collection of as many episodes holds; the card's command says so."""
+    kept_path = collect_dataset("push-back-v3", "expert", episodes=4, chunk_size=2, successful_only=True,
+                                progress=False, root=tmp_path / "kept")
+    kept = read_dataset(kept_path)
+    info = kept.metadata["successful_only"]
+    assert kept.num_episodes == 4 and kept.episode_index["success"].all()
+    assert info["episodes_tried"] > 4 and info["success_of_tried"] < 1.0 and len(info["kept_episode_indices"]) == 4
+    assert "--successful-only" in kept.metadata["command"] and kept.metadata["settings"]["successful_only"] is True
+    plain = read_dataset(collect_dataset("push-back-v3", "expert", episodes=info["episodes_tried"], chunk_size=2,
+                                         progress=False, root=tmp_path / "plain"))
+    assert np.flatnonzero(plain.episode_index["success"])[:4].tolist() == info["kept_episode_indices"]
+    kept_again = plain.select_episodes(info["kept_episode_indices"])
+    _same_data(kept, kept_again)
+    args = build_parser().parse_args(shlex.split(kept.metadata["command"])[1:])
+    assert args.successful_only and args.episodes == 4
+    # only expert data of a task with a success signal can be filtered by it
+    with pytest.raises(ValueError, match="successful_only"):
+        collect_dataset("push-back-v3", "medium", episodes=2, successful_only=True, progress=False,
+                        root=tmp_path / "x")
+    assert collect_main(["--env", "ant-dir-10", "--quality", "expert", "--successful-only", "--no-progress"]) == 1
+    assert "--successful-only keeps the expert episodes that succeeded" in capsys.readouterr().err
+
+
 def test_perturbation_rate_and_identity():
     class Zero:
         def reset(self, rng):

@@ -4,6 +4,7 @@ runs and collections give exactly what the local launcher gives."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +23,20 @@ STREAM = "reach-v3,window-close-v3"
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    """One local Ray instance of 2 CPUs for every test here (starting one costs seconds)."""
+    """One local Ray instance of 2 CPUs for every test here (starting one costs seconds). Its workers
+    run at normal priority: Ray's default (nice 15) starves them beside the suite's other worker
+    (pytest-xdist), and a test that waits on them takes minutes instead of seconds."""
     if ray.is_initialized():
         ray.shutdown()
+    before = os.environ.get("RAY_worker_niceness")
+    os.environ["RAY_worker_niceness"] = "0"
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield ray
     ray.shutdown()
+    if before is None:
+        os.environ.pop("RAY_worker_niceness", None)
+    else:
+        os.environ["RAY_worker_niceness"] = before
 
 
 @pytest.fixture(scope="module")

@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                           '(pip install "corl-bench[ray]")')
     how.add_argument("--ray-address", help="Ray cluster address (default: start a local cluster)")
     how.add_argument("--no-progress", action="store_true", help="no progress bars")
+    how.add_argument("--successful-only", action="store_true",
+                     help="expert data of the episodes that succeeded: episodes 0, 1, ... are rolled out until "
+                          "--episodes of them succeed, and those are kept (for experts that sometimes fail)")
     med = p.add_argument_group("medium data from the scripted expert")
     med.add_argument("--calibration-episodes", type=int, default=CALIBRATION_EPISODES,
                      help="episodes per bisection step of the perturbation calibration (default: "
@@ -300,6 +303,7 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
 def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]) -> None:
     """Every argument checked before any work (SystemExit with one line naming the option)."""
     from corl_bench.collect.policies import has_scripted_policy
+    from corl_bench.tasks import get_task
 
     def bad(msg: str) -> None:
         raise SystemExit(f"corl-collect: {msg}")
@@ -319,11 +323,12 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
                 "(use --quality random with --policy random)")
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
+        if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
+            bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
+                "with a success signal (Meta-World)")
     _parse_hp(args.sac_hp)
     args.sac_task_names = None
     if args.sac_tasks:
-        from corl_bench.tasks import get_task
-
         try:
             args.sac_task_names = [get_task(t.strip()).name for t in args.sac_tasks.split(",") if t.strip()]
         except KeyError as exc:
@@ -391,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for (kind, quality, _suite), jobs in jobs_by_kind.items():
             kw = dict(opts, policy=kind)
+            if args.successful_only:
+                kw["successful_only"] = True
             if kind == "scripted" and quality == "medium":
                 kw["calibration_episodes"] = args.calibration_episodes
                 if args.strength is not None:

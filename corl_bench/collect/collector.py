@@ -18,6 +18,7 @@ import concurrent.futures as cf
 import hashlib
 import json
 import logging
+import math
 import multiprocessing as mp
 import os
 import queue
@@ -46,6 +47,8 @@ from corl_bench.tasks import TaskSpec, get_task
 log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK_SIZE = 25
+# --successful-only rolls out at most this many episodes per episode asked
+MAX_TRIES_PER_EPISODE = 20
 COLLECTOR_VERSION = 1
 
 
@@ -177,6 +180,8 @@ def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str
     as it reads back from JSON: compared with an existing file's and with a partial run's."""
     s: dict[str, Any] = {"task": task.name, "quality": quality, "episodes": episodes, "policy": policy,
                          "seed": seed}
+    if opts.get("successful_only"):
+        s["successful_only"] = True
     if policy == "scripted" and quality != "expert":
         if opts.get("strength") is not None:
             s["strength"] = float(opts["strength"])
@@ -302,7 +307,8 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     one gets `DatasetLockedError`). OS errors (full or read-only disk) raise `CollectionError` in
     one line, keeping the saved chunks.
 
-    policy_options: chunk_size (25); calibration_episodes (30), band ((0.3, 0.8)) and strength
+    policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
+    episodes that succeeded, rolled out in order); calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
     sac_save_buffer (True), sac_learning_starts, sac_tasks (train one goal-conditioned SAC over
     these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
@@ -326,6 +332,9 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     chunk_size = int(opts.pop("chunk_size", DEFAULT_CHUNK_SIZE))
     if chunk_size <= 0:
         raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    if opts.get("successful_only") and (quality != "expert" or spec_task.metric != "success"):
+        raise ValueError("successful_only keeps the expert episodes that succeeded: it needs --quality expert and "
+                         f"a task with a success signal (Meta-World), got {name} {quality}")
     settings = _requested_settings(spec_task, quality, episodes, policy, seed, opts)
     target, base_root = _resolve_target(name, quality, root, out)
     partial = target.parent / f".partial-{target.stem}"
@@ -381,6 +390,7 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
                  if old_cfg["settings"].get(k) != resume_settings.get(k)]
         old_cfg = _other_partial(partial, f"other settings ({', '.join(diffs)})", force)
 
+    successful_only = bool(opts.pop("successful_only", False))
     t_start = time.time()
     env = spec_task.make_env(seed)
     try:
@@ -399,52 +409,54 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
             config["calibration"] = metadata["calibration"]
         atomic_write_text(cfg_path, json.dumps(config, indent=1))
 
-        bounds = [(a, min(a + chunk_size, episodes)) for a in range(0, episodes, chunk_size)]
-        chunk_file = {b: partial / f"chunk-{b[0]:07d}-{b[1]:07d}.npz" for b in bounds}
-        done_chunks = {}
-        for b in bounds:
-            if chunk_file[b].exists():
-                c = load_chunk(chunk_file[b])
-                problem = _chunk_problem(c, b, seed, digest)
-                if problem is None:
-                    done_chunks[b] = c
-                else:
-                    log.warning("discarding saved chunk %s: %s", chunk_file[b], problem)
-                    chunk_file[b].unlink()
-        todo = [b for b in bounds if b not in done_chunks]
-        n_done = sum(b[1] - b[0] for b in done_chunks)
-        if done_chunks:
-            log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, episodes,
-                     partial)
-        bar = _Progress(episodes, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()),
-                        f"{name} {quality}", progress, spec_task.suite)
+        def chunk_path(b: tuple[int, int]) -> Path:
+            return partial / f"chunk-{b[0]:07d}-{b[1]:07d}.npz"
+
+        # with successful_only, episodes 0, 1, 2, ... are rolled out in whole chunks until `episodes`
+        # of them succeeded (the first that did are kept); the count tried is then known
+        total = _round_up(episodes, chunk_size) if successful_only else episodes
         t_roll = time.time()
-        steps_before = bar.steps
-        try:
-            if workers <= 1 or len(todo) <= 1:
-                pol = make_policy(spec, env.action_space.low, env.action_space.high)
-                for b in todo:
-                    chunk = rollout_chunk(env, pol, seed, range(*b),
-                                          lambda ep: bar.episode(ep.length, int(ep.succeeded)))
-                    save_chunk(chunk, chunk_file[b], settings=digest)
-            else:
-                _run_pool(name, spec, seed, digest, todo, chunk_file, workers, bar)
-        finally:
-            bar.close()
+        steps, first = 0, True
+        while True:
+            bounds = [(a, min(a + chunk_size, total)) for a in range(0, total, chunk_size)]
+            steps += _roll_missing(name, quality, spec, env, seed, digest, bounds, chunk_path, workers, progress,
+                                   spec_task.suite, episodes if successful_only else None, announce_resume=first)
+            first = False
+            if not successful_only:
+                break
+            succeeded = sum(int(load_chunk(chunk_path(b))["ep_success"].sum()) for b in bounds)
+            if succeeded >= episodes:
+                break
+            if total >= MAX_TRIES_PER_EPISODE * episodes:
+                raise CollectionError(f"{name}: only {succeeded} of {total} episodes succeeded, short of the "
+                                      f"{episodes} asked with --successful-only; ask for fewer episodes, or drop "
+                                      "--successful-only")
+            rate = max(succeeded / total, 1.0 / MAX_TRIES_PER_EPISODE)
+            total = min(MAX_TRIES_PER_EPISODE * episodes,
+                        _round_up(total + math.ceil((episodes - succeeded) / rate), chunk_size))
     finally:
         env.close()
     roll_seconds = time.time() - t_roll
 
     chunks = []
     for b in bounds:  # every chunk again, as it is on disk: one collection, one seed, every episode once
-        c = load_chunk(chunk_file[b])
+        c = load_chunk(chunk_path(b))
         problem = _chunk_problem(c, b, seed, digest)
         if problem is not None:
-            chunk_file[b].unlink(missing_ok=True)
-            raise CollectionError(f"saved chunk {chunk_file[b]} is not part of this collection ({problem}); it was "
+            chunk_path(b).unlink(missing_ok=True)
+            raise CollectionError(f"saved chunk {chunk_path(b)} is not part of this collection ({problem}); it was "
                                   "removed: run the same command again to recompute it")
         chunks.append(c)
     ds = _assemble(chunks)
+    if successful_only:
+        tried = ds.episode_index["success"]
+        kept = np.flatnonzero(tried)[:episodes]
+        metadata["successful_only"] = {
+            "rule": "episodes k = 0, 1, ... rolled out in order; the first ones that succeeded are kept",
+            "episodes_tried": int(tried.size), "episodes_kept": int(kept.size),
+            "success_of_tried": float(np.mean(tried)), "kept_episode_indices": kept.tolist()}
+        ds = ds.select_episodes(kept)
+        extra_cmd["successful_only"] = True
     stats = episode_statistics(ds)
     metadata.update({
         "task": name, "quality": quality, "suite": spec_task.suite, "metric": spec_task.metric,
@@ -457,12 +469,57 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
         "actions": "clipped to the action box before they were stored and stepped",
         "collection": {"collector_version": COLLECTOR_VERSION, "chunk_size": chunk_size, "workers": workers,
                        "wall_seconds": round(time.time() - t_start, 2),
-                       "rollout_steps_per_second": round((bar.steps - steps_before) / max(roll_seconds, 1e-9), 1)
-                       if bar.steps else None},
+                       "rollout_steps_per_second": round(steps / max(roll_seconds, 1e-9), 1) if steps else None},
     })
     write_dataset(ds, target, metadata)
     shutil.rmtree(partial, ignore_errors=True)
     return target
+
+
+def _round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int, digest: str,
+                  bounds: list[tuple[int, int]], chunk_path: Any, workers: int, progress: bool, suite: str,
+                  wanted_successes: int | None, announce_resume: bool = True) -> int:
+    """Roll out (and save) every chunk of `bounds` that is not saved yet with this collection's
+    settings; a saved chunk of other settings is discarded. Returns the env steps rolled here.
+    The progress bar counts successes against `wanted_successes` where only successes are kept."""
+    done_chunks = {}
+    for b in bounds:
+        if chunk_path(b).exists():
+            c = load_chunk(chunk_path(b))
+            problem = _chunk_problem(c, b, seed, digest)
+            if problem is None:
+                done_chunks[b] = c
+            else:
+                log.warning("discarding saved chunk %s: %s", chunk_path(b), problem)
+                chunk_path(b).unlink()
+    todo = [b for b in bounds if b not in done_chunks]
+    if not todo:
+        return 0
+    n_done = sum(b[1] - b[0] for b in done_chunks)
+    total = bounds[-1][1]
+    if done_chunks and announce_resume:
+        log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, total,
+                 chunk_path(bounds[0]).parent)
+    desc = f"{name} {quality}" + (f" (first {wanted_successes} successes)" if wanted_successes else "")
+    bar = _Progress(total, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()), desc, progress,
+                    suite)
+    steps_before = bar.steps
+    chunk_file = {b: chunk_path(b) for b in todo}
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            pol = make_policy(spec, env.action_space.low, env.action_space.high)
+            for b in todo:
+                chunk = rollout_chunk(env, pol, seed, range(*b), lambda ep: bar.episode(ep.length, int(ep.succeeded)))
+                save_chunk(chunk, chunk_file[b], settings=digest)
+        else:
+            _run_pool(name, spec, seed, digest, todo, chunk_file, workers, bar)
+    finally:
+        bar.close()
+    return bar.steps - steps_before
 
 
 def _spec_json(spec: PolicySpec) -> dict[str, Any]:

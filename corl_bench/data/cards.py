@@ -214,6 +214,14 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
     for k, v in policy.items():
         if k != "kind":
             lines.append(f"- {k}: {json.dumps(v) if not isinstance(v, str) else v}")
+    kept = meta.get("successful_only")
+    if kept:
+        lines += ["", "### Successful episodes only", "",
+                  f"The expert fails on some episodes of this task, so only its successes were kept "
+                  f"(`--successful-only`): episodes 0, 1, ... were rolled out in order, seeded as always, and the "
+                  f"first {kept.get('episodes_kept')} that succeeded make this dataset, out of "
+                  f"{kept.get('episodes_tried')} rolled out (success {_fmt(kept.get('success_of_tried'))} over "
+                  f"those). A learner imitating it sees no failed attempt.", ""]
     cal = meta.get("calibration")
     if cal:
         lines += ["", "### Medium calibration", "",
@@ -286,6 +294,9 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
             "policy": ds.metadata.get("policy", {}).get("kind"),
             "calibration": {k: ds.metadata["calibration"].get(k) for k in ("strength", "calibrated_success")}
             if ds.metadata.get("calibration") else None,
+            "successful_only": {k: ds.metadata["successful_only"].get(k)
+                                for k in ("episodes_tried", "success_of_tried")}
+            if ds.metadata.get("successful_only") else None,
             "sac_training": {k: ds.metadata["sac_training"].get(k) for k in ("steps_done", "goal_conditioned",
                                                                              "seed", "hyperparameters",
                                                                              "wall_seconds")}
@@ -383,6 +394,8 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
             pol = e.get("policy") or "-"
             if e.get("calibration"):
                 pol += f" + perturbation {e['calibration']['strength']:.3f}"
+            if e.get("successful_only"):
+                pol += f", successes of {e['successful_only']['episodes_tried']} episodes"
             lines.append(f"| [{e['task']}]({e['card']}) | {e['quality']} | "
                          f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
                          f"{e['transitions']} | {e['mean_success']:.3f} | {e['return_mean']:.1f} ± "
