@@ -497,13 +497,13 @@ def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int
                 log.warning("discarding saved chunk %s: %s", chunk_path(b), problem)
                 chunk_path(b).unlink()
     todo = [b for b in bounds if b not in done_chunks]
-    if not todo:
-        return 0
     n_done = sum(b[1] - b[0] for b in done_chunks)
     total = bounds[-1][1]
     if done_chunks and announce_resume:
         log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, total,
                  chunk_path(bounds[0]).parent)
+    if not todo:
+        return 0
     desc = f"{name} {quality}" + (f" (first {wanted_successes} successes)" if wanted_successes else "")
     bar = _Progress(total, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()), desc, progress,
                     suite)
