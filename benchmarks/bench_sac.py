@@ -21,12 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from typing import Any
 
 import numpy as np
+
+from corl_bench.machine import cpu_model
 
 
 def env_rate(task: str, steps: int, seed: int) -> float:
@@ -127,12 +128,9 @@ def main(argv: list[str] | None = None) -> int:
                          "first": {k: v for k, v in ref_first.items() if k != "variant"},
                          "last": {k: v for k, v in ref_last.items() if k != "variant"}},
            "variants": rows,
-           "machine": {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+           "machine": {"cpu": cpu_model(), "cpus": os.cpu_count(),
                        "load_average": [round(x, 2) for x in os.getloadavg()]},
            "seconds": round(time.time() - t_start, 1)}
-    from corl_bench.machine import cpu_model
-
-    out["machine"]["cpu"] = cpu_model()
     print(json.dumps(out, indent=1))
     return 0
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import sys
 import tempfile
@@ -75,6 +76,12 @@ def golden_of(algo: str, data_root: str, out: Path) -> dict[str, Any]:
         return golden_of_run(run(golden_config(algo, data_root, out), progress=False))
 
 
+@functools.cache
+def load(path: Path) -> dict[str, Any]:
+    """A golden file's contents, read once per process (every harness smoke test compares with it)."""
+    return json.loads(Path(path).read_text())
+
+
 def matching_files(folder: Path = GOLDEN_DIR) -> list[Path]:
     """The golden files recorded on this CPU model with this torch version: only they prove
     anything here (floats differ between vector instruction sets)."""
@@ -82,7 +89,7 @@ def matching_files(folder: Path = GOLDEN_DIR) -> list[Path]:
 
     out = []
     for f in sorted(folder.glob("*.json")):
-        doc = json.loads(f.read_text())
+        doc = load(f)
         if doc["machine"] == cpu_model() and doc["torch"] == torch.__version__:
             out.append(f)
     return out

@@ -55,7 +55,7 @@ def test_every_registered_algorithm_runs(algo, data_root, tmp_path):
     with golden.every_step_logged():
         d = run(golden.golden_config(algo, data_root, tmp_path), progress=False)
     for f in golden.matching_files():
-        want = json.loads(f.read_text())["algorithms"][algo]
+        want = golden.load(f)["algorithms"][algo]
         diff = golden.first_difference(want, golden.golden_of_run(d), algo)
         assert diff is None, f"{f.name}: {diff}; if the change means to alter results, re-record the golden file"
     r = results.read_run(d)

@@ -419,13 +419,12 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
         steps, first = 0, True
         while True:
             bounds = [(a, min(a + chunk_size, total)) for a in range(0, total, chunk_size)]
-            steps += _roll_missing(name, quality, spec, env, seed, digest, bounds, chunk_path, workers, progress,
-                                   spec_task.suite, episodes if successful_only else None, announce_resume=first)
+            rolled, succeeded = _roll_missing(name, quality, spec, env, seed, digest, bounds, chunk_path, workers,
+                                              progress, spec_task.suite, episodes if successful_only else None,
+                                              announce_resume=first)
+            steps += rolled
             first = False
-            if not successful_only:
-                break
-            succeeded = sum(int(load_chunk(chunk_path(b))["ep_success"].sum()) for b in bounds)
-            if succeeded >= episodes:
+            if not successful_only or succeeded >= episodes:
                 break
             if total >= MAX_TRIES_PER_EPISODE * episodes:
                 raise CollectionError(f"{name}: only {succeeded} of {total} episodes succeeded, short of the "
@@ -482,9 +481,10 @@ def _round_up(n: int, multiple: int) -> int:
 
 def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int, digest: str,
                   bounds: list[tuple[int, int]], chunk_path: Any, workers: int, progress: bool, suite: str,
-                  wanted_successes: int | None, announce_resume: bool = True) -> int:
+                  wanted_successes: int | None, announce_resume: bool = True) -> tuple[int, int]:
     """Roll out (and save) every chunk of `bounds` that is not saved yet with this collection's
-    settings; a saved chunk of other settings is discarded. Returns the env steps rolled here.
+    settings; a saved chunk of other settings is discarded. Returns the env steps rolled here and
+    the successful episodes in all of `bounds`.
     The progress bar counts successes against `wanted_successes` where only successes are kept."""
     done_chunks = {}
     for b in bounds:
@@ -502,11 +502,11 @@ def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int
     if done_chunks and announce_resume:
         log.info("resuming %s/%s: %d of %d episodes already saved in %s", name, quality, n_done, total,
                  chunk_path(bounds[0]).parent)
+    done_successes = sum(int(c["ep_success"].sum()) for c in done_chunks.values())
     if not todo:
-        return 0
+        return 0, done_successes
     desc = f"{name} {quality}" + (f" (first {wanted_successes} successes)" if wanted_successes else "")
-    bar = _Progress(total, n_done, sum(int(c["ep_success"].sum()) for c in done_chunks.values()), desc, progress,
-                    suite)
+    bar = _Progress(total, n_done, done_successes, desc, progress, suite)
     steps_before = bar.steps
     chunk_file = {b: chunk_path(b) for b in todo}
     try:
@@ -519,7 +519,7 @@ def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int
             _run_pool(name, spec, seed, digest, todo, chunk_file, workers, bar)
     finally:
         bar.close()
-    return bar.steps - steps_before
+    return bar.steps - steps_before, bar.successes
 
 
 def _spec_json(spec: PolicySpec) -> dict[str, Any]:
