@@ -336,9 +336,42 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     assert loaded == [500]
     assert SAC.load(sac_dir / "final.zip", device="cpu").num_timesteps == 750
     assert [s for s, _ in list_checkpoints(sac_dir)] == [250, 500, 750]
+    # the learning curve: one point per checkpoint, kept across the resume
+    curve = json.loads((sac_dir / "train.json").read_text())["curve"]
+    assert [c["step"] for c in curve] == [250, 500, 750]
+    assert all(c["episodes"] >= 1 and np.isfinite(c["mean_return"]) for c in curve[1:])
     # medium: checkpoints from the middle to the end of training
     pm = collect_dataset("cheetah-dir-forward", "medium", episodes=2, sac_steps=750, progress=False, policy="sac",
                          **SMALL_SAC)
     pool = read_metadata(pm)["behaviour_pool"]["checkpoints"]
     assert pool == ["step_000000500.zip", "step_000000750.zip"]
     assert read_metadata(pm)["policy"]["action_selection"].startswith("stochastic")
+    # an earlier window (for a SAC whose second half is already expert): named in the command and settings
+    pe = collect_dataset("cheetah-dir-forward", "medium", episodes=2, sac_steps=750, progress=False, policy="sac",
+                         sac_medium_pool=(0.0, 0.4), force=True, **SMALL_SAC)
+    early = read_metadata(pe)
+    assert early["behaviour_pool"]["checkpoints"] == ["step_000000250.zip"]
+    assert early["behaviour_pool"]["window"] == [0.0, 0.4] and early["settings"]["sac_medium_pool"] == [0.0, 0.4]
+    args = build_parser().parse_args(shlex.split(early["command"])[1:])
+    assert args.sac_medium_pool == "0:0.4"
+    assert [c["step"] for c in early["sac_training"]["curve"]] == [250, 500, 750]
+    from corl_bench.data.cards import write_card
+
+    write_card(pe, isolated_cache / "cards")
+    card = (isolated_cache / "cards" / "cheetah-dir-forward" / "medium.md").read_text()
+    assert "Learning curve" in card and "medium_sac_curve.png" in card
+    assert (isolated_cache / "cards" / "cheetah-dir-forward" / "medium_sac_curve.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="sac_medium_pool"):
+        collect_dataset("cheetah-dir-forward", "expert", episodes=2, sac_steps=750, progress=False,
+                        sac_medium_pool=(0.0, 0.4), force=True, **SMALL_SAC)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--quality", "medium", "--sac-medium-pool", "0.4"], "expected START:END"),
+    (["--quality", "medium", "--sac-medium-pool", "0.6:0.2"], "0 <= START < END <= 1"),
+    (["--quality", "expert", "--sac-medium-pool", "0.1:0.4"], "add --quality medium"),
+])
+def test_sac_medium_pool_refuses_bad_windows_in_one_line(argv, message, capsys):
+    assert collect_main(["--env", "cheetah-dir-forward", "--policy", "sac", "--no-progress", *argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and err[0].startswith("corl-collect: --sac-medium-pool")

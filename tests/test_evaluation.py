@@ -4,6 +4,7 @@ environments stepped in this process (the `act` schedule does not depend on wher
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -45,7 +46,7 @@ def test_worker_process_gives_the_same_episodes_as_in_process():
     tasks, agent = _stochastic_agent()
     state = agent.state_dict()
     results = []
-    for workers in (0, 1):
+    for workers in (0, 1, 2):
         agent.load_state_dict(state)  # the same sampler state for both
         ev = BatchedEvaluator(tasks, 2, run_seed=5, env_workers=workers)
         try:
@@ -53,7 +54,8 @@ def test_worker_process_gives_the_same_episodes_as_in_process():
             results.append(ev.evaluate(agent, positions=[1]))  # a second call reuses the environments
         finally:
             ev.close()
-    for a, b in ((results[0], results[2]), (results[1], results[3])):
+    for a, b in ((results[0], results[2]), (results[1], results[3]), (results[0], results[4]),
+                 (results[1], results[5])):
         assert a.env_steps == b.env_steps > 0
         np.testing.assert_array_equal(a.lengths, b.lengths)
         np.testing.assert_array_equal(a.successes, b.successes)
@@ -79,3 +81,7 @@ def test_default_env_workers(monkeypatch):
         default_env_workers(100)
     monkeypatch.delenv("CORL_BENCH_ENV_WORKERS")
     assert default_env_workers(2) == 0  # too few environments to overlap
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert [default_env_workers(n) for n in (7, 8, 15, 16, 200)] == [0, 1, 1, 2, 2]  # one per CPU at most
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert default_env_workers(200) == 0

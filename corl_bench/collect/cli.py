@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     sac.add_argument("--sac-checkpoint-every", type=int, help="checkpoint period in steps (default steps/20)")
     sac.add_argument("--sac-learning-starts", type=int, help="random steps before learning (default "
                                                              "min(10000, steps/10))")
+    sac.add_argument("--sac-medium-pool", metavar="START:END",
+                     help="medium data: draw each episode's policy from the checkpoints saved between these "
+                          "fractions of training (default 0.5:1, the paper's rule; e.g. 0.1:0.4 when training "
+                          "converges early and the second half is already expert)")
     sac.add_argument("--no-sac-save-buffer", action="store_true",
                      help="do not save the replay buffer with checkpoints (a resumed run restarts it empty)")
     sac.add_argument("--sac-hp", action="append", default=[], metavar="KEY=VALUE",
@@ -326,6 +330,15 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
                 "with a success signal (Meta-World)")
+    if args.sac_medium_pool is not None:
+        from corl_bench.collect.sac import parse_pool
+
+        try:
+            args.sac_medium_pool_pair = parse_pool(args.sac_medium_pool)
+        except ValueError as e:
+            bad(f"--sac-medium-pool: {e}")
+        if "medium" not in qualities:
+            bad("--sac-medium-pool chooses the checkpoints of medium data; add --quality medium")
     _parse_hp(args.sac_hp)
     args.sac_task_names = None
     if args.sac_tasks:
@@ -407,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
                           sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
                 if args.sac_hp:
                     kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
+                if args.sac_medium_pool is not None and quality == "medium":
+                    kw["sac_medium_pool"] = args.sac_medium_pool_pair
                 if args.sac_task_names:
                     kw["sac_tasks"] = args.sac_task_names
                 elif args.sac_shared and len(jobs) > 1:

@@ -197,6 +197,8 @@ def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str
                  sac_learning_starts=opts.get("sac_learning_starts"),
                  sac_checkpoint_every=opts.get("sac_checkpoint_every"),
                  sac_hyperparameters=opts.get("sac_hyperparameters"))
+        if opts.get("sac_medium_pool") is not None:  # only when given: older cards' settings stay equal
+            s["sac_medium_pool"] = [float(x) for x in opts["sac_medium_pool"]]
     return json.loads(json.dumps(s))
 
 
@@ -310,7 +312,8 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
     episodes that succeeded, rolled out in order); calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
-    sac_save_buffer (True), sac_learning_starts, sac_tasks (train one goal-conditioned SAC over
+    sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose
+    checkpoints make medium data; default (0.5, 1.0)), sac_tasks (train one goal-conditioned SAC over
     these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
     """
     spec_task = get_task(task)
@@ -565,7 +568,13 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         return PolicySpec("scripted", task.name, perturbation=float(cal["strength"])), extra
 
     # SAC
-    from corl_bench.collect.sac import DEFAULT_SAC_STEPS, behaviour_checkpoints, copy_provenance, train_sac
+    from corl_bench.collect.sac import (
+        DEFAULT_MEDIUM_POOL,
+        DEFAULT_SAC_STEPS,
+        behaviour_checkpoints,
+        copy_provenance,
+        train_sac,
+    )
 
     steps = int(opts.pop("sac_steps", DEFAULT_SAC_STEPS))
     group = [get_task(t).name for t in (opts.pop("sac_tasks", None) or [task.name])]
@@ -576,6 +585,9 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     starts = opts.pop("sac_learning_starts", None)
     hyper = opts.pop("sac_hyperparameters", None)
     deterministic = bool(opts.pop("sac_deterministic", quality == "expert"))
+    pool = opts.pop("sac_medium_pool", None)
+    if pool is not None and quality == "expert":
+        raise ValueError("sac_medium_pool chooses the checkpoints of medium data; expert data uses the final policy")
     _no_unused(opts)
     sac_dir = train_sac(group, base_root, steps=steps, seed=seed, checkpoint_every=every, save_buffer=save_buffer,
                         learning_starts=starts, progress=progress, hyperparameters=hyper)
@@ -591,13 +603,17 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         extra["sac_hp"] = dict(train_info["hyperparameters"])
     metadata["sac_training"] = {k: train_info.get(k) for k in ("tasks", "goal_conditioned", "steps_done", "seed",
                                                              "checkpoint_every", "wall_seconds", "hyperparameters",
-                                                             "resumed_from")}
+                                                             "resumed_from", "curve")}
     if quality == "expert":
         paths: tuple[str, ...] = (str(sac_dir / "final.zip"),)
     else:
-        paths = tuple(str(p) for p in behaviour_checkpoints(sac_dir))
-        metadata["behaviour_pool"] = {"checkpoints": [Path(p).name for p in paths],
-                                      "rule": "one checkpoint from the second half of training drawn per episode"}
+        window = tuple(float(x) for x in (pool if pool is not None else DEFAULT_MEDIUM_POOL))
+        paths = tuple(str(p) for p in behaviour_checkpoints(sac_dir, window))  # type: ignore[arg-type]
+        if pool is not None:
+            extra["sac_medium_pool"] = f"{window[0]:g}:{window[1]:g}"
+        metadata["behaviour_pool"] = {"checkpoints": [Path(p).name for p in paths], "window": list(window),
+                                      "rule": f"one checkpoint saved between {window[0]:.0%} and {window[1]:.0%} "
+                                              "of training drawn per episode"}
     target.parent.mkdir(parents=True, exist_ok=True)
     metadata["policy_file"] = copy_provenance(sac_dir, target).name
     return PolicySpec("sac", task.name, sac_paths=paths, deterministic=deterministic, condition=condition), extra

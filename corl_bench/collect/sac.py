@@ -18,6 +18,7 @@ this collector wrote. Unpickling can run code: never load a policy file that cam
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import re
@@ -123,6 +124,7 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             self.t0 = time.time()
 
             self.last_saved = self.model.num_timesteps
+            self.last_episode = self.model._episode_num
 
         def _on_step(self) -> bool:
             if self.bar is not None:
@@ -145,6 +147,14 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
                 atomic_write_text(sac_dir / "replay_buffer.step", str(n))
             info["steps_done"] = n
             info["wall_seconds"] = info.get("wall_seconds_before", 0.0) + time.time() - self.t0
+            # the learning curve: mean return of the training episodes (stochastic actions) that ended
+            # since the last checkpoint, as SB3's Monitor recorded them
+            ended = self.model._episode_num - self.last_episode
+            self.last_episode = self.model._episode_num
+            recent = [float(e["r"]) for e in list(self.model.ep_info_buffer)[-ended:]] if ended > 0 else []
+            info.setdefault("curve", []).append(
+                {"step": n, "episodes": len(recent), "mean_return": round(float(np.mean(recent)), 3) if recent
+                 else None, "wall_seconds": round(info["wall_seconds"], 1)})
             _write_json(sac_dir / "train.json", info)
 
         def _on_training_end(self) -> None:
@@ -190,10 +200,10 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
     kwargs: dict[str, Any] = {"buffer_size": min(1_000_000, steps),
                               "learning_starts": learning_starts if learning_starts is not None
                               else min(10_000, steps // 10)}
-    kwargs.update(hyperparameters or {})
+    kwargs.update(copy.deepcopy(hyperparameters or {}))  # SB3 writes into policy_kwargs: not the caller's dict
     info: dict[str, Any] = {"tasks": names, "goal_conditioned": len(names) > 1, "steps": steps, "seed": seed,
                             "checkpoint_every": every, "save_buffer": save_buffer,
-                            "hyperparameters": {k: v for k, v in kwargs.items()},
+                            "hyperparameters": copy.deepcopy(kwargs),  # as asked, before SB3 adds to it
                             "library": "stable-baselines3 SAC", "finished": False}
     ckpts = list_checkpoints(sac_dir)
     if ckpts:
@@ -212,6 +222,7 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             # the loaded model keeps the settings it was built with
             info["hyperparameters"] = prev.get("hyperparameters", info["hyperparameters"])
             info["first_steps_target"] = prev.get("first_steps_target", prev.get("steps"))
+            info["curve"] = [c for c in prev.get("curve", []) if c["step"] <= step0]
     else:
         model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
     remaining = steps - model.num_timesteps
@@ -226,14 +237,32 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
     return sac_dir
 
 
-def behaviour_checkpoints(sac_dir: Path, start_fraction: float = 0.5) -> list[Path]:
-    """The checkpoints from `start_fraction` of training to its end (the medium behaviour pool)."""
+DEFAULT_MEDIUM_POOL = (0.5, 1.0)  # the paper's medium: behaviour policies from the middle to the end of training
+
+
+def behaviour_checkpoints(sac_dir: Path, pool: tuple[float, float] = DEFAULT_MEDIUM_POOL) -> list[Path]:
+    """The checkpoints saved between fractions `pool` = (start, end) of training, both ends included
+    (the medium behaviour pool; an earlier window gives weaker data when training converges early)."""
     info = json.loads((sac_dir / "train.json").read_text())
     total = int(info["steps_done"])
-    pool = [p for s, p in list_checkpoints(sac_dir) if s >= start_fraction * total]
-    if not pool:
-        raise FileNotFoundError(f"no SAC checkpoints in {sac_dir} between {start_fraction:.0%} and the end")
-    return pool
+    start, end = pool
+    found = [p for s, p in list_checkpoints(sac_dir) if start * total <= s <= end * total]
+    if not found:
+        raise FileNotFoundError(f"no SAC checkpoints in {sac_dir} between {start:.0%} and {end:.0%} of training "
+                                f"(checkpoint every {info.get('checkpoint_every')} of {total} steps): widen "
+                                "--sac-medium-pool")
+    return found
+
+
+def parse_pool(text: str) -> tuple[float, float]:
+    """'START:END' (fractions of training, 0 <= START < END <= 1) as a pair; ValueError naming the rule."""
+    try:
+        start, end = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"expected START:END fractions of training such as 0.1:0.4, got {text!r}") from None
+    if not 0.0 <= start < end <= 1.0:
+        raise ValueError(f"expected 0 <= START < END <= 1, got {text!r}")
+    return start, end
 
 
 def copy_provenance(sac_dir: Path, target: Path) -> Path:

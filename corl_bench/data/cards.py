@@ -124,6 +124,34 @@ def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
     plt.close(fig)
 
 
+def _curve_plot(meta: dict[str, Any], title: str, png: Path) -> bool:
+    """The SAC learning curve of a dataset's metadata, with its medium window shaded; False if none."""
+    curve = [c for c in (meta.get("sac_training") or {}).get("curve") or [] if c.get("mean_return") is not None]
+    if not curve:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.0, 2.4), dpi=80)
+    ax.plot([c["step"] for c in curve], [c["mean_return"] for c in curve], marker=".", color="#457b9d")
+    window = (meta.get("behaviour_pool") or {}).get("window")
+    total = (meta.get("sac_training") or {}).get("steps_done")
+    if window and total:
+        ax.axvspan(window[0] * total, window[1] * total, color="#e9c46a", alpha=0.3, label="medium pool")
+        ax.legend(fontsize=6, frameon=False)
+    ax.set_xlabel("env steps", fontsize=7)
+    ax.set_ylabel("training episode return", fontsize=7)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, format="png")
+    plt.close(fig)
+    return True
+
+
 def _fmt(x: Any, nd: int = 3) -> str:
     if x is None:
         return "-"
@@ -145,8 +173,8 @@ QUALITY_MEANING: dict[str, dict[str, str]] = {
                  "CW4's mean success 0.32-0.94)",
         "metaworld": "the scripted expert with a per-episode random-action rate, its strength calibrated so the "
                      "mean success falls in 0.3-0.8 (target 0.55): a mix of clean, clumsy and failed episodes",
-        "locomotion": "SAC checkpoints from the second half of training, one drawn per episode, sampling "
-                      "their own Gaussian actions",
+        "locomotion": "SAC checkpoints from a window of training (the second half unless the card's behaviour "
+                      "pool names another), one drawn per episode, sampling their own Gaussian actions",
     },
     "random": {
         "paper": "not part of the paper's benchmark (its tables have expert and medium data)",
@@ -244,6 +272,14 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
                      "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
         if meta.get("behaviour_pool"):
             lines.append(f"Medium behaviour pool: {meta['behaviour_pool']}")
+        curve = [c for c in sac.get("curve") or [] if c.get("mean_return") is not None]
+        if curve:
+            lines += ["", "Learning curve: the mean return of the training episodes (SAC's own stochastic "
+                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them.", "",
+                      f"![learning curve]({summary['quality']}_sac_curve.png)", "",
+                      "| env steps | training episodes | mean return | wall min |", "|---|---|---|---|"]
+            lines += [f"| {c['step']} | {c['episodes']} | {c['mean_return']:.1f} | "
+                      f"{(c.get('wall_seconds') or 0) / 60:.1f} |" for c in curve]
     lines += ["", "## Reproduce", "", "```", str(meta.get("command")), "```", "",
               "## Format", "",
               "One HDF5 file (corl-bench format version "
@@ -287,6 +323,7 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
     out = Path(out_dir) / task
     png = out / f"{quality}_returns.png"
     _histogram(ds, f"{task} {quality}: {summary['episodes']} episodes", png)
+    _curve_plot(ds.metadata, f"{task}: SAC learning curve", out / f"{quality}_sac_curve.png")
     card = DatasetCard(card_text(ds, summary, png.name))
     card.save(out / f"{quality}.md")
     return {**summary, "file": f"{task}/{quality}.hdf5", "card": f"{task}/{quality}.md",

@@ -43,9 +43,14 @@ def eval_episode_seeds(run_seed: int, position: int, episodes: int) -> list[int]
 
 
 def default_env_workers(num_envs: int) -> int:
-    """`CORL_BENCH_ENV_WORKERS` if set, else one worker process on a machine with >= 2 CPUs and
-    enough environments to overlap, else 0 (environments step in this process; also inside a
-    daemonic process, which may not start children)."""
+    """`CORL_BENCH_ENV_WORKERS` if set, else on a machine with >= 2 CPUs one worker process per CPU
+    and per `MIN_ENVS_FOR_WORKERS` environments, else 0 (environments step in this process; also
+    inside a daemonic process, which may not start children).
+
+    Two workers on two CPUs, though the planner needs one of them too, because that was faster
+    (`benchmarks/bench_eval.py`, 200 environments, idle 2-core AMD EPYC): BC 1,672 env steps/s
+    against 1,059-1,295 with one worker; CoD replanning every 4th step 991 against 730, and
+    every step 452 against 394-486 (the planner's own rate bounds that one)."""
     env = os.environ.get("CORL_BENCH_ENV_WORKERS")
     if env is not None:
         try:
@@ -54,7 +59,8 @@ def default_env_workers(num_envs: int) -> int:
             raise ValueError(f"CORL_BENCH_ENV_WORKERS must be an integer, got {env!r}") from None
     if mp.current_process().daemon:  # e.g. a multiprocessing pool worker: it may not have children
         return 0
-    return 1 if (os.cpu_count() or 1) >= 2 and num_envs >= MIN_ENVS_FOR_WORKERS else 0
+    cpus = os.cpu_count() or 1
+    return min(cpus, num_envs // MIN_ENVS_FOR_WORKERS) if cpus >= 2 else 0
 
 
 @dataclass
