@@ -361,6 +361,26 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     card = (isolated_cache / "cards" / "cheetah-dir-forward" / "medium.md").read_text()
     assert "Learning curve" in card and "medium_sac_curve.png" in card
     assert (isolated_cache / "cards" / "cheetah-dir-forward" / "medium_sac_curve.png").stat().st_size > 1000
+    # the committed actors (no critics) re-make the same arrays without the SAC: stochastic pool and expert
+    cards = isolated_cache / "cards" / "cheetah-dir-forward"
+    assert early["actors_file"] == "medium.actors.pt" and (cards / "medium_actors.pt").exists()
+    again = collect_dataset("cheetah-dir-forward", "medium", episodes=2, progress=False, policy="sac",
+                            sac_actors=str(cards / "medium_actors.pt"), out=isolated_cache / "from-actors")
+    assert read_metadata(again)["sha256"] == early["sha256"]
+    assert (cards / "medium_actors.pt").stat().st_size < pe.with_name("medium.policy.zip").stat().st_size / 2
+    write_card(p, isolated_cache / "cards")
+    expert_again = collect_dataset("cheetah-dir-forward", "expert", episodes=2, progress=False, policy="sac",
+                                   sac_actors=str(cards / "expert_actors.pt"), out=isolated_cache / "from-actors")
+    assert read_metadata(expert_again)["sha256"] == meta["sha256"]
+    assert collect_main(["--env", "cheetah-dir-forward", "--sac-actors", str(p), "--no-progress"]) == 1
+    # corl-data reproduce on a machine without the SAC uses the card's actors
+    from corl_bench.collect.reproduce import reproduce
+    from corl_bench.data.cards import write_cards
+
+    write_cards([pe], isolated_cache / "cards2")
+    res = reproduce("cheetah-dir-forward", "medium", isolated_cache / "cards2" / "manifest.json",
+                    cache_root=isolated_cache / "elsewhere")
+    assert res.matches and "committed SAC actors" in res.note
     with pytest.raises(ValueError, match="sac_medium_pool"):
         collect_dataset("cheetah-dir-forward", "expert", episodes=2, sac_steps=750, progress=False,
                         sac_medium_pool=(0.0, 0.4), force=True, **SMALL_SAC)

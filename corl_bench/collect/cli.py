@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="medium data: draw each episode's policy from the checkpoints saved between these "
                           "fractions of training (default 0.5:1, the paper's rule; e.g. 0.1:0.4 when training "
                           "converges early and the second half is already expert)")
+    sac.add_argument("--sac-actors", metavar="FILE.pt",
+                     help="roll out the SAC actors of this file (a card's <quality>_actors.pt) instead of "
+                          "training: re-collects that card's data without its SAC")
     sac.add_argument("--no-sac-save-buffer", action="store_true",
                      help="do not save the replay buffer with checkpoints (a resumed run restarts it empty)")
     sac.add_argument("--sac-hp", action="append", default=[], metavar="KEY=VALUE",
@@ -339,6 +342,18 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(f"--sac-medium-pool: {e}")
         if "medium" not in qualities:
             bad("--sac-medium-pool chooses the checkpoints of medium data; add --quality medium")
+    if args.sac_actors is not None:
+        from corl_bench.collect.collector import default_policy
+        from corl_bench.collect.sac import read_actors
+
+        if len(tasks) != 1 or len(set(qualities)) != 1:
+            bad("--sac-actors holds the policies of one card: collect one task and quality with it")
+        if (args.policy or default_policy(tasks[0], qualities[0])) != "sac":
+            bad("--sac-actors rolls out SAC actors: add --policy sac")
+        try:
+            read_actors(args.sac_actors)
+        except ValueError as e:
+            bad(f"--sac-actors: {e}")
     _parse_hp(args.sac_hp)
     args.sac_task_names = None
     if args.sac_tasks:
@@ -420,6 +435,8 @@ def main(argv: list[str] | None = None) -> int:
                           sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
                 if args.sac_hp:
                     kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
+                if args.sac_actors is not None:
+                    kw["sac_actors"] = args.sac_actors
                 if args.sac_medium_pool is not None and quality == "medium":
                     kw["sac_medium_pool"] = args.sac_medium_pool_pair
                 if args.sac_task_names:

@@ -197,6 +197,8 @@ def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str
                  sac_learning_starts=opts.get("sac_learning_starts"),
                  sac_checkpoint_every=opts.get("sac_checkpoint_every"),
                  sac_hyperparameters=opts.get("sac_hyperparameters"))
+        if opts.get("sac_actors") is not None:
+            s["sac_actors"] = str(opts["sac_actors"])
         if opts.get("sac_medium_pool") is not None:  # only when given: older cards' settings stay equal
             s["sac_medium_pool"] = [float(x) for x in opts["sac_medium_pool"]]
     return json.loads(json.dumps(s))
@@ -573,6 +575,8 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         DEFAULT_SAC_STEPS,
         behaviour_checkpoints,
         copy_provenance,
+        export_actors,
+        read_actors,
         train_sac,
     )
 
@@ -588,7 +592,22 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     pool = opts.pop("sac_medium_pool", None)
     if pool is not None and quality == "expert":
         raise ValueError("sac_medium_pool chooses the checkpoints of medium data; expert data uses the final policy")
+    actors_file = opts.pop("sac_actors", None)
     _no_unused(opts)
+    if actors_file is not None:  # the committed actors of a card: no training
+        doc = read_actors(actors_file)
+        train = doc["train"]
+        group = list(train.get("tasks") or [task.name])
+        if task.name not in group:
+            raise ValueError(f"{actors_file} holds the SAC of {group}, not of {task.name}")
+        extra["sac_actors"] = str(actors_file)
+        metadata["sac_training"] = dict(train)
+        if quality != "expert":
+            metadata["behaviour_pool"] = {"checkpoints": list(doc["checkpoints"]),
+                                          "rule": f"the actors of {Path(actors_file).name}, one drawn per episode"}
+        paths_a = tuple(f"{actors_file}#{k}" for k in range(len(doc["actors"])))
+        return PolicySpec("sac", task.name, sac_paths=paths_a, deterministic=deterministic,
+                          condition=tuple(task.condition) if len(group) > 1 else None), extra
     sac_dir = train_sac(group, base_root, steps=steps, seed=seed, checkpoint_every=every, save_buffer=save_buffer,
                         learning_starts=starts, progress=progress, hyperparameters=hyper)
     condition = tuple(task.condition) if len(group) > 1 else None
@@ -616,6 +635,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
                                               "of training drawn per episode"}
     target.parent.mkdir(parents=True, exist_ok=True)
     metadata["policy_file"] = copy_provenance(sac_dir, target).name
+    metadata["actors_file"] = export_actors(paths, target.with_name(f"{target.stem}.actors.pt"), train_info).name
     return PolicySpec("sac", task.name, sac_paths=paths, deterministic=deterministic, condition=condition), extra
 
 

@@ -146,14 +146,23 @@ class PerturbedPolicy:
         return a
 
 
+def actors_entry(path: str) -> tuple[str, int | None]:
+    """`FILE.pt#K` (entry K of an actors file) as (FILE.pt, K); an SB3 model file as (path, None)."""
+    file, sep, k = str(path).rpartition("#")
+    if sep and file.endswith(".pt") and k.isdigit():
+        return file, int(k)
+    return str(path), None
+
+
 class SB3Policy:
-    """A stable-baselines3 SAC policy; several files form a pool (one drawn per episode)."""
+    """A stable-baselines3 SAC policy; several files form a pool (one drawn per episode). A path is
+    an SB3 model file or `FILE.pt#K`, entry K of an actors file (`corl_bench.collect.sac`)."""
 
     def __init__(self, paths: tuple[str, ...], deterministic: bool = True,
                  condition: tuple[float, ...] | None = None) -> None:
         if not paths:
             raise ValueError("an SAC policy needs at least one model file")
-        missing = [p for p in paths if not Path(p).exists()]
+        missing = [p for p in paths if not Path(actors_entry(p)[0]).exists()]
         if missing:
             raise FileNotFoundError(f"SAC model files not found: {missing}")
         self.paths = paths
@@ -168,7 +177,13 @@ class SB3Policy:
             from stable_baselines3 import SAC
 
             torch.set_num_threads(1)
-            self._models[path] = SAC.load(path, device="cpu")
+            file, index = actors_entry(path)
+            if index is not None:  # an actor of a committed actors file
+                from corl_bench.collect.sac import actor_policy
+
+                self._models[path] = actor_policy(file, index)
+            else:
+                self._models[path] = SAC.load(path, device="cpu")
         return self._models[path]
 
     def reset(self, rng: np.random.Generator) -> None:

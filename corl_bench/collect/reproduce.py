@@ -126,6 +126,10 @@ def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str 
     with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
         tmp = Path(tmp_name)
         note = _reuse_sac(entry, args, tmp, root)
+        actors = Path(manifest).parent / str(entry.get("actors")) if entry.get("actors") else None
+        if note.endswith("(slow)") and actors is not None and actors.exists():
+            argv = [*argv, "--sac-actors", str(actors)]  # the card's committed actors instead of a new SAC
+            note = f"rolled out the card's committed SAC actors {actors.name} (no training)"
         if say is not None:
             say(f"card      {key}: {entry['command']}")
             if note:

@@ -265,6 +265,74 @@ def parse_pool(text: str) -> tuple[float, float]:
     return start, end
 
 
+ACTORS_FORMAT = "corl-bench-sac-actors/1"
+
+
+def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, Any]) -> Path:
+    """Write the actor networks of SAC model files into one small file: no critics, no optimizer
+    state, about a tenth of a model file, small enough to commit beside a data card. It holds what
+    rollouts need (the spaces, the policy keywords and each actor's weights) and the training
+    record (`train_info`), as tensors and plain values only, so it loads with
+    `torch.load(weights_only=True)`, which runs no code (unlike SB3's pickled zips)."""
+    import torch
+    from stable_baselines3 import SAC
+
+    actors, settings = [], None
+    for path in paths:
+        model = SAC.load(path, device="cpu")
+        if settings is None:
+            kwargs = dict(model.policy_kwargs)
+            try:  # --sac-hp values are JSON, so the keywords are too; anything else cannot be stored safely
+                json.dumps(kwargs)
+            except TypeError:
+                raise ValueError(f"the SAC of {path} was built with policy keywords that are not plain values "
+                                 f"({kwargs}): its actors cannot be exported") from None
+            settings = {"policy_kwargs": kwargs}
+            for name, space in (("observation", model.observation_space), ("action", model.action_space)):
+                settings[f"{name}_low"] = torch.from_numpy(np.array(space.low))
+                settings[f"{name}_high"] = torch.from_numpy(np.array(space.high))
+        actors.append({k: v.detach().clone() for k, v in model.policy.actor.state_dict().items()})
+    train = json.loads(json.dumps({k: train_info.get(k) for k in (
+        "tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds", "hyperparameters",
+        "resumed_from", "curve")}))
+    doc = {"format": ACTORS_FORMAT, "checkpoints": [Path(p).name for p in paths], "policy": settings,
+           "actors": actors, "train": train}
+    with atomic_path(out, suffix=".pt") as tmp_path:
+        torch.save(doc, tmp_path)
+    return out
+
+
+def read_actors(path: str | Path) -> dict[str, Any]:
+    """An actors file's contents (tensors and plain values, read without running code); ValueError
+    naming the file if it is not one."""
+    import torch
+
+    try:
+        doc = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same one-line error
+        raise ValueError(f"{path} is not a readable SAC actors file ({type(exc).__name__})") from None
+    if not isinstance(doc, dict) or doc.get("format") != ACTORS_FORMAT:
+        raise ValueError(f"{path} is not a corl-bench SAC actors file (format {ACTORS_FORMAT})")
+    return doc
+
+
+def actor_policy(path: str | Path, index: int) -> Any:
+    """An SB3 `SACPolicy` whose actor holds entry `index` of an actors file; `predict` acts as the
+    original model's did (its critics are freshly initialized and never used)."""
+    import torch
+    from stable_baselines3.sac.policies import SACPolicy
+
+    doc = read_actors(path)
+    st = doc["policy"]
+    spaces = [gym.spaces.Box(low=st[f"{n}_low"].numpy(), high=st[f"{n}_high"].numpy(),
+                             dtype=st[f"{n}_low"].numpy().dtype) for n in ("observation", "action")]
+    with torch.random.fork_rng(devices=[]):  # building the unused critics must not move the caller's RNG
+        policy = SACPolicy(spaces[0], spaces[1], lambda _: 0.0, **st["policy_kwargs"])
+    policy.actor.load_state_dict(doc["actors"][index])
+    policy.set_training_mode(False)
+    return policy
+
+
 def copy_provenance(sac_dir: Path, target: Path) -> Path:
     """Copy the final SAC policy beside a dataset (`<quality>.policy.zip`) with its train.json."""
     dst = target.with_name(f"{target.stem}.policy.zip")

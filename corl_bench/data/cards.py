@@ -16,6 +16,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -268,6 +269,9 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
                   f", {(sac.get('wall_seconds') or 0) / 60:.1f} min wall on a shared 2-core CPU. "
                   f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`. "
                   f"The final policy is stored beside the dataset as `{meta.get('policy_file')}`."
+                  + (f" The actors that made this data (no critics) are committed with this card as "
+                     f"`{summary['quality']}_actors.pt`; `corl-collect --sac-actors` re-collects from them "
+                     "without training." if meta.get("actors_file") else "")
                   + (" This budget is far below the paper's (about 1M steps per expert): the data is not of "
                      "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
         if meta.get("behaviour_pool"):
@@ -324,6 +328,11 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
     png = out / f"{quality}_returns.png"
     _histogram(ds, f"{task} {quality}: {summary['episodes']} episodes", png)
     _curve_plot(ds.metadata, f"{task}: SAC learning curve", out / f"{quality}_sac_curve.png")
+    actors = path.with_name(str(ds.metadata["actors_file"])) if ds.metadata.get("actors_file") else None
+    extra: dict[str, Any] = {}
+    if actors is not None and actors.exists():  # the SAC actors that made the data, committed with the card
+        shutil.copyfile(actors, out / f"{quality}_actors.pt")
+        extra["actors"] = f"{task}/{quality}_actors.pt"
     card = DatasetCard(card_text(ds, summary, png.name))
     card.save(out / f"{quality}.md")
     return {**summary, "file": f"{task}/{quality}.hdf5", "card": f"{task}/{quality}.md",
@@ -337,7 +346,7 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
             "sac_training": {k: ds.metadata["sac_training"].get(k) for k in ("steps_done", "goal_conditioned",
                                                                              "seed", "hyperparameters",
                                                                              "wall_seconds")}
-            if ds.metadata.get("sac_training") else None}
+            if ds.metadata.get("sac_training") else None, **extra}
 
 
 def write_manifest(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
