@@ -577,6 +577,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         copy_provenance,
         export_actors,
         read_actors,
+        train_record,
         train_sac,
     )
 
@@ -620,9 +621,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         extra["sac_checkpoint_every"] = int(train_info["checkpoint_every"])
     if train_info.get("hyperparameters"):
         extra["sac_hp"] = dict(train_info["hyperparameters"])
-    metadata["sac_training"] = {k: train_info.get(k) for k in ("tasks", "goal_conditioned", "steps_done", "seed",
-                                                             "checkpoint_every", "wall_seconds", "hyperparameters",
-                                                             "resumed_from", "curve")}
+    metadata["sac_training"] = train_record(train_info)
     if quality == "expert":
         paths: tuple[str, ...] = (str(sac_dir / "final.zip"),)
     else:

@@ -124,9 +124,10 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             self.t0 = time.time()
 
             self.last_saved = self.model.num_timesteps
-            self.last_episode = self.model._episode_num
+            self.ended = 0  # training episodes ended since the last checkpoint
 
         def _on_step(self) -> bool:
+            self.ended += int(np.sum(self.locals.get("dones", 0)))
             if self.bar is not None:
                 self.bar.update(self.model.num_timesteps - self.bar.n)
             return True
@@ -149,8 +150,7 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             info["wall_seconds"] = info.get("wall_seconds_before", 0.0) + time.time() - self.t0
             # the learning curve: mean return of the training episodes (stochastic actions) that ended
             # since the last checkpoint, as SB3's Monitor recorded them
-            ended = self.model._episode_num - self.last_episode
-            self.last_episode = self.model._episode_num
+            ended, self.ended = self.ended, 0
             recent = [float(e["r"]) for e in list(self.model.ep_info_buffer)[-ended:]] if ended > 0 else []
             info.setdefault("curve", []).append(
                 {"step": n, "episodes": len(recent), "mean_return": round(float(np.mean(recent)), 3) if recent
@@ -266,6 +266,13 @@ def parse_pool(text: str) -> tuple[float, float]:
 
 
 ACTORS_FORMAT = "corl-bench-sac-actors/1"
+TRAIN_RECORD_KEYS = ("tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds",
+                     "hyperparameters", "resumed_from", "curve")
+
+
+def train_record(train_info: dict[str, Any]) -> dict[str, Any]:
+    """The part of a training's `train.json` that a dataset's metadata and an actors file keep."""
+    return {k: train_info.get(k) for k in TRAIN_RECORD_KEYS}
 
 
 def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, Any]) -> Path:
@@ -292,9 +299,7 @@ def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, 
                 settings[f"{name}_low"] = torch.from_numpy(np.array(space.low))
                 settings[f"{name}_high"] = torch.from_numpy(np.array(space.high))
         actors.append({k: v.detach().clone() for k, v in model.policy.actor.state_dict().items()})
-    train = json.loads(json.dumps({k: train_info.get(k) for k in (
-        "tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds", "hyperparameters",
-        "resumed_from", "curve")}))
+    train = json.loads(json.dumps(train_record(train_info)))
     doc = {"format": ACTORS_FORMAT, "checkpoints": [Path(p).name for p in paths], "policy": settings,
            "actors": actors, "train": train}
     with atomic_path(out, suffix=".pt") as tmp_path:
