@@ -395,3 +395,30 @@ def test_sac_medium_pool_refuses_bad_windows_in_one_line(argv, message, capsys):
     assert collect_main(["--env", "cheetah-dir-forward", "--policy", "sac", "--no-progress", *argv]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and err[0].startswith("corl-collect: --sac-medium-pool")
+
+
+def test_a_shared_sac_over_many_tasks_gets_a_short_directory_name(tmp_path):
+    """40 Ant-dir goals joined by '+' exceed a file name's 255 bytes: the directory is named by
+    the first and last task, the count and a hash of the list, so it can be created."""
+    from corl_bench.collect.sac import sac_dir_for
+    from corl_bench.tasks import get_task
+
+    names = [t for t in (f"ant-dir-{g}" for g in range(50)) if _is_task(t)]
+    assert len(names) == 40
+    d = sac_dir_for(names, tmp_path)
+    assert len(d.name) <= 120 and d.name.startswith(f"{names[0]}+...+{names[-1]}-40-tasks-")
+    d.mkdir(parents=True)
+    assert sac_dir_for(names[:-1], tmp_path) != d  # another list, another directory
+    four = ["ant-dir-10", "ant-dir-15", "ant-dir-19", "ant-dir-25"]
+    assert sac_dir_for(four, tmp_path).name == "+".join(four)  # short lists keep their readable name
+    assert get_task(names[0]).suite == "ant-dir"
+
+
+def _is_task(name: str) -> bool:
+    from corl_bench.tasks import get_task
+
+    try:
+        get_task(name)
+    except (KeyError, ValueError):
+        return False
+    return True

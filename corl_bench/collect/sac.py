@@ -19,6 +19,7 @@ this collector wrote. Unpickling can run code: never load a policy file that cam
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import logging
 import re
@@ -83,11 +84,20 @@ class MultiTaskEnv(gym.Env):
             e.close()
 
 
+MAX_SAC_DIR_NAME = 120  # file systems allow 255 bytes per name; leave room for temporaries' suffixes
+
+
 def sac_dir_for(tasks: Sequence[str], root: Path) -> Path:
-    """Where the SAC of `tasks` trains: `<root>/<task>/sac` for one task, `<root>/_sac/<a+b+..>` for several."""
+    """Where the SAC of `tasks` trains: `<root>/<task>/sac` for one task, `<root>/_sac/<a+b+..>` for
+    several; a list too long for one file name (the 40 Ant-dir goals: 600 characters) becomes
+    `<first>+...+<last>-<n>-tasks-<hash of the list>`."""
     if len(tasks) == 1:
         return root / tasks[0] / "sac"
-    return root / "_sac" / "+".join(tasks)
+    name = "+".join(tasks)
+    if len(name) > MAX_SAC_DIR_NAME:
+        digest = hashlib.sha256(name.encode()).hexdigest()[:12]
+        name = f"{tasks[0]}+...+{tasks[-1]}-{len(tasks)}-tasks-{digest}"
+    return root / "_sac" / name
 
 
 def list_checkpoints(sac_dir: Path) -> list[tuple[int, Path]]:
