@@ -278,8 +278,12 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
             lines.append(f"Medium behaviour pool: {meta['behaviour_pool']}")
         curve = [c for c in sac.get("curve") or [] if c.get("mean_return") is not None]
         if curve:
+            first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
+            resumed = [r for r in sac.get("resumed_from") or [] if r < first]
+            late = (f" It starts after step {resumed[-1] if resumed else first - every}, where a training begun "
+                    "before curves were recorded was resumed." if every and first > 2 * every else "")
             lines += ["", "Learning curve: the mean return of the training episodes (SAC's own stochastic "
-                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them.", "",
+                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them." + late, "",
                       f"![learning curve]({summary['quality']}_sac_curve.png)", "",
                       "| env steps | training episodes | mean return | wall min |", "|---|---|---|---|"]
             lines += [f"| {c['step']} | {c['episodes']} | {c['mean_return']:.1f} | "
