@@ -221,18 +221,28 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
         log.info("resuming SAC of %s from %s", names, path)
         model = SAC.load(path, env=env, device="cpu")
         buf, buf_step = sac_dir / "replay_buffer.pkl", sac_dir / "replay_buffer.step"
+        refilled = False
         if buf.exists() and buf_step.exists() and int(buf_step.read_text()) == step0:
             model.load_replay_buffer(buf)
         else:
-            log.warning("no replay buffer saved with %s: resuming with an empty buffer", path.name)
+            # e.g. a checkpoint committed without its buffer, continued on another machine: refill the
+            # buffer with as many random-action steps as the first warm-up before learning again
+            model.learning_starts = int(model.num_timesteps) + int(model.learning_starts)
+            refilled = True
+            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with random actions "
+                        "until step %d", path.name, model.learning_starts)
         if info_path.exists():
             prev = json.loads(info_path.read_text())
             info["wall_seconds_before"] = prev.get("wall_seconds", 0.0)
             info["resumed_from"] = prev.get("resumed_from", []) + [step0]
+            if prev.get("refilled_from"):
+                info["refilled_from"] = list(prev["refilled_from"])
             # the loaded model keeps the settings it was built with
             info["hyperparameters"] = prev.get("hyperparameters", info["hyperparameters"])
             info["first_steps_target"] = prev.get("first_steps_target", prev.get("steps"))
             info["curve"] = [c for c in prev.get("curve", []) if c["step"] <= step0]
+        if refilled:
+            info["refilled_from"] = info.get("refilled_from", []) + [step0]
     else:
         model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
     remaining = steps - model.num_timesteps
@@ -277,7 +287,7 @@ def parse_pool(text: str) -> tuple[float, float]:
 
 ACTORS_FORMAT = "corl-bench-sac-actors/1"
 TRAIN_RECORD_KEYS = ("tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds",
-                     "hyperparameters", "resumed_from", "curve")
+                     "hyperparameters", "resumed_from", "refilled_from", "curve")
 
 
 def train_record(train_info: dict[str, Any]) -> dict[str, Any]:
