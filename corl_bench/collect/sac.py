@@ -162,9 +162,11 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             # since the last checkpoint, as SB3's Monitor recorded them
             ended, self.ended = self.ended, 0
             recent = [float(e["r"]) for e in list(self.model.ep_info_buffer)[-ended:]] if ended > 0 else []
-            info.setdefault("curve", []).append(
-                {"step": n, "episodes": len(recent), "mean_return": round(float(np.mean(recent)), 3) if recent
-                 else None, "wall_seconds": round(info["wall_seconds"], 1)})
+            point = {"step": n, "episodes": len(recent), "mean_return": round(float(np.mean(recent)), 3) if recent
+                     else None, "wall_seconds": round(info["wall_seconds"], 1)}
+            if n <= self.model.learning_starts:  # the random-action warm-up (or a refill), not the policy
+                point["random_actions"] = True
+            info.setdefault("curve", []).append(point)
             _write_json(sac_dir / "train.json", info)
 
         def _on_training_end(self) -> None:

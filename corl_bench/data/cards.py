@@ -127,7 +127,8 @@ def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
 
 def _curve_plot(meta: dict[str, Any], title: str, png: Path) -> bool:
     """The SAC learning curve of a dataset's metadata, with its medium window shaded; False if none."""
-    curve = [c for c in (meta.get("sac_training") or {}).get("curve") or [] if c.get("mean_return") is not None]
+    curve = [c for c in (meta.get("sac_training") or {}).get("curve") or []
+             if c.get("mean_return") is not None and not c.get("random_actions")]
     if not curve:
         return False
     import matplotlib
@@ -276,14 +277,15 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
                      "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
         if meta.get("behaviour_pool"):
             lines.append(f"Medium behaviour pool: {meta['behaviour_pool']}")
-        curve = [c for c in sac.get("curve") or [] if c.get("mean_return") is not None]
+        curve = [c for c in sac.get("curve") or [] if c.get("mean_return") is not None and not c.get("random_actions")]
         if curve:
             first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
             resumed = [r for r in sac.get("resumed_from") or [] if r < first]
             late = (f" It starts after step {resumed[-1] if resumed else first - every}, where a training begun "
                     "before curves were recorded was resumed." if every and first > 2 * every else "")
             lines += ["", "Learning curve: the mean return of the training episodes (SAC's own stochastic "
-                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them." + late, "",
+                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them (the random-action "
+                      "warm-up left out)." + late, "",
                       f"![learning curve]({summary['quality']}_sac_curve.png)", "",
                       "| env steps | training episodes | mean return | wall min |", "|---|---|---|---|"]
             lines += [f"| {c['step']} | {c['episodes']} | {c['mean_return']:.1f} | "
