@@ -58,21 +58,12 @@ def policy_rate(algo, tasks, n: int, data: OfflineDataset, seconds: float = 3.0)
 
 
 def env_rate(tasks, steps_per_task: int = 600) -> float:
-    """Env steps/s of the tasks' environments alone (uniform random actions, resets included)."""
-    total, elapsed = 0, 0.0
-    for k, t in enumerate(tasks):
-        env = t.make_env(k)
-        rng = np.random.default_rng(k)
-        env.reset(seed=k)
-        t0 = time.perf_counter()
-        for _ in range(steps_per_task):
-            _o, _r, term, trunc, _i = env.step(rng.uniform(-1, 1, t.act_dim).astype(np.float32))
-            if term or trunc:
-                env.reset()
-        elapsed += time.perf_counter() - t0
-        total += steps_per_task
-        env.close()
-    return total / elapsed
+    """Env steps/s of the tasks' environments alone (`bench_sac.env_rate`'s random actions, task
+    after task), over all their steps together."""
+    from bench_sac import env_rate as one_env_rate  # the sibling script (benchmarks/ is on sys.path)
+
+    return len(tasks) * steps_per_task / sum(steps_per_task / one_env_rate(t.name, steps_per_task, k)
+                                             for k, t in enumerate(tasks))
 
 
 def main() -> None:

@@ -169,6 +169,7 @@ class SB3Policy:
         self.deterministic = deterministic
         self.condition = None if condition is None else np.asarray(condition, np.float32)
         self._models: dict[str, Any] = {}
+        self._actors: dict[str, dict[str, Any]] = {}  # actors file -> its contents, read once for all entries
         self._current: Any = None
 
     def _load(self, path: str) -> Any:
@@ -179,9 +180,11 @@ class SB3Policy:
             torch.set_num_threads(1)
             file, index = actors_entry(path)
             if index is not None:  # an actor of a committed actors file
-                from corl_bench.collect.sac import actor_policy
+                from corl_bench.collect.sac import actor_policy, read_actors
 
-                self._models[path] = actor_policy(file, index)
+                if file not in self._actors:
+                    self._actors[file] = read_actors(file)
+                self._models[path] = actor_policy(self._actors[file], index)
             else:
                 self._models[path] = SAC.load(path, device="cpu")
         return self._models[path]

@@ -81,33 +81,34 @@ def _command_args(entry: dict[str, Any]) -> tuple[list[str], argparse.Namespace]
     return argv[1:], args
 
 
-def _reuse_sac(entry: dict[str, Any], args: argparse.Namespace, tmp: Path, cache_root: Path) -> str:
+def _reuse_sac(entry: dict[str, Any], args: argparse.Namespace, tmp: Path, cache_root: Path) -> tuple[bool, str]:
     """Copy the local cache's trained SAC of this card into the temporary root, if it is the one the
-    card records (same tasks, seed, steps and hyperparameters); otherwise say why not."""
+    card records (same tasks, seed, steps and hyperparameters): (True, what was reused); otherwise
+    (False, why not; "" for a card without SAC)."""
     from corl_bench.collect.sac import sac_dir_for
 
     if entry.get("policy") != "sac":
-        return ""
+        return False, ""
     tasks = [t.strip() for t in args.sac_tasks.split(",")] if args.sac_tasks else [entry["task"]]
     src = sac_dir_for(tasks, cache_root)
     if not (src / "final.zip").exists() or not (src / "train.json").exists():
-        return f"no trained SAC in {src}: the command trains it (slow)"
+        return False, f"no trained SAC in {src}: the command trains it (slow)"
     try:
         have = json.loads((src / "train.json").read_text())
     except (OSError, ValueError):
-        return f"the SAC in {src} has an unreadable train.json: the command trains a new one (slow)"
+        return False, f"the SAC in {src} has an unreadable train.json: the command trains a new one (slow)"
     want = entry.get("sac_training") or {}
     if not {"seed", "hyperparameters"} <= set(want):
-        return (f"the card does not record its SAC's seed and hyperparameters, so the SAC in {src} cannot be "
-                "checked against it: the command trains a new one (slow)")
+        return False, (f"the card does not record its SAC's seed and hyperparameters, so the SAC in {src} "
+                       "cannot be checked against it: the command trains a new one (slow)")
     differs = [k for k in ("steps_done", "seed", "hyperparameters") if have.get(k) != want[k]]
     if differs:
-        return (f"the SAC in {src} is not the card's (it differs in {', '.join(differs)}): the command trains "
-                "a new one (slow)")
+        return False, (f"the SAC in {src} is not the card's (it differs in {', '.join(differs)}): the command "
+                       "trains a new one (slow)")
     dst = sac_dir_for(tasks, tmp)
     dst.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("replay_buffer*"))
-    return f"reused the trained SAC of {src} (only the collection is re-run)"
+    return True, f"reused the trained SAC of {src} (only the collection is re-run)"
 
 
 def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str | Path | None = None,
@@ -125,9 +126,9 @@ def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str 
     root = datasets_dir(cache_root)
     with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
         tmp = Path(tmp_name)
-        note = _reuse_sac(entry, args, tmp, root)
+        reused, note = _reuse_sac(entry, args, tmp, root)
         actors = Path(manifest).parent / str(entry.get("actors")) if entry.get("actors") else None
-        if note.endswith("(slow)") and actors is not None and actors.exists():
+        if not reused and actors is not None and actors.exists():
             argv = [*argv, "--sac-actors", str(actors)]  # the card's committed actors instead of a new SAC
             note = f"rolled out the card's committed SAC actors {actors.name} (no training)"
         if say is not None:

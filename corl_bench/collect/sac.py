@@ -343,13 +343,12 @@ def read_actors(path: str | Path) -> dict[str, Any]:
     return doc
 
 
-def actor_policy(path: str | Path, index: int) -> Any:
-    """An SB3 `SACPolicy` whose actor holds entry `index` of an actors file; `predict` acts as the
-    original model's did (its critics are freshly initialized and never used)."""
+def actor_policy(doc: dict[str, Any], index: int) -> Any:
+    """An SB3 `SACPolicy` whose actor holds entry `index` of an actors file's contents (`read_actors`);
+    `predict` acts as the original model's did (its critics are freshly initialized and never used)."""
     import torch
     from stable_baselines3.sac.policies import SACPolicy
 
-    doc = read_actors(path)
     st = doc["policy"]
     spaces = [gym.spaces.Box(low=st[f"{n}_low"].numpy(), high=st[f"{n}_high"].numpy(),
                              dtype=st[f"{n}_low"].numpy().dtype) for n in ("observation", "action")]

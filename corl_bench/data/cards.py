@@ -99,15 +99,34 @@ def dataset_summary(ds: OfflineDataset, path: Path | None = None) -> dict[str, A
     return out
 
 
-def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
+def _small_axes() -> tuple[Any, Any]:
+    """A card-sized figure and its axes (headless backend)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt.subplots(figsize=(4.0, 2.4), dpi=80)
+
+
+def _save_small(fig: Any, ax: Any, xlabel: str, ylabel: str, title: str, png: Path) -> None:
+    """Label a card figure in the cards' common style, write it to `png` and close it."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(xlabel, fontsize=7)
+    ax.set_ylabel(ylabel, fontsize=7)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, format="png")
+    plt.close(fig)
+
+
+def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
     ep = ds.episode_index
     r, s = ep["return"], ep["success"]
-    fig, ax = plt.subplots(figsize=(4.0, 2.4), dpi=80)
+    fig, ax = _small_axes()
     bins = np.histogram_bin_edges(r, bins=min(30, max(5, int(math.sqrt(len(r))) + 1)))
     if ds.metadata.get("suite") == "metaworld":
         ax.hist([r[s], r[~s]], bins=bins, stacked=True, color=["#2a9d8f", "#e76f51"],
@@ -115,42 +134,29 @@ def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
         ax.legend(fontsize=6, frameon=False)
     else:
         ax.hist(r, bins=bins, color="#457b9d")
-    ax.set_xlabel("episode return", fontsize=7)
-    ax.set_ylabel("episodes", fontsize=7)
-    ax.set_title(title, fontsize=8)
-    ax.tick_params(labelsize=6)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, format="png")
-    plt.close(fig)
+    _save_small(fig, ax, "episode return", "episodes", title, png)
+
+
+def sac_curve(sac_training: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The learning-curve points of a SAC training record that show the policy (the random-action
+    warm-up and checkpoints without a finished episode left out)."""
+    return [c for c in (sac_training or {}).get("curve") or []
+            if c.get("mean_return") is not None and not c.get("random_actions")]
 
 
 def _curve_plot(meta: dict[str, Any], title: str, png: Path) -> bool:
     """The SAC learning curve of a dataset's metadata, with its medium window shaded; False if none."""
-    curve = [c for c in (meta.get("sac_training") or {}).get("curve") or []
-             if c.get("mean_return") is not None and not c.get("random_actions")]
+    curve = sac_curve(meta.get("sac_training"))
     if not curve:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.0, 2.4), dpi=80)
+    fig, ax = _small_axes()
     ax.plot([c["step"] for c in curve], [c["mean_return"] for c in curve], marker=".", color="#457b9d")
     window = (meta.get("behaviour_pool") or {}).get("window")
     total = (meta.get("sac_training") or {}).get("steps_done")
     if window and total:
         ax.axvspan(window[0] * total, window[1] * total, color="#e9c46a", alpha=0.3, label="medium pool")
         ax.legend(fontsize=6, frameon=False)
-    ax.set_xlabel("env steps", fontsize=7)
-    ax.set_ylabel("training episode return", fontsize=7)
-    ax.set_title(title, fontsize=8)
-    ax.tick_params(labelsize=6)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, format="png")
-    plt.close(fig)
+    _save_small(fig, ax, "env steps", "training episode return", title, png)
     return True
 
 
@@ -277,7 +283,7 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
                      "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
         if meta.get("behaviour_pool"):
             lines.append(f"Medium behaviour pool: {meta['behaviour_pool']}")
-        curve = [c for c in sac.get("curve") or [] if c.get("mean_return") is not None and not c.get("random_actions")]
+        curve = sac_curve(sac)
         if curve:
             first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
             resumed = [r for r in sac.get("resumed_from") or [] if r < first]
