@@ -8,7 +8,10 @@ the mean; also per action dimension), the start-action spread (standard deviatio
 action over 32 plans from each episode's first state, mean over states and dimensions: 0 for a
 planner as deterministic as the scripted expert), and the success rate (Meta-World) or mean
 return and its ratio to the data's mean return (Ant-dir, Cheetah-dir) over `--eval-episodes`
-evaluation episodes whose goals and starts are disjoint from the training data's. With
+evaluation episodes whose goals and starts are disjoint from the training data's. Where the task
+has a scripted expert (Meta-World), that expert is evaluated on the very same episodes too
+(`expert_success`, and per episode which of the two succeeded): the planner's target is its data's
+success rate, and the fair comparison is on the same goals and starts, not on the data's. With
 `--ablation` it also runs, for each knob of the chosen preset that differs from the old CPU
 configuration, the chosen preset with that one knob reverted.
 
@@ -70,6 +73,33 @@ def configurations(preset: str, sets: dict[str, str], ablation: bool) -> list[tu
     return configs
 
 
+class ExpertActor:
+    """The task's scripted expert behind the evaluator's `act` interface (one action per row)."""
+
+    def __init__(self, task) -> None:
+        from corl_bench.collect.policies import ScriptedPolicy
+
+        self.policy = ScriptedPolicy(task)
+
+    def reset_episodes(self, mask) -> None:
+        pass  # the scripted experts keep no per-episode state
+
+    def act(self, obs, tasks):
+        import numpy as np
+
+        return np.clip(np.stack([self.policy.act(o) for o in obs]), -1.0, 1.0)
+
+
+def paired(planner, expert) -> dict[str, Any]:
+    """Per-episode comparison of two success vectors over the same evaluation episodes."""
+    import numpy as np
+
+    planner, expert = np.asarray(planner, bool), np.asarray(expert, bool)
+    return {"expert_success": float(expert.mean()), "both": int((planner & expert).sum()),
+            "planner_only": int((planner & ~expert).sum()), "expert_only": int((~planner & expert).sum()),
+            "neither": int((~planner & ~expert).sum())}
+
+
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """Train one configuration on one task and measure it (runs in a worker process)."""
     import warnings
@@ -129,8 +159,16 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
                 raise
             evals[label] = exc
     algo.config = cfg
-    ev.close()
     res = evals.pop("")
+    expert = None
+    if entry.task.metric == "success":
+        try:
+            actor = ExpertActor(entry.task)
+        except ValueError:  # a suite without a scripted expert
+            actor = None
+        if actor is not None:
+            expert = paired(res.successes[0], ev.evaluate(actor).successes[0])
+    ev.close()
     sq_err = (pred - acts) ** 2
     out = {"config": job["name"], "task": job["task"], "quality": job["quality"], "seed": job["seed"],
            "steps": cfg.steps_per_task, "train_s": round(train_s, 1),
@@ -147,6 +185,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     if entry.task.metric == "success":
         out["success"] = float(res.values[0])
         out["data_success"] = float(np.mean(data.episode_index["success"]))
+        if expert is not None:
+            out.update(expert)
     else:
         data_ret = float(np.mean(data.episode_index["return"]))
         out["return"] = float(res.values[0])
@@ -164,7 +204,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
             "success or return/data |\n|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
-        score = (f"{r['success']:.2f} (data {r['data_success']:.2f})" if "success" in r
+        expert = f", expert here {r['expert_success']:.2f}" if "expert_success" in r else ""
+        score = (f"{r['success']:.2f} (data {r['data_success']:.2f}{expert})" if "success" in r
                  else f"{r['return']:.0f} / {r['data_return']:.0f} = {r['return_ratio']:.2f}")
         lines.append(f"| {r['config']} | {r['task']} | {r['steps']} | {r['train_s'] / 60:.1f} | "
                      f"{r['final_loss']:.4f} | {r['plan_action_mse']:.3f} ({r['data_action_var']:.3f}) | {score} |")
