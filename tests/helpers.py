@@ -20,12 +20,18 @@ def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.nd
                       np.full(act_dim, high, np.float32), tuple(f"{prefix}{i}" for i in range(num_tasks)), metric)
 
 
-def golden() -> ModuleType:
-    """`benchmarks/golden.py` as a module (benchmarks/ is scripts, not a package)."""
-    if "corl_golden" not in sys.modules:
-        path = Path(__file__).resolve().parents[1] / "benchmarks" / "golden.py"
-        spec = importlib.util.spec_from_file_location("corl_golden", path)
+def benchmark(name: str) -> ModuleType:
+    """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package)."""
+    key = f"corl_benchmark_{name}"
+    if key not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(key, path)
         module = importlib.util.module_from_spec(spec)
-        sys.modules["corl_golden"] = module
+        sys.modules[key] = module
         spec.loader.exec_module(module)
-    return sys.modules["corl_golden"]
+    return sys.modules[key]
+
+
+def golden() -> ModuleType:
+    """`benchmarks/golden.py` as a module."""
+    return benchmark("golden")
