@@ -45,8 +45,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--out", default=None, help="also append the records to this file")
     args = ap.parse_args(argv)
     cal = _calibrate()
-    task = get_task(args.task)
-    expert = cal.ExpertActor(task)
+    try:
+        task = get_task(args.task)
+        expert = cal.ExpertActor(task)  # refuses a task without a scripted expert
+        run_seeds = [int(s) for s in args.run_seeds.split(",") if s]
+        noise = [float(x) for x in args.noise.split(",") if x]
+    except (KeyError, ValueError) as exc:  # UnknownNameError is a KeyError, with close matches
+        raise SystemExit(f"expert_noise: {exc.args[0] if exc.args else exc}") from None
 
     class Noisy:
         """The expert with N(0, std^2) added to every action."""
@@ -62,11 +67,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             return np.clip(a + self.rng.normal(0.0, self.std, a.shape), -1.0, 1.0)
 
     records = []
-    for run_seed in (int(s) for s in args.run_seeds.split(",") if s):
+    for run_seed in run_seeds:
         ev = BatchedEvaluator([task], args.episodes, run_seed=run_seed, env_workers=0)
         base = ev.evaluate(expert).successes[0]
-        rows = [(0.0, base)] + [(std, ev.evaluate(Noisy(std)).successes[0])
-                                for std in (float(x) for x in args.noise.split(",") if x)]
+        rows = [(0.0, base)] + [(std, ev.evaluate(Noisy(std)).successes[0]) for std in noise]
         ev.close()
         for std, s in rows:
             rec = {"task": args.task, "run_seed": run_seed, "noise_std": std, "success": float(s.mean()),

@@ -27,3 +27,18 @@ def test_paired_counts_each_episode_once():
     cal = helpers.benchmark("calibrate_cod")
     out = cal.paired(np.array([1, 1, 0, 0, 1], bool), np.array([1, 0, 1, 0, 1], bool))
     assert out == {"expert_success": 0.6, "both": 2, "planner_only": 1, "expert_only": 1, "neither": 1}
+
+
+def test_expert_noise_compares_the_noisy_expert_with_itself_on_the_same_episodes():
+    records = helpers.benchmark("expert_noise").main(["--episodes", "3", "--run-seeds", "0", "--noise", "0.05"])
+    assert [r["noise_std"] for r in records] == [0.0, 0.05]
+    clean = records[0]
+    assert clean["success"] == clean["expert_success"] and clean["planner_only"] == clean["expert_only"] == 0
+    assert sum(records[1][k] for k in ("both", "planner_only", "expert_only", "neither")) == 3
+
+
+def test_expert_noise_refuses_a_task_without_a_scripted_expert_in_one_line():
+    import pytest
+
+    with pytest.raises(SystemExit, match="no scripted expert"):
+        helpers.benchmark("expert_noise").main(["--task", "ant-dir-10"])
