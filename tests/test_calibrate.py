@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import helpers
 import numpy as np
+import pytest
 
 from corl_bench.harness.evaluation import EVAL_SEED_BASE, BatchedEvaluator
 from corl_bench.tasks import get_task
@@ -38,7 +39,5 @@ def test_expert_noise_compares_the_noisy_expert_with_itself_on_the_same_episodes
 
 
 def test_expert_noise_refuses_a_task_without_a_scripted_expert_in_one_line():
-    import pytest
-
     with pytest.raises(SystemExit, match="no scripted expert"):
         helpers.benchmark("expert_noise").main(["--task", "ant-dir-10"])
