@@ -16,23 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import numpy as np
 
 from corl_bench.harness.evaluation import BatchedEvaluator
 from corl_bench.tasks import get_task
-
-
-def _calibrate():
-    """`calibrate_cod.py` beside this file, for its expert actor and paired counts."""
-    import importlib.util
-
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "calibrate_cod.py")
-    spec = importlib.util.spec_from_file_location("calibrate_cod", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -44,7 +32,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--seed", type=int, default=123, help="seed of the noise")
     ap.add_argument("--out", default=None, help="also append the records to this file")
     args = ap.parse_args(argv)
-    cal = _calibrate()
+    import calibrate_cod as cal  # the sibling script (benchmarks/ is on sys.path), for its expert and counts
+
     try:
         task = get_task(args.task)
         expert = cal.ExpertActor(task)  # refuses a task without a scripted expert

@@ -21,10 +21,14 @@ def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.nd
 
 
 def benchmark(name: str) -> ModuleType:
-    """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package)."""
+    """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package). The folder goes on
+    sys.path, as when a script runs, since the scripts import their siblings by name."""
     key = f"corl_benchmark_{name}"
     if key not in sys.modules:
-        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        folder = Path(__file__).resolve().parents[1] / "benchmarks"
+        if str(folder) not in sys.path:
+            sys.path.append(str(folder))
+        path = folder / f"{name}.py"
         spec = importlib.util.spec_from_file_location(key, path)
         module = importlib.util.module_from_spec(spec)
         sys.modules[key] = module
