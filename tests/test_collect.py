@@ -381,14 +381,21 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     res = reproduce("cheetah-dir-forward", "medium", isolated_cache / "cards2" / "manifest.json",
                     cache_root=isolated_cache / "elsewhere")
     assert res.matches and "committed SAC actors" in res.note
-    # a checkpoint without its replay buffer (committed, continued elsewhere): refilled with random
-    # actions for as long as the first warm-up, then learning continues
+    # a checkpoint without its replay buffer (committed, continued elsewhere): the buffer is refilled
+    # with the loaded policy's own actions for as long as the first warm-up, with no updates (its
+    # weights are compared before and after), then learning continues
     (sac_dir / "replay_buffer.pkl").unlink()
-    train_sac(["cheetah-dir-forward"], isolated_cache / "datasets", steps=1000, checkpoint_every=250,
+    train_sac(["cheetah-dir-forward"], isolated_cache / "datasets", steps=1000, checkpoint_every=50,
               learning_starts=100, progress=False, hyperparameters=SMALL_SAC["sac_hyperparameters"])
     info = json.loads((sac_dir / "train.json").read_text())
     assert info["refilled_from"] == [750] and info["resumed_from"] == [500, 750] and info["steps_done"] == 1000
-    assert SAC.load(sac_dir / "final.zip", device="cpu").learning_starts == 850
+    assert info["refills"] == [{"step": 750, "steps": 100, "actions": "policy", "policy_changed": False}]
+    refill_points = [c["step"] for c in info["curve"] if c.get("refill")]
+    assert refill_points and all(750 < s <= 850 for s in refill_points)
+    assert not any(c.get("random_actions") for c in info["curve"] if c["step"] > 750)
+    final = SAC.load(sac_dir / "final.zip", device="cpu")
+    assert final.learning_starts == 100 and final.gradient_steps == SAC.load(
+        sac_dir / "checkpoints" / "step_000000750.zip", device="cpu").gradient_steps
     with pytest.raises(ValueError, match="sac_medium_pool"):
         collect_dataset("cheetah-dir-forward", "expert", episodes=2, sac_steps=750, progress=False,
                         sac_medium_pool=(0.0, 0.4), force=True, **SMALL_SAC)

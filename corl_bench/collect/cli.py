@@ -96,8 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="roll out the SAC actors of this file (a card's <quality>_actors.pt) instead of "
                           "training: re-collects that card's data without its SAC")
     sac.add_argument("--no-sac-save-buffer", action="store_true",
-                     help="do not save the replay buffer with checkpoints (a resumed run refills it with random "
-                          "actions, as long as the first warm-up)")
+                     help="do not save the replay buffer with checkpoints (a resumed run refills it with the "
+                          "policy's own actions, as long as the first warm-up, before learning again)")
     sac.add_argument("--sac-hp", action="append", default=[], metavar="KEY=VALUE",
                      help="SB3 SAC keyword (VALUE parsed as JSON, else a string), e.g. batch_size=128 or "
                           "'policy_kwargs={\"net_arch\": [128, 128]}'; repeatable")

@@ -131,7 +131,8 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
                 from corl_bench.cliutil import progress_bar
 
                 self.bar = progress_bar(total, initial=self.model.num_timesteps, unit="step", desc="SAC")
-            self.t0 = time.time()
+            if not hasattr(self, "t0"):  # a refill and the training after it are two `learn` calls
+                self.t0 = time.time()
 
             self.last_saved = self.model.num_timesteps
             self.ended = 0  # training episodes ended since the last checkpoint
@@ -164,8 +165,10 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
             recent = [float(e["r"]) for e in list(self.model.ep_info_buffer)[-ended:]] if ended > 0 else []
             point = {"step": n, "episodes": len(recent), "mean_return": round(float(np.mean(recent)), 3) if recent
                      else None, "wall_seconds": round(info["wall_seconds"], 1)}
-            if n <= self.model.learning_starts:  # the random-action warm-up (or a refill), not the policy
+            if n <= self.model.learning_starts:  # the random-action warm-up, not the policy
                 point["random_actions"] = True
+            elif self.model.gradient_steps == 0:  # a refill: the policy's own actions, no updates
+                point["refill"] = True
             info.setdefault("curve", []).append(point)
             _write_json(sac_dir / "train.json", info)
 
@@ -179,6 +182,24 @@ def _make_callback(sac_dir: Path, every: int, save_buffer: bool, total: int, pro
 def _write_json(path: Path, obj: dict) -> None:
     """Write a JSON record atomically (unique temporary, fsync, rename)."""
     atomic_write_text(path, json.dumps(obj, indent=1))
+
+
+def _refill(model, n: int, callback) -> dict[str, Any]:
+    """`n` env steps with the model's own (stochastic) actions into its replay buffer and no updates
+    (SB3's `learn` with `gradient_steps = 0`); returns the record of it, with whether the policy's
+    weights changed (measured: they must not)."""
+    import torch
+
+    start = int(model.num_timesteps)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    steps, model.gradient_steps = model.gradient_steps, 0
+    try:
+        model.learn(total_timesteps=n, callback=callback, reset_num_timesteps=False)
+    finally:
+        model.gradient_steps = steps
+    changed = any(not torch.equal(a, p.detach()) for a, p in zip(before, model.policy.parameters(), strict=True))
+    return {"step": start, "steps": int(model.num_timesteps) - start, "actions": "policy",
+            "policy_changed": bool(changed)}
 
 
 def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEPS, seed: int = 0,
@@ -218,39 +239,46 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
                             "hyperparameters": copy.deepcopy(kwargs),  # as asked, before SB3 adds to it
                             "library": "stable-baselines3 SAC", "finished": False}
     ckpts = list_checkpoints(sac_dir)
+    refill = 0
     if ckpts:
         step0, path = ckpts[-1]
         log.info("resuming SAC of %s from %s", names, path)
         model = SAC.load(path, env=env, device="cpu")
         buf, buf_step = sac_dir / "replay_buffer.pkl", sac_dir / "replay_buffer.step"
-        refilled = False
         if buf.exists() and buf_step.exists() and int(buf_step.read_text()) == step0:
             model.load_replay_buffer(buf)
         else:
             # e.g. a checkpoint committed without its buffer, continued on another machine: refill the
-            # buffer with as many random-action steps as the first warm-up before learning again
-            model.learning_starts = int(model.num_timesteps) + int(model.learning_starts)
-            refilled = True
-            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with random actions "
-                        "until step %d", path.name, model.learning_starts)
+            # buffer first with as many steps as the first warm-up, acting with the loaded policy and
+            # making no updates. (Random actions, as at the start, fill it with states the policy
+            # no longer visits, and learning from them undid much of the training: measured on the
+            # 40-goal Ant-dir SAC, training return 170 at 110k steps, 35 after such a refill.)
+            refill = int(model.learning_starts)
+            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
+                        "the policy's own actions before learning again", path.name, refill)
         if info_path.exists():
             prev = json.loads(info_path.read_text())
             info["wall_seconds_before"] = prev.get("wall_seconds", 0.0)
             info["resumed_from"] = prev.get("resumed_from", []) + [step0]
-            if prev.get("refilled_from"):
-                info["refilled_from"] = list(prev["refilled_from"])
+            for key in ("refilled_from", "refills"):
+                if prev.get(key):
+                    info[key] = list(prev[key])
             # the loaded model keeps the settings it was built with
             info["hyperparameters"] = prev.get("hyperparameters", info["hyperparameters"])
             info["first_steps_target"] = prev.get("first_steps_target", prev.get("steps"))
             info["curve"] = [c for c in prev.get("curve", []) if c["step"] <= step0]
-        if refilled:
+        if refill:
             info["refilled_from"] = info.get("refilled_from", []) + [step0]
     else:
         model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
     remaining = steps - model.num_timesteps
     if remaining > 0:
         cb = _make_callback(sac_dir, every, save_buffer, steps, progress, info)
-        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False)
+        if refill:
+            info.setdefault("refills", []).append(_refill(model, min(refill, remaining), cb))
+            remaining = steps - model.num_timesteps
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False)
     _atomic_save(model.save, final)
     info.update(steps_done=int(model.num_timesteps), finished=True)
     info.setdefault("wall_seconds", info.get("wall_seconds_before", 0.0))
@@ -289,7 +317,7 @@ def parse_pool(text: str) -> tuple[float, float]:
 
 ACTORS_FORMAT = "corl-bench-sac-actors/1"
 TRAIN_RECORD_KEYS = ("tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds",
-                     "hyperparameters", "resumed_from", "refilled_from", "curve")
+                     "hyperparameters", "resumed_from", "refilled_from", "refills", "curve")
 
 
 def train_record(train_info: dict[str, Any]) -> dict[str, Any]:
