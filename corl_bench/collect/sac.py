@@ -253,9 +253,7 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             # making no updates. (Random actions, as at the start, fill it with states the policy
             # no longer visits, and learning from them undid much of the training: measured on the
             # 40-goal Ant-dir SAC, training return 170 at 110k steps, 35 after such a refill.)
-            refill = int(model.learning_starts)
-            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
-                        "the policy's own actions before learning again", path.name, refill)
+            refill = -1  # as long as the first warm-up: its length is read from train.json below
         if info_path.exists():
             prev = json.loads(info_path.read_text())
             info["wall_seconds_before"] = prev.get("wall_seconds", 0.0)
@@ -268,7 +266,12 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             info["first_steps_target"] = prev.get("first_steps_target", prev.get("steps"))
             info["curve"] = [c for c in prev.get("curve", []) if c["step"] <= step0]
         if refill:
+            # the first warm-up's length as recorded (a checkpoint of the old random refill carries a
+            # learning_starts moved past its own start, which is not a warm-up length)
+            refill = int(info["hyperparameters"].get("learning_starts", kwargs["learning_starts"]))
             info["refilled_from"] = info.get("refilled_from", []) + [step0]
+            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
+                        "the policy's own actions before learning again", path.name, refill)
     else:
         model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
     remaining = steps - model.num_timesteps
