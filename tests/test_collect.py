@@ -399,6 +399,18 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     with pytest.raises(ValueError, match="sac_medium_pool"):
         collect_dataset("cheetah-dir-forward", "expert", episodes=2, sac_steps=750, progress=False,
                         sac_medium_pool=(0.0, 0.4), force=True, **SMALL_SAC)
+    # a checkpoint left by the old random refill carries a learning_starts moved past its own
+    # start: the refill still lasts the recorded first warm-up, not that many steps
+    ck = sac_dir / "checkpoints" / "step_000001000.zip"
+    moved = SAC.load(ck, device="cpu")
+    moved.learning_starts = 900
+    moved.save(ck)
+    (sac_dir / "replay_buffer.pkl").unlink(missing_ok=True)
+    train_sac(["cheetah-dir-forward"], isolated_cache / "datasets", steps=1300, checkpoint_every=50,
+              learning_starts=100, progress=False, hyperparameters=SMALL_SAC["sac_hyperparameters"])
+    info = json.loads((sac_dir / "train.json").read_text())
+    assert info["refills"][-1] == {"step": 1000, "steps": 100, "actions": "policy", "policy_changed": False}
+    assert info["steps_done"] == 1300
 
 
 @pytest.mark.parametrize("argv, message", [
