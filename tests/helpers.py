@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -21,19 +21,12 @@ def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.nd
 
 
 def benchmark(name: str) -> ModuleType:
-    """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package). The folder goes on
-    sys.path, as when a script runs, since the scripts import their siblings by name."""
-    key = f"corl_benchmark_{name}"
-    if key not in sys.modules:
-        folder = Path(__file__).resolve().parents[1] / "benchmarks"
-        if str(folder) not in sys.path:
-            sys.path.append(str(folder))
-        path = folder / f"{name}.py"
-        spec = importlib.util.spec_from_file_location(key, path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[key] = module
-        spec.loader.exec_module(module)
-    return sys.modules[key]
+    """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package), imported by its
+    name with the folder on sys.path, as the scripts import each other: one module per script."""
+    folder = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    if folder not in sys.path:
+        sys.path.append(folder)
+    return importlib.import_module(name)
 
 
 def golden() -> ModuleType:

@@ -239,21 +239,15 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
                             "hyperparameters": copy.deepcopy(kwargs),  # as asked, before SB3 adds to it
                             "library": "stable-baselines3 SAC", "finished": False}
     ckpts = list_checkpoints(sac_dir)
-    refill = 0
+    refill = 0  # steps of the policy's own actions to put in an empty buffer before learning again
     if ckpts:
         step0, path = ckpts[-1]
         log.info("resuming SAC of %s from %s", names, path)
         model = SAC.load(path, env=env, device="cpu")
         buf, buf_step = sac_dir / "replay_buffer.pkl", sac_dir / "replay_buffer.step"
-        if buf.exists() and buf_step.exists() and int(buf_step.read_text()) == step0:
+        has_buffer = buf.exists() and buf_step.exists() and int(buf_step.read_text()) == step0
+        if has_buffer:
             model.load_replay_buffer(buf)
-        else:
-            # e.g. a checkpoint committed without its buffer, continued on another machine: refill the
-            # buffer first with as many steps as the first warm-up, acting with the loaded policy and
-            # making no updates. (Random actions, as at the start, fill it with states the policy
-            # no longer visits, and learning from them undid much of the training: measured on the
-            # 40-goal Ant-dir SAC, training return 170 at 110k steps, 35 after such a refill.)
-            refill = -1  # as long as the first warm-up: its length is read from train.json below
         if info_path.exists():
             prev = json.loads(info_path.read_text())
             info["wall_seconds_before"] = prev.get("wall_seconds", 0.0)
@@ -265,9 +259,13 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             info["hyperparameters"] = prev.get("hyperparameters", info["hyperparameters"])
             info["first_steps_target"] = prev.get("first_steps_target", prev.get("steps"))
             info["curve"] = [c for c in prev.get("curve", []) if c["step"] <= step0]
-        if refill:
-            # the first warm-up's length as recorded (a checkpoint of the old random refill carries a
-            # learning_starts moved past its own start, which is not a warm-up length)
+        if not has_buffer:
+            # e.g. a checkpoint committed without its buffer, continued on another machine: refill the
+            # buffer first with as many steps as the first warm-up (as recorded: a checkpoint of the old
+            # random refill carries a learning_starts moved past its own start), acting with the loaded
+            # policy and making no updates. (Random actions, as at the start, fill it with states the
+            # policy no longer visits, and learning from them undid much of the training: measured on
+            # the 40-goal Ant-dir SAC, training return 170 at 110k steps, 35 after such a refill.)
             refill = int(info["hyperparameters"].get("learning_starts", kwargs["learning_starts"]))
             info["refilled_from"] = info.get("refilled_from", []) + [step0]
             log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
