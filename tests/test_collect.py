@@ -449,3 +449,33 @@ def _is_task(name: str) -> bool:
     except (KeyError, ValueError):
         return False
     return True
+
+
+def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_cache, capsys):
+    """benchmarks/sac_goals.py: one row per goal with the paper's return beside it, the same
+    returns when run twice (deterministic actions, fixed seeds), and a one-line refusal of a
+    step that was never saved."""
+    import helpers
+
+    from corl_bench.collect.sac import train_sac
+
+    train_sac(["cheetah-dir-forward", "cheetah-dir-backward"], isolated_cache / "datasets", steps=300,
+              checkpoint_every=150, learning_starts=100, progress=False,
+              hyperparameters=SMALL_SAC["sac_hyperparameters"])
+    goals = helpers.benchmark("sac_goals")
+    argv = ["--suite", "cheetah-dir", "--episodes", "1"]
+    assert goals.main(argv) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["step"] == 300 and first["goals"] == 2
+    assert [r["task"] for r in first["per_goal"]] == ["cheetah-dir-forward", "cheetah-dir-backward"]
+    for row in first["per_goal"]:
+        assert row["paper"] > 600 and row["ratio"] == round(row["return"] / row["paper"], 3)
+    assert first["goals_at_least_0.8"] + len(first["below_expert"]) == 2
+    assert goals.main(argv + ["--step", "150"]) == 0
+    early = json.loads(capsys.readouterr().out)
+    assert early["step"] == 150
+    assert goals.main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["per_goal"] == first["per_goal"]
+    assert goals.main(argv + ["--step", "200"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("sac_goals: no checkpoint at step 200")

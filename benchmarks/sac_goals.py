@@ -1,0 +1,115 @@
+"""Per-goal quality of a goal-conditioned SAC checkpoint, against the paper's expert datasets.
+
+    python benchmarks/sac_goals.py [--suite ant-dir] [--step N] [--episodes 2] [--out FILE]
+
+Loads one checkpoint of the shared SAC that `corl-collect --suite ant-dir --sac-shared` trains
+(the newest unless `--step`), rolls out its deterministic actions (the expert data's action
+selection) on every goal, and divides each goal's mean return by the paper's mean return for that
+goal's expert data. Issue-level targets read off it: expert data needs a ratio of at least 0.8,
+medium data 0.3-0.7. Training returns (stochastic actions, one random goal per episode) cannot
+tell which goals lag; this can. Prints one JSON line per goal on stderr as it goes and a JSON
+summary on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+EXPERT_RATIO = 0.8
+MEDIUM_BAND = (0.3, 0.7)
+
+
+def goal_returns(model: Any, tasks: list[str], episodes: int, seed: int) -> list[list[float]]:
+    """Deterministic returns of `episodes` episodes per task, each episode seeded on its own."""
+    from corl_bench.collect.sac import MultiTaskEnv
+    from corl_bench.tasks import get_task
+
+    specs = [get_task(t) for t in tasks]
+    env = specs[0].make_env(seed) if len(specs) == 1 else MultiTaskEnv(specs, seed=seed)  # as train_sac builds it
+    out = []
+    for i in range(len(tasks)):
+        rets = []
+        for e in range(episodes):
+            obs, _ = env.reset(seed=seed + 1000 * i + e, **({"options": {"task": i}} if len(specs) > 1 else {}))
+            ret, done = 0.0, False
+            while not done:
+                action, _ = model.predict(obs, deterministic=True)
+                obs, r, terminated, truncated, _ = env.step(action)
+                ret += float(r)
+                done = terminated or truncated
+            rets.append(ret)
+        out.append(rets)
+    env.close()
+    return out
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """How many goals reach the expert ratio, how many fall in the medium band, and the mean ratio."""
+    ratios = np.array([r["ratio"] for r in rows if r["ratio"] is not None], float)
+    lo, hi = MEDIUM_BAND
+    return {"goals": len(rows), "mean_ratio": round(float(ratios.mean()), 3) if len(ratios) else None,
+            f"goals_at_least_{EXPERT_RATIO}": int((ratios >= EXPERT_RATIO).sum()),
+            f"goals_in_{lo}_{hi}": int(((ratios >= lo) & (ratios <= hi)).sum()),
+            "below_expert": [r["task"] for r in rows if r["ratio"] is not None and r["ratio"] < EXPERT_RATIO]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--suite", default="ant-dir", help="the suite whose shared SAC to evaluate (default ant-dir)")
+    ap.add_argument("--tasks", help="comma-separated tasks of that SAC instead of the whole suite")
+    ap.add_argument("--root", help="datasets root (default: $CORL_BENCH_HOME/datasets)")
+    ap.add_argument("--step", type=int, help="the checkpoint's step (default: the newest)")
+    ap.add_argument("--episodes", type=int, default=2, help="episodes per goal (default 2)")
+    ap.add_argument("--seed", type=int, default=123, help="evaluation seed, apart from the data's seeds")
+    ap.add_argument("--out", help="also append the summary, with every goal, to this JSON-lines file")
+    args = ap.parse_args(argv)
+
+    import torch
+    from stable_baselines3 import SAC
+
+    from corl_bench.collect.sac import list_checkpoints, sac_dir_for
+    from corl_bench.data.cache import datasets_dir
+    from corl_bench.data.cards import paper_reference
+    from corl_bench.machine import cpu_model
+    from corl_bench.tasks import list_tasks
+
+    torch.set_num_threads(1)
+    tasks = args.tasks.split(",") if args.tasks else list_tasks(args.suite)
+    sac_dir = sac_dir_for(tasks, datasets_dir(args.root))
+    ckpts = dict(list_checkpoints(sac_dir))
+    if not ckpts:
+        print(f"sac_goals: no checkpoints under {sac_dir}: train it with corl-collect --sac-shared first",
+              file=sys.stderr)
+        return 1
+    step = args.step if args.step is not None else max(ckpts)
+    if step not in ckpts:
+        print(f"sac_goals: no checkpoint at step {step}; saved: {sorted(ckpts)[-5:]} (newest last)", file=sys.stderr)
+        return 1
+    model = SAC.load(ckpts[step], device="cpu")
+    t0 = time.perf_counter()
+    rows = []
+    for task, rets in zip(tasks, goal_returns(model, tasks, args.episodes, args.seed)):
+        ref = paper_reference(task, "expert").get("locomotion")
+        mean = float(np.mean(rets))
+        paper = float(ref["mean_return"]) if ref else None
+        row = {"task": task, "return": round(mean, 1), "returns": [round(r, 1) for r in rets],
+               "paper": round(paper, 1) if paper else None, "ratio": round(mean / paper, 3) if paper else None}
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    out = {"benchmark": "sac_goals", "sac_dir": sac_dir.name, "step": step, "episodes_per_goal": args.episodes,
+           "cpu": cpu_model(), "wall_s": round(time.perf_counter() - t0, 1), **summarize(rows), "per_goal": rows}
+    print(json.dumps(out))
+    if args.out:
+        with open(args.out, "a") as fh:
+            fh.write(json.dumps(out) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
