@@ -479,3 +479,60 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     assert goals.main(argv + ["--step", "200"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("sac_goals: no checkpoint at step 200")
+
+
+def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(monkeypatch, isolated_cache, capsys):
+    """--sac-medium-band: each checkpoint is rolled out on the data's first episode seeds, those whose
+    mean return lies in the band of the paper's expert return form the pool; the record names every
+    evaluation, the command re-makes the bytes, and a band nothing reaches is a one-line error."""
+    import corl_bench.data.cards as cards
+    from corl_bench.collect.medium import band_checkpoints
+    from corl_bench.collect.sac import list_checkpoints, train_sac
+
+    sac_dir = train_sac(["cheetah-dir-backward"], isolated_cache / "datasets", steps=600, checkpoint_every=200,
+                        learning_starts=100, progress=False, hyperparameters=SMALL_SAC["sac_hyperparameters"])
+    ckpts = [str(p) for _, p in list_checkpoints(sac_dir)]
+    env = get_task("cheetah-dir-backward").make_env(0)
+    wide = band_checkpoints(env, "cheetah-dir-backward", ckpts, None, 0, (-1e9, 1e9), episodes=2)
+    means = {e["checkpoint"]: e["mean_return"] for e in wide["evaluated"]}
+    assert list(means) == ["step_000000200.zip", "step_000000400.zip", "step_000000600.zip"]
+    assert wide["chosen"] == list(means)
+    best = max(means, key=means.get)
+    # a paper return that puts the band [0.4, 0.6] x R around the best checkpoint's own return
+    ref = means[best] / 0.5
+    monkeypatch.setattr(cards, "paper_reference",
+                        lambda task, quality: {"locomotion": {"mean_return": ref, "task": "stand-in"}})
+    p = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False, policy="sac",
+                        sac_medium_band=(0.4, 0.6), sac_band_episodes=2, **SMALL_SAC)
+    meta = read_metadata(p)
+    pool = meta["behaviour_pool"]
+    lo, hi = sorted((0.4 * ref, 0.6 * ref))
+    assert best in pool["checkpoints"]
+    assert pool["checkpoints"] == [n for n, r in means.items() if lo - 1e-3 <= r <= hi + 1e-3]
+    assert pool["band"]["evaluated"] == wide["evaluated"] and pool["band"]["reference_return"] == ref
+    assert meta["settings"]["sac_medium_band"] == [0.4, 0.6] and meta["settings"]["sac_band_episodes"] == 2
+    args = build_parser().parse_args(shlex.split(meta["command"])[1:])
+    assert args.sac_medium_band == "0.4:0.6" and args.sac_band_episodes == 2
+    again = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False,
+                            policy="sac", sac_medium_band=(0.4, 0.6), sac_band_episodes=2, force=True, **SMALL_SAC)
+    assert read_metadata(again)["sha256"] == meta["sha256"]
+    # a band no checkpoint reaches names the closest one
+    monkeypatch.setattr(cards, "paper_reference",
+                        lambda task, quality: {"locomotion": {"mean_return": abs(ref) * 1e6 + 1e6, "task": "x"}})
+    with pytest.raises(ValueError, match=r"no SAC checkpoint of cheetah-dir-backward returns within .*closest: step_"):
+        collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False, policy="sac",
+                        sac_medium_band=(0.4, 0.6), sac_band_episodes=2, force=True, **SMALL_SAC)
+    monkeypatch.undo()
+    # expert data and a task without a paper return refuse the option; the CLI checks the band's form
+    with pytest.raises(ValueError, match="sac_medium_band chooses the checkpoints of medium data"):
+        collect_dataset("cheetah-dir-backward", "expert", episodes=2, sac_steps=600, progress=False,
+                        sac_medium_band=(0.3, 0.7), force=True, **SMALL_SAC)
+    with pytest.raises(ValueError, match="the paper has none for hammer-v3"):
+        collect_dataset("hammer-v3", "medium", episodes=2, sac_steps=600, progress=False, policy="sac",
+                        sac_medium_band=(0.3, 0.7), **SMALL_SAC)
+    for argv, message in [(["--quality", "medium", "--sac-medium-band", "0.7:0.3"], "0 <= LO < HI"),
+                          (["--quality", "expert", "--sac-medium-band", "0.3:0.7"], "add --quality medium"),
+                          (["--quality", "medium", "--sac-band-episodes", "0"], "at least 1")]:
+        assert collect_main(["--env", "cheetah-dir-backward", *argv]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench.cliutil import pipe_safe
-from corl_bench.collect.medium import CALIBRATION_EPISODES
+from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES, parse_band
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
 
@@ -29,6 +29,7 @@ examples:
   corl-collect --suite metaworld --quality expert --episodes 50
   corl-collect --stream ant-dir-4 --sac-shared --sac-steps 200000   # one goal-conditioned SAC
   corl-collect --env ant-dir-10 --quality medium             # SAC checkpoints from mid to end of training
+  corl-collect --env ant-dir-10 --quality medium --sac-medium-band 0.3:0.7   # returns 0.3-0.7 of the paper
 
 defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir, Cheetah-dir), medium 2000, random 1000,
 200 steps each (an expert Meta-World dataset: 1,000,000 transitions, about 180 MB). Before it
@@ -92,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="medium data: draw each episode's policy from the checkpoints saved between these "
                           "fractions of training (default 0.5:1, the paper's rule; e.g. 0.1:0.4 when training "
                           "converges early and the second half is already expert)")
+    sac.add_argument("--sac-medium-band", metavar="LO:HI",
+                     help="medium data: draw each episode's policy from the checkpoints whose own mean return "
+                          "(stochastic actions, --sac-band-episodes episodes) lies in these fractions of the "
+                          "paper's expert return for the task, e.g. 0.3:0.7 (Ant-dir, Cheetah-dir); over all of "
+                          "training unless --sac-medium-pool narrows it")
+    sac.add_argument("--sac-band-episodes", type=int, default=BAND_EPISODES,
+                     help=f"episodes per checkpoint for --sac-medium-band (default {BAND_EPISODES})")
     sac.add_argument("--sac-actors", metavar="FILE.pt",
                      help="roll out the SAC actors of this file (a card's <quality>_actors.pt) instead of "
                           "training: re-collects that card's data without its SAC")
@@ -343,6 +351,15 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(f"--sac-medium-pool: {e}")
         if "medium" not in qualities:
             bad("--sac-medium-pool chooses the checkpoints of medium data; add --quality medium")
+    if args.sac_medium_band is not None:
+        try:
+            args.sac_medium_band_pair = parse_band(args.sac_medium_band)
+        except ValueError as e:
+            bad(f"--sac-medium-band: {e}")
+        if "medium" not in qualities:
+            bad("--sac-medium-band chooses the checkpoints of medium data; add --quality medium")
+    if args.sac_band_episodes < 1:
+        bad(f"--sac-band-episodes must be at least 1, got {args.sac_band_episodes}")
     if args.sac_actors is not None:
         from corl_bench.collect.collector import default_policy
         from corl_bench.collect.sac import read_actors
@@ -440,6 +457,9 @@ def main(argv: list[str] | None = None) -> int:
                     kw["sac_actors"] = args.sac_actors
                 if args.sac_medium_pool is not None and quality == "medium":
                     kw["sac_medium_pool"] = args.sac_medium_pool_pair
+                if args.sac_medium_band is not None and quality == "medium":
+                    kw["sac_medium_band"] = args.sac_medium_band_pair
+                    kw["sac_band_episodes"] = args.sac_band_episodes
                 if args.sac_task_names:
                     kw["sac_tasks"] = args.sac_task_names
                 elif args.sac_shared and len(jobs) > 1:

@@ -31,7 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from corl_bench.collect.medium import CALIBRATION_EPISODES, DEFAULT_BAND, calibrate_strength
+from corl_bench.collect.medium import (
+    BAND_EPISODES,
+    CALIBRATION_EPISODES,
+    DEFAULT_BAND,
+    band_checkpoints,
+    calibrate_strength,
+)
 from corl_bench.collect.policies import POLICY_KINDS, PolicySpec, has_scripted_policy, make_policy
 from corl_bench.collect.rollout import CHUNK_KEYS, SETTINGS_KEY, load_chunk, rollout_chunk, save_chunk
 from corl_bench.data.cache import QUALITIES, dataset_lock, dataset_path, datasets_dir
@@ -201,6 +207,9 @@ def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str
             s["sac_actors"] = str(opts["sac_actors"])
         if opts.get("sac_medium_pool") is not None:  # only when given: older cards' settings stay equal
             s["sac_medium_pool"] = [float(x) for x in opts["sac_medium_pool"]]
+        if opts.get("sac_medium_band") is not None:
+            s["sac_medium_band"] = [float(x) for x in opts["sac_medium_band"]]
+            s["sac_band_episodes"] = int(opts.get("sac_band_episodes", BAND_EPISODES))
     return json.loads(json.dumps(s))
 
 
@@ -315,7 +324,9 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     episodes that succeeded, rolled out in order); calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
     sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose
-    checkpoints make medium data; default (0.5, 1.0)), sac_tasks (train one goal-conditioned SAC over
+    checkpoints make medium data; default (0.5, 1.0)), sac_medium_band ((lo, hi) fractions of the paper's
+    expert return: the pool is the checkpoints whose own return lies there, over all of training unless
+    sac_medium_pool) with sac_band_episodes (5), sac_tasks (train one goal-conditioned SAC over
     these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
     """
     spec_task = get_task(task)
@@ -593,6 +604,18 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     pool = opts.pop("sac_medium_pool", None)
     if pool is not None and quality == "expert":
         raise ValueError("sac_medium_pool chooses the checkpoints of medium data; expert data uses the final policy")
+    band = opts.pop("sac_medium_band", None)
+    band_episodes = int(opts.pop("sac_band_episodes", BAND_EPISODES))
+    reference = None
+    if band is not None:
+        if quality != "medium":
+            raise ValueError("sac_medium_band chooses the checkpoints of medium data; add --quality medium")
+        from corl_bench.data.cards import paper_reference
+
+        reference = paper_reference(task.name, "expert").get("locomotion")
+        if reference is None:
+            raise ValueError(f"sac_medium_band is a fraction of the paper's expert return, and the paper has none "
+                             f"for {task.name} (Ant-dir and Cheetah-dir have one); use --sac-medium-pool")
     actors_file = opts.pop("sac_actors", None)
     _no_unused(opts)
     if actors_file is not None:  # the committed actors of a card: no training
@@ -624,7 +647,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     metadata["sac_training"] = train_record(train_info)
     if quality == "expert":
         paths: tuple[str, ...] = (str(sac_dir / "final.zip"),)
-    else:
+    elif band is None:
         window = tuple(float(x) for x in (pool if pool is not None else DEFAULT_MEDIUM_POOL))
         paths = tuple(str(p) for p in behaviour_checkpoints(sac_dir, window))  # type: ignore[arg-type]
         if pool is not None:
@@ -632,6 +655,28 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         metadata["behaviour_pool"] = {"checkpoints": [Path(p).name for p in paths], "window": list(window),
                                       "rule": f"one checkpoint saved between {window[0]:.0%} and {window[1]:.0%} "
                                               "of training drawn per episode"}
+    else:  # the checkpoints whose own return lies in a band of the paper's expert return (all of training)
+        window = tuple(float(x) for x in (pool if pool is not None else (0.0, 1.0)))
+        candidates = [str(p) for p in behaviour_checkpoints(sac_dir, window)]  # type: ignore[arg-type]
+        ref = float(reference["mean_return"])  # type: ignore[index]
+        returns = tuple(sorted((round(band[0] * ref, 3), round(band[1] * ref, 3))))
+        if progress:
+            print(f"choosing the medium behaviour pool of {task.name}: {len(candidates)} checkpoints, "
+                  f"{band_episodes} episodes each, return band {returns[0]:.1f}-{returns[1]:.1f} ...", file=sys.stderr)
+        found = band_checkpoints(env, task.name, candidates, condition, seed, returns, band_episodes)
+        by_name = {Path(p).name: p for p in candidates}
+        paths = tuple(by_name[n] for n in found["chosen"])
+        if pool is not None:
+            extra["sac_medium_pool"] = f"{window[0]:g}:{window[1]:g}"
+        extra["sac_medium_band"] = f"{band[0]:g}:{band[1]:g}"
+        extra["sac_band_episodes"] = band_episodes  # always in the recorded command: it decides the bytes
+        metadata["behaviour_pool"] = {
+            "checkpoints": [Path(p).name for p in paths], "window": list(window),
+            "band": dict(found, fraction=[float(band[0]), float(band[1])], reference_return=ref,
+                         reference=f"the paper's expert data of {reference['task']}"),  # type: ignore[index]
+            "rule": f"one checkpoint drawn per episode among those saved between {window[0]:.0%} and "
+                    f"{window[1]:.0%} of training whose own mean return lies in {band[0]:g}-{band[1]:g} of the "
+                    f"paper's expert return ({ref:.1f})"}
     target.parent.mkdir(parents=True, exist_ok=True)
     metadata["policy_file"] = copy_provenance(sac_dir, target).name
     metadata["actors_file"] = export_actors(paths, target.with_name(f"{target.stem}.actors.pt"), train_info).name

@@ -100,3 +100,52 @@ def calibrate_strength(env, base: PolicySpec, seed: int, *, episodes: int = 40,
             "in_band": in_band, "note": note,
             "rule": "stop at the first strength within tolerance of the target (full strength included); else "
                     "the evaluated strength closest to the target, in the band first, a tie to the smaller"}
+
+
+DEFAULT_RETURN_BAND = (0.3, 0.7)  # medium locomotion data: 0.3-0.7 of the paper's expert return
+BAND_EPISODES = 5  # episodes per checkpoint when choosing a return band's behaviour pool
+
+
+def parse_band(text: str) -> tuple[float, float]:
+    """'LO:HI' (fractions of a reference return, 0 <= LO < HI) as a pair; ValueError naming the rule."""
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"expected LO:HI fractions of the paper's expert return such as 0.3:0.7, got {text!r}") \
+            from None
+    if not (0.0 <= lo < hi and np.isfinite(hi)):
+        raise ValueError(f"expected 0 <= LO < HI, got {text!r}")
+    return lo, hi
+
+
+def band_checkpoints(env, task: str, candidates: list[str], condition: tuple[float, ...] | None, seed: int,
+                     returns: tuple[float, float], episodes: int = BAND_EPISODES) -> dict[str, Any]:
+    """The SAC checkpoints among `candidates` whose own mean return, sampling their Gaussian actions
+    as medium data does, lies within `returns` = (lo, hi) on the dataset's first `episodes` episode
+    seeds (common random numbers, as the perturbation calibration uses). Every checkpoint in the
+    band keeps the pool's mean in it. Returns the record (every evaluation and the chosen names);
+    ValueError naming the closest checkpoint when none is in the band."""
+    from pathlib import Path
+
+    from corl_bench.collect.rollout import run_episode
+
+    lo, hi = returns
+    evaluated = []
+    for path in candidates:
+        policy = make_policy(PolicySpec("sac", task, sac_paths=(str(path),), deterministic=False, condition=condition),
+                             env.action_space.low, env.action_space.high)
+        rets = [run_episode(env, policy, episode_seed(seed, k)).ret for k in range(episodes)]
+        mean = round(float(np.mean(rets)), 3)  # rounded: float noise must not move a checkpoint across a bound
+        evaluated.append({"checkpoint": Path(path).name, "mean_return": mean})
+        log.info("return band %s: %s -> %.1f", task, Path(path).name, mean)
+    chosen = [e["checkpoint"] for e in evaluated if lo <= e["mean_return"] <= hi]
+    if not chosen:
+        near = min(evaluated, key=lambda e: (min(abs(e["mean_return"] - lo), abs(e["mean_return"] - hi)),
+                                             e["checkpoint"]))
+        raise ValueError(f"no SAC checkpoint of {task} returns within [{lo:.1f}, {hi:.1f}] on {episodes} episodes "
+                         f"(closest: {near['checkpoint']} with {near['mean_return']:.1f} of {len(evaluated)} "
+                         "evaluated): widen --sac-medium-band, or train the SAC longer")
+    return {"returns": [float(lo), float(hi)], "episodes": episodes,
+            "episode_seeds": f"episode_seed({seed}, k) for k < {episodes}: the dataset's first episodes",
+            "evaluated": evaluated, "chosen": chosen,
+            "rule": "every checkpoint whose mean return (stochastic actions) lies in the band, both ends included"}
