@@ -516,6 +516,13 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     again = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False,
                             policy="sac", sac_medium_band=(0.4, 0.6), sac_band_episodes=2, force=True, **SMALL_SAC)
     assert read_metadata(again)["sha256"] == meta["sha256"]
+    from corl_bench.data.cards import write_card
+
+    monkeypatch.undo()  # the card shows the real paper table
+    write_card(p, isolated_cache / "cards")
+    card = (isolated_cache / "cards" / "cheetah-dir-backward" / "medium.md").read_text()
+    assert "| checkpoint | mean return | in the pool |" in card
+    assert f"| {best} | {means[best]:.1f} | yes |" in card
     # a band no checkpoint reaches names the closest one
     monkeypatch.setattr(cards, "paper_reference",
                         lambda task, quality: {"locomotion": {"mean_return": abs(ref) * 1e6 + 1e6, "task": "x"}})

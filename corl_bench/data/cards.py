@@ -16,6 +16,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 from collections.abc import Sequence
 from importlib import resources
@@ -151,9 +152,16 @@ def _curve_plot(meta: dict[str, Any], title: str, png: Path) -> bool:
         return False
     fig, ax = _small_axes()
     ax.plot([c["step"] for c in curve], [c["mean_return"] for c in curve], marker=".", color="#457b9d")
-    window = (meta.get("behaviour_pool") or {}).get("window")
+    pool = meta.get("behaviour_pool") or {}
+    window = pool.get("window")
     total = (meta.get("sac_training") or {}).get("steps_done")
-    if window and total:
+    if pool.get("band"):  # a pool chosen by return: its checkpoints, not a window
+        steps = [int(m.group(1)) for n in pool.get("checkpoints", []) if (m := re.search(r"(\d+)\.zip$", n))]
+        for k, step in enumerate(steps):
+            ax.axvline(step, color="#e9c46a", lw=1.5, label="medium pool" if k == 0 else None)
+        if steps:
+            ax.legend(fontsize=6, frameon=False)
+    elif window and total:
         ax.axvspan(window[0] * total, window[1] * total, color="#e9c46a", alpha=0.3, label="medium pool")
         ax.legend(fontsize=6, frameon=False)
     _save_small(fig, ax, "env steps", "training episode return", title, png)
@@ -281,8 +289,18 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
                      "without training." if meta.get("actors_file") else "")
                   + (" This budget is far below the paper's (about 1M steps per expert): the data is not of "
                      "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
-        if meta.get("behaviour_pool"):
-            lines.append(f"Medium behaviour pool: {meta['behaviour_pool']}")
+        pool = meta.get("behaviour_pool")
+        if pool and pool.get("band"):  # chosen by return: each checkpoint's own return, and which ones were kept
+            band = pool["band"]
+            kept = set(pool.get("checkpoints") or [])
+            lines += [f"Medium behaviour pool: {pool.get('rule')}: returns {band['returns'][0]:.1f}-"
+                      f"{band['returns'][1]:.1f}. Each checkpoint's mean return over the data's first "
+                      f"{band['episodes']} episodes (its stochastic actions):", "",
+                      "| checkpoint | mean return | in the pool |", "|---|---|---|"]
+            lines += [f"| {e['checkpoint']} | {e['mean_return']:.1f} | {'yes' if e['checkpoint'] in kept else ''} |"
+                      for e in band.get("evaluated", [])]
+        elif pool:
+            lines.append(f"Medium behaviour pool: {pool}")
         curve = sac_curve(sac)
         if curve:
             first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
