@@ -342,22 +342,18 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
                 "with a success signal (Meta-World)")
-    if args.sac_medium_pool is not None:
-        from corl_bench.collect.sac import parse_pool
+    from corl_bench.collect.sac import parse_pool
 
+    for name, parse in (("sac_medium_pool", parse_pool), ("sac_medium_band", parse_band)):
+        if getattr(args, name) is None:
+            continue
+        flag = "--" + name.replace("_", "-")
         try:
-            args.sac_medium_pool_pair = parse_pool(args.sac_medium_pool)
+            setattr(args, f"{name}_pair", parse(getattr(args, name)))
         except ValueError as e:
-            bad(f"--sac-medium-pool: {e}")
+            bad(f"{flag}: {e}")
         if "medium" not in qualities:
-            bad("--sac-medium-pool chooses the checkpoints of medium data; add --quality medium")
-    if args.sac_medium_band is not None:
-        try:
-            args.sac_medium_band_pair = parse_band(args.sac_medium_band)
-        except ValueError as e:
-            bad(f"--sac-medium-band: {e}")
-        if "medium" not in qualities:
-            bad("--sac-medium-band chooses the checkpoints of medium data; add --quality medium")
+            bad(f"{flag} chooses the checkpoints of medium data; add --quality medium")
     if args.sac_band_episodes < 1:
         bad(f"--sac-band-episodes must be at least 1, got {args.sac_band_episodes}")
     if args.sac_actors is not None:
