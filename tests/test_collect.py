@@ -516,6 +516,22 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     again = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False,
                             policy="sac", sac_medium_band=(0.4, 0.6), sac_band_episodes=2, force=True, **SMALL_SAC)
     assert read_metadata(again)["sha256"] == meta["sha256"]
+    # the same band over an actors file (a SAC's committed history, its checkpoints gone): the same
+    # pool and bytes, and the card's own actors file holds just the pool
+    from corl_bench.collect.sac import export_actors, read_actors
+
+    history = export_actors(ckpts, isolated_cache / "history.pt", json.loads((sac_dir / "train.json").read_text()))
+    h = collect_dataset("cheetah-dir-backward", "medium", episodes=3, progress=False, policy="sac",
+                        sac_actors=str(history), sac_medium_band=(0.4, 0.6), sac_band_episodes=2,
+                        out=isolated_cache / "from-history")
+    hmeta = read_metadata(h)
+    assert hmeta["sha256"] == meta["sha256"] and hmeta["behaviour_pool"]["checkpoints"] == pool["checkpoints"]
+    own = h.with_name(hmeta["actors_file"])
+    assert read_actors(own)["checkpoints"] == pool["checkpoints"]
+    h2 = collect_dataset("cheetah-dir-backward", "medium", episodes=3, progress=False, policy="sac",
+                         sac_actors=str(own), sac_medium_band=(0.4, 0.6), sac_band_episodes=2,
+                         out=isolated_cache / "from-own")
+    assert read_metadata(h2)["sha256"] == meta["sha256"]
     from corl_bench.data.cards import write_card
 
     monkeypatch.undo()  # the card shows the real paper table

@@ -588,6 +588,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         copy_provenance,
         export_actors,
         read_actors,
+        subset_actors,
         train_record,
         train_sac,
     )
@@ -626,12 +627,21 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
             raise ValueError(f"{actors_file} holds the SAC of {group}, not of {task.name}")
         extra["sac_actors"] = str(actors_file)
         metadata["sac_training"] = dict(train)
-        if quality != "expert":
+        condition = tuple(task.condition) if len(group) > 1 else None
+        paths_a = tuple(f"{actors_file}#{k}" for k in range(len(doc["actors"])))
+        if band is not None:  # e.g. a committed history of a SAC's actors, its checkpoints gone
+            names = [str(n) for n in doc["checkpoints"]]
+            chosen = _band_pool(env, task, list(paths_a), names, condition, seed, band, band_episodes, reference,
+                                (0.0, 1.0), None, progress, metadata, extra)
+            keep = [names.index(n) for n in chosen]
+            paths_a = tuple(paths_a[k] for k in keep)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            metadata["actors_file"] = subset_actors(doc, keep, target.with_name(f"{target.stem}.actors.pt")).name
+        elif quality != "expert":
             metadata["behaviour_pool"] = {"checkpoints": list(doc["checkpoints"]),
                                           "rule": f"the actors of {Path(actors_file).name}, one drawn per episode"}
-        paths_a = tuple(f"{actors_file}#{k}" for k in range(len(doc["actors"])))
         return PolicySpec("sac", task.name, sac_paths=paths_a, deterministic=deterministic,
-                          condition=tuple(task.condition) if len(group) > 1 else None), extra
+                          condition=condition), extra
     sac_dir = train_sac(group, base_root, steps=steps, seed=seed, checkpoint_every=every, save_buffer=save_buffer,
                         learning_starts=starts, progress=progress, hyperparameters=hyper)
     condition = tuple(task.condition) if len(group) > 1 else None
@@ -658,29 +668,40 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     else:  # the checkpoints whose own return lies in a band of the paper's expert return (all of training)
         window = tuple(float(x) for x in (pool if pool is not None else (0.0, 1.0)))
         candidates = [str(p) for p in behaviour_checkpoints(sac_dir, window)]  # type: ignore[arg-type]
-        ref = float(reference["mean_return"])  # type: ignore[index]
-        returns = tuple(sorted((round(band[0] * ref, 3), round(band[1] * ref, 3))))
-        if progress:
-            print(f"choosing the medium behaviour pool of {task.name}: {len(candidates)} checkpoints, "
-                  f"{band_episodes} episodes each, return band {returns[0]:.1f}-{returns[1]:.1f} ...", file=sys.stderr)
-        found = band_checkpoints(env, task.name, candidates, condition, seed, returns, band_episodes)
-        by_name = {Path(p).name: p for p in candidates}
-        paths = tuple(by_name[n] for n in found["chosen"])
-        if pool is not None:
-            extra["sac_medium_pool"] = f"{window[0]:g}:{window[1]:g}"
-        extra["sac_medium_band"] = f"{band[0]:g}:{band[1]:g}"
-        extra["sac_band_episodes"] = band_episodes  # always in the recorded command: it decides the bytes
-        metadata["behaviour_pool"] = {
-            "checkpoints": [Path(p).name for p in paths], "window": list(window),
-            "band": dict(found, fraction=[float(band[0]), float(band[1])], reference_return=ref,
-                         reference=f"the paper's expert data of {reference['task']}"),  # type: ignore[index]
-            "rule": f"one checkpoint drawn per episode among those saved between {window[0]:.0%} and "
-                    f"{window[1]:.0%} of training whose own mean return lies in {band[0]:g}-{band[1]:g} of the "
-                    f"paper's expert return ({ref:.1f})"}
+        names = [Path(p).name for p in candidates]
+        chosen = _band_pool(env, task, candidates, names, condition, seed, band, band_episodes, reference, window,
+                            pool, progress, metadata, extra)
+        paths = tuple(candidates[names.index(n)] for n in chosen)
     target.parent.mkdir(parents=True, exist_ok=True)
     metadata["policy_file"] = copy_provenance(sac_dir, target).name
     metadata["actors_file"] = export_actors(paths, target.with_name(f"{target.stem}.actors.pt"), train_info).name
     return PolicySpec("sac", task.name, sac_paths=paths, deterministic=deterministic, condition=condition), extra
+
+
+def _band_pool(env: Any, task: TaskSpec, candidates: list[str], names: list[str], condition: Any, seed: int,
+               band: tuple[float, float], episodes: int, reference: dict[str, Any], window: tuple[float, ...],
+               pool: Any, progress: bool, metadata: dict[str, Any], extra: dict[str, Any]) -> list[str]:
+    """The names of the candidates whose own return lies in `band` x the paper's expert return
+    (`band_checkpoints`); records the pool in `metadata` and its flags in `extra` (the command)."""
+    ref = float(reference["mean_return"])
+    returns = tuple(sorted((round(band[0] * ref, 3), round(band[1] * ref, 3))))
+    if progress:
+        print(f"choosing the medium behaviour pool of {task.name}: {len(candidates)} checkpoints, "
+              f"{episodes} episodes each, return band {returns[0]:.1f}-{returns[1]:.1f} ...", file=sys.stderr)
+    found = band_checkpoints(env, task.name, candidates, condition, seed, returns, episodes,  # type: ignore[arg-type]
+                             names=names)
+    if pool is not None:
+        extra["sac_medium_pool"] = f"{window[0]:g}:{window[1]:g}"
+    extra["sac_medium_band"] = f"{band[0]:g}:{band[1]:g}"
+    extra["sac_band_episodes"] = episodes  # always in the recorded command: it decides the bytes
+    metadata["behaviour_pool"] = {
+        "checkpoints": list(found["chosen"]), "window": list(window),
+        "band": dict(found, fraction=[float(band[0]), float(band[1])], reference_return=ref,
+                     reference=f"the paper's expert data of {reference['task']}"),
+        "rule": f"one checkpoint drawn per episode among those saved between {window[0]:.0%} and "
+                f"{window[1]:.0%} of training whose own mean return lies in {band[0]:g}-{band[1]:g} of the "
+                f"paper's expert return ({ref:.1f})"}
+    return list(found["chosen"])
 
 
 def _no_unused(opts: dict[str, Any]) -> None:

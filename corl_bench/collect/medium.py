@@ -119,25 +119,28 @@ def parse_band(text: str) -> tuple[float, float]:
 
 
 def band_checkpoints(env, task: str, candidates: list[str], condition: tuple[float, ...] | None, seed: int,
-                     returns: tuple[float, float], episodes: int = BAND_EPISODES) -> dict[str, Any]:
+                     returns: tuple[float, float], episodes: int = BAND_EPISODES,
+                     names: list[str] | None = None) -> dict[str, Any]:
     """The SAC checkpoints among `candidates` whose own mean return, sampling their Gaussian actions
     as medium data does, lies within `returns` = (lo, hi) on the dataset's first `episodes` episode
     seeds (common random numbers, as the perturbation calibration uses). Every checkpoint in the
     band keeps the pool's mean in it. Returns the record (every evaluation and the chosen names);
-    ValueError naming the closest checkpoint when none is in the band."""
+    ValueError naming the closest checkpoint when none is in the band. `names`: how the record
+    names the candidates (default: their file names; an actors file's entries, their checkpoints')."""
     from pathlib import Path
 
     from corl_bench.collect.rollout import run_episode
 
     lo, hi = returns
     evaluated = []
-    for path in candidates:
+    for i, path in enumerate(candidates):
+        name = names[i] if names is not None else Path(path).name
         policy = make_policy(PolicySpec("sac", task, sac_paths=(str(path),), deterministic=False, condition=condition),
                              env.action_space.low, env.action_space.high)
         rets = [run_episode(env, policy, episode_seed(seed, k)).ret for k in range(episodes)]
         mean = round(float(np.mean(rets)), 3)  # rounded: float noise must not move a checkpoint across a bound
-        evaluated.append({"checkpoint": Path(path).name, "mean_return": mean})
-        log.info("return band %s: %s -> %.1f", task, Path(path).name, mean)
+        evaluated.append({"checkpoint": name, "mean_return": mean})
+        log.info("return band %s: %s -> %.1f", task, name, mean)
     chosen = [e["checkpoint"] for e in evaluated if lo <= e["mean_return"] <= hi]
     if not chosen:
         near = min(evaluated, key=lambda e: (min(abs(e["mean_return"] - lo), abs(e["mean_return"] - hi)),

@@ -358,6 +358,16 @@ def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, 
     return out
 
 
+def subset_actors(doc: dict[str, Any], keep: Sequence[int], out: Path) -> Path:
+    """Write entries `keep` of an actors file's contents (`read_actors`) as an actors file of their own."""
+    import torch
+
+    sub = dict(doc, checkpoints=[doc["checkpoints"][k] for k in keep], actors=[doc["actors"][k] for k in keep])
+    with atomic_path(out, suffix=".pt") as tmp_path:
+        torch.save(sub, tmp_path)
+    return out
+
+
 def read_actors(path: str | Path) -> dict[str, Any]:
     """An actors file's contents (tensors and plain values, read without running code); ValueError
     naming the file if it is not one."""
