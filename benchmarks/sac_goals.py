@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -65,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", help="comma-separated tasks of that SAC instead of the whole suite")
     ap.add_argument("--root", help="datasets root (default: $CORL_BENCH_HOME/datasets)")
     ap.add_argument("--step", type=int, help="the checkpoint's step (default: the newest)")
+    ap.add_argument("--actors", metavar="FILE.pt",
+                    help="evaluate every entry of this actors file (e.g. the committed actors_history.pt) instead "
+                         "of a checkpoint: one summary per entry")
     ap.add_argument("--episodes", type=int, default=2, help="episodes per goal (default 2)")
     ap.add_argument("--seed", type=int, default=123, help="evaluation seed, apart from the data's seeds")
     ap.add_argument("--out", help="also append the summary, with every goal, to this JSON-lines file")
@@ -75,12 +80,22 @@ def main(argv: list[str] | None = None) -> int:
 
     from corl_bench.collect.sac import list_checkpoints, sac_dir_for
     from corl_bench.data.cache import datasets_dir
-    from corl_bench.data.cards import paper_reference
-    from corl_bench.machine import cpu_model
     from corl_bench.tasks import list_tasks
 
     torch.set_num_threads(1)
     tasks = args.tasks.split(",") if args.tasks else list_tasks(args.suite)
+    if args.actors:  # an actors file: each entry in turn
+        from corl_bench.collect.sac import actor_policy, read_actors
+
+        doc = read_actors(args.actors)
+        if doc["train"].get("tasks") and list(doc["train"]["tasks"]) != tasks:
+            print(f"sac_goals: {args.actors} holds the SAC of {len(doc['train']['tasks'])} other tasks; "
+                  "pass them with --tasks", file=sys.stderr)
+            return 1
+        for k, name in enumerate(doc["checkpoints"]):
+            m = re.search(r"(\d+)\.zip$", str(name))
+            report(actor_policy(doc, k), tasks, args, Path(args.actors).name, int(m.group(1)) if m else k)
+        return 0
     sac_dir = sac_dir_for(tasks, datasets_dir(args.root))
     ckpts = dict(list_checkpoints(sac_dir))
     if not ckpts:
@@ -91,7 +106,15 @@ def main(argv: list[str] | None = None) -> int:
     if step not in ckpts:
         print(f"sac_goals: no checkpoint at step {step}; saved: {sorted(ckpts)[-5:]} (newest last)", file=sys.stderr)
         return 1
-    model = SAC.load(ckpts[step], device="cpu")
+    report(SAC.load(ckpts[step], device="cpu"), tasks, args, sac_dir.name, step)
+    return 0
+
+
+def report(model: Any, tasks: list[str], args: argparse.Namespace, source: str, step: int) -> dict[str, Any]:
+    """Evaluate `model` on every task, print the rows and the summary, append it to --out."""
+    from corl_bench.data.cards import paper_reference
+    from corl_bench.machine import cpu_model
+
     t0 = time.perf_counter()
     rows = []
     for task, rets in zip(tasks, goal_returns(model, tasks, args.episodes, args.seed)):
@@ -102,13 +125,13 @@ def main(argv: list[str] | None = None) -> int:
                "paper": round(paper, 1) if paper else None, "ratio": round(mean / paper, 3) if paper else None}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {"benchmark": "sac_goals", "sac_dir": sac_dir.name, "step": step, "episodes_per_goal": args.episodes,
+    out = {"benchmark": "sac_goals", "sac_dir": source, "step": step, "episodes_per_goal": args.episodes,
            "cpu": cpu_model(), "wall_s": round(time.perf_counter() - t0, 1), **summarize(rows), "per_goal": rows}
-    print(json.dumps(out))
+    print(json.dumps(out), flush=True)
     if args.out:
         with open(args.out, "a") as fh:
             fh.write(json.dumps(out) + "\n")
-    return 0
+    return out
 
 
 if __name__ == "__main__":

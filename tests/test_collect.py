@@ -479,6 +479,16 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     assert goals.main(argv + ["--step", "200"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("sac_goals: no checkpoint at step 200")
+    # the actors alone (an actors file, as committed) act as the checkpoints did
+    from corl_bench.collect.sac import export_actors, list_checkpoints, sac_dir_for
+
+    sac_dir = sac_dir_for(["cheetah-dir-forward", "cheetah-dir-backward"], isolated_cache / "datasets")
+    actors = export_actors([p for _, p in list_checkpoints(sac_dir)], isolated_cache / "history.pt",
+                           json.loads((sac_dir / "train.json").read_text()))
+    assert goals.main(argv + ["--actors", str(actors)]) == 0
+    entries = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [e["step"] for e in entries] == [150, 300]
+    assert entries[0]["per_goal"] == early["per_goal"] and entries[1]["per_goal"] == first["per_goal"]
 
 
 def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(monkeypatch, isolated_cache, capsys):
