@@ -1,6 +1,7 @@
 """Per-goal quality of a goal-conditioned SAC checkpoint, against the paper's expert datasets.
 
-    python benchmarks/sac_goals.py [--suite ant-dir] [--step N] [--episodes 2] [--out FILE]
+    python benchmarks/sac_goals.py [--suite ant-dir] [--step N | --actors FILE.pt] [--episodes 2] [--out FILE]
+    python benchmarks/sac_goals.py --plot RECORDS.jsonl OUT.png
 
 Loads one checkpoint of the shared SAC that `corl-collect --suite ant-dir --sac-shared` trains
 (the newest unless `--step`), rolls out its deterministic actions (the expert data's action
@@ -61,6 +62,47 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "below_expert": [r["task"] for r in rows if r["ratio"] is not None and r["ratio"] < EXPERT_RATIO]}
 
 
+def plot(records: str, png: str) -> int:
+    """Each goal's ratio to the paper (thin lines), their median, the 0.8 line and the medium band,
+    against training steps; below, how many goals reach 0.8. The newest summary of a step wins."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_step: dict[int, dict[str, Any]] = {}
+    for line in Path(records).read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            by_step[int(rec["step"])] = rec
+    if not by_step:
+        print(f"sac_goals: no summaries in {records}", file=sys.stderr)
+        return 1
+    steps = sorted(by_step)
+    tasks = [r["task"] for r in by_step[steps[-1]]["per_goal"]]
+    ratio = np.array([[next((r["ratio"] for r in by_step[s]["per_goal"] if r["task"] == t), np.nan) for s in steps]
+                      for t in tasks], float)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True, height_ratios=(3, 1))
+    x = np.array(steps) / 1000
+    for row in ratio:
+        top.plot(x, row, color="#8d99ae", lw=0.6, alpha=0.6)
+    top.plot(x, np.nanmedian(ratio, axis=0), color="#1d3557", lw=2, marker=".", label="median goal")
+    top.axhspan(*MEDIUM_BAND, color="#e9c46a", alpha=0.25, label="medium band")
+    top.axhline(EXPERT_RATIO, color="#e63946", lw=1, ls="--", label=f"expert target ({EXPERT_RATIO})")
+    top.set_ylabel("return / paper's expert return")
+    top.legend(fontsize=7, frameon=False, loc="upper left")
+    top.set_title(f"{by_step[steps[-1]]['sac_dir'][:40]}: {len(tasks)} goals, deterministic actions", fontsize=8)
+    bottom.plot(x, (ratio >= EXPERT_RATIO).sum(axis=0), color="#e63946", marker=".")
+    bottom.set_ylabel(f"goals >= {EXPERT_RATIO}", fontsize=8)
+    bottom.set_xlabel("SAC env steps (thousands)")
+    bottom.set_ylim(0, len(tasks))
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    print(json.dumps({"plot": png, "steps": steps, "goals": len(tasks)}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", default="ant-dir", help="the suite whose shared SAC to evaluate (default ant-dir)")
@@ -73,7 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=2, help="episodes per goal (default 2)")
     ap.add_argument("--seed", type=int, default=123, help="evaluation seed, apart from the data's seeds")
     ap.add_argument("--out", help="also append the summary, with every goal, to this JSON-lines file")
+    ap.add_argument("--plot", nargs=2, metavar=("RECORDS.jsonl", "OUT.png"),
+                    help="draw each goal's ratio against training steps from summaries written by --out "
+                         "(evaluates nothing)")
     args = ap.parse_args(argv)
+    if args.plot:
+        return plot(*args.plot)
 
     import torch
     from stable_baselines3 import SAC

@@ -489,6 +489,10 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     entries = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [e["step"] for e in entries] == [150, 300]
     assert entries[0]["per_goal"] == early["per_goal"] and entries[1]["per_goal"] == first["per_goal"]
+    records = isolated_cache / "goals.jsonl"
+    assert goals.main(argv + ["--actors", str(actors), "--out", str(records)]) == 0
+    png = isolated_cache / "goals.png"
+    assert goals.main(["--plot", str(records), str(png)]) == 0 and png.stat().st_size > 5000
 
 
 def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(monkeypatch, isolated_cache, capsys):
