@@ -10,7 +10,10 @@ it there is:
 - `UTD 0.5, batch 512`: half the gradient steps, each on twice the batch (the same samples per
   env step, fewer optimizer steps: a change to the algorithm, so it needs its own learning curve);
 - `2 torch threads`: the reference with two intra-op threads.
-Only the steps after `learning_starts` are timed (random-action warm-up excluded). The reference
+`--updates N` times the gradient step alone instead: SB3's `train()` against the same update written
+in plain torch (`lean_update_rate`), in alternating rounds, to show what SB3's bookkeeping costs and
+so whether a leaner SAC would pay. Only the steps after `learning_starts` are timed (random-action
+warm-up excluded). The reference
 runs first and last; its rate is the mean of the two, to cancel drift on a shared machine, and each
 variant's ratio is against it. Also the bare environment's steps/s with random actions. Prints JSON
 (each configuration also as one line on stderr as soon as it is measured).
@@ -84,6 +87,124 @@ def sac_rate(task: str, steps: int, learning_starts: int, seed: int, *, n_envs: 
             "gradient_steps_per_s": round((model._n_updates - clock.updates0) / wall, 1)}
 
 
+def sb3_update_rate(task: str, updates: int, fill: int, seed: int, rounds: int = 1) -> list[float]:
+    """SB3 SAC's gradient steps/s alone (`model.train`, batch 256, 256x256 nets), its buffer first
+    filled with `fill` random-action steps; one rate per round."""
+    import torch
+    from stable_baselines3 import SAC
+
+    from corl_bench.tasks import get_task
+
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", get_task(task).make_env(seed), seed=seed, device="cpu", verbose=0,
+                buffer_size=fill + 10, learning_starts=fill)
+    model.learn(total_timesteps=fill)  # random actions only: learning starts after `fill`
+    model.train(gradient_steps=10, batch_size=model.batch_size)  # warm-up
+    rates = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        model.train(gradient_steps=updates, batch_size=model.batch_size)
+        rates.append(updates / (time.perf_counter() - t0))
+    return rates
+
+
+def lean_networks(obs_dim: int, act_dim: int, width: int = 256) -> tuple[Any, Any, Any]:
+    """The plain reference's actor (mean and log-std from one head) and twin critics: the layer sizes
+    of SB3's `MlpPolicy` SAC, so both do the same arithmetic."""
+    from torch import nn
+
+    def mlp(i: int, o: int) -> nn.Module:
+        return nn.Sequential(nn.Linear(i, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(), nn.Linear(width, o))
+
+    return mlp(obs_dim, 2 * act_dim), mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+
+def lean_update_rate(obs_dim: int, act_dim: int, updates: int, seed: int, rounds: int = 1,
+                     batch: int = 256, width: int = 256) -> list[float]:
+    """The same SAC update in plain torch (a reference for what SB3's bookkeeping costs): tanh-Gaussian
+    actor, twin critics with Polyak-averaged targets (one fused lerp), learned entropy coefficient,
+    Adam at 3e-4, the same layer sizes and batch, uniform samples of a random buffer."""
+    import copy
+    import math
+
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    actor, q1, q2 = lean_networks(obs_dim, act_dim, width)
+    q1_t, q2_t = copy.deepcopy(q1), copy.deepcopy(q2)
+    online = list(q1.parameters()) + list(q2.parameters())
+    target = list(q1_t.parameters()) + list(q2_t.parameters())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    opt_actor = torch.optim.Adam(actor.parameters(), 3e-4)
+    opt_critic = torch.optim.Adam(online, 3e-4)
+    opt_alpha = torch.optim.Adam([log_alpha], 3e-4)
+    n = 50_000
+    obs, nxt = torch.randn(n, obs_dim), torch.randn(n, obs_dim)
+    act, rew, done = torch.rand(n, act_dim) * 2 - 1, torch.randn(n), (torch.rand(n) < 0.01).float()
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+
+    def sample(o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = actor(o).chunk(2, dim=-1)
+        log_std = log_std.clamp(-20, 2)
+        u = mu + log_std.exp() * torch.randn_like(mu)
+        a = torch.tanh(u)
+        logp = (-0.5 * ((u - mu) / log_std.exp()) ** 2 - log_std - half_log_2pi).sum(-1)
+        return a, logp - torch.log1p(-a * a + 1e-6).sum(-1)
+
+    def update() -> None:
+        i = torch.randint(n, (batch,))
+        o, a, r, no, d = obs[i], act[i], rew[i], nxt[i], done[i]
+        pi, logp = sample(o)
+        alpha_loss = -(log_alpha * (logp.detach() - act_dim)).mean()
+        opt_alpha.zero_grad()
+        alpha_loss.backward()
+        opt_alpha.step()
+        alpha = log_alpha.detach().exp()
+        with torch.no_grad():
+            na, nlogp = sample(no)
+            x = torch.cat([no, na], -1)
+            y = r + 0.99 * (1 - d) * (torch.minimum(q1_t(x), q2_t(x)).squeeze(-1) - alpha * nlogp)
+        x = torch.cat([o, a], -1)
+        critic_loss = 0.5 * (((q1(x).squeeze(-1) - y) ** 2).mean() + ((q2(x).squeeze(-1) - y) ** 2).mean())
+        opt_critic.zero_grad()
+        critic_loss.backward()
+        opt_critic.step()
+        xp = torch.cat([o, pi], -1)
+        actor_loss = (alpha * logp - torch.minimum(q1(xp), q2(xp)).squeeze(-1)).mean()
+        opt_actor.zero_grad()
+        actor_loss.backward()
+        opt_actor.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(target, online, 0.005)
+
+    for _ in range(10):
+        update()
+    rates = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            update()
+        rates.append(updates / (time.perf_counter() - t0))
+    return rates
+
+
+def updates_only(task: str, updates: int, seed: int, rounds: int) -> dict[str, Any]:
+    """SB3's gradient step against the plain-torch one, alternating rounds (drift cancels)."""
+    from corl_bench.tasks import get_task
+
+    spec = get_task(task)
+    sb3, lean = [], []
+    for _ in range(rounds):
+        sb3 += sb3_update_rate(task, updates, 1000, seed)
+        lean += lean_update_rate(spec.obs_dim, spec.act_dim, updates, seed)
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    return {"updates_per_round": updates, "rounds": rounds,
+            "sb3_gradient_steps_per_s": [round(x, 1) for x in sb3],
+            "plain_torch_gradient_steps_per_s": [round(x, 1) for x in lean],
+            "plain_over_sb3": round(med(lean) / med(sb3), 2)}
+
+
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("train_freq=8, gradient_steps=8", {"train_freq": 8, "gradient_steps": 8}),
     ("2 envs (subprocess), gradient_steps=2", {"n_envs": 2, "train_freq": 1, "gradient_steps": 2}),
@@ -100,7 +221,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variants", type=lambda v: [x.strip() for x in v.split(";") if x.strip()], default=[],
                    help="only these variants, ';'-separated names as printed (default: all)")
+    p.add_argument("--updates", type=int, metavar="N",
+                   help="time the gradient step alone instead: SB3's train() against the same update in plain "
+                        "torch, N updates per round, rounds alternating (--rounds)")
+    p.add_argument("--rounds", type=int, default=3, help="with --updates: rounds of each (default 3)")
     args = p.parse_args(argv)
+    if args.updates is not None:
+        out = {"task": args.task, **updates_only(args.task, args.updates, args.seed, args.rounds),
+               "machine": {"cpu": cpu_model(), "cpus": os.cpu_count(),
+                           "load_average": [round(x, 2) for x in os.getloadavg()]}}
+        print(json.dumps(out, indent=1))
+        return 0
     if args.steps < 100 or args.learning_starts < 256:
         p.error("--steps must be >= 100 and --learning-starts >= 256 (one batch)")
     common = (args.task, args.steps, args.learning_starts, args.seed)

@@ -573,3 +573,19 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
         assert collect_main(["--env", "cheetah-dir-backward", *argv]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0]
+
+
+def test_bench_sac_plain_reference_has_sb3s_networks():
+    """bench_sac's plain-torch SAC update is a fair reference: its actor and twin critics have exactly
+    the parameters of SB3's MlpPolicy SAC on the same task, and its update runs."""
+    import helpers
+    from stable_baselines3 import SAC
+
+    bench = helpers.benchmark("bench_sac")
+    spec = get_task("ant-dir-10")
+    actor, q1, q2 = bench.lean_networks(spec.obs_dim, spec.act_dim)
+    model = SAC("MlpPolicy", spec.make_env(0), device="cpu", buffer_size=10)
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(actor) == count(model.actor)
+    assert count(q1) + count(q2) == count(model.critic)
+    assert bench.lean_update_rate(spec.obs_dim, spec.act_dim, updates=5, seed=0)[0] > 0
