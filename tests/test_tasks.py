@@ -10,7 +10,7 @@ import pytest
 
 import corl_bench
 from corl_bench.naming import UnknownNameError
-from corl_bench.tasks import list_tasks
+from corl_bench.tasks import get_task, list_tasks
 
 ALL = list_tasks()
 
@@ -234,3 +234,14 @@ def test_a_new_suite_is_one_module(tmp_path, monkeypatch):
     suites.register_suite(_pendulum_suite(), replace=True)
     with pytest.raises(ValueError, match="already registered"):
         suites.register_suite(_pendulum_suite())
+
+
+def test_suggestions_rank_the_nearest_spelling_first():
+    """A typo one edit away is suggested first, ahead of names difflib scores the same
+    ('ant-dir-1O': ant-dir-10, not ant-dir-41), and case does not hide a match."""
+    from corl_bench.naming import close_matches, edit_distance
+
+    assert edit_distance("ant-dir-1O", "ant-dir-10") == 1 and edit_distance("kitten", "sitting") == 3
+    with pytest.raises(UnknownNameError, match=r"Did you mean: ant-dir-10,"):
+        get_task("ant-dir-1O")
+    assert close_matches("Hammer-V3", ["hammer-v3", "hamper-v3"])[0] == "hammer-v3"

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import difflib
 import io
 import json
 import logging
@@ -27,6 +26,7 @@ from typing import Any
 from corl_bench.data.cache import dataset_path, datasets_dir
 from corl_bench.data.cards import read_manifest
 from corl_bench.data.format import DatasetError, first_difference, read_dataset
+from corl_bench.naming import close_matches
 
 
 class ReproduceError(ValueError):
@@ -55,7 +55,7 @@ def card_entry(manifest: str | Path, task: str, quality: str) -> tuple[str, dict
     entries = read_manifest(manifest).get("datasets", {})
     key = f"{task}/{quality}"
     if key not in entries:
-        close = difflib.get_close_matches(key, list(entries), n=4, cutoff=0.6)
+        close = close_matches(key, entries, n=4)
         hint = f"; did you mean: {', '.join(close)}?" if close else f" ({len(entries)} cards there)"
         raise ReproduceError(f"no card for {key} in {manifest}{hint}")
     return key, entries[key]
