@@ -12,6 +12,7 @@ error of it. Calibration rollouts stop at the first success (only the success fl
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -102,7 +103,6 @@ def calibrate_strength(env, base: PolicySpec, seed: int, *, episodes: int = 40,
                     "the evaluated strength closest to the target, in the band first, a tie to the smaller"}
 
 
-DEFAULT_RETURN_BAND = (0.3, 0.7)  # medium locomotion data: 0.3-0.7 of the paper's expert return
 BAND_EPISODES = 5  # episodes per checkpoint when choosing a return band's behaviour pool
 
 
@@ -127,8 +127,6 @@ def band_checkpoints(env, task: str, candidates: list[str], condition: tuple[flo
     band keeps the pool's mean in it. Returns the record (every evaluation and the chosen names);
     ValueError naming the closest checkpoint when none is in the band. `names`: how the record
     names the candidates (default: their file names; an actors file's entries, their checkpoints')."""
-    from pathlib import Path
-
     from corl_bench.collect.rollout import run_episode
 
     lo, hi = returns
