@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -132,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     tasks = args.tasks.split(",") if args.tasks else list_tasks(args.suite)
     if args.actors:  # an actors file: each entry in turn
-        from corl_bench.collect.sac import actor_policy, read_actors
+        from corl_bench.collect.sac import actor_policy, checkpoint_step, read_actors
 
         doc = read_actors(args.actors)
         if doc["train"].get("tasks") and list(doc["train"]["tasks"]) != tasks:
@@ -140,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
                   "pass them with --tasks", file=sys.stderr)
             return 1
         for k, name in enumerate(doc["checkpoints"]):
-            m = re.search(r"(\d+)\.zip$", str(name))
-            report(actor_policy(doc, k), tasks, args, Path(args.actors).name, int(m.group(1)) if m else k)
+            step = checkpoint_step(name)
+            report(actor_policy(doc, k), tasks, args, Path(args.actors).name, k if step is None else step)
         return 0
     sac_dir = sac_dir_for(tasks, datasets_dir(args.root))
     ckpts = dict(list_checkpoints(sac_dir))

@@ -100,14 +100,16 @@ def sac_dir_for(tasks: Sequence[str], root: Path) -> Path:
     return root / "_sac" / name
 
 
+def checkpoint_step(name: str | Path) -> int | None:
+    """The training step of a checkpoint file name (`step_000120000.zip` -> 120000), else None."""
+    m = _CKPT_RE.search(str(name))
+    return int(m.group(1)) if m else None
+
+
 def list_checkpoints(sac_dir: Path) -> list[tuple[int, Path]]:
     """(step, path) of the saved checkpoints, by step."""
-    out = []
-    for p in (sac_dir / "checkpoints").glob("step_*.zip"):
-        m = _CKPT_RE.search(p.name)
-        if m:
-            out.append((int(m.group(1)), p))
-    return sorted(out)
+    found = ((checkpoint_step(p.name), p) for p in (sac_dir / "checkpoints").glob("step_*.zip"))
+    return sorted((s, p) for s, p in found if s is not None)
 
 
 def _atomic_save(save: Any, path: Path) -> None:
