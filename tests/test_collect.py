@@ -485,6 +485,21 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     sac_dir = sac_dir_for(["cheetah-dir-forward", "cheetah-dir-backward"], isolated_cache / "datasets")
     actors = export_actors([p for _, p in list_checkpoints(sac_dir)], isolated_cache / "history.pt",
                            json.loads((sac_dir / "train.json").read_text()))
+    # a history grown by merging (older entries kept, newer appended) is the whole export
+    import torch
+
+    from corl_bench.collect.sac import merge_actors, read_actors
+
+    ckpts = [p for _, p in list_checkpoints(sac_dir)]
+    train = json.loads((sac_dir / "train.json").read_text())
+    parts = [read_actors(export_actors(ckpts[:1], isolated_cache / "a.pt", dict(train, steps_done=150))),
+             read_actors(export_actors(ckpts[::-1], isolated_cache / "b.pt", train))]
+    merged, whole = read_actors(merge_actors(parts, isolated_cache / "m.pt")), read_actors(actors)
+    assert merged["checkpoints"] == whole["checkpoints"] and merged["train"] == whole["train"]
+    assert all(torch.equal(m[k], w[k]) for m, w in zip(merged["actors"], whole["actors"]) for k in w)
+    with pytest.raises(ValueError, match="different SAC trainings"):
+        merge_actors([parts[0], dict(parts[1], train=dict(train, tasks=["cheetah-dir-forward"]))],
+                     isolated_cache / "x.pt")
     assert goals.main(argv + ["--actors", str(actors)]) == 0
     entries = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [e["step"] for e in entries] == [150, 300]

@@ -370,6 +370,36 @@ def subset_actors(doc: dict[str, Any], keep: Sequence[int], out: Path) -> Path:
     return out
 
 
+def merge_actors(docs: Sequence[dict[str, Any]], out: Path) -> Path:
+    """Write the entries of several actors files' contents (`read_actors`) of one training as one
+    actors file, in checkpoint order, each checkpoint once; the training record is the longest one's.
+    So a committed history can grow as the training goes on without its older checkpoints."""
+    import torch
+
+    if not docs:
+        raise ValueError("merge_actors needs at least one actors file")
+    first = docs[0]
+    for doc in docs[1:]:
+        same = doc["policy"]["policy_kwargs"] == first["policy"]["policy_kwargs"] and all(
+            torch.equal(doc["policy"][k], first["policy"][k]) for k in first["policy"] if k != "policy_kwargs")
+        if not same or doc["train"].get("tasks") != first["train"].get("tasks"):
+            raise ValueError("these actors files come from different SAC trainings (policy settings or tasks "
+                             "differ): they cannot be merged")
+    entries: dict[int, tuple[str, dict]] = {}
+    for doc in docs:
+        for name, actor in zip(doc["checkpoints"], doc["actors"], strict=True):
+            step = checkpoint_step(name)
+            if step is None:
+                raise ValueError(f"actors entry {name!r} has no step in its name (step_<n>.zip)")
+            entries.setdefault(step, (name, actor))
+    longest = max(docs, key=lambda d: int(d["train"].get("steps_done") or 0))
+    steps = sorted(entries)
+    merged = dict(longest, checkpoints=[entries[s][0] for s in steps], actors=[entries[s][1] for s in steps])
+    with atomic_path(out, suffix=".pt") as tmp_path:
+        torch.save(merged, tmp_path)
+    return out
+
+
 def read_actors(path: str | Path) -> dict[str, Any]:
     """An actors file's contents (tensors and plain values, read without running code); ValueError
     naming the file if it is not one."""
