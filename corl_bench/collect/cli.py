@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench.cliutil import pipe_safe
-from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES, parse_band
+from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
 
@@ -116,6 +117,18 @@ def build_parser() -> argparse.ArgumentParser:
                           "how a dataset's recorded command names its shared SAC")
     return p
 
+
+
+def parse_fraction_pair(text: str, labels: tuple[str, str], example: str, most: float | None) -> tuple[float, float]:
+    """'A:B' as a pair of fractions, 0 <= A < B (and B <= `most` if given); ValueError naming the rule."""
+    a, b = labels
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"expected {a}:{b} {example}, got {text!r}") from None
+    if not (0.0 <= lo < hi and math.isfinite(hi)) or (most is not None and hi > most):
+        raise ValueError(f"expected 0 <= {a} < {b}{f' <= {most:g}' if most is not None else ''}, got {text!r}")
+    return lo, hi
 
 def _resolve_tasks(args: argparse.Namespace) -> tuple[list[str], list[str]]:
     """(task names, qualities) selected by the arguments; alias notes printed once."""
@@ -342,14 +355,14 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
                 "with a success signal (Meta-World)")
-    from corl_bench.collect.sac import parse_pool
-
-    for name, parse in (("sac_medium_pool", parse_pool), ("sac_medium_band", parse_band)):
+    pairs = (("sac_medium_pool", ("START", "END"), "fractions of training such as 0.1:0.4", 1.0),
+             ("sac_medium_band", ("LO", "HI"), "fractions of the paper's expert return such as 0.3:0.7", None))
+    for name, labels, example, most in pairs:
         if getattr(args, name) is None:
             continue
         flag = "--" + name.replace("_", "-")
         try:
-            setattr(args, f"{name}_pair", parse(getattr(args, name)))
+            setattr(args, f"{name}_pair", parse_fraction_pair(getattr(args, name), labels, example, most))
         except ValueError as e:
             bad(f"{flag}: {e}")
         if "medium" not in qualities:

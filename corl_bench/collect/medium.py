@@ -106,18 +106,6 @@ def calibrate_strength(env, base: PolicySpec, seed: int, *, episodes: int = 40,
 BAND_EPISODES = 5  # episodes per checkpoint when choosing a return band's behaviour pool
 
 
-def parse_band(text: str) -> tuple[float, float]:
-    """'LO:HI' (fractions of a reference return, 0 <= LO < HI) as a pair; ValueError naming the rule."""
-    try:
-        lo, hi = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise ValueError(f"expected LO:HI fractions of the paper's expert return such as 0.3:0.7, got {text!r}") \
-            from None
-    if not (0.0 <= lo < hi and np.isfinite(hi)):
-        raise ValueError(f"expected 0 <= LO < HI, got {text!r}")
-    return lo, hi
-
-
 def band_checkpoints(env, task: str, candidates: list[str], condition: tuple[float, ...] | None, seed: int,
                      returns: tuple[float, float], episodes: int = BAND_EPISODES,
                      names: list[str] | None = None) -> dict[str, Any]:

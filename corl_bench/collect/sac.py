@@ -307,17 +307,6 @@ def behaviour_checkpoints(sac_dir: Path, pool: tuple[float, float] = DEFAULT_MED
     return found
 
 
-def parse_pool(text: str) -> tuple[float, float]:
-    """'START:END' (fractions of training, 0 <= START < END <= 1) as a pair; ValueError naming the rule."""
-    try:
-        start, end = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise ValueError(f"expected START:END fractions of training such as 0.1:0.4, got {text!r}") from None
-    if not 0.0 <= start < end <= 1.0:
-        raise ValueError(f"expected 0 <= START < END <= 1, got {text!r}")
-    return start, end
-
-
 ACTORS_FORMAT = "corl-bench-sac-actors/1"
 TRAIN_RECORD_KEYS = ("tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds",
                      "hyperparameters", "resumed_from", "refilled_from", "refills", "curve")
