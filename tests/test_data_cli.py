@@ -323,3 +323,15 @@ def test_list_flags_a_checksum_corrupted_file(root, tmp_path, capsys):
     assert "1 of 2 datasets failed" in captured.err
     assert data_main(["list", "--quick", "--root", str(bad_root)]) == 0  # headers only: the flip is in the data
     assert "header ok" in capsys.readouterr().out
+
+
+def test_locomotion_rows_give_the_ratio_to_the_papers_expert_return_and_its_target():
+    """Expert data is held to >= 0.8 of the paper's expert return for its goal, medium to 0.3-0.7."""
+    from corl_bench.data.cards import paper_ratio, paper_reference
+
+    ref = paper_reference("ant-dir-10", "expert")["locomotion"]["mean_return"]
+    assert paper_ratio({"task": "ant-dir-10", "quality": "expert", "return_mean": 0.9 * ref}) == "0.90 (>= 0.8: met)"
+    assert paper_ratio({"task": "ant-dir-10", "quality": "expert", "return_mean": 0.5 * ref}).endswith("below)")
+    assert paper_ratio({"task": "ant-dir-10", "quality": "medium", "return_mean": 0.5 * ref}).endswith(": met)")
+    assert paper_ratio({"task": "ant-dir-10", "quality": "medium", "return_mean": 0.8 * ref}).endswith("outside)")
+    assert paper_ratio({"task": "reach-v3", "quality": "expert", "return_mean": 1.0}) == "-"

@@ -432,6 +432,21 @@ def streams_of(task: str, quality: str) -> list[str]:
     return [name for name, (tasks, q, _s, _d) in NAMED_STREAMS.items() if task in tasks and q == quality]
 
 
+EXPERT_TARGET, MEDIUM_TARGET = 0.8, (0.3, 0.7)  # of the paper's expert return, for locomotion data
+
+
+def paper_ratio(e: dict[str, Any]) -> str:
+    """A locomotion row's mean return over the paper's expert return for its task, with its target."""
+    ref = paper_reference(e["task"], "expert").get("locomotion")
+    if not ref or e["quality"] not in ("expert", "medium"):
+        return "-"
+    r = e["return_mean"] / float(ref["mean_return"])
+    if e["quality"] == "expert":
+        return f"{r:.2f} (>= {EXPERT_TARGET}: {'met' if r >= EXPERT_TARGET else 'below'})"
+    lo, hi = MEDIUM_TARGET
+    return f"{r:.2f} ({lo}-{hi}: {'met' if lo <= r <= hi else 'outside'})"
+
+
 def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
     """`README.md`: the statistics tables (ours beside the paper's) and the scripted-expert table."""
     from huggingface_hub import DatasetCard, DatasetCardData
@@ -481,7 +496,8 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
     if loco:
         lines += ["## Locomotion (Ant-dir, Cheetah-dir)", "",
                   "| task | goal | quality | streams | policy | episodes | transitions | return mean ± std | "
-                  "paper: episodes / mean return |", "|---|---|---|---|---|---|---|---|---|"]
+                  "paper: episodes / mean return | return / paper's expert (target) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for e in loco:
             spec = get_task(e["task"])
             goal = (f"{math.degrees(spec.param['goal']):.1f}°" if spec.suite == "ant-dir"
@@ -495,13 +511,21 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
                         + ")")
             lines.append(f"| [{e['task']}]({e['card']}) | {goal} | {e['quality']} | "
                          f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
-                         f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} |")
+                         f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
+                         f"{paper_ratio(e)} |")
         short = sorted({(e["sac_training"] or {}).get("steps_done") or 0 for e in loco if e.get("sac_training")})
         if short and short[0] < 1_000_000:
             lines += ["", f"SAC budgets here ({', '.join(str(n) for n in short)} steps) are far below the paper's "
                           "(about 1M steps per expert), so these returns are not the paper's expert level; each "
                           "card's SAC section gives the budget, and `--sac-steps` continues a training from its "
                           "last checkpoint."]
+        shared = sorted({(sac["steps_done"], len(sac["tasks"])) for e in loco
+                         if (sac := e.get("sac_training")) and sac.get("goal_conditioned") and sac.get("tasks")})
+        for steps, n in shared:
+            lines += ["", f"One goal-conditioned SAC of {steps:,} env steps serves {n} goals: about "
+                          f"{steps // n:,} steps of experience per goal, against about 1M per expert in the paper."]
+        lines += ["", "Targets: expert data at >= 0.8 of the paper's expert return for its goal, medium data "
+                      "within 0.3-0.7 of it (the paper gives no medium statistics for these tasks)."]
         lines.append("")
     scripted = _load_scripted(out_dir)
     if scripted:
