@@ -113,7 +113,9 @@ def test_every_committed_card_records_a_complete_command(key):
     assert args.policy == e["policy"] and "--seed" in argv
     if e["policy"] == "scripted" and e["quality"] == "medium":
         assert "--calibration-episodes" in argv or "--strength" in argv
-    if e["policy"] == "sac":
+    if e["policy"] == "sac" and args.sac_actors:  # rolled out from committed actors: the file is all it needs
+        assert (REPO / args.sac_actors).is_file() and not Path(args.sac_actors).is_absolute()
+    elif e["policy"] == "sac":
         assert "--sac-steps" in argv and "--sac-hp" in argv
     assert len(e["sha256"]) == 64
 
