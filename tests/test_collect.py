@@ -301,6 +301,7 @@ SMALL_SAC = {"sac_learning_starts": 100, "sac_checkpoint_every": 250,
 
 
 def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_cache):
+    import torch
     from stable_baselines3 import SAC
 
     from corl_bench.collect.sac import list_checkpoints, train_sac
@@ -411,6 +412,20 @@ def test_short_sac_run_dataset_policy_resume_and_medium(monkeypatch, isolated_ca
     info = json.loads((sac_dir / "train.json").read_text())
     assert info["refills"][-1] == {"step": 1000, "steps": 100, "actions": "policy", "policy_changed": False}
     assert info["steps_done"] == 1300
+    # a training stopped at a checkpoint (its later checkpoints and buffer gone, no final.zip): asking
+    # for that checkpoint's steps uses it as it is, with no refill recorded
+    for s, ck in list_checkpoints(sac_dir):
+        if s > 1200:
+            ck.unlink()
+    (sac_dir / "final.zip").unlink()
+    (sac_dir / "replay_buffer.pkl").unlink(missing_ok=True)
+    train_sac(["cheetah-dir-forward"], isolated_cache / "datasets", steps=1200, checkpoint_every=50,
+              learning_starts=100, progress=False, hyperparameters=SMALL_SAC["sac_hyperparameters"])
+    stopped = json.loads((sac_dir / "train.json").read_text())
+    assert stopped["steps_done"] == 1200 and stopped["refilled_from"] == info["refilled_from"]
+    a = SAC.load(sac_dir / "final.zip", device="cpu").policy.actor.state_dict()
+    b = SAC.load(sac_dir / "checkpoints" / "step_000001200.zip", device="cpu").policy.actor.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.parametrize("argv, message", [

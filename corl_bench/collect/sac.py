@@ -269,12 +269,13 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
             # policy no longer visits, and learning from them undid much of the training: measured on
             # the 40-goal Ant-dir SAC, training return 170 at 110k steps, 35 after such a refill.)
             refill = int(info["hyperparameters"].get("learning_starts", kwargs["learning_starts"]))
-            info["refilled_from"] = info.get("refilled_from", []) + [step0]
-            log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
-                        "the policy's own actions before learning again", path.name, refill)
     else:
         model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
     remaining = steps - model.num_timesteps
+    if refill and remaining > 0:  # a checkpoint that already has the steps asked for is used as it is
+        info["refilled_from"] = info.get("refilled_from", []) + [step0]
+        log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
+                    "the policy's own actions before learning again", path.name, refill)
     if remaining > 0:
         cb = _make_callback(sac_dir, every, save_buffer, steps, progress, info)
         if refill:
