@@ -275,7 +275,8 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
     if refill and remaining > 0:  # a checkpoint that already has the steps asked for is used as it is
         info["refilled_from"] = info.get("refilled_from", []) + [step0]
         log.warning("no replay buffer saved with %s: resuming with an empty buffer, refilled with %d steps of "
-                    "the policy's own actions before learning again", path.name, refill)
+                    "the policy's own actions before learning again (this can undo much of the training: measured on "
+                    "a 40-goal Ant-dir SAC; --sac-steps %d uses the checkpoint as it is)", path.name, refill, step0)
     if remaining > 0:
         cb = _make_callback(sac_dir, every, save_buffer, steps, progress, info)
         if refill:
