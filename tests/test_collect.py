@@ -510,6 +510,9 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     parts = [read_actors(export_actors(ckpts[:1], isolated_cache / "a.pt", dict(train, steps_done=150))),
              read_actors(export_actors(ckpts[::-1], isolated_cache / "b.pt", train))]
     merged, whole = read_actors(merge_actors(parts, isolated_cache / "m.pt")), read_actors(actors)
+    # the bytes depend on the contents alone (the same actors exported for 40 goals are one git blob)
+    again = export_actors(ckpts, isolated_cache / "other-name.pt", train)
+    assert again.read_bytes() == actors.read_bytes()
     assert merged["checkpoints"] == whole["checkpoints"] and merged["train"] == whole["train"]
     assert all(torch.equal(m[k], w[k]) for m, w in zip(merged["actors"], whole["actors"]) for k in w)
     with pytest.raises(ValueError, match="different SAC trainings"):

@@ -319,6 +319,15 @@ def train_record(train_info: dict[str, Any]) -> dict[str, Any]:
     return {k: train_info.get(k) for k in TRAIN_RECORD_KEYS}
 
 
+def _save_actors(doc: dict[str, Any], out: Path) -> None:
+    """torch.save through an open file, so the bytes depend on the contents only (given a path, torch
+    names the archive's folder after the file, here a random temporary name), then fsync and rename."""
+    import torch
+
+    with atomic_path(out, suffix=".pt") as tmp_path, open(tmp_path, "wb") as fh:
+        torch.save(doc, fh)
+
+
 def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, Any]) -> Path:
     """Write the actor networks of SAC model files into one small file: no critics, no optimizer
     state, about a tenth of a model file, small enough to commit beside a data card. It holds what
@@ -346,18 +355,15 @@ def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, 
     train = json.loads(json.dumps(train_record(train_info)))
     doc = {"format": ACTORS_FORMAT, "checkpoints": [Path(p).name for p in paths], "policy": settings,
            "actors": actors, "train": train}
-    with atomic_path(out, suffix=".pt") as tmp_path:
-        torch.save(doc, tmp_path)
+    _save_actors(doc, out)
     return out
 
 
 def subset_actors(doc: dict[str, Any], keep: Sequence[int], out: Path) -> Path:
     """Write entries `keep` of an actors file's contents (`read_actors`) as an actors file of their own."""
-    import torch
 
     sub = dict(doc, checkpoints=[doc["checkpoints"][k] for k in keep], actors=[doc["actors"][k] for k in keep])
-    with atomic_path(out, suffix=".pt") as tmp_path:
-        torch.save(sub, tmp_path)
+    _save_actors(sub, out)
     return out
 
 
@@ -386,8 +392,7 @@ def merge_actors(docs: Sequence[dict[str, Any]], out: Path) -> Path:
     longest = max(docs, key=lambda d: int(d["train"].get("steps_done") or 0))
     steps = sorted(entries)
     merged = dict(longest, checkpoints=[entries[s][0] for s in steps], actors=[entries[s][1] for s in steps])
-    with atomic_path(out, suffix=".pt") as tmp_path:
-        torch.save(merged, tmp_path)
+    _save_actors(merged, out)
     return out
 
 
