@@ -548,7 +548,7 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     # a paper return that puts the band [0.4, 0.6] x R around the best checkpoint's own return
     ref = means[best] / 0.5
     monkeypatch.setattr(cards, "paper_reference",
-                        lambda task, quality: {"locomotion": {"mean_return": ref, "task": "stand-in"}})
+                        lambda task, quality: {"locomotion": {"mean_return": ref, "task": "stand-in", "episodes": 1}})
     p = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False, policy="sac",
                         sac_medium_band=(0.4, 0.6), sac_band_episodes=2, **SMALL_SAC)
     meta = read_metadata(p)
@@ -579,6 +579,28 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
                          sac_actors=str(own), sac_medium_band=(0.4, 0.6), sac_band_episodes=2,
                          out=isolated_cache / "from-own")
     assert read_metadata(h2)["sha256"] == meta["sha256"]
+    # a history committed among the cards: the card names its entries in it instead of copying them,
+    # and reproduce re-chooses the same pool from it
+    import shutil
+
+    from corl_bench.collect.reproduce import reproduce
+    from corl_bench.data.cards import write_cards
+
+    shared = isolated_cache / "cards3" / "_sac" / "history.pt"
+    shared.parent.mkdir(parents=True)
+    shutil.copyfile(history, shared)
+    h3 = collect_dataset("cheetah-dir-backward", "medium", episodes=3, progress=False, policy="sac",
+                         sac_actors=str(shared), sac_medium_band=(0.4, 0.6), sac_band_episodes=2,
+                         out=isolated_cache / "from-shared")
+    write_cards([h3], isolated_cache / "cards3")
+    entry = json.loads((isolated_cache / "cards3" / "manifest.json").read_text())["datasets"]
+    assert entry["cheetah-dir-backward/medium"]["actors"] == "_sac/history.pt"
+    assert not (isolated_cache / "cards3" / "cheetah-dir-backward" / "medium_actors.pt").exists()
+    text = (isolated_cache / "cards3" / "cheetah-dir-backward" / "medium.md").read_text()
+    assert f"entries {', '.join(pool['checkpoints'])} of the committed `_sac/history.pt`" in text
+    res = reproduce("cheetah-dir-backward", "medium", isolated_cache / "cards3" / "manifest.json",
+                    cache_root=isolated_cache / "nowhere")
+    assert res.matches and "committed SAC actors history.pt" in res.note
     from corl_bench.data.cards import write_card
 
     monkeypatch.undo()  # the card shows the real paper table

@@ -207,8 +207,9 @@ def quality_meaning(quality: str, suite: str | None) -> tuple[str, str]:
     return m.get("paper", "not defined"), ours
 
 
-def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str:
-    """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`)."""
+def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None) -> str:
+    """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`); `actors` is the
+    committed actors file of the data, relative to the cards directory, if it has one."""
     from huggingface_hub import DatasetCardData
 
     meta = ds.metadata
@@ -282,13 +283,10 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str) -> str
         lines += ["", "### SAC training", "",
                   f"stable-baselines3 SAC, {sac.get('steps_done')} env steps, {scope}"
                   f", {(sac.get('wall_seconds') or 0) / 60:.1f} min wall on a shared 2-core CPU. "
-                  f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`. "
-                  f"The final policy is stored beside the dataset as `{meta.get('policy_file')}`."
-                  + (f" The actors that made this data (no critics) are committed with this card as "
-                     f"`{summary['quality']}_actors.pt`; `corl-collect --sac-actors` re-collects from them "
-                     "without training." if meta.get("actors_file") else "")
-                  + (" This budget is far below the paper's (about 1M steps per expert): the data is not of "
-                     "the paper's expert level." if (sac.get("steps_done") or 0) < 1_000_000 else ""), ""]
+                  f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`."
+                  + (f" The final policy is stored beside the dataset as `{meta['policy_file']}`."
+                     if meta.get("policy_file") else "")
+                  + _actors_sentence(meta, summary, actors) + _budget_sentence(sac, summary), ""]
         pool = meta.get("behaviour_pool")
         if pool and pool.get("band"):  # chosen by return: each checkpoint's own return, and which ones were kept
             band = pool["band"]
@@ -345,6 +343,14 @@ def dataset_key(meta: dict[str, Any], path: str | os.PathLike) -> tuple[str, str
     return task, quality
 
 
+def _inside(path: Path, directory: Path) -> str | None:
+    """`path` relative to `directory` (POSIX) if it is an existing file inside it, else None."""
+    try:
+        return path.resolve().relative_to(directory.resolve()).as_posix() if path.is_file() else None
+    except ValueError:
+        return None
+
+
 def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Any]:
     """Write the card and histogram of the dataset at `path` into `out_dir`; returns its manifest entry."""
     from huggingface_hub import DatasetCard
@@ -360,10 +366,14 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
     _curve_plot(ds.metadata, f"{task}: SAC learning curve", out / f"{quality}_sac_curve.png")
     actors = path.with_name(str(ds.metadata["actors_file"])) if ds.metadata.get("actors_file") else None
     extra: dict[str, Any] = {}
-    if actors is not None and actors.exists():  # the SAC actors that made the data, committed with the card
+    source = (ds.metadata.get("settings") or {}).get("sac_actors")
+    committed = _inside(Path(source), Path(out_dir)) if source and ds.metadata.get("behaviour_pool") else None
+    if committed is not None:  # chosen from an actors file already among the cards: named, not copied
+        extra["actors"] = committed
+    elif actors is not None and actors.exists():  # the SAC actors that made the data, committed with the card
         shutil.copyfile(actors, out / f"{quality}_actors.pt")
         extra["actors"] = f"{task}/{quality}_actors.pt"
-    card = DatasetCard(card_text(ds, summary, png.name))
+    card = DatasetCard(card_text(ds, summary, png.name, extra.get("actors")))
     card.save(out / f"{quality}.md")
     return {**summary, "file": f"{task}/{quality}.hdf5", "card": f"{task}/{quality}.md",
             "histogram": f"{task}/{png.name}", "command": ds.metadata.get("command"),
@@ -430,6 +440,34 @@ def streams_of(task: str, quality: str) -> list[str]:
     from corl_bench.stream_defs import NAMED_STREAMS
 
     return [name for name, (tasks, q, _s, _d) in NAMED_STREAMS.items() if task in tasks and q == quality]
+
+
+def _actors_sentence(meta: dict[str, Any], summary: dict[str, Any], actors: str | None) -> str:
+    """Where the card's SAC actors are committed, for a card's SAC section."""
+    if not actors:
+        return ""
+    own = actors == f"{summary['task']}/{summary['quality']}_actors.pt"
+    pool = (meta.get("behaviour_pool") or {}).get("checkpoints")
+    where = (f"committed with this card as `{Path(actors).name}`" if own else
+             f"entries {', '.join(pool) if pool else ''} of the committed `{actors}` (in this directory)")
+    return (f" The actors that made this data (no critics) are {where}; `corl-collect --sac-actors` re-collects "
+            "from them without training.")
+
+
+def _budget_sentence(sac: dict[str, Any], summary: dict[str, Any]) -> str:
+    """The SAC's budget against the paper's, and, where the paper has one, the data's return against its expert's."""
+    steps, tasks = int(sac.get("steps_done") or 0), sac.get("tasks") or []
+    if sac.get("goal_conditioned") and len(tasks) > 1:
+        text = (f" One policy of {steps:,} steps serves {len(tasks)} goals: about {steps // len(tasks):,} steps "
+                "of experience per goal, against about 1M per expert in the paper.")
+    elif steps < 1_000_000:
+        text = " This budget is far below the paper's (about 1M steps per expert)."
+    else:
+        text = ""
+    ratio = paper_ratio(summary)
+    if ratio != "-":
+        text += f" Mean return over the paper's expert return for this task: {ratio}."
+    return text
 
 
 EXPERT_TARGET, MEDIUM_TARGET = 0.8, (0.3, 0.7)  # of the paper's expert return, for locomotion data
