@@ -526,6 +526,14 @@ def test_sac_goals_rates_each_goal_of_a_shared_sac_against_the_paper(isolated_ca
     assert goals.main(argv + ["--actors", str(actors), "--out", str(records)]) == 0
     png = isolated_cache / "goals.png"
     assert goals.main(["--plot", str(records), str(png)]) == 0 and png.stat().st_size > 5000
+    # a shared SAC's card command (--sac-tasks) with committed actors rolls them out: no SAC trained
+    final = export_actors([sac_dir / "final.zip"], isolated_cache / "final.pt", train)
+    elsewhere = isolated_cache / "elsewhere"
+    assert collect_main(["--env", "cheetah-dir-forward", "--quality", "expert", "--episodes", "1", "--policy", "sac",
+                         "--sac-steps", "1000000", "--sac-tasks", "cheetah-dir-forward,cheetah-dir-backward",
+                         "--sac-actors", str(final), "--out", str(elsewhere), "--no-progress"]) in (0, None)
+    assert "rolling out the actors of final.pt" in capsys.readouterr().out
+    assert (elsewhere / "cheetah-dir-forward" / "expert.hdf5").exists() and not (elsewhere / "_sac").exists()
 
 
 def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(monkeypatch, isolated_cache, capsys):

@@ -93,14 +93,7 @@ def _committed_entries():
     return read_manifest(CARDS / "manifest.json")["datasets"] if (CARDS / "manifest.json").exists() else {}
 
 
-# Cards made before commands recorded the SAC's hyperparameters: their commands cannot rebuild
-# their SAC. They stay marked until they are re-collected (strict: the mark fails once they pass).
-INCOMPLETE_SAC_CARDS = {f"ant-dir-{g}/expert" for g in (10, 15, 19, 25)}
-
-
-@pytest.mark.parametrize("key", [pytest.param(k, marks=pytest.mark.xfail(
-    strict=True, reason="made before commands recorded the SAC hyperparameters")) if k in INCOMPLETE_SAC_CARDS
-    else k for k in sorted(_committed_entries())])
+@pytest.mark.parametrize("key", sorted(_committed_entries()))
 def test_every_committed_card_records_a_complete_command(key):
     """The recorded command parses as it stands (no flag corl-collect lacks) and names everything
     that decides the bytes: task, quality, episodes, policy, seed, and the medium calibration or

@@ -314,7 +314,10 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
         notes = []
         if pl.saved:
             notes.append(f"{pl.saved} episodes already saved by an interrupted run: resuming")
-        if pl.policy == "sac":
+        if pl.policy == "sac" and args.sac_actors is not None:
+            notes.append(f"rolling out the actors of {Path(args.sac_actors).name} (no training); SAC rollouts take "
+                         "longer than this random-action estimate")
+        elif pl.policy == "sac":
             notes.append(f"after training SAC for {args.sac_steps:,} steps, the longest part (its own bar shows "
                          "its rate); SAC rollouts take longer than this random-action estimate")
         elif pl.quality == "medium" and args.strength is None:

@@ -63,8 +63,9 @@ def collect_many(jobs: Sequence[Job], *, launcher: str = "local", ray_address: s
     if launcher not in LAUNCHERS:
         raise unknown_name_error("launcher", launcher, LAUNCHERS)
     root = kwargs.get("root")
+    shared = bool(kwargs.get("sac_tasks")) and kwargs.get("policy") == "sac" and kwargs.get("sac_actors") is None
     if launcher == "local":
-        if kwargs.get("sac_tasks") and kwargs.get("policy") == "sac":
+        if shared:  # one SAC for the group, trained once before its datasets (not with committed actors)
             _train_shared(list(kwargs["sac_tasks"]), root, kwargs)
         return [Path(_collect_one(j, kwargs)) for j in jobs]
 
@@ -73,7 +74,7 @@ def collect_many(jobs: Sequence[Job], *, launcher: str = "local", ray_address: s
         ray.init(address=ray_address) if ray_address else ray.init()
     cpus = max(1, int(kwargs.get("workers", 1)))
     remote_kwargs = dict(kwargs, progress=False)
-    if kwargs.get("sac_tasks") and kwargs.get("policy") == "sac":
+    if shared:
         train = ray.remote(num_cpus=1)(_train_shared)
         ray.get(train.remote(list(kwargs["sac_tasks"]), root, remote_kwargs))
     collect = ray.remote(num_cpus=cpus)(_collect_one)

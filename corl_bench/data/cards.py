@@ -386,6 +386,7 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
             "sac_training": {k: ds.metadata["sac_training"].get(k) for k in ("steps_done", "goal_conditioned",
                                                                              "seed", "hyperparameters",
                                                                              "wall_seconds")}
+            | {"goals": len(ds.metadata["sac_training"].get("tasks") or [task])}
             if ds.metadata.get("sac_training") else None, **extra}
 
 
@@ -551,14 +552,13 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
                          f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
                          f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
                          f"{paper_ratio(e)} |")
-        short = sorted({(e["sac_training"] or {}).get("steps_done") or 0 for e in loco if e.get("sac_training")})
+        sacs = [e["sac_training"] for e in loco if e.get("sac_training")]
+        short = sorted({s.get("steps_done") or 0 for s in sacs if not s.get("goal_conditioned")})
         if short and short[0] < 1_000_000:
-            lines += ["", f"SAC budgets here ({', '.join(str(n) for n in short)} steps) are far below the paper's "
-                          "(about 1M steps per expert), so these returns are not the paper's expert level; each "
-                          "card's SAC section gives the budget, and `--sac-steps` continues a training from its "
-                          "last checkpoint."]
-        shared = sorted({(sac["steps_done"], len(sac["tasks"])) for e in loco
-                         if (sac := e.get("sac_training")) and sac.get("goal_conditioned") and sac.get("tasks")})
+            lines += ["", f"SAC budgets of one task ({', '.join(f'{n:,}' for n in short)} steps) are below the "
+                          "paper's (about 1M steps per expert); the last column says where each dataset stands "
+                          "against the paper's expert all the same, and each card's SAC section gives the budget."]
+        shared = sorted({(s["steps_done"], s["goals"]) for s in sacs if s.get("goal_conditioned") and s.get("goals")})
         for steps, n in shared:
             lines += ["", f"One goal-conditioned SAC of {steps:,} env steps serves {n} goals: about "
                           f"{steps // n:,} steps of experience per goal, against about 1M per expert in the paper."]
