@@ -189,8 +189,9 @@ QUALITY_MEANING: dict[str, dict[str, str]] = {
                  "CW4's mean success 0.32-0.94)",
         "metaworld": "the scripted expert with a per-episode random-action rate, its strength calibrated so the "
                      "mean success falls in 0.3-0.8 (target 0.55): a mix of clean, clumsy and failed episodes",
-        "locomotion": "SAC checkpoints from a window of training (the second half unless the card's behaviour "
-                      "pool names another), one drawn per episode, sampling their own Gaussian actions",
+        "locomotion": "SAC checkpoints, one drawn per episode, sampling their own Gaussian actions: those whose "
+                      "own return lies in 0.3-0.7 of the paper's expert return for the task (Ant-dir's 40 goals), "
+                      "or a window of training (the second half unless the card's behaviour pool names another)",
     },
     "random": {
         "paper": "not part of the paper's benchmark (its tables have expert and medium data)",
