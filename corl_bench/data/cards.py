@@ -493,7 +493,8 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
 
     from corl_bench.tasks import get_task
 
-    rows = sorted(entries.values(), key=lambda e: (e["suite"] != "metaworld", e["quality"], e["task"]))
+    natural = lambda name: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]  # noqa: E731 - ant-dir-4 < ant-dir-10
+    rows = sorted(entries.values(), key=lambda e: (e["suite"] != "metaworld", e["quality"], natural(e["task"])))
     total = sum(e["transitions"] for e in rows)
     data = DatasetCardData(
         license=LICENSE, pretty_name="corl-bench offline datasets", task_categories=["reinforcement-learning"],
