@@ -460,8 +460,7 @@ def _budget_sentence(sac: dict[str, Any], summary: dict[str, Any]) -> str:
     """The SAC's budget against the paper's, and, where the paper has one, the data's return against its expert's."""
     steps, tasks = int(sac.get("steps_done") or 0), sac.get("tasks") or []
     if sac.get("goal_conditioned") and len(tasks) > 1:
-        text = (f" One policy of {steps:,} steps serves {len(tasks)} goals: about {steps // len(tasks):,} steps "
-                "of experience per goal, against about 1M per expert in the paper.")
+        text = " " + _shared_budget(steps, len(tasks))
     elif steps < 1_000_000:
         text = " This budget is far below the paper's (about 1M steps per expert)."
     else:
@@ -470,6 +469,17 @@ def _budget_sentence(sac: dict[str, Any], summary: dict[str, Any]) -> str:
     if ratio != "-":
         text += f" Mean return over the paper's expert return for this task: {ratio}."
     return text
+
+
+def _shared_budget(steps: int, goals: int) -> str:
+    """One goal-conditioned SAC's budget per goal against the paper's per-expert budget (cards and summary)."""
+    return (f"One goal-conditioned SAC of {steps:,} env steps serves {goals} goals: about {steps // goals:,} steps "
+            "of experience per goal, against about 1M per expert in the paper.")
+
+
+def _natural_key(name: str) -> list[Any]:
+    """Sort key putting ant-dir-4 before ant-dir-10."""
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
 
 
 EXPERT_TARGET, MEDIUM_TARGET = 0.8, (0.3, 0.7)  # of the paper's expert return, for locomotion data
@@ -493,8 +503,7 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
 
     from corl_bench.tasks import get_task
 
-    natural = lambda name: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]  # noqa: E731 - ant-dir-4 < ant-dir-10
-    rows = sorted(entries.values(), key=lambda e: (e["suite"] != "metaworld", e["quality"], natural(e["task"])))
+    rows = sorted(entries.values(), key=lambda e: (e["suite"] != "metaworld", e["quality"], _natural_key(e["task"])))
     total = sum(e["transitions"] for e in rows)
     data = DatasetCardData(
         license=LICENSE, pretty_name="corl-bench offline datasets", task_categories=["reinforcement-learning"],
@@ -561,11 +570,10 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
                           "paper's (about 1M steps per expert); the last column says where each dataset stands "
                           "against the paper's expert all the same, and each card's SAC section gives the budget."]
         shared = sorted({(s["steps_done"], s["goals"]) for s in sacs if s.get("goal_conditioned") and s.get("goals")})
-        for steps, n in shared:
-            lines += ["", f"One goal-conditioned SAC of {steps:,} env steps serves {n} goals: about "
-                          f"{steps // n:,} steps of experience per goal, against about 1M per expert in the paper."]
-        lines += ["", "Targets: expert data at >= 0.8 of the paper's expert return for its goal, medium data "
-                      "within 0.3-0.7 of it (the paper gives no medium statistics for these tasks)."]
+        lines += [line for steps, n in shared for line in ("", _shared_budget(steps, n))]
+        lines += ["", f"Targets: expert data at >= {EXPERT_TARGET} of the paper's expert return for its goal, medium "
+                      f"data within {MEDIUM_TARGET[0]}-{MEDIUM_TARGET[1]} of it (the paper gives no medium statistics "
+                      "for these tasks)."]
         lines.append("")
     scripted = _load_scripted(out_dir)
     if scripted:
