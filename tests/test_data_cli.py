@@ -284,6 +284,28 @@ def test_push_then_pull_through_a_loopback_hub(root, tmp_path, monkeypatch, caps
     assert read_metadata(new / "reach-v3" / "expert.hdf5")["task"] == "reach-v3"
 
 
+def test_push_and_pull_carry_the_actors_that_made_the_data(root, tmp_path, capsys):
+    """A SAC dataset's `<quality>.actors.pt` is published once, under its card's name
+    `<quality>_actors.pt`, and both pulls put it back beside the data (what re-collection needs)."""
+    from corl_bench.data.format import write_dataset
+
+    src = tmp_path / "src"
+    write_dataset(read_dataset(root / "reach-v3" / "expert.hdf5"), src / "reach-v3" / "expert.hdf5",
+                  {"actors_file": "expert.actors.pt"})
+    actors = b"actors of reach-v3 expert"  # write_card copies the bytes; their contents do not matter here
+    (src / "reach-v3" / "expert.actors.pt").write_bytes(actors)
+    with FakeHub() as hub:
+        assert data_main(["push", "org/a", "--root", str(src), "--endpoint", hub.url, "--token", "t",
+                          "--cards", str(tmp_path / "no-cards")]) == 0, capsys.readouterr().err
+        files = hub.repos["org/a"]
+        assert files["reach-v3/expert_actors.pt"] == actors
+        assert "reach-v3/expert.actors.pt" not in files  # once, under the card's name
+        for args in (["--env", "reach-v3"], ["--all"]):
+            new = tmp_path / f"pulled{len(args)}"
+            assert data_main(["pull", "hf://org/a", *args, "--root", str(new), "--endpoint", hub.url]) == 0
+            assert (new / "reach-v3" / "expert.actors.pt").read_bytes() == actors
+
+
 def test_push_refuses_a_damaged_dataset(root, tmp_path):
     from corl_bench.data.hub import push_datasets
 

@@ -4,6 +4,7 @@ Repo layout (what `push_datasets` uploads in one commit):
   README.md, manifest.json, <task>/<quality>.md, <task>/<quality>_returns.png   (as `write_cards`)
   <task>/<quality>.hdf5                                                          (the data)
   <task>/<quality>.policy.zip, .policy.json                                      (SAC provenance, if any)
+  <task>/<quality>_actors.pt                     (the SAC actors that made the data, as the committed cards)
 
 A download is accepted only if (1) the bytes hash to the manifest's `file_sha256`, (2) the file's
 own data checksum verifies, (3) that checksum equals the manifest's `sha256`, and (4) the card's
@@ -13,7 +14,9 @@ and `.md`, or the whole manifest is refused before anything is downloaded. Files
 into a staging folder of this pull under the datasets root and renamed into place (under the
 dataset's lock) only after these checks, so a bad download never lands under the final name.
 Policy files (`.policy.zip`) are pulled as provenance only: SB3 loads them with pickle, so never
-load one that came from a pull. The endpoint is `endpoint=`, else `$CORL_BENCH_HF_ENDPOINT`,
+load one that came from a pull. The actors file is plain tensors (`torch.load(weights_only=True)`
+runs no code); with it a pulled SAC dataset can be re-collected (`corl-collect --sac-actors`).
+The endpoint is `endpoint=`, else `$CORL_BENCH_HF_ENDPOINT`,
 else huggingface_hub's own (`$HF_ENDPOINT`, default https://huggingface.co).
 """
 
@@ -39,6 +42,11 @@ log = logging.getLogger(__name__)
 
 PREFIX = "hf://"
 STAGING = ".hub-staging"
+#: SAC provenance files beside a dataset, under the same suffix in the cache and in the repo.
+POLICY_FILES = (".policy.zip", ".policy.json")
+#: Files a pull puts beside a dataset: (name in the repo after `<task>/<quality>`, local suffix after
+#: the cache file's stem). The actors file is published by the card writer, under the card's name for it.
+SIDECARS = tuple((s, s) for s in POLICY_FILES) + (("_actors.pt", ".actors.pt"),)
 
 
 def parse_source(source: str) -> tuple[str, str | None]:
@@ -82,19 +90,19 @@ def push_datasets(repo_id: str, paths: Sequence[str | os.PathLike] | None = None
         stage = Path(tmp)
         for extra in extra_files:
             shutil.copyfile(extra, stage / Path(extra).name)
-        staged = []
         for f in files:
             meta = read_dataset(f, verify=True).metadata  # refuse to publish a damaged file
             task, quality = dataset_key(meta, f)
             rel = Path(task) / f"{quality}.hdf5"
             _link_or_copy(f, stage / rel)
-            staged.append(stage / rel)
             if include_policies:
-                for suffix in (".policy.zip", ".policy.json"):
+                for suffix in POLICY_FILES:
                     side = f.with_name(f.stem + suffix)
                     if side.exists():
                         _link_or_copy(side, stage / rel.with_name(rel.stem + suffix))
-        write_cards(staged, stage, merge=False)
+        # cards from the cached files, so the card writer finds each one's actors file beside it
+        # and publishes it as <task>/<quality>_actors.pt
+        write_cards(files, stage, merge=False)
         api.create_repo(repo_id, repo_type="dataset", private=private, exist_ok=True)
         info = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(stage),
                                  commit_message=commit_message or f"corl-bench: {len(files)} datasets")
@@ -249,7 +257,8 @@ def pull_dataset(source: str, task: str, quality: str = "expert", *, root: str |
     """Download one dataset from `hf://org/repo` into the cache (verified) and return its path.
 
     A cached file whose data sha256 already equals the manifest's is kept (no download). The
-    policy files published beside it are copied too, as provenance only: never load them.
+    files published beside it (`SIDECARS`) are copied too; the policy zips as provenance only:
+    never load them.
     """
     from corl_bench.tasks import get_task
 
@@ -279,12 +288,12 @@ def pull_dataset(source: str, task: str, quality: str = "expert", *, root: str |
         staged = _download(repo, f"{key}.hdf5", rev, ep, token, stage, force=True)
         with dataset_lock(target, "pulling"):
             _verify_and_install(staged, entry, card, target, key)
-            for suffix in (".policy.zip", ".policy.json"):  # provenance, when published
+            for remote, local in SIDECARS:  # provenance, when published
                 try:
-                    side = _download(repo, f"{key}{suffix}", rev, ep, token, stage, force=True)
+                    side = _download(repo, f"{key}{remote}", rev, ep, token, stage, force=True)
                 except DatasetError:  # optional files
                     continue
-                install_file(side, target.with_name(target.stem + suffix))
+                install_file(side, target.with_name(target.stem + local))
     return target
 
 
@@ -302,7 +311,7 @@ def pull_all(source: str, *, root: str | os.PathLike | None = None, patterns: Se
         if not keys:
             raise DatasetError(f"{source} has no dataset matching {list(patterns)}; it has: "
                                f"{', '.join(sorted(manifest)) or 'nothing'}")
-        allow = [f"{k}.hdf5" for k in keys] + [f"{k}.md" for k in keys]
+        allow = [f"{k}{ext}" for k in keys for ext in (".hdf5", ".md", *(r for r, _ in SIDECARS))]
         try:
             snapshot_download(repo, repo_type="dataset", revision=rev, endpoint=_endpoint(endpoint), token=token,
                               local_dir=str(stage), allow_patterns=allow, force_download=True)
@@ -314,5 +323,9 @@ def pull_all(source: str, *, root: str | os.PathLike | None = None, patterns: Se
             staged = _inside(stage, stage / f"{k}.hdf5", f"{k}.hdf5")
             with dataset_lock(target, "pulling"):
                 _verify_and_install(staged, manifest[k], stage / f"{k}.md", target, k)
+                for remote, local in SIDECARS:
+                    if (stage / f"{k}{remote}").exists():
+                        side = _inside(stage, stage / f"{k}{remote}", f"{k}{remote}")
+                        install_file(side, target.with_name(target.stem + local))
             out.append(target)
     return out
