@@ -9,12 +9,19 @@ program killed by SIGPIPE) and prints nothing more, as the Python documentation 
 `progress_bar` is tqdm's bar on a terminal; written to a file or a pipe (a background run's
 log), tqdm's carriage returns would make one ever longer line, so there it prints one plain line
 at most every `LOG_INTERVAL_S` seconds instead.
+
+`ArgumentParser` is argparse's with close-match suggestions (`difflib`) for a mistyped option
+(`--qualty` -> `--quality`) or choice (`corl-data cards` -> `card`): argparse before Python 3.14
+names neither.
 """
 
 from __future__ import annotations
 
+import argparse
+import difflib
 import functools
 import os
+import re
 import sys
 from collections.abc import Callable
 from typing import IO, Any
@@ -22,6 +29,40 @@ from typing import IO, Any
 SIGPIPE_STATUS = 141
 #: Seconds between the lines of a progress bar written to a file or pipe.
 LOG_INTERVAL_S = 30.0
+
+
+_INVALID_CHOICE = re.compile(r"invalid choice: '([^']*)' \(choose from (.*)\)")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser whose usage errors suggest the closest option or choice (sub-commands inherit it)."""
+
+    def _all_options(self) -> list[str]:
+        """The long options of this parser and of every sub-command below it."""
+        out = [o for o in self._option_string_actions if o.startswith("--")]
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    out += sub._all_options() if isinstance(sub, ArgumentParser) else []
+        return sorted(set(out))
+
+    def error(self, message: str) -> Any:  # argparse's own signature; it exits
+        hint = ""
+        if "Did you mean" not in message:
+            if message.startswith("unrecognized arguments:"):
+                options = self._all_options()
+                for token in message.split(":", 1)[1].split():
+                    if token.startswith("--"):
+                        near = difflib.get_close_matches(token.split("=", 1)[0], options, n=1, cutoff=0.6)
+                        if near:
+                            hint = f". Did you mean {near[0]}?"
+                            break
+            elif (m := _INVALID_CHOICE.search(message)) is not None:
+                choices = [c.strip().strip("'") for c in m.group(2).split(",")]
+                near = difflib.get_close_matches(m.group(1), choices, n=3, cutoff=0.6)
+                if near:
+                    hint = f". Did you mean: {', '.join(near)}?"
+        super().error(message + hint)
 
 
 def pipe_safe(main: Callable[..., int]) -> Callable[..., int]:

@@ -9,7 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from corl_bench.cliutil import pipe_safe
+from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.data.cache import QUALITIES, dataset_path, datasets_dir, list_cached
 from corl_bench.data.format import DatasetError, read_dataset, read_metadata
 
@@ -289,9 +289,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="corl-data", description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    common = argparse.ArgumentParser(add_help=False)
+    p = ArgumentParser(prog="corl-data", description=__doc__, epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    common = ArgumentParser(add_help=False)
     common.add_argument("--root", help="datasets root (default: $CORL_BENCH_HOME/datasets)")
     sub = p.add_subparsers(dest="command", required=True)
 

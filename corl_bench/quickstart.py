@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from corl_bench.cliutil import pipe_safe
+from corl_bench.cliutil import ArgumentParser, pipe_safe
 
 DEFAULT_ALGOS = "cod,finetune,il-rehearsal,multitask"
 #: The quickstart's budget at the `cpu` preset: a third of the protocol's 3,000 steps per task, so the
@@ -24,8 +24,8 @@ QUICK_STEPS = 1000
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="corl-quickstart", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="corl-quickstart", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--stream", default="quickstart", help="stream to run (default: quickstart, 2 Meta-World tasks)")
     p.add_argument("--algos", default=DEFAULT_ALGOS,
                    help=f"comma-separated algorithms (default: {DEFAULT_ALGOS}; the longest first, so that with "

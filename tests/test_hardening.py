@@ -597,3 +597,23 @@ def test_install_file_moves_and_falls_back_to_a_copy_across_filesystems(tmp_path
     fsutil.install_file(src, dst)
     assert dst.read_bytes() == b"second" and not src.exists()
     assert [p.name for p in dst.parent.iterdir()] == ["final.bin"]  # no temporary left behind
+
+
+@pytest.mark.parametrize(("argv", "hint"), [
+    (["corl-collect", "--env", "push-wall-v3", "--qualty", "expert"], "Did you mean --quality?"),
+    (["corl-collect", "--env", "push-wall-v3", "--quality", "exprt"], "Did you mean: expert?"),
+    (["corl-data", "cards"], "Did you mean: card?"),
+    (["corl-data", "reproduce", "hammer-v3", "expert", "--kep", "x"], "Did you mean --keep?"),  # a sub-command's
+    (["corl-report", "results", "--normalise-returns"], "Did you mean --normalize-returns?"),
+])
+def test_a_mistyped_option_or_choice_is_one_line_with_the_closest_match(argv, hint, capsys):
+    from corl_bench.collect.cli import main as collect
+    from corl_bench.data_cli import main as data
+    from corl_bench.results.cli import main as report
+
+    main = {"corl-collect": collect, "corl-data": data, "corl-report": report}[argv[0]]
+    with pytest.raises(SystemExit) as exc:
+        main(argv[1:])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith(f"{argv[0]}") and err.endswith(hint), err

@@ -14,7 +14,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from corl_bench.cliutil import pipe_safe
+from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
@@ -46,8 +46,8 @@ with other settings (--seed, --episodes, ...) is an error that names them; --for
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="corl-collect", description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="corl-collect", description=__doc__, epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     what = p.add_argument_group("what to collect (one of --env, --all, --suite, --stream)")
     what.add_argument("--env", action="append", metavar="TASK",
                       help="task name (v1/v2 Meta-World names map to v3); repeat or comma-separate for several")

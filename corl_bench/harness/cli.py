@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from corl_bench.cliutil import pipe_safe
+from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.config import describe
 
 if TYPE_CHECKING:
@@ -39,8 +39,8 @@ Then: corl-report runs/ --out report/   (runs under runs/reference/ serve as CW 
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="corl-run", description=__doc__, epilog=EXAMPLES,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="corl-run", description=__doc__, epilog=EXAMPLES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", default=None, help="algorithm name(s), comma-separated (see --list; default: "
                                                 "finetune); join a learner and plugin methods with + to combine "
                                                 "them, e.g. ewc+agem, cod+ewc, dgr+mas")

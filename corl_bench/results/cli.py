@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corl_bench import metrics as M
-from corl_bench.cliutil import pipe_safe
+from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.results.aggregate import (
     Group,
@@ -51,7 +51,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="corl-report",
         description=(
             "Leaderboard and plots from corl-bench run directories. Runs are grouped by "
