@@ -29,10 +29,12 @@ def _data(obs_dim: int, act_dim: int) -> OfflineDataset:
 
 
 def _stochastic_agent():
-    """A smoke-size CoD: its `act` draws from a random stream, so the call schedule shows."""
+    """A smoke-size CoD: its plans draw from a random stream, so the call schedule shows. It replans
+    every 4th step (a quarter of the planning time); the evaluator calls it every step either way."""
     tasks = [corl_bench.get_task(t) for t in TASKS]
     spec = get_algorithm("cod")
-    agent = spec.build(Stream("t", tasks, ["expert"] * 2, "DICORL").info(), spec.make_config("smoke"), seed=0)
+    config = dataclasses.replace(spec.make_config("smoke"), actions_per_plan=4)
+    agent = spec.build(Stream("t", tasks, ["expert"] * 2, "DICORL").info(), config, seed=0)
     data = _data(tasks[0].obs_dim, tasks[0].act_dim)
     for j, t in enumerate(tasks):
         agent.begin_task(j, t, data)

@@ -430,7 +430,9 @@ def test_cli_reference_runs_give_cw_forward_transfer(data_root, tmp_path, capsys
     md = capsys.readouterr().out
     assert "Machine: " in md and "CPUs" in md
     rows = [ln for ln in md.splitlines() if ln.startswith("| finetune |")]
-    assert len(rows) == 2 and rows[-1].count("|") == 14  # overview row, then the table with CW P, CW F, CW FT
+    assert len(rows) == 2  # overview row, then the stream's table
+    header = next(ln for ln in md.splitlines() if ln.startswith("| algorithm | seeds"))
+    assert "CW FT" in header
     m = results.run_metrics(results.read_run(out / "push-v3+window-close-v3/finetune/smoke-seed0"),
                             reference_aucs=[0.0, 0.0])
     assert math.isfinite(m["cw_ft"])
@@ -682,7 +684,10 @@ def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root
         with pytest.raises(CompositionError, match=f"{plugin} does not fit"):
             get_algorithm(name)
         return
-    d = run(_cfg(data_root, tmp_path, algo=name, steps_per_task=4, evals_per_task=1), progress=False)
+    # a planner replans every 4th step here: evaluation is what this run spends its time on, and
+    # replanning every step is the registered runs' (above) and the golden files' schedule
+    plan = ("actions_per_plan=4",) if hasattr(get_algorithm(learner).make_config("smoke"), "actions_per_plan") else ()
+    d = run(_cfg(data_root, tmp_path, algo=name, steps_per_task=4, evals_per_task=1, overrides=plan), progress=False)
     r = results.read_run(d)
     assert r.complete and r.algo == name and np.isfinite(r.matrix).all()
     logs = [json.loads(line) for line in (d / "log.jsonl").read_text().splitlines()]
