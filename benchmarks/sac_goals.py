@@ -23,19 +23,21 @@ from typing import Any
 
 import numpy as np
 
-EXPERT_RATIO = 0.8
-MEDIUM_BAND = (0.3, 0.7)
+from corl_bench.data.cards import EXPERT_TARGET as EXPERT_RATIO  # the cards' own targets
+from corl_bench.data.cards import MEDIUM_TARGET as MEDIUM_BAND
 
 
-def goal_returns(model: Any, tasks: list[str], episodes: int, seed: int) -> list[list[float]]:
-    """Deterministic returns of `episodes` episodes per task, each episode seeded on its own."""
+def goal_returns(model: Any, tasks: list[str], episodes: int, seed: int,
+                 positions: list[int] | None = None) -> list[list[float]]:
+    """Deterministic returns of `episodes` episodes per task (or only the tasks at `positions`),
+    each episode seeded on its own."""
     from corl_bench.collect.sac import MultiTaskEnv
     from corl_bench.tasks import get_task
 
     specs = [get_task(t) for t in tasks]
     env = specs[0].make_env(seed) if len(specs) == 1 else MultiTaskEnv(specs, seed=seed)  # as train_sac builds it
     out = []
-    for i in range(len(tasks)):
+    for i in range(len(tasks)) if positions is None else positions:
         rets = []
         for e in range(episodes):
             obs, _ = env.reset(seed=seed + 1000 * i + e, **({"options": {"task": i}} if len(specs) > 1 else {}))

@@ -186,7 +186,7 @@ def _write_json(path: Path, obj: dict) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1))
 
 
-def _refill(model, n: int, callback) -> dict[str, Any]:
+def refill_buffer(model: Any, n: int, callback: Any = None) -> dict[str, Any]:
     """`n` env steps with the model's own (stochastic) actions into its replay buffer and no updates
     (SB3's `learn` with `gradient_steps = 0`); returns the record of it, with whether the policy's
     weights changed (measured: they must not)."""
@@ -280,7 +280,7 @@ def train_sac(tasks: Sequence[str], root: Path, *, steps: int = DEFAULT_SAC_STEP
     if remaining > 0:
         cb = _make_callback(sac_dir, every, save_buffer, steps, progress, info)
         if refill:
-            info.setdefault("refills", []).append(_refill(model, min(refill, remaining), cb))
+            info.setdefault("refills", []).append(refill_buffer(model, min(refill, remaining), cb))
             remaining = steps - model.num_timesteps
         if remaining > 0:
             model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False)
