@@ -47,7 +47,7 @@ METRIC_KINDS = ("success", "return")
 #: Conventions for p_0(start) in the paper's FT: the measured value, or t-DGR's p_0 := 0.
 FT_P0 = ("measured", "zero")
 
-#: Continual World's performance and forgetting average the last this many logged evaluations.
+#: Continual World's performance and forgetting average the last this many logged evaluations of a window.
 CW_LAST = 5
 
 
@@ -245,11 +245,18 @@ def cw_end_of_training(curves: Any, n_tasks: int | None = None, last: int = CW_L
 
 def cw_final_per_task(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> np.ndarray:
     """p_i at the end of the sequence: the mean of position i's last `last` (Continual World: 5)
-    logged evaluations of the run, whatever window they fall in (with one evaluation per task
-    they span the last `last` windows, as in Continual World's code)."""
+    evaluations logged in the final training window (NaN where that window has none).
+
+    Continual World evaluates many times per task, so its last 5 points always lie in the last
+    window. With fewer evaluations per window, reaching back further would average in values
+    from before a task was trained (a task never seen would count as forgotten), so the tail
+    stops at the final window: with one evaluation per task this is the matrix's last row."""
     step, train, ev, val = _curve_columns(curves)
     n = _infer_n(train, ev, n_tasks)
-    return np.array([_tail_mean(step, val, (train >= 0) & (ev == i), last) for i in range(n)])
+    final = int(train.max()) if train.size else -1
+    if final < 0:  # nothing trained yet: no window, no final value
+        return np.full(n, np.nan)
+    return np.array([_tail_mean(step, val, (train == final) & (ev == i), last) for i in range(n)])
 
 
 def cw_performance(curves: Any, n_tasks: int | None = None, last: int = CW_LAST) -> float:

@@ -139,15 +139,16 @@ def test_curve_aucs_hand():
 
 def test_cw_forgetting_and_performance_hand():
     c = _two_task_curves()
-    # Continual World averages the last 5 logged evaluations:
+    # Continual World averages the last 5 logged evaluations of a window:
     # end of own training: task 0 mean(0.2, 0.4, 0.8, 1.0) = 0.6 (its window has only 4),
     #                      task 1 mean(0.5, 0.5, 1.0, 1.0) = 0.75
-    # final (steps 100..200): task 0 mean(1.0, 0.9, 0.8, 0.7, 0.6) = 0.8, task 1 mean(0.1, 0.5, 0.5, 1, 1) = 0.62
+    # final (the last window, steps 125..200; step 100 belongs to window 0 and must not count):
+    #   task 0 mean(0.9, 0.8, 0.7, 0.6) = 0.75, task 1 mean(0.5, 0.5, 1, 1) = 0.75
     np.testing.assert_allclose(m.cw_end_of_training(c), [0.6, 0.75])
-    np.testing.assert_allclose(m.cw_final_per_task(c), [0.8, 0.62])
-    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [-0.2, 0.13], atol=1e-12)
-    assert m.cw_forgetting(c) == pytest.approx(-0.035)
-    assert m.cw_performance(c) == pytest.approx(0.71)  # (0.8 + 0.62) / 2
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.75, 0.75])
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [-0.15, 0.0], atol=1e-12)  # the last is 0
+    assert m.cw_forgetting(c) == pytest.approx(-0.075)
+    assert m.cw_performance(c) == pytest.approx(0.75)
     # the last evaluation only: end of own training 1.0 and 1.0, final 0.6 and 1.0
     np.testing.assert_allclose(m.cw_forgetting_per_task(c, last=1), [0.4, 0.0], atol=1e-12)
     assert m.cw_performance(c, last=1) == pytest.approx(0.8)
@@ -179,7 +180,7 @@ def test_cw_forward_transfer_hand():
     # the paper's FT of the same run is a different number under a different name:
     # AUC = [(0 + 1)/2, (0.1 + 1)/2] = [0.5, 0.55] -> FT = [0, 0.1], mean 0.05
     assert out["ft"] == pytest.approx(0.05)
-    assert out["cw_forgetting"] == pytest.approx(-0.035) and out["cw_performance"] == pytest.approx(0.71)
+    assert out["cw_forgetting"] == pytest.approx(-0.075) and out["cw_performance"] == pytest.approx(0.75)
 
 
 def test_curve_aucs_repeated_task_positions():
@@ -187,14 +188,16 @@ def test_curve_aucs_repeated_task_positions():
     c = {"step": [10, 10, 20, 30, 30], "train_task": [0, 0, 1, 2, 2],
          "eval_task": [0, 2, 1, 2, 0], "value": [0.4, 0.9, 0.5, 0.7, 0.1]}
     np.testing.assert_allclose(m.curve_aucs(c), [0.4, 0.5, 0.7])
-    # last logged evaluation of each position: task 0 at step 30 = 0.1, task 1 at 20 = 0.5, task 2 at 30 = 0.7
-    np.testing.assert_allclose(m.cw_final_per_task(c, last=1), [0.1, 0.5, 0.7])
-    # last 5: task 0 mean(0.4, 0.1), task 1 0.5, task 2 mean(0.9, 0.7)
-    np.testing.assert_allclose(m.cw_final_per_task(c), [0.25, 0.5, 0.8])
+    # final values come from the last window (2) alone: task 0 at step 30 = 0.1, task 2 = 0.7;
+    # position 1 is not evaluated there, so it has no final value (not its window-1 point)
+    np.testing.assert_allclose(m.cw_final_per_task(c, last=1), [0.1, np.nan, 0.7])
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.1, np.nan, 0.7])
     # an untrained point (train_task -1, the evaluation before any training) is in no window
     c2 = {k: [*v, x] for k, v, x in zip(c, c.values(), (0, -1, 0, 0.0))}
     np.testing.assert_allclose(m.curve_aucs(c2), [0.4, 0.5, 0.7])
-    np.testing.assert_allclose(m.cw_final_per_task(c2), [0.25, 0.5, 0.8])
+    np.testing.assert_allclose(m.cw_final_per_task(c2), [0.1, np.nan, 0.7])
+    only_untrained = {"step": [5], "train_task": [-1], "eval_task": [0], "value": [1.0]}
+    assert math.isnan(m.cw_final_per_task(only_untrained, 1)[0])
     assert math.isnan(m.cw_end_of_training({"step": [5], "train_task": [-1], "eval_task": [0], "value": [1.0]},
                                            1)[0])
 
@@ -333,13 +336,18 @@ def test_cw_metrics_equal_continual_worlds_definitions():
 
 
 def test_cw_metrics_with_one_evaluation_per_task():
-    """With one logged evaluation per window (the `cpu` protocol), Continual World's "last 5
-    evaluations" reach back over the last 5 windows: here all three."""
+    """With one logged evaluation per window (the `cpu` protocol) the "last 5 evaluations" stay in
+    the final window: CW P and CW F equal the matrix's P and F, and a task that ends solved is not
+    counted as forgotten because it scored 0 before its own training."""
     c = _cw_log([[[0.8], [0.1], [0.0]], [[0.4], [0.9], [0.2]], [[0.2], [0.5], [1.0]]], before=[0.3, 0.3, 0.3])
-    # final: task 0 (0.8 + 0.4 + 0.2) / 3, task 1 (0.1 + 0.9 + 0.5) / 3 = 0.5, task 2 (0 + 0.2 + 1) / 3 = 0.4
-    np.testing.assert_allclose(m.cw_final_per_task(c), [1.4 / 3, 0.5, 0.4])
-    assert m.cw_performance(c) == pytest.approx((1.4 / 3 + 0.9) / 3)  # 0.45556
-    # end of own training: the single own evaluation [0.8, 0.9, 1.0] -> F = [1/3, 0.4, 0.6], mean 4/9
-    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [0.8 - 1.4 / 3, 0.4, 0.6])
-    assert m.cw_forgetting(c) == pytest.approx(4 / 9)
+    # final: the last window's single evaluation [0.2, 0.5, 1.0]
+    np.testing.assert_allclose(m.cw_final_per_task(c), [0.2, 0.5, 1.0])
+    assert m.cw_performance(c) == pytest.approx(1.7 / 3)
+    # end of own training: the single own evaluation [0.8, 0.9, 1.0] -> F = [0.6, 0.4, 0], mean 1/3
+    np.testing.assert_allclose(m.cw_forgetting_per_task(c), [0.6, 0.4, 0.0], atol=1e-12)
+    assert m.cw_forgetting(c) == pytest.approx(1 / 3)
+    R = np.array([[0.3, 0.3, 0.3], [0.8, 0.1, 0.0], [0.4, 0.9, 0.2], [0.2, 0.5, 1.0]])
+    out = m.compute_all(R, "success", curves=c)
+    assert out["cw_performance"] == pytest.approx(out["performance"])
+    assert out["cw_forgetting"] == pytest.approx(out["forgetting"])
     np.testing.assert_allclose(m.curve_aucs(c), [0.8, 0.9, 1.0])  # the untrained 0.3 is in no window

@@ -99,6 +99,22 @@ def _cells(md, heading):
     return [dict(zip(titles, r, strict=True)) for r in rows]
 
 
+def test_cw_columns_that_equal_p_and_f_are_left_out_with_a_note(tmp_path, capsys):
+    """Runs whose curves make CW P / CW F equal P / F (what one evaluation per task gives) show no
+    duplicate columns; the caption says why. The CSV keeps them."""
+    root = tmp_path / "runs"
+    for seed in (0, 1):  # every mid-window value equals the window's end: the CW tails equal the matrix
+        make_run(root, "flat", "toy2", seed, TOY, [[0, 0], [1.0, 0.0], [1.0, 1.0]], [1.0, 1.0])
+    assert res.main([str(root), "--out", str(tmp_path / "rep"), "--no-plots"]) == 0
+    md = capsys.readouterr().out
+    _, header = _table_rows(md, "toy2")
+    assert "CW P" not in header and "CW F" not in header
+    assert "CW P / CW F equal P / F in every run here (one evaluation per task) and are left out." in md
+    with open(tmp_path / "rep" / "leaderboard.csv", newline="") as fh:
+        row = next(csv.DictReader(fh))
+    assert float(row["cw_performance_mean"]) == pytest.approx(float(row["performance_mean"]))
+
+
 def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     root, ref = runs
     out = tmp_path / "report"
@@ -119,14 +135,15 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     # alpha: P mean(0.9, 0.8) = 0.85; FT mean(0, 0.1) = 0.05; F mean(0.1, 0.2) = 0.15; total mean(0.8, 0.7)
     #        CW FT: seed 0 AUCs (0.8, 0.7) vs refs (0.5, 0.8): ((0.3/0.5) + (-0.1/0.2)) / 2 = 0.05
     #               seed 1 AUCs (0.7, 0.8): ((0.2/0.5) + 0) / 2 = 0.2 -> 0.125
-    #        CW P: all four evaluations of each task are among the last 5: seed 0 task 0 mean(0.6, 1, 1, 0.8)
-    #              = 0.85, task 1 mean(0, 0, 0.4, 1) = 0.35 -> 0.6; seed 1 (0.75 + 0.45) / 2 = 0.6
-    #        CW F: seed 0 own-window means (0.8, 0.7) - (0.85, 0.35) = (-0.05, 0.35) -> 0.15; seed 1 the same
+    #        CW P: the final window's two evaluations of each task: seed 0 task 0 mean(1, 0.8) = 0.9,
+    #              task 1 mean(0.4, 1) = 0.7 -> 0.8; seed 1 mean(1, 0.6) = 0.8, mean(0.6, 1) = 0.8 -> 0.8
+    #        CW F: seed 0 own-window means (0.8, 0.7) - (0.9, 0.7) = (-0.1, 0) -> -0.05;
+    #              seed 1 (0.7, 0.8) - (0.8, 0.8) = (-0.1, 0) -> -0.05
     # beta:  P mean(0.65, 0.55) = 0.6; FT 0; F 0.15; total mean(0.55, 0.35) = 0.45
     # sorted by total score: alpha first
     assert rows[0][:9] == ["alpha", "2", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
                            "0.150 [0.100, 0.200]", "0.750 [0.700, 0.800]"]
-    assert rows[0][9:12] == ["0.600 [0.600, 0.600]", "0.150 [0.150, 0.150]", "0.125 [0.050, 0.200]"]
+    assert rows[0][9:12] == ["0.800 [0.800, 0.800]", "-0.050 [-0.050, -0.050]", "0.125 [0.050, 0.200]"]
     assert rows[1][:9] == ["beta", "2", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
                            "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
     assert len(rows) == 2
@@ -511,6 +528,11 @@ def test_publish_run_copies_the_small_files_only(runs, tmp_path):
     assert sorted(p.name for p in dest.iterdir()) == sorted(
         [res.CONFIG_FILE, res.MATRIX_FILE, res.CURVES_FILE, res.SUMMARY_FILE])
     np.testing.assert_array_equal(res.read_run(dest).matrix, res.read_run(src).matrix)
+    # metrics.json written by older code is published as today's metrics compute it
+    (src / res.METRICS_FILE).write_text(json.dumps({"performance": 123.0, "cw_performance": 123.0}))
+    dest = res.publish_run(src, dest)
+    published = json.loads((dest / res.METRICS_FILE).read_text())
+    assert published["performance"] == pytest.approx(0.9) and published["cw_performance"] == pytest.approx(0.8)
     partial = tmp_path / "partial"
     res.write_config(partial, _config("gamma", "toy2", 0, TOY))
     with pytest.raises(res.RunFormatError, match="not finished"):
@@ -592,6 +614,11 @@ def test_docs_leaderboard_folder_is_what_corl_report_makes_from_results(tmp_path
         pytest.skip("no results/ in this checkout")
     assert folder.is_dir(), "docs/leaderboard/ is missing: run corl-report results/ --out docs/leaderboard/"
     monkeypatch.chdir(REPO)
+    from matplotlib.figure import Figure
+
+    # every figure is built, none is rendered: only the plots' names are compared below, and rendering
+    # them took most of this test's minute
+    monkeypatch.setattr(Figure, "savefig", lambda self, path, **kw: Path(path).write_bytes(b""))
     fresh = tmp_path / "lb"
     assert res.main(["results/", "--out", str(fresh)]) == 0
     capsys.readouterr()
@@ -706,10 +733,10 @@ def test_report_cw_ft_over_defined_tasks_when_a_reference_is_perfect(runs, tmp_p
     assert cells[0]["CW FT"].startswith("0.50 ")
 
 
-def _paired_run(root, algo, seed, R, eval_base=0, sha="aa"):
+def _paired_run(root, algo, seed, R, eval_base=0, sha="aa", metric="success"):
     tasks = ["hammer-v3", "push-wall-v3", "faucet-close-v3"]
     d = Path(root) / algo / f"s{seed}"
-    cfg = _config(algo, "cw3", seed, tasks)
+    cfg = _config(algo, "cw3", seed, tasks, metric)
     cfg["eval_seeds"] = {"base": seed, "per_position": [[eval_base + seed, 7], [8, 9], [10, 11]]}
     cfg["train_data"] = [{"position": i, "task": t, "sha256": sha} for i, t in enumerate(tasks)]
     res.write_config(d, cfg)
@@ -747,6 +774,7 @@ def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
     assert "| 1 | 0.05 | 0.75 | -0.70 |" in out and f"| mean | 0.08 | 0.73 | {diff.mean():+.2f} [" in out
     assert "| cod-norehearsal | 0.90 | 0.90 | 0.90 |" in out  # right after each task's own training
     assert "| cod-norehearsal | 0.87 | 0.60 | 0.00 |" in out  # F_i per task, mean over seeds
+    assert "P: mean final success over all tasks" in out and "*Success right after its own training*" in out
     _paired_run(tmp_path / "other", "cod", 0, PAIRED_A[0], eval_base=100)
     _paired_run(tmp_path / "other", "cod-norehearsal", 0, PAIRED_B[0])
     with pytest.raises(res.PairingError, match="different goals"):
@@ -754,6 +782,12 @@ def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
     assert res.main(["--paired", "cod,finetune", str(tmp_path)]) == 2
     assert "no seed has runs of both cod and finetune" in capsys.readouterr().err
     assert res.main(["--paired", "cod", str(tmp_path)]) == 2
+    for algo, R in (("cod", PAIRED_A[0]), ("finetune", PAIRED_B[0])):  # a return-metric stream says so
+        _paired_run(tmp_path / "ret", algo, 0, (np.array(R) * 500).tolist(), metric="return")
+    assert res.main(["--paired", "cod,finetune", str(tmp_path / "ret")]) == 0
+    out = capsys.readouterr().out
+    assert "P: mean final return over all tasks" in out and "*Return right after its own training*" in out
+    assert "success" not in out
 
 
 def _grid_run(root, seed, R, every, frac, overrides=()):

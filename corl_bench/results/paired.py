@@ -120,19 +120,21 @@ def _f(x: float) -> str:
 
 def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
     """Markdown: one table per quantity (a row per seed, then the mean and its t interval), then
-    each task's success right after its own training and its forgetting, for both algorithms."""
+    each task's success (or return) right after its own training and its forgetting, for both algorithms."""
     a_name, b_name = pairs[0].a.algo, pairs[0].b.algo
+    value = "return" if pairs[0].a.metric_kind == "return" else "success"  # what the cells hold
     streams = sorted({p.stream for p in pairs})
     out = [f"**{a_name} against {b_name}, paired by seed** ({', '.join(streams)}; {len(pairs)} seed(s); "
            f"difference = {a_name} - {b_name}; {int(confidence * 100)}% Student-t interval over seeds)", ""]
     for q, (_, meaning) in QUANTITIES.items():
         s = summarize(pairs, q, confidence)
-        out += [f"*{q}*: {meaning}", "", f"| seed | {a_name} | {b_name} | difference |", "|---|---|---|---|"]
+        out += [f"*{q}*: {meaning.replace('success', value)}", "",
+                f"| seed | {a_name} | {b_name} | difference |", "|---|---|---|---|"]
         out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
     tasks = pairs[0].a.tasks
-    per_task = (("Success right after its own training", "p_i(i)", M.own_training_per_task),
+    per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
                 ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",
                  M.forgetting_per_task))
     for title, what, fn in per_task:

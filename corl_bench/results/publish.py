@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from corl_bench.fsutil import atomic_write_bytes
-from corl_bench.results.read import read_run
-from corl_bench.results.store import CONFIG_FILE, PUBLISHED_FILES, RunFormatError, write_json
+from corl_bench.results.read import read_run, write_metrics
+from corl_bench.results.store import CONFIG_FILE, METRICS_FILE, PUBLISHED_FILES, RunFormatError, write_json
 
 # ----------------------------------------------------------------------------- publishing
 
@@ -47,8 +47,10 @@ def public_config(config: Mapping[str, Any]) -> dict[str, Any]:
 def publish_run(run_dir: str | os.PathLike[str], dest: str | os.PathLike[str]) -> Path:
     """Copy the small result files of a finished run (config, matrix, curves, start evaluations,
     metrics, summary; never checkpoints, logs or datasets) into the run directory `dest`,
-    replacing what an earlier copy left there; config.json as `public_config` makes it.
-    RunFormatError for an unreadable or incomplete run."""
+    replacing what an earlier copy left there; config.json as `public_config` makes it, and
+    metrics.json (where the run wrote one) computed afresh by this version's metrics, so that a
+    run finished by older code is published with today's definitions. RunFormatError for an
+    unreadable or incomplete run."""
     src, dest = Path(run_dir), Path(dest)
     run = read_run(src)
     if not run.complete:
@@ -58,6 +60,8 @@ def publish_run(run_dir: str | os.PathLike[str], dest: str | os.PathLike[str]) -
         return dest
     dest.mkdir(parents=True, exist_ok=True)
     for name in PUBLISHED_FILES:
+        if name == METRICS_FILE and (src / name).exists():
+            continue  # computed afresh below, not copied
         if name == CONFIG_FILE:
             write_json(dest / name, public_config(run.config))
         elif (src / name).exists():
@@ -65,4 +69,6 @@ def publish_run(run_dir: str | os.PathLike[str], dest: str | os.PathLike[str]) -
             atomic_write_bytes(dest / name, data)
         elif (dest / name).exists():
             (dest / name).unlink()
+    if (src / METRICS_FILE).exists():
+        write_metrics(dest)
     return dest

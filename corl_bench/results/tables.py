@@ -60,7 +60,8 @@ def _legend(confidence: float, show_cw: bool) -> str:
         "joint learners). P: final average performance; FT: forward transfer (paper definition, "
         "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
         "update); F: forgetting; P+FT-F: total score. CW P / CW F: Continual World's performance and "
-        "forgetting (means of the last 5 logged evaluations)."
+        "forgetting (means of the last 5 evaluations logged in a window; with one evaluation per "
+        "task they equal P and F)."
         + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else "")
         + " Wall: minutes per run (summary.json). Return-metric streams report the final mean return, "
         "or with --normalize-returns P/FT/F on returns divided by the mean episode return of each task's "
@@ -116,6 +117,17 @@ class StreamTable:
     members: list[int]  # group indices, best first
 
 
+def _cw_equals_matrix(members: Sequence[Group]) -> bool:
+    """Whether every run's CW P and CW F equal its P and F (one evaluation per task): columns that add nothing."""
+    def same(d: Mapping[str, Any], cw: str, key: str) -> bool:
+        a, b = d.get(cw), d.get(key)
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and abs(a - b) <= 1e-9 * max(1.0, abs(b))
+
+    runs = [d for g in members for d in g.per_run]
+    return bool(runs) and all(same(d, "cw_performance", "performance") and same(d, "cw_forgetting", "forgetting")
+                              for d in runs)
+
+
 def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
                        show_cw: bool = False) -> list[StreamTable]:
     """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric."""
@@ -126,9 +138,13 @@ def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.A
         normalized = kind == "return" and all(_normalized(groups[i]) for i in members)
         cols = list(NORMALIZED_RETURN_COLUMNS if normalized else
                     RETURN_COLUMNS if kind == "return" else SUCCESS_COLUMNS)
+        cw_same = ""
         if kind == "success" or normalized:
             if any(k in aggs[i] for i in members for k, _ in CW_COLUMNS):
-                cols += CW_COLUMNS
+                if _cw_equals_matrix([groups[i] for i in members]):
+                    cw_same = " CW P / CW F equal P / F in every run here (one evaluation per task) and are left out."
+                else:
+                    cols += CW_COLUMNS
             if show_cw and kind == "success":
                 cols.append(("cw_ft", "CW FT"))
         members.sort(key=lambda i: (-(aggs[i][_primary(groups[i])].mean
@@ -136,7 +152,7 @@ def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.A
         what = "return normalized by the training data's mean return" if normalized else kind
         mem = [groups[i] for i in members]
         cw_note = _cw_ft_note(mem, len(mem[0].tasks)) if ("cw_ft", "CW FT") in cols else ""
-        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{_machine_note(mem)}",
+        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{cw_same}{_machine_note(mem)}",
                                cols, members))
     return out
 
