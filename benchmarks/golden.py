@@ -4,9 +4,10 @@ Runs each algorithm's `smoke` preset on a real two-task stream (4 scripted-exper
 push-v3 and window-close-v3, collected here) for 6 steps per task, and keeps what a behaviour-
 preserving change must not alter: the evaluation matrix, p_i(start) and every step's logs (the
 loss and whatever else the algorithm reports), as exact float64 values. `--check` reruns and
-compares bit for bit, naming the first difference. Floats differ between CPU models (vector
-instruction sets), so record and check on one machine; the file names the machine it was
-recorded on and `--check` refuses another one.
+compares bit for bit, naming the first difference. Floats differ between vector instruction
+sets, so record and check on one machine; the file names the CPU model and its vector
+instruction sets (`corl_bench.machine.cpu_vector_isa`; one model name can cover CPUs with and
+without AVX-512) it was recorded on, and `--check` refuses another machine.
 
     python benchmarks/golden.py --record golden.json
     python benchmarks/golden.py --check golden.json       # exit 1 on any difference
@@ -83,16 +84,23 @@ def load(path: Path) -> dict[str, Any]:
 
 
 def matching_files(folder: Path = GOLDEN_DIR) -> list[Path]:
-    """The golden files recorded on this CPU model with this torch version: only they prove
-    anything here (floats differ between vector instruction sets)."""
-    from corl_bench.machine import cpu_model
+    """The golden files recorded on this CPU model, with its vector instruction sets, under this
+    torch version: only they prove anything here (floats differ between instruction sets)."""
+    return [f for f in sorted(folder.glob("*.json")) if load(f)["torch"] == torch.__version__
+            and same_machine(load(f))]
 
-    out = []
-    for f in sorted(folder.glob("*.json")):
-        doc = load(f)
-        if doc["machine"] == cpu_model() and doc["torch"] == torch.__version__:
-            out.append(f)
-    return out
+
+def this_machine() -> dict[str, Any]:
+    """What a golden file records of the machine it was made on."""
+    from corl_bench.machine import cpu_model, cpu_vector_isa
+
+    return {"machine": cpu_model(), "isa": cpu_vector_isa()}
+
+
+def same_machine(doc: dict[str, Any]) -> bool:
+    """Whether golden file `doc` was recorded on a CPU like this one (model name and instruction sets)."""
+    here = this_machine()
+    return doc["machine"] == here["machine"] and doc.get("isa") == here["isa"]
 
 
 def first_difference(want: Any, got: Any, where: str = "") -> str | None:
@@ -120,8 +128,6 @@ def first_difference(want: Any, got: Any, where: str = "") -> str | None:
 def main(argv: list[str] | None = None) -> int:
     from corl_bench.algorithms import list_algorithms
     from corl_bench.collect import collect_dataset
-    from corl_bench.machine import cpu_model
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--record", metavar="FILE", type=Path)
@@ -130,9 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     want = json.loads(args.check.read_text()) if args.check else None
-    if want is not None and want["machine"] != cpu_model():
-        print(f"golden: {args.check} was recorded on {want['machine']!r}, this is {cpu_model()!r}: floats may "
-              "differ between CPU models; record a new file here before the change", file=sys.stderr)
+    if want is not None and not same_machine(want):
+        print(f"golden: {args.check} was recorded on {want['machine']!r} ({want.get('isa')}), this is "
+              f"{this_machine()['machine']!r} ({this_machine()['isa']}): floats differ between instruction sets; "
+              "record a new file here before the change", file=sys.stderr)
         return 2
     algos = args.algo.split(",") if args.algo else (sorted(want["algorithms"]) if want else list_algorithms())
     got: dict[str, Any] = {}
@@ -152,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 failed += diff is not None
             print(json.dumps(line), flush=True)
     if args.record:
-        doc = {"machine": cpu_model(), "torch": torch.__version__, "stream": STREAM, "algorithms": got}
+        doc = {**this_machine(), "torch": torch.__version__, "stream": STREAM, "algorithms": got}
         from corl_bench.fsutil import atomic_write_text
 
         atomic_write_text(args.record, json.dumps(doc, indent=1) + "\n")

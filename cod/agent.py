@@ -354,6 +354,11 @@ class CoD(LearnerCore, Algorithm):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.net.parameters())
 
+    def run_details(self) -> dict[str, Any]:
+        """The bf16 autocast in force: with `precision = 'auto'` the machine chooses it (bf16 on a
+        CPU where it measured faster), so the config alone does not say which numerics trained."""
+        return {"precision": self.config.precision, "bf16_autocast": dict(self.autocast)}
+
     def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
         """Attach task `i`'s data, fit its normalizer and data range; for a task in progress (a
         resume, before or after `load_state_dict`) only re-attach the data (`TaskBook`)."""

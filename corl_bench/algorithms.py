@@ -112,6 +112,11 @@ class Algorithm(ABC):
         """Trainable parameter count (0 when unknown)."""
         return 0
 
+    def run_details(self) -> dict[str, Any]:
+        """What the run's `summary.json` should record that the config cannot say, such as a
+        choice the machine made (JSON values); nothing by default."""
+        return {}
+
 
 class CompositionError(ValueError):
     """An `a+b` algorithm name whose parts cannot be combined; the message says why."""

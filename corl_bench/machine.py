@@ -1,6 +1,7 @@
-"""What machine and code this is: the CPU's model name and whether it has bf16 instructions (read
-from Linux's /proc/cpuinfo; elsewhere the model falls back to `platform` and bf16 is unknown), and
-the git revision of the checkout (recorded with runs and datasets)."""
+"""What machine and code this is: the CPU's model name, its vector instruction sets and whether it
+has bf16 instructions (read from Linux's /proc/cpuinfo; elsewhere the model falls back to
+`platform` and the rest is unknown), and the git revision of the checkout (recorded with runs and
+datasets)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,22 @@ def _cpuinfo_line(prefix: str) -> str | None:
 def cpu_model() -> str:
     """The CPU's model name (Linux /proc/cpuinfo; else `platform.processor()`)."""
     return _cpuinfo_line("model name") or platform.processor() or platform.machine()
+
+
+#: The instruction-set flags that decide which float kernels torch and oneDNN pick, and so the last
+#: bits of a result: one model name covers CPUs with and without them (an "AMD EPYC" with AVX2 only
+#: and one with AVX-512 and bf16 have both been seen).
+VECTOR_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16")
+
+
+def cpu_vector_isa() -> str | None:
+    """This CPU's flags among `VECTOR_FLAGS`, '+'-joined in that order ('avx2',
+    'avx2+avx512f+avx512_vnni+avx512_bf16'; '' for none); None where the flags cannot be read."""
+    flags = _cpuinfo_line("flags")
+    if flags is None:
+        return None
+    have = set(flags.split())
+    return "+".join(f for f in VECTOR_FLAGS if f in have)
 
 
 def cpu_bf16_instructions() -> bool | None:

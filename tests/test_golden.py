@@ -3,7 +3,8 @@
 The bit-for-bit comparison itself runs inside the harness test of each algorithm's smoke run
 (`test_every_registered_algorithm_runs`), which is the golden run: one run serves both checks.
 Floats differ between vector instruction sets, so only a file recorded on this machine's CPU
-model proves anything; with none, the comparison is not made and the test below says so.
+model with its instruction sets proves anything; with none, the comparison is not made and the
+test below says so.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import helpers
 import pytest
 import torch
 
-from corl_bench.machine import cpu_model
+from corl_bench import machine
+from corl_bench.machine import cpu_model, cpu_vector_isa
 
 FILES = sorted(helpers.golden().GOLDEN_DIR.glob("*.json"))
 
@@ -26,6 +28,7 @@ def test_golden_files_name_their_machine_and_every_algorithm():
     for f in FILES:
         doc = json.loads(f.read_text())
         assert doc["machine"] and doc["torch"] and doc["stream"] == "push-v3,window-close-v3"
+        assert doc.get("isa") is not None, f"{f.name}: name the instruction sets it was recorded with"
         assert set(doc["algorithms"]) == set(list_algorithms()), f"{f.name}: re-record it for the registry"
         for algo, g in doc["algorithms"].items():
             assert len(g["updates"]) == 12 and g["matrix"], algo
@@ -35,7 +38,8 @@ def test_a_golden_file_applies_to_this_machine():
     """Say so (a skip, with the command) where no golden file was recorded on this CPU model:
     the harness smoke runs then check completeness only, not bit-identity."""
     if not helpers.golden().matching_files():
-        pytest.skip(f"no golden file was recorded on {cpu_model()!r} with torch {torch.__version__}: "
+        pytest.skip(f"no golden file was recorded on {cpu_model()!r} ({cpu_vector_isa()}) with torch "
+                    f"{torch.__version__}: "
                     "python benchmarks/golden.py --record benchmarks/golden/<machine>-<commit>.json")
 
 
@@ -55,3 +59,19 @@ def test_the_harness_smoke_run_is_the_golden_run():
         during = runner.PROTOCOLS["smoke"]
         assert during.log_every == 1 and dataclasses.replace(during, log_every=before.log_every) == before
     assert runner.PROTOCOLS["smoke"] is before
+
+
+def test_the_instruction_sets_tell_two_cpus_of_one_model_name_apart(monkeypatch):
+    """'AMD EPYC' has been seen with AVX2 only and with AVX-512 and bf16; their floats differ, so
+    a golden file applies only where both the model and the flags that pick kernels agree."""
+    golden = helpers.golden()
+    flags = {"model name": "AMD EPYC", "flags": "fpu sse2 avx2 fma avx512f avx512bw avx512_vnni avx512_bf16"}
+    monkeypatch.setattr(machine, "_cpuinfo_line", lambda prefix: flags.get(prefix))
+    assert cpu_vector_isa() == "avx2+avx512f+avx512_vnni+avx512_bf16"
+    assert golden.same_machine({"machine": "AMD EPYC", "isa": "avx2+avx512f+avx512_vnni+avx512_bf16"})
+    assert not golden.same_machine({"machine": "AMD EPYC", "isa": "avx2"})
+    assert not golden.same_machine({"machine": "AMD EPYC"})  # a file that does not say: never assumed
+    flags["flags"] = "fpu sse2"
+    assert cpu_vector_isa() == ""
+    flags.pop("flags")
+    assert cpu_vector_isa() is None

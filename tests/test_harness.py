@@ -25,6 +25,7 @@ from corl_bench.algorithms import Algorithm, get_algorithm, list_algorithms
 from corl_bench.config import doc_field
 from corl_bench.harness.checkpoint import load_checkpoint
 from corl_bench.harness.runner import RunConfig, TrainingDiverged, resume, run
+from corl_bench.machine import cpu_vector_isa
 
 STREAM = "push-v3,window-close-v3"
 
@@ -68,6 +69,10 @@ def test_every_registered_algorithm_runs(algo, data_root, tmp_path):
     assert {"performance", "forgetting", "ft", "total_score"} <= set(m)
     s = json.loads((d / "summary.json").read_text())
     assert s["wall_time_s"] > 0 and s["peak_memory_mb"] > 0 and s["global_steps"] == 12
+    if "precision" in cfg["algo_config"]:  # the diffusion planners: the numerics that trained are recorded
+        assert s["algorithm"] == {"precision": cfg["algo_config"]["precision"],
+                                  "bf16_autocast": {"train": False, "sample": False}}  # smoke: fp32
+    assert cfg["machine"]["cpu_isa"] == cpu_vector_isa()
     curves = r.curves
     assert sorted(set(curves["step"].tolist())) == [0, 3, 6, 9, 12]
     # the evaluation before any training is in no task's window

@@ -35,7 +35,7 @@ from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
 from corl_bench.harness.evaluation import BatchedEvaluator
-from corl_bench.machine import cpu_model
+from corl_bench.machine import cpu_model, cpu_vector_isa
 from corl_bench.metrics import FT_P0
 from corl_bench.naming import UnknownNameError
 from corl_bench.rehearsal import kept_data_fraction
@@ -145,10 +145,11 @@ def _peak_memory_mb() -> float:
 
 
 def _machine(device: str) -> dict[str, Any]:
-    """Where the run ran (for the leaderboard's machine column): OS, CPU model and count, GPU."""
+    """Where the run ran (for the leaderboard's machine column): OS, CPU model, its vector
+    instruction sets and count, GPU."""
     cpu = cpu_model()
-    out: dict[str, Any] = {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(),
-                           "torch_threads": torch.get_num_threads()}
+    out: dict[str, Any] = {"platform": platform.platform(), "cpu": cpu, "cpu_isa": cpu_vector_isa(),
+                           "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
     if device.startswith("cuda") and torch.cuda.is_available():
         out["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return out
@@ -434,6 +435,7 @@ class Run:
         metrics = results.write_metrics(self.dir, ft_p0=self.cfg.ft_p0)
         results.write_summary(self.dir, {"wall_time_s": round(wall, 2), "peak_memory_mb": round(_peak_memory_mb(), 1),
                                          "global_steps": st["global_step"], "parameters": algo.num_parameters(),
+                                         **({"algorithm": d} if (d := algo.run_details()) else {}),
                                          "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
         self._log({"event": "done", "step": st["global_step"], "wall_time_s": wall,
                    **{k: v for k, v in metrics.items() if isinstance(v, (int, float))}})

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from corl_bench.machine import cpu_bf16_instructions, cpu_model
+from corl_bench.machine import cpu_bf16_instructions, cpu_model, cpu_vector_isa
 
 MIN_GAIN = 1.1  # bf16 must be this much faster to be chosen (timing noise on a shared CPU)
 CHOICES = ("auto", "fp32", "bf16")
@@ -68,7 +68,8 @@ def choose(precision: str, device: torch.device, key: str,
         return {"train": ok, "sample": ok}
     if device.type != "cpu" or cpu_bf16_instructions() is False:
         return {"train": False, "sample": False}
-    full_key = f"{cpu_model()} | torch {torch.__version__} | threads {torch.get_num_threads()} | {key}"
+    full_key = (f"{cpu_model()} [{cpu_vector_isa()}] | torch {torch.__version__} | "
+                f"threads {torch.get_num_threads()} | {key}")
     path = _cache_file()
     try:
         cache = json.loads(path.read_text())
