@@ -433,7 +433,7 @@ def test_cli_reference_runs_give_cw_forward_transfer(data_root, tmp_path, capsys
     capsys.readouterr()
     assert results.main([str(out), "--no-plots"]) == 0
     md = capsys.readouterr().out
-    assert "Machine: " in md and "CPUs" in md
+    assert "Machine: " in md and "CPUs" in md and (f"[{cpu_vector_isa()}]" in md or not cpu_vector_isa())
     rows = [ln for ln in md.splitlines() if ln.startswith("| finetune |")]
     assert len(rows) == 2  # overview row, then the stream's table
     header = next(ln for ln in md.splitlines() if ln.startswith("| algorithm | seeds"))

@@ -92,13 +92,16 @@ def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
 
 
 def _machine_note(members: Sequence[Group]) -> str:
-    """'Machine: <CPU> (<n> CPUs[, GPU])' from the runs' config.json (several: joined by '; ')."""
+    """'Machine: <CPU> [<vector instruction sets>] (<n> CPUs[, GPU])' from the runs' config.json
+    (several: joined by '; '); runs recorded before the instruction sets were name the model only."""
     seen: dict[str, None] = {}
     for g in members:
         for r in g.runs:
             m = r.config.get("machine")
             if isinstance(m, Mapping) and m.get("cpu"):
-                desc = f"{m['cpu']} ({m.get('cpus', '?')} CPUs" + (f", {m['gpu']}" if m.get("gpu") else "") + ")"
+                isa = f" [{m['cpu_isa']}]" if m.get("cpu_isa") else ""
+                desc = (f"{m['cpu']}{isa} ({m.get('cpus', '?')} CPUs" + (f", {m['gpu']}" if m.get("gpu") else "")
+                        + ")")
                 seen[desc] = None
     if not seen:
         return ""
