@@ -244,27 +244,38 @@ def test_entry_point_plugin_registers(tmp_path, monkeypatch):
     assert spec.name == "tiny-plugin" and spec.make_config("smoke").steps_per_task == 3
 
 
-def test_cli_help_list_and_bad_input(tmp_path):
+def _cli(capsys, *argv: str) -> tuple[int, str, str]:
+    """`corl-run argv` in this process: (exit status, stdout, stderr)."""
+    from corl_bench.harness import cli
+
+    try:
+        rc = cli.main(list(argv))
+    except SystemExit as e:  # argparse's usage errors and --help
+        rc = e.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_cli_help_list_and_bad_input(tmp_path, capsys):
     exe = [sys.executable, "-m", "corl_bench.harness.cli"]
-    h = subprocess.run([*exe, "--help"], capture_output=True, text=True)
+    h = subprocess.run([*exe, "--help"], capture_output=True, text=True)  # the module runs as a program
     assert h.returncode == 0 and "--resume" in h.stdout and "corl-report" in h.stdout
-    lst = subprocess.run([*exe, "--list"], capture_output=True, text=True)
-    assert lst.returncode == 0 and "finetune" in lst.stdout and "cw10" in lst.stdout
-    bad = subprocess.run([*exe, "--algo", "finetun", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert bad.returncode == 2 and "Did you mean: finetune" in bad.stderr
-    bad = subprocess.run([*exe, "--stream", "cw11", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert bad.returncode == 2 and "cw10" in bad.stderr
-    missing = subprocess.run([*exe, "--stream", "reach-v3,push-v3", "--out", str(tmp_path),
-                              "--data-root", str(tmp_path / "none")], capture_output=True, text=True)
-    assert missing.returncode == 2 and "corl-collect --env reach-v3,push-v3 --quality expert --out" in missing.stderr
+    rc, out, _ = _cli(capsys, "--list")  # the rest in this process: each program start costs ~2 s of imports
+    assert rc == 0 and "finetune" in out and "cw10" in out
+    rc, _, err = _cli(capsys, "--algo", "finetun", "--out", str(tmp_path))
+    assert rc == 2 and "Did you mean: finetune" in err
+    rc, _, err = _cli(capsys, "--stream", "cw11", "--out", str(tmp_path))
+    assert rc == 2 and "cw10" in err
+    rc, _, err = _cli(capsys, "--stream", "reach-v3,push-v3", "--out", str(tmp_path),
+                      "--data-root", str(tmp_path / "none"))
+    assert rc == 2 and "corl-collect --env reach-v3,push-v3 --quality expert --out" in err
     assert not any(tmp_path.iterdir())  # nothing written before the inputs are known good
-    cfg = subprocess.run([*exe, "--algo", "finetune", "--show-config"], capture_output=True, text=True)
-    assert cfg.returncode == 0 and "steps_per_task" in cfg.stdout
-    bad = subprocess.run([*exe, "--algo", "finetune", "--set", "lr=notanumber", "--out", str(tmp_path)],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and "--set lr=notanumber: field 'lr'" in bad.stderr
-    bad = subprocess.run([*exe, "--seeds", "abc", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert bad.returncode == 2 and "--seeds 'abc'" in bad.stderr
+    rc, out, _ = _cli(capsys, "--algo", "finetune", "--show-config")
+    assert rc == 0 and "steps_per_task" in out
+    rc, _, err = _cli(capsys, "--algo", "finetune", "--set", "lr=notanumber", "--out", str(tmp_path))
+    assert rc == 2 and "--set lr=notanumber: field 'lr'" in err
+    rc, _, err = _cli(capsys, "--seeds", "abc", "--out", str(tmp_path))
+    assert rc == 2 and "--seeds 'abc'" in err
 
 
 def test_sweep_grid_expands():
