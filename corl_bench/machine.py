@@ -32,14 +32,18 @@ def cpu_model() -> str:
 VECTOR_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16")
 
 
-def cpu_vector_isa() -> str | None:
-    """This CPU's flags among `VECTOR_FLAGS`, '+'-joined in that order ('avx2',
-    'avx2+avx512f+avx512_vnni+avx512_bf16'; '' for none); None where the flags cannot be read."""
-    flags = _cpuinfo_line("flags")
+def vector_isa(flags: str | None) -> str | None:
+    """The flags among `VECTOR_FLAGS` in a /proc/cpuinfo `flags` line, '+'-joined in that order
+    ('avx2', 'avx2+avx512f+avx512_vnni+avx512_bf16'; '' for none); None for no line."""
     if flags is None:
         return None
     have = set(flags.split())
     return "+".join(f for f in VECTOR_FLAGS if f in have)
+
+
+def cpu_vector_isa() -> str | None:
+    """This CPU's `vector_isa` (None where its flags cannot be read)."""
+    return vector_isa(_cpuinfo_line("flags"))
 
 
 def cpu_bf16_instructions() -> bool | None:

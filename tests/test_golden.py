@@ -15,8 +15,7 @@ import helpers
 import pytest
 import torch
 
-from corl_bench import machine
-from corl_bench.machine import cpu_model, cpu_vector_isa
+from corl_bench.machine import VECTOR_FLAGS, cpu_model, cpu_vector_isa, vector_isa
 
 FILES = sorted(helpers.golden().GOLDEN_DIR.glob("*.json"))
 
@@ -65,13 +64,13 @@ def test_the_instruction_sets_tell_two_cpus_of_one_model_name_apart(monkeypatch)
     """'AMD EPYC' has been seen with AVX2 only and with AVX-512 and bf16; their floats differ, so
     a golden file applies only where both the model and the flags that pick kernels agree."""
     golden = helpers.golden()
-    flags = {"model name": "AMD EPYC", "flags": "fpu sse2 avx2 fma avx512f avx512bw avx512_vnni avx512_bf16"}
-    monkeypatch.setattr(machine, "_cpuinfo_line", lambda prefix: flags.get(prefix))
-    assert cpu_vector_isa() == "avx2+avx512f+avx512_vnni+avx512_bf16"
-    assert golden.same_machine({"machine": "AMD EPYC", "isa": "avx2+avx512f+avx512_vnni+avx512_bf16"})
+    isa = vector_isa("fpu sse2 avx2 fma avx512f avx512bw avx512_vnni avx512_bf16")
+    assert isa == "avx2+avx512f+avx512_vnni+avx512_bf16"
+    assert vector_isa("fpu sse2") == "" and vector_isa(None) is None
+    here = cpu_vector_isa()
+    assert here is None or set(filter(None, here.split("+"))) <= set(VECTOR_FLAGS)
+    monkeypatch.setattr(golden, "this_machine", lambda: {"machine": "AMD EPYC", "isa": isa})
+    assert golden.same_machine({"machine": "AMD EPYC", "isa": isa})
     assert not golden.same_machine({"machine": "AMD EPYC", "isa": "avx2"})
     assert not golden.same_machine({"machine": "AMD EPYC"})  # a file that does not say: never assumed
-    flags["flags"] = "fpu sse2"
-    assert cpu_vector_isa() == ""
-    flags.pop("flags")
-    assert cpu_vector_isa() is None
+    assert not golden.same_machine({"machine": "Intel(R) Xeon(R) Processor", "isa": isa})
