@@ -90,8 +90,10 @@ def matching_files(folder: Path = GOLDEN_DIR) -> list[Path]:
             and same_machine(load(f))]
 
 
+@functools.cache
 def this_machine() -> dict[str, Any]:
-    """What a golden file records of the machine it was made on."""
+    """What a golden file records of the machine it was made on (read once per process: every
+    harness smoke test asks for the matching files)."""
     from corl_bench.machine import cpu_model, cpu_vector_isa
 
     return {"machine": cpu_model(), "isa": cpu_vector_isa()}

@@ -48,10 +48,8 @@ def cpu_vector_isa() -> str | None:
 
 def cpu_bf16_instructions() -> bool | None:
     """True/False if the Linux CPU flags say whether bf16 instructions exist; None if unknown."""
-    flags = _cpuinfo_line("flags")
-    if flags is None:
-        return None
-    return bool(set(flags.split()) & {"avx512_bf16", "amx_bf16"})
+    isa = cpu_vector_isa()
+    return None if isa is None else bool(set(isa.split("+")) & {"avx512_bf16", "amx_bf16"})
 
 
 def git_revision(path: str | os.PathLike[str] | None = None) -> str | None:

@@ -124,7 +124,8 @@ def _cw_equals_matrix(members: Sequence[Group]) -> bool:
     """Whether every run's CW P and CW F equal its P and F (one evaluation per task): columns that add nothing."""
     def same(d: Mapping[str, Any], cw: str, key: str) -> bool:
         a, b = d.get(cw), d.get(key)
-        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and abs(a - b) <= 1e-9 * max(1.0, abs(b))
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=1e-9,
+                                                                                           abs_tol=1e-9)
 
     runs = [d for g in members for d in g.per_run]
     return bool(runs) and all(same(d, "cw_performance", "performance") and same(d, "cw_forgetting", "forgetting")
