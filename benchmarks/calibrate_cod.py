@@ -9,7 +9,8 @@ action over 32 plans from each episode's first state, mean over states and dimen
 planner as deterministic as the scripted expert), and the success rate (Meta-World) or mean
 return and its ratio to the data's mean return (Ant-dir, Cheetah-dir) over `--eval-episodes`
 evaluation episodes whose goals and starts are disjoint from the training data's. Where the task
-has a scripted expert (Meta-World), that expert is evaluated on the very same episodes too
+has a scripted expert (Meta-World), the expert that made the data (Meta-World's or the corrected
+one, read from the dataset's recorded settings) is evaluated on the very same episodes too
 (`expert_success`, and per episode which of the two succeeded): the planner's target is its data's
 success rate, and the fair comparison is on the same goals and starts, not on the data's. With
 `--ablation` it also runs, for each knob of the chosen preset that differs from the old CPU
@@ -76,10 +77,10 @@ def configurations(preset: str, sets: dict[str, str], ablation: bool) -> list[tu
 class ExpertActor:
     """The task's scripted expert behind the evaluator's `act` interface (one action per row)."""
 
-    def __init__(self, task) -> None:
+    def __init__(self, task, expert: str = "metaworld") -> None:
         from corl_bench.collect.policies import ScriptedPolicy
 
-        self.policy = ScriptedPolicy(task)
+        self.policy = ScriptedPolicy(task, expert)
 
     def reset_episodes(self, mask) -> None:
         pass  # the scripted experts keep no per-episode state
@@ -161,9 +162,10 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     algo.config = cfg
     res = evals.pop("")
     expert = None
+    source = (data.metadata.get("settings") or {}).get("scripted_expert", "metaworld")
     if entry.task.metric == "success":
         try:
-            actor = ExpertActor(entry.task)
+            actor = ExpertActor(entry.task, source)
         except ValueError:  # a suite without a scripted expert
             actor = None
         if actor is not None:
@@ -186,7 +188,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         out["success"] = float(res.values[0])
         out["data_success"] = float(np.mean(data.episode_index["success"]))
         if expert is not None:
-            out.update(expert)
+            out.update(expert, expert_source=source)
     else:
         data_ret = float(np.mean(data.episode_index["return"]))
         out["return"] = float(res.values[0])

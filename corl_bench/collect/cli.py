@@ -18,6 +18,7 @@ from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
 from corl_bench.suites import list_suites
+from corl_bench.suites.base import SCRIPTED_EXPERTS
 
 #: A chunk (the unit an interrupt can lose) is sized to about this many seconds of rollouts.
 CHUNK_SECONDS = 10.0
@@ -61,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--policy", choices=("scripted", "sac", "random"),
                      help="behaviour policy (default: scripted for Meta-World, sac for locomotion, random for "
                           "--quality random)")
+    how.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default="metaworld",
+                     help="metaworld (default): Meta-World's scripted experts, as the committed cards use; "
+                          "corrected: corl-bench's fixes for the three that often fail (push-back, box-close, "
+                          "peg-insert-side; success 0.63-0.83 -> 1.00), Meta-World's elsewhere")
     how.add_argument("--seed", type=int, default=0,
                      help="base seed; episode k is seeded episode_seed(seed, k) (default: 0)")
     how.add_argument("--workers", type=int, default=1,
@@ -334,6 +339,7 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
 
 def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]) -> None:
     """Every argument checked before any work (SystemExit with one line naming the option)."""
+    from corl_bench.collect.collector import default_policy
     from corl_bench.collect.policies import has_scripted_policy
     from corl_bench.tasks import get_task
 
@@ -355,6 +361,9 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
                 "(use --quality random with --policy random)")
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
+        if args.scripted_expert != "metaworld" and (args.policy or default_policy(t, q)) != "scripted":
+            bad(f"--scripted-expert chooses the scripted expert, but {t}/{q} is collected with "
+                f"--policy {args.policy or default_policy(t, q)}")
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
                 "with a success signal (Meta-World)")
@@ -456,6 +465,8 @@ def main(argv: list[str] | None = None) -> int:
             kw = dict(opts, policy=kind)
             if args.successful_only:
                 kw["successful_only"] = True
+            if kind == "scripted" and args.scripted_expert != "metaworld":
+                kw["scripted_expert"] = args.scripted_expert
             if kind == "scripted" and quality == "medium":
                 kw["calibration_episodes"] = args.calibration_episodes
                 if args.strength is not None:

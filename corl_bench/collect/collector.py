@@ -48,6 +48,7 @@ from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale
 from corl_bench.machine import git_revision
 from corl_bench.naming import unknown_name_error
 from corl_bench.suites import get_suite
+from corl_bench.suites.base import check_scripted_expert
 from corl_bench.tasks import TaskSpec, get_task
 
 log = logging.getLogger(__name__)
@@ -188,6 +189,8 @@ def _requested_settings(task: TaskSpec, quality: str, episodes: int, policy: str
                          "seed": seed}
     if opts.get("successful_only"):
         s["successful_only"] = True
+    if opts.get("scripted_expert", "metaworld") != "metaworld":  # only when given: older cards' settings stay equal
+        s["scripted_expert"] = str(opts["scripted_expert"])
     if policy == "scripted" and quality != "expert":
         if opts.get("strength") is not None:
             s["strength"] = float(opts["strength"])
@@ -321,7 +324,9 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
     one line, keeping the saved chunks.
 
     policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
-    episodes that succeeded, rolled out in order); calibration_episodes (30), band ((0.3, 0.8)) and strength
+    episodes that succeeded, rolled out in order); scripted_expert ("metaworld", the default, or
+    "corrected": corl-bench's fixed experts for push-back, box-close and peg-insert-side);
+    calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
     sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose
     checkpoints make medium data; default (0.5, 1.0)), sac_medium_band ((lo, hi) fractions of the paper's
@@ -540,6 +545,8 @@ def _roll_missing(name: str, quality: str, spec: PolicySpec, env: Any, seed: int
 
 def _spec_json(spec: PolicySpec) -> dict[str, Any]:
     d = dict(spec.__dict__)
+    if d["expert"] == "metaworld":  # the default, left out: partial collections of older versions still resume
+        del d["expert"]
     d["sac_paths"] = [os.path.basename(p) for p in spec.sac_paths]
     d["condition"] = list(spec.condition) if spec.condition is not None else None
     return d
@@ -556,14 +563,18 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     if policy == "scripted":
         if not has_scripted_policy(task):
             raise ValueError(f"{task.name} has no scripted expert (only Meta-World tasks do); use --policy sac")
+        expert = str(opts.pop("scripted_expert", "metaworld"))
+        check_scripted_expert(expert)
+        if expert != "metaworld":
+            extra["scripted_expert"] = expert
         if quality == "expert":
             _no_unused(opts)
-            return PolicySpec("scripted", task.name), extra
+            return PolicySpec("scripted", task.name, expert=expert), extra
         band = tuple(opts.pop("band", DEFAULT_BAND))
         n_cal = int(opts.pop("calibration_episodes", CALIBRATION_EPISODES))
         strength = opts.pop("strength", None)
         _no_unused(opts)
-        base = PolicySpec("scripted", task.name)
+        base = PolicySpec("scripted", task.name, expert=expert)
         if strength is not None:
             cal = {"method": "given", "strength": float(strength)}
             extra["strength"] = strength
@@ -578,7 +589,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
             cal = calibrate_strength(env, base, seed, episodes=n, band=band)  # type: ignore[arg-type]
         extra["calibration_episodes"] = n_cal  # always in the recorded command: it decides the bytes
         metadata["calibration"] = cal
-        return PolicySpec("scripted", task.name, perturbation=float(cal["strength"])), extra
+        return PolicySpec("scripted", task.name, perturbation=float(cal["strength"]), expert=expert), extra
 
     # SAC
     from corl_bench.collect.sac import (

@@ -50,6 +50,7 @@ class PolicySpec:
     `lam` (None: unperturbed). sac_paths: SAC model files (several = a pool of checkpoints, one
     picked per episode). deterministic: SAC mean action (True) or its own Gaussian sampling.
     condition: a vector appended to the observation (a goal-conditioned SAC), or None.
+    expert: the scripted expert's source, "metaworld" or "corrected" (`SCRIPTED_EXPERTS`).
     """
 
     kind: str
@@ -58,11 +59,12 @@ class PolicySpec:
     sac_paths: tuple[str, ...] = ()
     deterministic: bool = True
     condition: tuple[float, ...] | None = None
+    expert: str = "metaworld"
 
     def describe(self) -> dict[str, Any]:
         d: dict[str, Any] = {"kind": self.kind}
         if self.kind == "scripted":
-            d["source"] = scripted_policy_name(self.task)
+            d["source"] = scripted_policy_name(self.task, self.expert)
         if self.kind == "sac":
             d.update(library="stable-baselines3 SAC", files=[os.path.basename(p) for p in self.sac_paths],
                      action_selection="deterministic (mean action)" if self.deterministic
@@ -83,19 +85,21 @@ def has_scripted_policy(task: str | TaskSpec) -> bool:
     return get_suite(spec.suite).scripted_policy_name(spec) is not None
 
 
-def scripted_policy_name(task: str) -> str:
+def scripted_policy_name(task: str, expert: str = "metaworld") -> str:
+    """The dotted name of the scripted expert class that acts on `task` (recorded in cards)."""
     spec = get_task(task)
-    name = get_suite(spec.suite).scripted_policy_name(spec)
+    name = get_suite(spec.suite).scripted_policy_name(spec, expert)
     if name is None:
         raise ValueError(f"suite {spec.suite!r} has no scripted expert for {spec.name}")
     return name
 
 
 class ScriptedPolicy:
-    """The suite's hand-written expert for a task (Meta-World's); its per-step warnings are silenced."""
+    """The suite's hand-written expert for a task (Meta-World's, or with expert="corrected"
+    corl-bench's fix where there is one); its per-step warnings are silenced."""
 
-    def __init__(self, task: TaskSpec) -> None:
-        policy = get_suite(task.suite).scripted_policy(task)
+    def __init__(self, task: TaskSpec, expert: str = "metaworld") -> None:
+        policy = get_suite(task.suite).scripted_policy(task, expert)
         if policy is None:
             raise ValueError(f"suite {task.suite!r} has no scripted expert for {task.name}")
         self._policy = policy
@@ -212,7 +216,7 @@ def make_policy(spec: PolicySpec, action_low: np.ndarray, action_high: np.ndarra
     if spec.kind == "scripted":
         if not has_scripted_policy(task):
             raise ValueError(f"{task.name} has no scripted expert (only Meta-World tasks do); use --policy sac")
-        base = ScriptedPolicy(task)
+        base = ScriptedPolicy(task, spec.expert)
     elif spec.kind == "sac":
         base = SB3Policy(spec.sac_paths, spec.deterministic, spec.condition)
     elif spec.kind == "random":

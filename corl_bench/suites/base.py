@@ -51,6 +51,20 @@ class TaskSpec:
         return get_suite(self.suite).make_env(self, seed)
 
 
+#: Sources of scripted experts: "metaworld" (the suite's shipped ones, the default and what the
+#: committed cards used) and "corrected" (corl-bench's fixes where the shipped one often fails, the
+#: shipped one elsewhere; `corl_bench.suites.metaworld_experts`).
+SCRIPTED_EXPERTS = ("metaworld", "corrected")
+
+
+def check_scripted_expert(expert: str) -> None:
+    """Refuse an unknown scripted-expert source, naming the close match."""
+    if expert not in SCRIPTED_EXPERTS:
+        from corl_bench.naming import unknown_name_error
+
+        raise unknown_name_error("scripted expert", expert, SCRIPTED_EXPERTS)
+
+
 class Suite(ABC):
     """A family of tasks. Subclasses set `name` and `metric` and implement `tasks` and `make_env`;
     the rest has defaults. Register one with `corl_bench.suites.register_suite` or, from another
@@ -75,12 +89,12 @@ class Suite(ABC):
         """The canonical name for another spelling of one of this suite's tasks, or None."""
         return None
 
-    def scripted_policy(self, task: TaskSpec) -> Any | None:
+    def scripted_policy(self, task: TaskSpec, expert: str = "metaworld") -> Any | None:
         """A hand-written expert for `task` (an object with `get_action(obs)`), or None (then
-        expert data comes from SAC)."""
+        expert data comes from SAC). `expert` picks the source (`SCRIPTED_EXPERTS`)."""
         return None
 
-    def scripted_policy_name(self, task: TaskSpec) -> str | None:
+    def scripted_policy_name(self, task: TaskSpec, expert: str = "metaworld") -> str | None:
         """Where the scripted expert comes from (for cards), or None."""
         return None
 

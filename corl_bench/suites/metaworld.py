@@ -1,4 +1,5 @@
-"""The Meta-World v3 suite: the 50 manipulation tasks, with Meta-World's scripted experts.
+"""The Meta-World v3 suite: the 50 manipulation tasks, with Meta-World's scripted experts (and
+corl-bench's corrected ones for three of them, `corl_bench.suites.metaworld_experts`).
 
 One `metaworld.MT1(name, seed=seed)` benchmark gives 50 goal/initial-state variations; each
 episode picks one from its episode seed, so the goal and start are a pure function of (seed,
@@ -20,7 +21,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from corl_bench.suites.base import SeededEpisodes, Suite, TaskSpec
+from corl_bench.suites.base import SeededEpisodes, Suite, TaskSpec, check_scripted_expert
 
 # The 50 Meta-World v3 tasks (metaworld 3.1: `metaworld.ALL_V3_ENVIRONMENTS`), alphabetical.
 METAWORLD_TASKS: tuple[str, ...] = (
@@ -152,17 +153,25 @@ class MetaWorldSuite(Suite):
         base = METAWORLD_ALIASES.get(base, base)
         return f"{base}-v3" if base in METAWORLD_TASKS else None
 
-    def scripted_policy(self, task: TaskSpec) -> Any | None:
-        from metaworld.policies import ENV_POLICY_MAP
-
-        cls = ENV_POLICY_MAP.get(task.param["env_name"])
+    def scripted_policy(self, task: TaskSpec, expert: str = "metaworld") -> Any | None:
+        cls = self._expert_class(task, expert)
         return None if cls is None else cls()
 
-    def scripted_policy_name(self, task: TaskSpec) -> str | None:
+    def scripted_policy_name(self, task: TaskSpec, expert: str = "metaworld") -> str | None:
+        cls = self._expert_class(task, expert)
+        return None if cls is None else f"{cls.__module__}.{cls.__name__}"
+
+    @staticmethod
+    def _expert_class(task: TaskSpec, expert: str) -> type | None:
+        """Meta-World's expert; with expert="corrected", corl-bench's corrected one where there is one."""
         from metaworld.policies import ENV_POLICY_MAP
 
-        cls = ENV_POLICY_MAP.get(task.param["env_name"])
-        return None if cls is None else f"{cls.__module__}.{cls.__name__}"
+        from corl_bench.suites.metaworld_experts import CORRECTED_EXPERTS
+
+        check_scripted_expert(expert)
+        if expert == "corrected" and task.param["env_name"] in CORRECTED_EXPERTS:
+            return CORRECTED_EXPERTS[task.param["env_name"]]
+        return ENV_POLICY_MAP.get(task.param["env_name"])
 
 
 SUITE = MetaWorldSuite()
