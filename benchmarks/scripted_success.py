@@ -69,7 +69,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--tasks", help="comma-separated subset (default: all 50)")
     p.add_argument("--check-replay", action="store_true")
-    p.add_argument("--scripted-expert", choices=("metaworld", "corrected"), default="metaworld",
+    from corl_bench.suites.base import SCRIPTED_EXPERTS
+
+    p.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default="metaworld",
                    help="whose experts: Meta-World's (default) or corl-bench's corrected ones")
     p.add_argument("--out", help="also write the JSON here")
     args = p.parse_args(argv)

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default="metaworld",
                      help="metaworld (default): Meta-World's scripted experts, as the committed cards use; "
                           "corrected: corl-bench's fixes for the three that often fail (push-back, box-close, "
-                          "peg-insert-side; success 0.63-0.83 -> 1.00), Meta-World's elsewhere")
+                          "peg-insert-side; success 0.62-0.82 -> 1.00 on 100 episodes), Meta-World's elsewhere")
     how.add_argument("--seed", type=int, default=0,
                      help="base seed; episode k is seeded episode_seed(seed, k) (default: 0)")
     how.add_argument("--workers", type=int, default=1,
@@ -361,9 +361,9 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
                 "(use --quality random with --policy random)")
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
-        if args.scripted_expert != "metaworld" and (args.policy or default_policy(t, q)) != "scripted":
-            bad(f"--scripted-expert chooses the scripted expert, but {t}/{q} is collected with "
-                f"--policy {args.policy or default_policy(t, q)}")
+        kind = args.policy or default_policy(t, q)
+        if args.scripted_expert != "metaworld" and kind != "scripted":
+            bad(f"--scripted-expert chooses the scripted expert, but {t}/{q} is collected with --policy {kind}")
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "
                 "with a success signal (Meta-World)")
