@@ -80,3 +80,18 @@ def test_collection_records_the_corrected_expert(tmp_path, capsys):
                          "--no-progress", "--out", str(tmp_path / "x")]) == 1
     assert "--scripted-expert chooses the scripted expert" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_corrected_expert_card_reproduces(tmp_path, capsys):
+    """`corl-data reproduce` re-runs the card's recorded command, `--scripted-expert corrected`
+    included, and gets the card's sha256 back."""
+    from corl_bench.data.cards import write_cards
+    from corl_bench.data_cli import main as data_main
+
+    root = tmp_path / "datasets"
+    path = collect_dataset("push-back-v3", "expert", episodes=2, chunk_size=2, scripted_expert="corrected",
+                           root=root, progress=False)
+    write_cards([path], tmp_path / "cards")
+    assert data_main(["reproduce", "push-back-v3", "expert", "--cards", str(tmp_path / "cards"),
+                      "--root", str(root)]) == 0
+    assert "match: push-back-v3/expert re-collects to its card's bytes" in capsys.readouterr().out
