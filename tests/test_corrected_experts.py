@@ -11,6 +11,7 @@ from corl_bench.collect import collect_dataset
 from corl_bench.collect.cli import build_parser
 from corl_bench.collect.cli import main as collect_main
 from corl_bench.collect.policies import PolicySpec, ScriptedPolicy, make_policy, scripted_policy_name
+from corl_bench.collect.rollout import run_episode
 from corl_bench.data.format import read_dataset
 from corl_bench.envs import episode_seed
 from corl_bench.naming import UnknownNameError
@@ -19,19 +20,10 @@ from corl_bench.tasks import get_task
 
 
 def _successes(task: str, expert: str, episodes: int) -> list[bool]:
-    """Success within 200 steps of episodes 0.. of seed 0 (the collector's seeding)."""
+    """Success within 200 steps of episodes 0.. of seed 0, rolled out as the collector does."""
     spec = get_task(task)
     env, policy = spec.make_env(0), ScriptedPolicy(spec, expert)
-    out = []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=episode_seed(0, k))
-        ok = False
-        for _ in range(spec.max_episode_steps):
-            obs, _r, term, trunc, info = env.step(np.clip(policy.act(obs), -1.0, 1.0))
-            ok = ok or info["success"] >= 1.0
-            if ok or term or trunc:
-                break
-        out.append(ok)
+    out = [run_episode(env, policy, episode_seed(0, k)).succeeded for k in range(episodes)]
     env.close()
     return out
 

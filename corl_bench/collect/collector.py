@@ -48,7 +48,6 @@ from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale
 from corl_bench.machine import git_revision
 from corl_bench.naming import unknown_name_error
 from corl_bench.suites import get_suite
-from corl_bench.suites.base import check_scripted_expert
 from corl_bench.tasks import TaskSpec, get_task
 
 log = logging.getLogger(__name__)
@@ -563,8 +562,7 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
     if policy == "scripted":
         if not has_scripted_policy(task):
             raise ValueError(f"{task.name} has no scripted expert (only Meta-World tasks do); use --policy sac")
-        expert = str(opts.pop("scripted_expert", "metaworld"))
-        check_scripted_expert(expert)
+        expert = str(opts.pop("scripted_expert", "metaworld"))  # checked where the suite builds the expert
         if expert != "metaworld":
             extra["scripted_expert"] = expert
         if quality == "expert":
