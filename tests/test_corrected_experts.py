@@ -37,6 +37,17 @@ def test_corrected_expert_succeeds_where_metaworlds_fails(task):
     assert sum(theirs) <= sum(ours)
 
 
+def test_stick_pull_steers_the_handle_to_far_goals():
+    """Episode 13 of seed 0 puts the goal beyond the thermos's slide (x 0.445): Meta-World's expert
+    stops the handle 5 cm from the goal, outside the success radius; the corrected one succeeds."""
+    spec = get_task("stick-pull-v3")
+    env = spec.make_env(0)
+    mw = run_episode(env, ScriptedPolicy(spec, "metaworld"), episode_seed(0, 13))
+    ours = run_episode(env, ScriptedPolicy(spec, "corrected"), episode_seed(0, 13))
+    env.close()
+    assert not mw.succeeded and ours.succeeded
+
+
 def test_corrected_is_metaworlds_expert_elsewhere_and_names_its_class():
     assert scripted_policy_name("push-back-v3", "corrected") == "corl_bench.suites.metaworld_experts.PushBackExpert"
     assert scripted_policy_name("push-back-v3").startswith("metaworld.policies.")

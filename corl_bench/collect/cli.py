@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "--quality random)")
     how.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default="metaworld",
                      help="metaworld (default): Meta-World's scripted experts, as the committed cards use; "
-                          "corrected: corl-bench's fixes for the three that often fail (push-back, box-close, "
-                          "peg-insert-side; success 0.62-0.82 -> 1.00 on 100 episodes), Meta-World's elsewhere")
+                          "corrected: corl-bench's fixes for the four that often fail (push-back, box-close, "
+                          "peg-insert-side, stick-pull; success 0.62-0.88 -> 1.00 on 100 episodes), "
+                          "Meta-World's elsewhere")
     how.add_argument("--seed", type=int, default=0,
                      help="base seed; episode k is seeded episode_seed(seed, k) (default: 0)")
     how.add_argument("--workers", type=int, default=1,

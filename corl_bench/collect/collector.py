@@ -324,7 +324,8 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
 
     policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
     episodes that succeeded, rolled out in order); scripted_expert ("metaworld", the default, or
-    "corrected": corl-bench's fixed experts for push-back, box-close and peg-insert-side);
+    "corrected": corl-bench's fixed experts for push-back, box-close, peg-insert-side and
+    stick-pull);
     calibration_episodes (30), band ((0.3, 0.8)) and strength
     (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
     sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose

@@ -1,5 +1,5 @@
 """The Meta-World v3 suite: the 50 manipulation tasks, with Meta-World's scripted experts (and
-corl-bench's corrected ones for three of them, `corl_bench.suites.metaworld_experts`).
+corl-bench's corrected ones for four of them, `corl_bench.suites.metaworld_experts`).
 
 One `metaworld.MT1(name, seed=seed)` benchmark gives 50 goal/initial-state variations; each
 episode picks one from its episode seed, so the goal and start are a pure function of (seed,

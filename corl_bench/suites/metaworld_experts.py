@@ -1,8 +1,8 @@
 """Corrected scripted experts for the Meta-World v3 tasks whose shipped expert often fails.
 
-Meta-World's own experts (`metaworld.policies`) succeed 0.63 on push-back, 0.73 on box-close and
-0.83 on peg-insert-side (30 episodes, `benchmarks/scripted_success.py`). Their failures come from
-the grasp, not from the task:
+Meta-World's own experts (`metaworld.policies`) succeed 0.63 on push-back, 0.73 on box-close,
+0.83 on peg-insert-side and 0.90 on stick-pull (30 episodes, `benchmarks/scripted_success.py`).
+For the first three the failures come from the grasp, not from the task:
 - push-back: the fingers start closing before the hand is down and centred, so the puck slips;
   a second approach then lands the half-closed fingers on top of the puck and stays there;
 - box-close: the gripper is held half-closed (effort 0.5) all the way down, so it lands on the
@@ -11,13 +11,15 @@ the grasp, not from the task:
 - peg-insert-side: after the grasp, the hand-peg height gap flickers around the 2.5 cm threshold
   that decides "go to the peg" against "carry it", so the policy keeps putting the peg down.
 
-The corrected experts keep each task's waypoints and gains and change only the grasp: approach
-with the fingers open (waiting above the object until they are), close while holding still, and
-treat "near the object with the fingers closed" as holding it. Each is a stateless function of
-the observation, like Meta-World's: whether the fingers are still closing is read from the
-observation's previous-frame copy of the gripper opening (index 21), and whether the hand moved
-from its previous-frame position (indices 18-20). They are selected with
-`corl-collect --scripted-expert corrected`; measured success is in `docs/collect.md`.
+The corrected experts for these three keep each task's waypoints and gains and change only the
+grasp: approach with the fingers open (waiting above the object until they are), close while
+holding still, and treat "near the object with the fingers closed" as holding it. Each is a
+stateless function of the observation, like Meta-World's: whether the fingers are still closing is
+read from the observation's previous-frame copy of the gripper opening (index 21), and whether the
+hand moved from its previous-frame position (indices 18-20). Stick-pull's grasp is sound; its
+expert fails on far goals because it steers the hand, not the hooked handle, to the goal (see
+`StickPullExpert`). All four are selected with `corl-collect --scripted-expert corrected`;
+measured success is in `docs/collect.md`.
 """
 
 from __future__ import annotations
@@ -104,9 +106,42 @@ class PegInsertSideExpert:
         return _action(hand, peg, -1.0, 25.0)
 
 
-#: Meta-World env name -> corrected expert class (the other 47 tasks keep Meta-World's expert).
+class StickPullExpert:
+    """Stick-pull: grasp the stick and hook the thermos's handle as Meta-World's expert does, then
+    pull so that the handle (not the hand) reaches the goal's x-y, at the hooking height.
+
+    Meta-World's expert pulls the hand to 5 cm short of the goal and down towards the table. The
+    handle is hooked 2-3 cm to the side of the hand and its slide ends near x = 0.406, so for goals
+    beyond that (x up to 0.45) the handle stops outside the 12 cm success radius; pressing down
+    only drags the stick along the table.
+    """
+
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, np.float64)
+        hand, handle, goal = obs[:3], obs[11:14], obs[-3:]
+        stick = obs[4:7] + np.array([-0.015, 0.0, 0.03])
+        hook = handle + np.array([-0.015, 0.0, 0.03])
+        holding = np.linalg.norm(hand[:2] - stick[:2]) <= 0.02 and abs(hand[2] - stick[2]) <= 0.1
+        grab = 0.7 if holding else -1.0
+        if abs(stick[0] - hook[0]) <= 0.04:  # hooked: move the handle onto the goal
+            to = np.array([hand[0] + goal[0] - handle[0], hand[1] + goal[1] - handle[1], hook[2]])
+        elif np.linalg.norm(hand[:2] - stick[:2]) > 0.02:
+            to = stick + np.array([0.0, 0.0, 0.1])
+        elif abs(hand[2] - stick[2]) > 0.02:
+            to = stick
+        elif abs(stick[1] - hook[1]) > 0.02:
+            to = np.array([stick[0], hook[1], stick[2]])
+        elif abs(stick[2] - hook[2]) > 0.02:
+            to = np.array([stick[0], hook[1], hook[2]])
+        else:
+            to = hook
+        return _action(hand, to, grab, 25.0)
+
+
+#: Meta-World env name -> corrected expert class (the other 46 tasks keep Meta-World's expert).
 CORRECTED_EXPERTS: dict[str, type] = {
     "push-back-v3": PushBackExpert,
     "box-close-v3": BoxCloseExpert,
     "peg-insert-side-v3": PegInsertSideExpert,
+    "stick-pull-v3": StickPullExpert,
 }
