@@ -555,6 +555,8 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     best = max(means, key=means.get)
     # a paper return that puts the band [0.4, 0.6] x R around the best checkpoint's own return
     ref = means[best] / 0.5
+    real_reference = cards.paper_reference  # restored by setattr, not undo(): undo() would also drop the
+    # isolated CORL_BENCH_HOME, and the rest of the test would read and write the user's own cache
     monkeypatch.setattr(cards, "paper_reference",
                         lambda task, quality: {"locomotion": {"mean_return": ref, "task": "stand-in", "episodes": 1}})
     p = collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False, policy="sac",
@@ -611,7 +613,7 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     assert res.matches and "committed SAC actors history.pt" in res.note
     from corl_bench.data.cards import write_card
 
-    monkeypatch.undo()  # the card shows the real paper table
+    monkeypatch.setattr(cards, "paper_reference", real_reference)  # the card shows the real paper table
     write_card(p, isolated_cache / "cards")
     card = (isolated_cache / "cards" / "cheetah-dir-backward" / "medium.md").read_text()
     assert "| checkpoint | mean return | in the pool |" in card
@@ -622,7 +624,7 @@ def test_sac_medium_band_draws_from_the_checkpoints_whose_own_return_lies_in_it(
     with pytest.raises(ValueError, match=r"no SAC checkpoint of cheetah-dir-backward returns within .*closest: step_"):
         collect_dataset("cheetah-dir-backward", "medium", episodes=3, sac_steps=600, progress=False, policy="sac",
                         sac_medium_band=(0.4, 0.6), sac_band_episodes=2, force=True, **SMALL_SAC)
-    monkeypatch.undo()
+    monkeypatch.setattr(cards, "paper_reference", real_reference)
     # expert data and a task without a paper return refuse the option; the CLI checks the band's form
     with pytest.raises(ValueError, match="sac_medium_band chooses the checkpoints of medium data"):
         collect_dataset("cheetah-dir-backward", "expert", episodes=2, sac_steps=600, progress=False,
