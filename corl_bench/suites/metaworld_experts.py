@@ -17,7 +17,7 @@ holding still, and treat "near the object with the fingers closed" as holding it
 stateless function of the observation, like Meta-World's: whether the fingers are still closing is
 read from the observation's previous-frame copy of the gripper opening (index 21), and whether the
 hand moved from its previous-frame position (indices 18-20). Stick-pull's grasp is sound; its
-expert fails on far goals because it steers the hand, not the hooked handle, to the goal (see
+expert fails in the pull, because it steers the hand, not the hooked handle, to the goal (see
 `StickPullExpert`). All four are selected with `corl-collect --scripted-expert corrected`;
 measured success is in `docs/collect.md`.
 """
@@ -111,9 +111,10 @@ class StickPullExpert:
     pull so that the handle (not the hand) reaches the goal's x-y, at the hooking height.
 
     Meta-World's expert pulls the hand to 5 cm short of the goal and down towards the table. The
-    handle is hooked 2-3 cm to the side of the hand and its slide ends near x = 0.406, so for goals
-    beyond that (x up to 0.45) the handle stops outside the 12 cm success radius; pressing down
-    only drags the stick along the table.
+    handle is hooked 2-3 cm to the side of the hand, and the thermos's slide joint stops 20 cm from
+    its start (handle x = 0.406), so on goals beyond that (x up to 0.45) the side offset alone leaves
+    the handle outside the 12 cm success radius; on some near goals the hand, pressing down, stalls
+    short of the goal's y instead.
     """
 
     def get_action(self, obs: np.ndarray) -> np.ndarray:
