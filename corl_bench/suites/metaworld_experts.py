@@ -117,26 +117,20 @@ class StickPullExpert:
     short of the goal's y instead.
     """
 
+    def __init__(self) -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        self._metaworld = ENV_POLICY_MAP["stick-pull-v3"]()  # its grasp, hooking moves and grip
+
     def get_action(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, np.float64)
-        hand, handle, goal = obs[:3], obs[11:14], obs[-3:]
-        stick = obs[4:7] + np.array([-0.015, 0.0, 0.03])
-        hook = handle + np.array([-0.015, 0.0, 0.03])
-        holding = np.linalg.norm(hand[:2] - stick[:2]) <= 0.02 and abs(hand[2] - stick[2]) <= 0.1
-        grab = 0.7 if holding else -1.0
-        if abs(stick[0] - hook[0]) <= 0.04:  # hooked: move the handle onto the goal
-            to = np.array([hand[0] + goal[0] - handle[0], hand[1] + goal[1] - handle[1], hook[2]])
-        elif np.linalg.norm(hand[:2] - stick[:2]) > 0.02:
-            to = stick + np.array([0.0, 0.0, 0.1])
-        elif abs(hand[2] - stick[2]) > 0.02:
-            to = stick
-        elif abs(stick[1] - hook[1]) > 0.02:
-            to = np.array([stick[0], hook[1], stick[2]])
-        elif abs(stick[2] - hook[2]) > 0.02:
-            to = np.array([stick[0], hook[1], hook[2]])
-        else:
-            to = hook
-        return _action(hand, to, grab, 25.0)
+        action = np.asarray(self._metaworld.get_action(obs), np.float64)
+        hand, stick_x, handle, goal = obs[:3], obs[4] - 0.015, obs[11:14], obs[-3:]
+        if abs(stick_x - (handle[0] - 0.015)) > 0.04:  # not hooked yet: Meta-World's moves
+            return np.clip(action, -1.0, 1.0)
+        # hooked: move the hand by the handle's error, at the hooking height
+        to = np.array([hand[0] + goal[0] - handle[0], hand[1] + goal[1] - handle[1], handle[2] + 0.03])
+        return _action(hand, to, float(action[3]), 25.0)
 
 
 #: Meta-World env name -> corrected expert class (the other 46 tasks keep Meta-World's expert).
