@@ -17,7 +17,7 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
+import statistics
 import sys
 import time
 
@@ -27,6 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_cod import stream_info, synthetic_dataset  # noqa: E402
 
 from cod.agent import CoD  # noqa: E402
+from corl_bench.machine import cpu_model, cpu_vector_isa  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -51,10 +52,9 @@ def main(argv: list[str] | None = None) -> dict:
                 agent.update()
             rates[mode].append(args.steps / (time.perf_counter() - t))
     torch.set_flush_denormal(False)
-    mean = {m: sum(v) / len(v) for m, v in rates.items()}
-    median = {m: sorted(v)[len(v) // 2] if len(v) % 2 else sum(sorted(v)[len(v) // 2 - 1:len(v) // 2 + 1]) / 2
-              for m, v in rates.items()}
-    out = {"machine": {"cpu": platform.processor() or platform.machine(), "torch": torch.__version__,
+    mean = {m: statistics.fmean(v) for m, v in rates.items()}
+    median = {m: statistics.median(v) for m, v in rates.items()}
+    out = {"machine": {"cpu": cpu_model(), "isa": cpu_vector_isa(), "torch": torch.__version__,
                        "threads": torch.get_num_threads(), "loadavg": list(os.getloadavg())},
            "steps_per_s": rates, "mean_steps_per_s": mean,
            "median_steps_per_s": median, "ratio_on_over_off_of_medians": median["on"] / median["off"]}

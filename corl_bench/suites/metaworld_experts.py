@@ -106,6 +106,10 @@ class PegInsertSideExpert:
         return _action(hand, peg, -1.0, 25.0)
 
 
+#: Where Meta-World's stick-pull expert holds the stick and hooks the handle, relative to each.
+_STICK_PULL_GRIP = np.array([-0.015, 0.0, 0.03])
+
+
 class StickPullExpert:
     """Stick-pull: grasp the stick and hook the thermos's handle as Meta-World's expert does, then
     pull so that the handle (not the hand) reaches the goal's x-y, at the hooking height.
@@ -125,11 +129,12 @@ class StickPullExpert:
     def get_action(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, np.float64)
         action = np.asarray(self._metaworld.get_action(obs), np.float64)
-        hand, stick_x, handle, goal = obs[:3], obs[4] - 0.015, obs[11:14], obs[-3:]
-        if abs(stick_x - (handle[0] - 0.015)) > 0.04:  # not hooked yet: Meta-World's moves
+        hand, handle, goal = obs[:3], obs[11:14], obs[-3:]
+        stick, hook = obs[4:7] + _STICK_PULL_GRIP, handle + _STICK_PULL_GRIP  # Meta-World's two points
+        if abs(stick[0] - hook[0]) > 0.04:  # not hooked yet: Meta-World's moves (its own test)
             return np.clip(action, -1.0, 1.0)
         # hooked: move the hand by the handle's error, at the hooking height
-        to = np.array([hand[0] + goal[0] - handle[0], hand[1] + goal[1] - handle[1], handle[2] + 0.03])
+        to = np.array([hand[0] + goal[0] - handle[0], hand[1] + goal[1] - handle[1], hook[2]])
         return _action(hand, to, float(action[3]), 25.0)
 
 
