@@ -123,6 +123,7 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     md = captured.out
     assert (out / "leaderboard.md").read_text() == md
     assert "90% percentile-bootstrap CI" in md
+    assert "two seeds: the bracket is the two seeds' range" in md  # what the two-seed cells below are
     assert "reference runs of ['base']" in captured.err  # no reference of alpha's own algorithm
 
     rows, header = _table_rows(md, "toy2")
