@@ -55,11 +55,11 @@ def _primary(g: Group) -> str:
 def _legend(confidence: float, show_cw: bool) -> str:
     # two seeds a, b resample to the means a, (a + b) / 2, b with probabilities 1/4, 1/2, 1/4: above
     # 50% confidence the percentile interval is exactly [min, max]
-    two = ("; two seeds: the bracket is the two seeds' range (all a bootstrap of two values can give)"
-           if confidence > 0.5 else "")
+    two_seeds = ("; two seeds: the bracket is the two seeds' range (all a bootstrap of two values can give)"
+                 if confidence > 0.5 else "")
     return (
         f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]; one seed: "
-        f"the mean{two}. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
+        f"the mean{two_seeds}. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
         "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
         "joint learners). P: final average performance; FT: forward transfer (paper definition, "
         "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
