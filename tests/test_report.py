@@ -115,6 +115,20 @@ def test_cw_columns_that_equal_p_and_f_are_left_out_with_a_note(tmp_path, capsys
     assert float(row["cw_performance_mean"]) == pytest.approx(float(row["performance_mean"]))
 
 
+def test_legend_explains_only_the_seed_counts_the_report_has(tmp_path, capsys):
+    """The one- and two-seed clauses of the legend appear only where rows with that many seeds do."""
+    R = [[0, 0], [1.0, 0.0], [0.8, 1.0]]
+    for seed in (0, 1, 2):
+        make_run(tmp_path / "three", "gamma", "toy2", seed, TOY, R)
+    make_run(tmp_path / "one", "delta", "toy2", 0, TOY, R)
+    assert res.main([str(tmp_path / "three"), "--no-plots"]) == 0
+    md = capsys.readouterr().out
+    assert "CI of the mean]. episodes:" in md  # three seeds only: neither clause
+    assert res.main([str(tmp_path / "three"), str(tmp_path / "one"), "--no-plots"]) == 0
+    md = capsys.readouterr().out
+    assert "CI of the mean]; one seed: the mean. episodes:" in md
+
+
 def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     root, ref = runs
     out = tmp_path / "report"

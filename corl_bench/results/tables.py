@@ -52,14 +52,16 @@ def _primary(g: Group) -> str:
     return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
 
 
-def _legend(confidence: float, show_cw: bool) -> str:
+def _legend(confidence: float, show_cw: bool, seed_counts: set[int]) -> str:
+    """What the cells are; the one- and two-seed clauses only where the report has such rows."""
+    one_seed = "; one seed: the mean" if 1 in seed_counts else ""
     # two seeds a, b resample to the means a, (a + b) / 2, b with probabilities 1/4, 1/2, 1/4: above
     # 50% confidence the percentile interval is exactly [min, max]
     two_seeds = ("; two seeds: the bracket is the two seeds' range (all a bootstrap of two values can give)"
-                 if confidence > 0.5 else "")
+                 if confidence > 0.5 and 2 in seed_counts else "")
     return (
-        f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]; one seed: "
-        f"the mean{two_seeds}. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
+        f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]"
+        f"{one_seed}{two_seeds}. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
         "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
         "joint learners). P: final average performance; FT: forward transfer (paper definition, "
         "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
@@ -219,7 +221,8 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
                       show_cw: bool = False, confidence: float = 0.9) -> str:
     """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
     markdown: mean [CI] over seeds; the caption says what the cells are."""
-    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). {latex_escape(_legend(confidence, show_cw))}"]
+    legend = _legend(confidence, show_cw, {len(g.runs) for g in groups})
+    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). {latex_escape(legend)}"]
     for t in _stream_table_data(groups, aggs, show_cw):
         head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
         lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
@@ -242,7 +245,7 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
                          decimals: int = 2, show_cw: bool = False, confidence: float = 0.9) -> str:
     """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
-    lines = ["# corl-bench leaderboard", "", _legend(confidence, show_cw), ""]
+    lines = ["# corl-bench leaderboard", "", _legend(confidence, show_cw, {len(g.runs) for g in groups}), ""]
     streams = sorted({g.stream for g in groups})
     labels = sorted({g.label for g in groups})
     by = {(g.label, g.stream): i for i, g in enumerate(groups)}
