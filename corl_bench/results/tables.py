@@ -52,8 +52,9 @@ def _primary(g: Group) -> str:
     return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
 
 
-def _legend(confidence: float, show_cw: bool, seed_counts: set[int]) -> str:
-    """What the cells are; the one- and two-seed clauses only where the report has such rows."""
+def _legend(groups: Sequence[Group], confidence: float, show_cw: bool) -> str:
+    """What the cells are; the one- and two-seed clauses only where `groups` has such rows."""
+    seed_counts = {len(g.runs) for g in groups}
     one_seed = "; one seed: the mean" if 1 in seed_counts else ""
     # two seeds a, b resample to the means a, (a + b) / 2, b with probabilities 1/4, 1/2, 1/4: above
     # 50% confidence the percentile interval is exactly [min, max]
@@ -221,8 +222,8 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
                       show_cw: bool = False, confidence: float = 0.9) -> str:
     """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
     markdown: mean [CI] over seeds; the caption says what the cells are."""
-    legend = _legend(confidence, show_cw, {len(g.runs) for g in groups})
-    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). {latex_escape(legend)}"]
+    parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). "
+             f"{latex_escape(_legend(groups, confidence, show_cw))}"]
     for t in _stream_table_data(groups, aggs, show_cw):
         head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
         lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
@@ -245,7 +246,7 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
                          decimals: int = 2, show_cw: bool = False, confidence: float = 0.9) -> str:
     """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
-    lines = ["# corl-bench leaderboard", "", _legend(confidence, show_cw, {len(g.runs) for g in groups}), ""]
+    lines = ["# corl-bench leaderboard", "", _legend(groups, confidence, show_cw), ""]
     streams = sorted({g.stream for g in groups})
     labels = sorted({g.label for g in groups})
     by = {(g.label, g.stream): i for i, g in enumerate(groups)}
