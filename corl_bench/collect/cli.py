@@ -17,6 +17,7 @@ from pathlib import Path
 from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.collect.medium import BAND_EPISODES, CALIBRATION_EPISODES
 from corl_bench.data.cache import QUALITIES
+from corl_bench.data.versions import DATA_VERSIONS, get_data_version
 from corl_bench.suites import list_suites
 from corl_bench.suites.base import SCRIPTED_EXPERTS
 
@@ -62,8 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--policy", choices=("scripted", "sac", "random"),
                      help="behaviour policy (default: scripted for Meta-World, sac for locomotion, random for "
                           "--quality random)")
-    how.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default="metaworld",
-                     help="metaworld (default): Meta-World's scripted experts, as the committed cards use; "
+    how.add_argument("--scripted-expert", choices=SCRIPTED_EXPERTS, default=None,
+                     help="metaworld (default; a --data-version's own otherwise): Meta-World's scripted experts, "
+                          "as the first cards use; "
                           "corrected: corl-bench's fixes for the four that often fail (push-back, box-close, "
                           "peg-insert-side, stick-pull; success 0.62-0.88 -> 1.00 on 100 episodes), "
                           "Meta-World's elsewhere")
@@ -76,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "when resuming, else about 10 s of rollouts at the rate measured here, 1-25 episodes)")
     how.add_argument("--out", help="a datasets root directory, or one *.hdf5 file for a single dataset "
                                    "(default: the cache)")
+    how.add_argument("--data-version", choices=list(DATA_VERSIONS),
+                     help="collect a named data version into its own folder of the cache, with its sizes and "
+                          "experts: small (50 episodes, Meta-World's experts: the first cards) or paper (5,000 "
+                          "expert / 2,000 medium episodes, corrected experts; $CORL_BENCH_HOME/versions/paper)")
     how.add_argument("--force", action="store_true", help="replace an existing dataset; partial work of other "
                                                           "settings is dropped, of the same settings resumed")
     how.add_argument("--launcher", choices=("local", "ray"), default="local",
@@ -347,6 +353,24 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
     def bad(msg: str) -> None:
         raise SystemExit(f"corl-collect: {msg}")
 
+    explicit_expert = args.scripted_expert is not None
+    if args.data_version is not None:
+        if args.out is not None:
+            bad(f"--data-version {args.data_version} chooses the datasets folder itself; drop --out or --data-version")
+        version = get_data_version(args.data_version)
+        if args.scripted_expert is not None and args.scripted_expert != version.scripted_expert:
+            bad(f"--data-version {version.name} is collected with --scripted-expert {version.scripted_expert}; "
+                f"drop --scripted-expert {args.scripted_expert}")
+        if args.episodes is not None and version.episodes is not None and args.episodes != version.episodes:
+            bad(f"--data-version {version.name} has {version.episodes} episodes per dataset; drop --episodes")
+        if args.episodes is not None and version.episodes is None:
+            bad(f"--data-version {version.name} has the paper's episode counts; drop --episodes {args.episodes}")
+        args.out = str(version.root())
+        args.episodes = version.episodes
+        args.scripted_expert = version.scripted_expert
+    if args.scripted_expert is None:
+        args.scripted_expert = "metaworld"
+
     for opt, value, low in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                             ("--chunk-size", args.chunk_size, 1), ("--sac-steps", args.sac_steps, 1),
                             ("--calibration-episodes", args.calibration_episodes, 1),
@@ -363,7 +387,7 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         if args.policy == "scripted" and not has_scripted_policy(t):
             bad(f"{t} has no scripted expert (only Meta-World tasks do); use --policy sac")
         kind = args.policy or default_policy(t, q)
-        if args.scripted_expert != "metaworld" and kind != "scripted":
+        if explicit_expert and args.scripted_expert != "metaworld" and kind != "scripted":
             bad(f"--scripted-expert chooses the scripted expert, but {t}/{q} is collected with --policy {kind}")
         if args.successful_only and (q != "expert" or get_task(t).metric != "success"):
             bad(f"--successful-only keeps the expert episodes that succeeded: {t}/{q} is not expert data of a task "

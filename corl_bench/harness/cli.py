@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from corl_bench.cliutil import ArgumentParser, pipe_safe
 from corl_bench.config import describe
+from corl_bench.data.versions import DATA_VERSIONS
 
 if TYPE_CHECKING:
     from corl_bench.harness.launch import MissingData
@@ -56,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="override an algorithm config field (repeatable; --show-config lists fields)")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="run every value of a config field (repeatable: the grid is the product)")
+    p.add_argument("--tag", default=None,
+                   help="a folder of its own for these runs, <stream>/<algo>/<TAG>/<preset>-seed<k> (e.g. steps9000 "
+                        "for another --steps-per-task beside the preset's runs); letters, digits, '.', '_', '-'")
     p.add_argument("--launcher", default="local", choices=["local", "ray"],
                    help="local (default): runs one after another in this process; ray: one Ray task per run, on "
                    "the Ray instance this process is connected to or a local one it starts")
@@ -65,6 +70,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--quality", default=None, help="dataset quality for every task (default: the stream's)")
     p.add_argument("--data-root", default=None, help="dataset directory (default: $CORL_BENCH_HOME/datasets)")
+    p.add_argument("--data-version", default=None, choices=list(DATA_VERSIONS),
+                   help="a named data version instead of --data-root: small (the default cache: 50-episode cards) "
+                        "or paper (the paper's sizes, corrected experts; $CORL_BENCH_HOME/versions/paper/datasets); "
+                        "recorded with each run and kept apart by corl-report")
     p.add_argument("--steps-per-task", type=int, default=None,
                    help="gradient steps per task for every algorithm (default: the protocol preset's)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task")
@@ -85,6 +94,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="collect the missing datasets first, this many episodes each (the default policy); "
                    "without it a missing dataset stops the command before anything is written")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run")
+    p.add_argument("--previous-checkpoint", action="store_true",
+                   help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
+                        "it is kept as latest.pt.damaged) and continue from there")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="list algorithms, streams and presets, then exit")
@@ -139,7 +151,8 @@ def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launch
     return "\n".join(lines)
 
 
-def _missing_message(missing: Sequence[MissingData], root: str | None, needed: dict[Path, tuple[str, str]]) -> str:
+def _missing_message(missing: Sequence[MissingData], root: str | None, needed: dict[Path, tuple[str, str]],
+                     data_version: str | None = None) -> str:
     """Every missing or unreadable dataset (and the sizes of those present), and the commands that
     make them all."""
     from corl_bench.collect.cli import dataset_size
@@ -166,12 +179,13 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
         lines.append(f"  present ({len(present)}): " + ", ".join(present))
     n, _t, mb = dataset_size(missing[0].task, missing[0].quality)
     total = sum(dataset_size(m.task, m.quality)[2] for m in missing)
-    cmds = collect_commands(missing, root)
+    cmds = collect_commands(missing, root, data_version)
     lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with (the paper's size: {n:,} episodes per "
                  f"dataset, about {mb:,.0f} MB each, {total:,.0f} MB in all; it prints its time estimate first):")
     lines += [f"    {c}" for c in cmds]
-    lines.append("For a quick try, small datasets: add --episodes 50 to that, or run this corl-run again with "
-                 "--collect 50.")
+    if data_version is None:
+        lines.append("For a quick try, small datasets: add --episodes 50 to that, or run this corl-run again with "
+                     "--collect 50.")
     from corl_bench.collect import default_policy
 
     if any(default_policy(m.task, m.quality) == "sac" for m in missing):
@@ -198,7 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from corl_bench.algorithms import get_algorithm, list_algorithms
     from corl_bench.data.format import DatasetError
+    from corl_bench.harness.checkpoint import CheckpointError
     from corl_bench.harness.launch import RunProcessDied, check_configs, expand, launch, needed_datasets, unique_configs
+    from corl_bench.harness.lock import RunDirectoryBusy
     from corl_bench.harness.runner import RunConfig, TrainingDiverged, algorithm_config, is_finished, resume
     from corl_bench.naming import UnknownNameError
     from corl_bench.streams import NAMED_STREAMS
@@ -239,11 +255,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"{', variant overrides ' + str(spec.overrides) if spec.overrides else ''}")
                 print(describe(cls.Config, resolved))
             return 0
+        if args.previous_checkpoint and not args.resume:
+            raise ValueError("--previous-checkpoint goes with --resume RUN_DIR")
         if args.resume:
-            if is_finished(args.resume):
+            if is_finished(args.resume) and not args.previous_checkpoint:
                 print(f"already finished, nothing to do: {args.resume}")
                 return 0
-            d = resume(args.resume, progress=not args.no_progress)
+            d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
             print(f"run finished: {d}")
             return 0
         algos = list(dict.fromkeys(a.strip() for a in args.algo.split(",") if a.strip()))
@@ -257,6 +275,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--jobs {args.jobs}: give a number of runs at once >= 1")
         if args.collect < 0:
             raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
+        if args.data_version is not None and args.data_root is not None:
+            raise ValueError(f"--data-version {args.data_version} chooses the datasets directory itself; "
+                             "drop --data-root or --data-version")
+        if args.data_version is not None and args.collect:
+            raise ValueError(f"--collect makes small datasets; a --data-version's are made by corl-collect "
+                             f"--data-version {args.data_version} (drop --collect)")
         if args.launcher == "ray":
             try:
                 import ray  # noqa: F401
@@ -267,9 +291,12 @@ def main(argv: list[str] | None = None) -> int:
                          steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
                          evals_per_task=args.evals_per_task,
                          checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
+                         data_version=args.data_version,
                          out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
         seeds = parse_seeds(args.seeds)
-        configs = expand(base, algos, streams, seeds, args.sweep)
+        if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):
+            raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
+        configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
         if args.reference:
             configs += reference_configs(base, algos, streams, seeds)
         configs = unique_configs(configs)
@@ -277,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         print(describe_plan(configs, defaulted, args.launcher), flush=True)
         if missing:
             if not args.collect:
-                print(_missing_message(missing, args.data_root, needed_datasets(configs)), file=sys.stderr)
+                print(_missing_message(missing, base.datasets_root(), needed_datasets(configs), args.data_version),
+                      file=sys.stderr)
                 return 2
             _collect(missing, args.collect, args.data_root, not args.no_progress)
         published: list[Path] = []
@@ -297,6 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except (CheckpointError, RunDirectoryBusy) as exc:
+        print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except TrainingDiverged as exc:
         print(f"corl-run: training diverged: {exc}", file=sys.stderr)
         return 1
@@ -318,8 +349,9 @@ def reference_configs(base: RunConfig, algos: Sequence[str], streams: Sequence[s
         for task, quality in dict.fromkeys(zip(stream.task_names, stream.qualities)):
             for algo in algos:
                 for seed in seeds:
-                    out.append(dataclasses.replace(base, algo=algo, stream=task, seed=seed, quality=quality,
-                                                   name=f"reference/{task}-{quality}/{algo}/{base.preset}-seed{seed}"))
+                    ref = dataclasses.replace(base, algo=algo, stream=task, seed=seed, quality=quality)
+                    folder = ref.stream_dir().replace(task, f"{task}-{quality}", 1)
+                    out.append(dataclasses.replace(ref, name=f"reference/{folder}/{algo}/{base.preset}-seed{seed}"))
     return out
 
 

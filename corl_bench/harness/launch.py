@@ -31,18 +31,18 @@ def parse_sweep(items: Sequence[str]) -> list[dict[str, str]]:
 
 
 def expand(base: RunConfig, algos: Sequence[str], streams: Sequence[str], seeds: Sequence[int],
-           sweep: Sequence[str] = ()) -> list[RunConfig]:
-    """One `RunConfig` per (algo, stream, sweep point, seed); sweep points get their own directory."""
+           sweep: Sequence[str] = (), tag: str | None = None) -> list[RunConfig]:
+    """One `RunConfig` per (algo, stream, sweep point, seed); sweep points (and a `tag`, e.g. for
+    another budget) get their own directory: <stream>/<algo>/<tag>-<sweep point>/<preset>-seed<k>."""
     configs = []
     for algo, stream, point in itertools.product(algos, streams, parse_sweep(sweep)):
-        tag = "-".join(f"{k}{v}" for k, v in point.items())
+        folder = "-".join([*([tag] if tag else []), *(f"{k}{v}" for k, v in point.items())])
         for seed in seeds:
             overrides = tuple(base.overrides) + tuple(f"{k}={v}" for k, v in point.items())
-            name = None
-            if tag:
-                name = f"{stream.replace(',', '+')}/{algo}/{tag}/{base.preset}-seed{seed}"
-            configs.append(dataclasses.replace(base, algo=algo, stream=stream, seed=seed, overrides=overrides,
-                                               name=name))
+            cfg = dataclasses.replace(base, algo=algo, stream=stream, seed=seed, overrides=overrides)
+            if folder:
+                cfg = dataclasses.replace(cfg, name=f"{cfg.stream_dir()}/{algo}/{folder}/{base.preset}-seed{seed}")
+            configs.append(cfg)
     return configs
 
 
@@ -72,7 +72,7 @@ def needed_datasets(configs: Sequence[RunConfig]) -> dict[Path, tuple[str, str]]
     needed: dict[Path, tuple[str, str]] = {}
     for cfg in configs:
         for e in build_stream(cfg):
-            needed.setdefault(dataset_path(e.name, e.quality, cfg.data_root), (e.name, e.quality))
+            needed.setdefault(dataset_path(e.name, e.quality, cfg.datasets_root()), (e.name, e.quality))
     return needed
 
 
@@ -125,7 +125,7 @@ def stored_run_differs(cfg: RunConfig) -> list[str]:
     except (OSError, ValueError, KeyError, TypeError):
         return []  # unreadable: the runner's own checks report it
     diff = [f"{k} {getattr(stored, k)!r}, asked {getattr(cfg, k)!r}"
-            for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0")
+            for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0", "data_version")
             if getattr(stored, k) != getattr(cfg, k)]
     if tuple(stored.overrides) != tuple(cfg.overrides):
         diff.append(f"overrides {list(stored.overrides)}, asked {list(cfg.overrides)}")
@@ -135,13 +135,17 @@ def stored_run_differs(cfg: RunConfig) -> list[str]:
     return diff
 
 
-def collect_commands(missing: Sequence[MissingData], root: str | None = None) -> list[str]:
+def collect_commands(missing: Sequence[MissingData], root: str | None = None,
+                     data_version: str | None = None) -> list[str]:
     """The fewest `corl-collect` commands that make every dataset of `missing`: `--stream NAME` when
-    they are exactly a named stream's datasets, else one `--env a,b,...` per quality."""
+    they are exactly a named stream's datasets, else one `--env a,b,...` per quality; a named data
+    version is named (`--data-version`), not its directory."""
     from corl_bench.streams import NAMED_STREAMS
 
     wanted = {(m.task, m.quality) for m in missing}
-    extra = (f" --out {root}" if root is not None else "") + (" --force" if any(m.problem for m in missing) else "")
+    where = f" --data-version {data_version}" if data_version is not None else \
+        (f" --out {root}" if root is not None else "")
+    extra = where + (" --force" if any(m.problem for m in missing) else "")
     qualities = {m.quality for m in missing}
     for name, (tasks, quality, _setting, _desc) in NAMED_STREAMS.items():
         if len(qualities) == 1 and {t for t, _ in wanted} == set(tasks):
@@ -240,11 +244,13 @@ def _run_in(cfg: RunConfig, skip_done: bool, cwd: str, env: dict[str, str | None
 
 
 def _run_or_resume(cfg: RunConfig, progress: bool, skip_done: bool) -> Path:
+    from corl_bench.harness.checkpoint import CheckpointStore
     from corl_bench.harness.runner import resume
 
     d = cfg.run_dir()
     if skip_done and (d / "summary.json").exists() and (d / "metrics.json").exists():
         return d
-    if (d / "checkpoints" / "latest.pt").exists():
+    if CheckpointStore(d / "checkpoints").exists():
         return resume(d, progress=progress)
     return run(cfg, progress=progress)
+

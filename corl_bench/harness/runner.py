@@ -13,6 +13,7 @@ results. The harness owns the clock; algorithms never evaluate themselves or wri
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -32,9 +33,9 @@ import torch
 from corl_bench import results
 from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
-from corl_bench.fsutil import atomic_write_text
-from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
+from corl_bench.harness.checkpoint import CheckpointStore
 from corl_bench.harness.evaluation import BatchedEvaluator
+from corl_bench.harness.lock import run_lock
 from corl_bench.machine import cpu_model, cpu_vector_isa
 from corl_bench.metrics import FT_P0
 from corl_bench.naming import UnknownNameError
@@ -92,13 +93,27 @@ class RunConfig:
     ft_p0: str = doc_field("measured", "p_0(start) in the paper's FT: measured, or zero (t-DGR's convention)")
     device: str = doc_field("cpu", "torch device: cpu, cuda, cuda:1, ...")
     data_root: str | None = doc_field(None, "dataset directory (default: $CORL_BENCH_HOME/datasets)")
+    data_version: str | None = doc_field(None, "named data version (small, paper; corl_bench.data.versions): "
+                                               "its datasets directory, recorded with the run")
     out: str = doc_field("runs", "directory under which the run directory is created")
     name: str | None = doc_field(None, "run directory name (default: <stream>/<algo>/<preset>-seed<seed>)")
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
     stop_after_steps: int | None = doc_field(None, "testing aid: stop (as if killed) after this many global steps")
 
+    def datasets_root(self) -> str | None:
+        """The datasets directory: the data version's, `data_root`, or None (the default cache)."""
+        from corl_bench.data.versions import version_root
+
+        return version_root(self.data_version, self.data_root)
+
+    def stream_dir(self) -> str:
+        """The stream's folder name: task names joined by '+', and `@<version>` for data other than
+        the default `small` version (so that runs on two data versions never share a directory)."""
+        v = self.data_version
+        return self.stream.replace(",", "+") + (f"@{v}" if v not in (None, "small") else "")
+
     def run_dir(self) -> Path:
-        name = self.name or f"{self.stream.replace(',', '+')}/{self.algo}/{self.preset}-seed{self.seed}"
+        name = self.name or f"{self.stream_dir()}/{self.algo}/{self.preset}-seed{self.seed}"
         return Path(self.out) / name
 
     def protocol(self) -> Protocol:
@@ -113,7 +128,7 @@ class RunConfig:
 
 def build_stream(cfg: RunConfig) -> Stream:
     """The run's stream: a named one, one task, or a comma-separated list of tasks."""
-    return make_stream(cfg.stream, quality=cfg.quality, root=cfg.data_root)
+    return make_stream(cfg.stream, quality=cfg.quality, root=cfg.datasets_root())
 
 
 def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str], steps_per_task: int) -> Any:
@@ -193,8 +208,19 @@ class Run:
                                       "log_bytes": 0}
         self._log_file = None
         self._tb = None
+        self.store = CheckpointStore(self.dir / "checkpoints")
+        self._held = contextlib.ExitStack()
 
     # ----------------------------------------------------------------- setup
+    def numerics(self) -> dict[str, Any]:
+        """The precision each phase actually uses (never just 'auto') and the CPU's vector ISA."""
+        assert self.algo is not None
+        d = self.algo.run_details()
+        ac = d.get("bf16_autocast") or {}
+        return {"requested": d.get("precision", "fp32"), "train": "bf16" if ac.get("train") else "fp32",
+                "sample": "bf16" if ac.get("sample") else "fp32", "cpu_isa": cpu_vector_isa(),
+                "torch_threads": torch.get_num_threads()}
+
     def config_record(self) -> dict[str, Any]:
         assert self.algo is not None
         return {"algo": self.cfg.algo, "stream": self.cfg.stream, "seed": self.cfg.seed, "preset": self.cfg.preset,
@@ -205,6 +231,7 @@ class Run:
                 "run_config": to_dict(self.cfg), "eval_steps_in_task": self.eval_steps,
                 "eval_seeds": {"base": int(self.evaluator.run_seed), "per_position": self.evaluator.seeds},
                 "train_data": [], "device": self.cfg.device, "machine": _machine(self.cfg.device),
+                "numerics": self.numerics(), "data_version": self.cfg.data_version or "small",
                 "python": platform.python_version(),
                 "torch": torch.__version__, "command": " ".join(sys.argv)}
 
@@ -264,6 +291,22 @@ class Run:
         if self._tb is not None:
             self._tb.close()
         self.evaluator.close()
+        self._held.close()
+
+    def lock(self) -> None:
+        """Own the run directory until `close` (RunDirectoryBusy if another process does)."""
+        self._held.enter_context(run_lock(self.dir))
+
+    def _clear_unstarted(self) -> None:
+        """Remove what a start that died before its first checkpoint left (its rows would be
+        appended to, its log doubled): with no checkpoint there is nothing to continue."""
+        import shutil
+
+        for name in (results.CURVES_FILE, results.MATRIX_FILE, results.START_FILE, results.METRICS_FILE,
+                     results.SUMMARY_FILE, LOG_FILE):
+            with contextlib.suppress(FileNotFoundError):
+                (self.dir / name).unlink()
+        shutil.rmtree(self.dir / "tensorboard", ignore_errors=True)
 
     # ------------------------------------------------------------ evaluation
     def _evaluate(self, after_task: int | None, train_task: int) -> np.ndarray:
@@ -310,42 +353,54 @@ class Run:
 
     # ----------------------------------------------------------- checkpoints
     def _checkpoint(self, tag: str) -> Path:
+        """latest.pt (and taskNN.pt at a task's end), verified, with latest.json describing it."""
         assert self.algo is not None
         self.state["log_bytes"] = self.log_path.stat().st_size if self.log_path.exists() else 0
         payload = {"harness": self.state, "algo": self.algo.state_dict(), "run_config": to_dict(self.cfg)}
-        path = save_checkpoint(self.dir / "checkpoints" / "latest.pt", payload)
-        if tag.startswith("task"):
-            save_checkpoint(self.dir / "checkpoints" / f"{tag}.pt", payload)
-        # a reader (or a kill) never sees half of it
-        atomic_write_text(self.dir / "checkpoints" / "latest.json", json.dumps(
-            {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
-             "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n}))
-        return path
+        info = {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
+                "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n}
+        return self.store.save(payload, info, task_file=f"{tag}.pt" if tag.startswith("task") else None)
 
     # ------------------------------------------------------------------ main
-    def start(self) -> None:
-        if (self.dir / "checkpoints" / "latest.pt").exists():
+    def _refuse_existing(self) -> None:
+        if self.store.exists():
             raise FileExistsError(f"{self.dir} already holds a run; continue it with: corl-run --resume {self.dir} "
                                   "(or pick another --out/--name)")
+
+    def start(self) -> None:
+        self._refuse_existing()
+        self._check_tensorboard()
         self.algo = self._build_algo()
         record = self.config_record()
         self._check_seeds_disjoint(record)  # loads every dataset: nothing is written before they are good
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self.lock()  # from here on this process owns the directory
+        self._refuse_existing()  # another run may have checkpointed here while this one loaded its data
+        self._clear_unstarted()
         results.write_config(self.dir, record)
         self._begin_tb()
 
-    def _begin_tb(self) -> None:
+    def _check_tensorboard(self) -> None:
         if self.cfg.tensorboard:
             try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError as exc:
-                raise ImportError('TensorBoard logging needs: pip install "corl-bench[tensorboard]"') from exc
+                import torch.utils.tensorboard  # noqa: F401
+            except ImportError:
+                raise ImportError('--tensorboard needs the tensorboard package: pip install "corl-bench[tensorboard]" '
+                                  "(or drop --tensorboard)") from None
+
+    def _begin_tb(self) -> None:
+        if self.cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
             self._tb = SummaryWriter(str(self.dir / "tensorboard"))
 
-    def load(self) -> None:
-        """Restore from `checkpoints/latest.pt` (the caller then calls `train`); the log is cut
-        back to the checkpoint."""
-        ckpt = load_checkpoint(self.dir / "checkpoints" / "latest.pt")
+    def load(self, previous: bool = False) -> None:
+        """Restore from the latest checkpoint, verified (with `previous`, first make the previous
+        one the latest again); the caller then calls `train`. The log is cut back to the checkpoint."""
+        self._check_tensorboard()
+        self.lock()
+        if previous:
+            self.store.restore_previous()
+        ckpt = self.store.load()
         self.state = ckpt["harness"]
         self.state.setdefault("start", [])
         self._truncate_log()
@@ -477,19 +532,21 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
     return int(latest.get("task", -1)) >= n
 
 
-def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: int | None = None) -> Path:
-    """Continue a killed run from its latest checkpoint; ends with the results of an unbroken run.
-    A finished run is left as it is (nothing is rewritten or logged)."""
+def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: int | None = None,
+           previous_checkpoint: bool = False) -> Path:
+    """Continue a killed run from its latest checkpoint (verified; with `previous_checkpoint`, from
+    the one before it); ends with the results of an unbroken run. A finished run is left as it is
+    (nothing is rewritten or logged)."""
     run_dir = Path(run_dir)
-    if not (run_dir / "checkpoints" / "latest.pt").exists():
+    if not CheckpointStore(run_dir / "checkpoints").exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint to resume from (expected checkpoints/latest.pt)")
-    if is_finished(run_dir):
+    if is_finished(run_dir) and not previous_checkpoint:
         return run_dir
     _set_threads()
     cfg = dataclasses.replace(read_run_config(run_dir), stop_after_steps=stop_after_steps)
     r = Run(cfg)
     try:
-        r.load()
+        r.load(previous=previous_checkpoint)
         return r.train(progress=progress)
     finally:
         r.close()

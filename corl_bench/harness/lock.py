@@ -1,0 +1,62 @@
+"""One run directory, one process: an OS-level lock held for the whole of a run or a resume.
+
+Two `corl-run`s writing into one directory interleave their logs and overwrite each other's
+checkpoints and metrics under one config. The lock (`.corl-run.lock`, released by the OS even when
+the holder is killed) makes the second one stop at once, naming the first; `.corl-run.owner.json`
+beside it says who holds it (the lock file itself is truncated by every process that tries it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from corl_bench.fsutil import atomic_write_text
+
+LOCK_FILE = ".corl-run.lock"
+OWNER_FILE = ".corl-run.owner.json"
+
+
+class RunDirectoryBusy(RuntimeError):
+    """Another process holds the run directory's lock."""
+
+
+def _owner_text(run_dir: Path) -> str:
+    try:
+        o = json.loads((run_dir / OWNER_FILE).read_text())
+        return (f"pid {int(o['pid'])} on {str(o.get('host', '?'))[:64]}, since {str(o.get('since', '?'))[:32]}: "
+                f"{' '.join(str(o.get('command', '')).split())[:200]}")
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return "a process that has not said who it is yet"
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: str | os.PathLike, doing: str = "run") -> Iterator[None]:
+    """Hold `run_dir`'s lock (creating the directory); RunDirectoryBusy at once if another process has it."""
+    from filelock import FileLock, Timeout
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(run_dir / LOCK_FILE), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunDirectoryBusy(
+            f"{run_dir} is in use by another corl-run ({_owner_text(run_dir)}); wait for it to stop, or give this "
+            f"run another --out/--name. Once it has stopped, the same run continues with: corl-run --resume "
+            f"{run_dir}") from None
+    try:
+        atomic_write_text(run_dir / OWNER_FILE, json.dumps(
+            {"pid": os.getpid(), "host": socket.gethostname(), "doing": doing,
+             "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": " ".join(sys.argv)}))
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            (run_dir / OWNER_FILE).unlink()
+        lock.release()
