@@ -244,7 +244,9 @@ class CoD(LearnerCore, Algorithm):
             "cpu": CoDConfig(steps_per_task=3000, batch_size=256, grad_accum=1, lr=2e-3, lr_warmup=100,
                              lr_decay="cosine", lr_final=0.05, horizon=8, dim=64, dim_mults=(1, 2),
                              prediction="x0", state_condition=True, cond_dropout=0.0, guidance=1.0, eta=0.0,
-                             sampling_steps=5, ema_every=1, ema_start=500),
+                             sampling_steps=5, ema_every=1, ema_start=500,
+                             # leaderboard numbers must not depend on which CPU a run (or its resume) lands on
+                             precision="fp32"),
             "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),
