@@ -1,6 +1,6 @@
 """Continual-learning metrics as pure functions of the evaluation matrix and of curves.
 
-Numpy only: no torch, no environments, no pandas. Every function takes arrays and returns
+NumPy (and SciPy's t quantile): no torch, no environments, no pandas. Every function takes arrays and returns
 numbers or arrays; nothing reads or writes files (that is `corl_bench.results`).
 
 The evaluation matrix
@@ -26,7 +26,9 @@ measured value, as the paper's text says.
 
 Two forward-transfer definitions
 --------------------------------
-`forward_transfer` is the paper's (and t-DGR's) FT from the matrix, reported as `ft`;
+`forward_transfer` is the paper's FT formula from the matrix. With p_i(start) measured after
+`begin_task(i)` it is reported as `ft`; with the paper's and t-DGR's own start value, the model
+trained through task i-1 evaluated on task i (R[i-1][i]) and 0 for the first task, as `ft_paper`.
 `cw_forward_transfer` is Continual World's FT from curves and a single-task reference run,
 reported as `cw_ft`. They measure different things and must never share a name. See
 docs/metrics.md.
@@ -147,6 +149,22 @@ def forward_transfer_per_task(R: Any, start: Any = None, ft_p0: str = "measured"
 def forward_transfer(R: Any, start: Any = None, ft_p0: str = "measured") -> float:
     """FT = mean_i FT_i, the paper's forward transfer (reported as `ft`)."""
     return float(forward_transfer_per_task(R, start, ft_p0).mean())
+
+
+def paper_start_values(R: Any) -> np.ndarray:
+    """The paper's and t-DGR's p_i(start): R[i-1][i], the model trained through task i - 1
+    evaluated on task i (the matrix's row i), and 0 for the first task."""
+    return start_values(R, None, "zero")
+
+
+def forward_transfer_paper_per_task(R: Any) -> np.ndarray:
+    """FT_i with the paper's start value (`paper_start_values`): R[i-1][i] + p_i(i) - 1."""
+    return forward_transfer_per_task(R, paper_start_values(R))
+
+
+def forward_transfer_paper(R: Any) -> float:
+    """The paper's and t-DGR's FT, reported as `ft_paper`: mean of `forward_transfer_paper_per_task`."""
+    return float(forward_transfer_paper_per_task(R).mean())
 
 
 def total_score(R: Any, start: Any = None, ft_p0: str = "measured") -> float:
@@ -290,8 +308,12 @@ def cw_forward_transfer(auc_curve_i: Any, auc_ref_i: Any) -> Any:
 
 # ----------------------------------------------------------------------------- seeds
 
+#: How `aggregate` makes its interval over seeds: Student t (the default) or a percentile bootstrap.
+CI_METHODS = ("t", "bootstrap")
+
+
 class Aggregate(NamedTuple):
-    """Mean, sample standard deviation (ddof = 1; 0.0 for a single seed) and bootstrap CI."""
+    """Mean, sample standard deviation (ddof = 1; 0.0 for a single seed) and the CI of the mean."""
 
     mean: float
     std: float
@@ -327,24 +349,48 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
+def t_interval(values: Any, confidence: float = 0.9) -> tuple[float, float]:
+    """Student-t interval of the mean of `values`: mean +- t_{(1+c)/2, n-1} s / sqrt(n), NaNs
+    dropped; NaN bounds for fewer than 2 values. With 3 seeds at 90 % the half-width is 1.69 s
+    (t = 2.92), where a percentile bootstrap can never reach past the three values themselves."""
+    from scipy import stats
+
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1); got {confidence}")
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return (float("nan"), float("nan"))
+    half = float(stats.t.ppf((1 + confidence) / 2, df=v.size - 1)) * float(v.std(ddof=1)) / np.sqrt(v.size)
+    return (float(v.mean() - half), float(v.mean() + half))
+
+
 def aggregate(
     values_per_seed: Any,
     confidence: float = 0.9,
     n_resamples: int = 10_000,
     rng: np.random.Generator | int | None = 0,
+    method: str = "t",
 ) -> Aggregate:
-    """Mean, sample std (ddof = 1) and `bootstrap_ci` of one value per seed; NaNs are dropped.
+    """Mean, sample std (ddof = 1) and the CI of the mean of one value per seed; NaNs are dropped.
 
-    ddof = 1 (the unbiased variance) because runs are a sample of seeds, with few seeds; a single
-    seed has std 0.0 and a degenerate CI. No value at all gives NaNs.
+    `method` "t": `t_interval` (the default: with 3 to 5 seeds a percentile bootstrap is 2.5-3
+    times narrower and overstates certainty); "bootstrap": `bootstrap_ci`. ddof = 1 (the unbiased
+    variance) because runs are a sample of seeds; a single seed has std 0.0 and the degenerate CI
+    (v, v). No value at all gives NaNs.
     """
+    if method not in CI_METHODS:
+        raise ValueError(f"method must be one of {CI_METHODS}; got {method!r}")
     v = np.asarray(values_per_seed, dtype=np.float64).ravel()
     v = v[np.isfinite(v)]
     if v.size == 0:
         nan = float("nan")
         return Aggregate(nan, nan, (nan, nan))
     std = float(v.std(ddof=1)) if v.size > 1 else 0.0
-    return Aggregate(float(v.mean()), std, bootstrap_ci(v, confidence, n_resamples, rng))
+    if v.size == 1:
+        return Aggregate(float(v[0]), 0.0, (float(v[0]), float(v[0])))
+    ci = t_interval(v, confidence) if method == "t" else bootstrap_ci(v, confidence, n_resamples, rng)
+    return Aggregate(float(v.mean()), std, ci)
 
 
 # ----------------------------------------------------------------------------- everything at once
@@ -361,9 +407,11 @@ def compute_all(
 ) -> dict[str, Any]:
     """Every metric of one run, JSON-ready (lists and floats; NaN stays NaN, see `results`).
 
-    Scalars: `performance` (P), `forgetting` (F), `ft` (the paper's FT), `total_score`
-    (P + FT - F), `bwt`, and `ft_p0`, the p_0(start) convention used. Per position in
-    `per_task`: `performance`, `forgetting`, `ft`, `bwt`, `start` (p_i(start)). `matrix`: R as
+    Scalars: `performance` (P), `forgetting` (F), `ft` (the paper's FT formula with p_i(start)
+    measured after `begin_task`), `ft_paper` (the same formula with the paper's and t-DGR's start,
+    R[i-1][i] and 0 for the first task), `total_score` (P + FT - F), `total_score_paper`
+    (P + FT_paper - F), `bwt`, and `ft_p0`, the p_0(start) convention of `ft`. Per position in
+    `per_task`: `performance`, `forgetting`, `ft`, `ft_paper`, `bwt`, `start` (p_i(start)). `matrix`: R as
     nested lists. `start` and `ft_p0` as in `start_values`; where p_i(start) is unknown, `ft`
     and `total_score` are None.
 
@@ -405,11 +453,14 @@ def compute_all(
     out["forgetting"] = forgetting(M)
     out["ft"] = forward_transfer(M, st_used) if has_ft else None
     out["total_score"] = total_score(M, st_used) if has_ft else None
+    out["ft_paper"] = forward_transfer_paper(M) if scores_01 else None
+    out["total_score_paper"] = out["performance"] + out["ft_paper"] - out["forgetting"] if scores_01 else None
     out["bwt"] = backward_transfer(M)
     per: dict[str, Any] = {
         "performance": final_performance_per_task(M).tolist(),
         "forgetting": forgetting_per_task(M).tolist(),
         "ft": forward_transfer_per_task(M, st_used).tolist() if has_ft else None,
+        "ft_paper": forward_transfer_paper_per_task(M).tolist() if scores_01 else None,
         "bwt": backward_transfer_per_task(M).tolist(),
         "start": None if st_used is None else st_used.tolist(),
     }

@@ -30,13 +30,18 @@ class StreamTask:
     quality: str
     root: str | os.PathLike | None = None
     source: str | None = None
+    #: (eta, rho, seed): the training data's observations perturbed as o + clip(eta N(0, I), -rho, rho)
+    noise: tuple[float, float, int] | None = None
     _data: OfflineDataset | None = field(default=None, repr=False)
 
     def dataset(self) -> OfflineDataset:
         if self._data is None:
             from corl_bench.data.loaders import load_dataset
 
-            self._data = load_dataset(self.task.name, self.quality, root=self.root, source=self.source)
+            data = load_dataset(self.task.name, self.quality, root=self.root, source=self.source)
+            if self.noise is not None:
+                data = data.with_observation_noise(*self.noise)
+            self._data = data
         return self._data
 
     @property

@@ -123,16 +123,17 @@ def test_legend_explains_only_the_seed_counts_the_report_has(tmp_path, capsys):
     make_run(tmp_path / "one", "delta", "toy2", 0, TOY, R)
     assert res.main([str(tmp_path / "three"), "--no-plots"]) == 0
     md = capsys.readouterr().out
-    assert "CI of the mean]. episodes:" in md  # three seeds only: neither clause
+    assert "CI of the mean]. At 3 seeds it is the mean ± 1.69 sample standard deviations. episodes:" in md
     assert res.main([str(tmp_path / "three"), str(tmp_path / "one"), "--no-plots"]) == 0
     md = capsys.readouterr().out
-    assert "CI of the mean]; one seed: the mean. episodes:" in md
+    assert "CI of the mean]; one seed: the mean. At 3 seeds" in md
 
 
 def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     root, ref = runs
     out = tmp_path / "report"
-    assert res.main([str(root), "--out", str(out), "--decimals", "3", "--reference", str(ref)]) == 0
+    assert res.main([str(root), "--out", str(out), "--decimals", "3", "--reference", str(ref), "--ci",
+                     "bootstrap"]) == 0
     captured = capsys.readouterr()
     md = captured.out
     assert (out / "leaderboard.md").read_text() == md
@@ -141,8 +142,8 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     assert "reference runs of ['base']" in captured.err  # no reference of alpha's own algorithm
 
     rows, header = _table_rows(md, "toy2")
-    assert header.replace(" ", "") == ("|algorithm|seeds|episodes|steps/task|keptdata|P|FT|F|P+FT-F|CWP|CWF|CWFT"
-                                       "|wall(min)|")
+    assert header.replace(" ", "") == ("|algorithm|seeds|episodes|steps/task|keptdata|P|FT|FTpaper|F|P+FT-F|CWP"
+                                       "|CWF|CWFT|wall(min)|")
     assert "**toy2** (success, 2 tasks). FT with p_0(start) measured." in md
     assert rows[0][-1] == "0.2"  # every toy run's summary says 12.5 s
     # cells: mean [90% bootstrap CI]; with two seeds a and b the resampled means are a, (a + b) / 2
@@ -155,12 +156,14 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     #        CW F: seed 0 own-window means (0.8, 0.7) - (0.9, 0.7) = (-0.1, 0) -> -0.05;
     #              seed 1 (0.7, 0.8) - (0.8, 0.8) = (-0.1, 0) -> -0.05
     # beta:  P mean(0.65, 0.55) = 0.6; FT 0; F 0.15; total mean(0.55, 0.35) = 0.45
+    # FT paper (start R[i-1][i], 0 for the first): these runs have no start_eval.parquet, so FT's
+    # start is R[i, i] too and the two agree: alpha 0.05, beta 0
     # sorted by total score: alpha first
-    assert rows[0][:9] == ["alpha", "2", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
-                           "0.150 [0.100, 0.200]", "0.750 [0.700, 0.800]"]
-    assert rows[0][9:12] == ["0.800 [0.800, 0.800]", "-0.050 [-0.050, -0.050]", "0.125 [0.050, 0.200]"]
-    assert rows[1][:9] == ["beta", "2", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
-                           "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
+    assert rows[0][:10] == ["alpha", "2", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
+                            "0.050 [0.000, 0.100]", "0.150 [0.100, 0.200]", "0.750 [0.700, 0.800]"]
+    assert rows[0][10:13] == ["0.800 [0.800, 0.800]", "-0.050 [-0.050, -0.050]", "0.125 [0.050, 0.200]"]
+    assert rows[1][:10] == ["beta", "2", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
+                            "0.000 [0.000, 0.000]", "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
     assert len(rows) == 2
 
     assert "CW FT averages" not in md  # every reference is below 1.0: no task left out
@@ -221,7 +224,8 @@ def test_report_without_reference_or_out(runs, capsys):
     # one alpha seed: the mean alone (P 0.9, total 0.8); default 2 decimals
     assert rows[0]["algorithm"] == "alpha" and rows[0]["seeds"] == "1" and rows[0]["P"] == "0.90"
     assert rows[0]["P+FT-F"] == "0.80"
-    assert rows[1]["algorithm"] == "beta" and rows[1]["seeds"] == "2" and rows[1]["P"] == "0.60 [0.55, 0.65]"
+    # two beta seeds, P 0.65 and 0.55: 0.6 +- t(0.95, 1) * s / sqrt(2) = 0.6 +- 6.314 * 0.0707 / 1.414
+    assert rows[1]["algorithm"] == "beta" and rows[1]["seeds"] == "2" and rows[1]["P"] == "0.60 [0.28, 0.92]"
 
 
 def test_report_errors(tmp_path, capsys):
@@ -514,7 +518,7 @@ def test_reference_folder_is_found_and_matched_by_steps(runs, tmp_path, capsys):
     assert [r["algorithm"] for r in rows] == ["alpha", "beta"]
     # alpha's AUCs: seed 0 (0.8, 0.7), seed 1 (0.7, 0.8) against (0.4, 0.8):
     # seed 0 ((0.4 / 0.6) + (-0.1 / 0.2)) / 2 = 1/12; seed 1 ((0.3 / 0.6) + 0) / 2 = 0.25 -> mean 1/6
-    assert rows[0]["CW FT"] == "0.17 [0.08, 0.25]"
+    assert rows[0]["CW FT"] == "0.17 [-0.36, 0.69]"
     # alpha's own references, found without --reference; beta has none of its own and says so
     assert "CW FT of alpha" not in out.err and "CW FT of beta on toy2: reference runs of ['alpha']" in out.err
 
@@ -592,9 +596,9 @@ def test_marked_tables_are_regenerated_and_checked(runs, tmp_path, capsys, monke
     assert text.startswith("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n")
     assert text.endswith("<!-- /corl-report -->\n\nMore text.\n" + example) and "old table" not in text
     assert res.marked_args(text) == ["runs/alpha runs/beta --reference ref"]  # fenced examples are skipped
-    assert "| alpha | 2 | 10 | 100 | 10% | 0.85 [0.80, 0.90] |" in text and "CW FT" in text
+    assert "| alpha | 2 | 10 | 100 | 10% | 0.85 [0.53, 1.17] |" in text and "CW FT" in text
     assert res.main(["--check-docs", str(doc)]) == 0
-    doc.write_text(text.replace("0.85 [0.80, 0.90]", "0.86 [0.80, 0.90]"))  # a hand-edited number
+    doc.write_text(text.replace("0.85 [0.53, 1.17]", "0.86 [0.53, 1.17]"))  # a hand-edited number
     assert res.main(["--check-docs", str(doc)]) == 1
 
 
@@ -790,10 +794,13 @@ def test_paired_forgetting_difference_by_seed(tmp_path, capsys):
     assert "| cod-norehearsal | 0.90 | 0.90 | 0.90 |" in out  # right after each task's own training
     assert "| cod-norehearsal | 0.87 | 0.60 | 0.00 |" in out  # F_i per task, mean over seeds
     assert "P: mean final success over all tasks" in out and "*Success right after its own training*" in out
-    _paired_run(tmp_path / "other", "cod", 0, PAIRED_A[0], eval_base=100)
-    _paired_run(tmp_path / "other", "cod-norehearsal", 0, PAIRED_B[0])
+    other = tmp_path.with_name(tmp_path.name + "_other")
+    _paired_run(other, "cod", 0, PAIRED_A[0], eval_base=100)
+    _paired_run(other, "cod-norehearsal", 0, PAIRED_B[0])
     with pytest.raises(res.PairingError, match="different goals"):
-        res.pair_runs([res.read_run(d) for d in res.find_runs([tmp_path / "other"])], "cod", "cod-norehearsal")
+        res.pair_runs([res.read_run(d) for d in res.find_runs([other])], "cod", "cod-norehearsal")
+    with pytest.raises(res.PairingError, match="two runs of cod with its defaults"):  # never one silently dropped
+        res.pair_runs([res.read_run(d) for d in res.find_runs([tmp_path, other])], "cod", "cod-norehearsal")
     assert res.main(["--paired", "cod,finetune", str(tmp_path)]) == 2
     assert "no seed has runs of both cod and finetune" in capsys.readouterr().err
     assert res.main(["--paired", "cod", str(tmp_path)]) == 2

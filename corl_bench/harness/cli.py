@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="a named data version instead of --data-root: small (the default cache: 50-episode cards) "
                         "or paper (the paper's sizes, corrected experts; $CORL_BENCH_HOME/versions/paper/datasets); "
                         "recorded with each run and kept apart by corl-report")
+    p.add_argument("--obs-noise", default=None, metavar="ETA:RHO",
+                   help="train on observations perturbed as o + clip(eta N(0, I), -rho, rho), the paper's noisy-data "
+                        "test (e.g. 0.1:0.5 or 0.5:1.0; evaluation stays clean); give the runs a --tag")
     p.add_argument("--steps-per-task", type=int, default=None,
                    help="gradient steps per task for every algorithm (default: the protocol preset's)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task")
@@ -275,6 +278,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--jobs {args.jobs}: give a number of runs at once >= 1")
         if args.collect < 0:
             raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
+        if args.obs_noise is not None:
+            from corl_bench.harness.runner import parse_obs_noise
+
+            parse_obs_noise(args.obs_noise)
         if args.data_version is not None and args.data_root is not None:
             raise ValueError(f"--data-version {args.data_version} chooses the datasets directory itself; "
                              "drop --data-root or --data-version")
@@ -291,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
                          steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
                          evals_per_task=args.evals_per_task,
                          checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
-                         data_version=args.data_version,
+                         data_version=args.data_version, obs_noise=args.obs_noise,
                          out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
         seeds = parse_seeds(args.seeds)
         if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):

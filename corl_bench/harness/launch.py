@@ -125,7 +125,7 @@ def stored_run_differs(cfg: RunConfig) -> list[str]:
     except (OSError, ValueError, KeyError, TypeError):
         return []  # unreadable: the runner's own checks report it
     diff = [f"{k} {getattr(stored, k)!r}, asked {getattr(cfg, k)!r}"
-            for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0", "data_version")
+            for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0", "data_version", "obs_noise")
             if getattr(stored, k) != getattr(cfg, k)]
     if tuple(stored.overrides) != tuple(cfg.overrides):
         diff.append(f"overrides {list(stored.overrides)}, asked {list(cfg.overrides)}")

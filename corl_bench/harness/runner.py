@@ -95,6 +95,8 @@ class RunConfig:
     data_root: str | None = doc_field(None, "dataset directory (default: $CORL_BENCH_HOME/datasets)")
     data_version: str | None = doc_field(None, "named data version (small, paper; corl_bench.data.versions): "
                                                "its datasets directory, recorded with the run")
+    obs_noise: str | None = doc_field(None, "ETA:RHO: train on observations perturbed as o + clip(eta N(0, I), "
+                                            "-rho, rho) (the paper's noisy-data test; evaluation stays clean)")
     out: str = doc_field("runs", "directory under which the run directory is created")
     name: str | None = doc_field(None, "run directory name (default: <stream>/<algo>/<preset>-seed<seed>)")
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
@@ -126,9 +128,26 @@ class RunConfig:
         return dataclasses.replace(p, **changes)
 
 
+def parse_obs_noise(text: str) -> tuple[float, float]:
+    """'ETA:RHO' as (eta, rho), both finite and > 0; ValueError naming --obs-noise otherwise."""
+    try:
+        eta, rho = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--obs-noise {text!r}: give ETA:RHO, e.g. 0.1:0.5") from None
+    if not (0 < eta < 1e3 and 0 < rho < 1e3):
+        raise ValueError(f"--obs-noise {text!r}: ETA and RHO must be positive (and below 1000)")
+    return eta, rho
+
+
 def build_stream(cfg: RunConfig) -> Stream:
-    """The run's stream: a named one, one task, or a comma-separated list of tasks."""
-    return make_stream(cfg.stream, quality=cfg.quality, root=cfg.datasets_root())
+    """The run's stream: a named one, one task, or a comma-separated list of tasks; with `obs_noise`
+    each position's data is perturbed by a generator seeded from (run seed, position)."""
+    stream = make_stream(cfg.stream, quality=cfg.quality, root=cfg.datasets_root())
+    if cfg.obs_noise is not None:
+        eta, rho = parse_obs_noise(cfg.obs_noise)
+        for e in stream:
+            e.noise = (eta, rho, int(np.random.SeedSequence([cfg.seed, e.index]).generate_state(1)[0]))
+    return stream
 
 
 def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str], steps_per_task: int) -> Any:
@@ -232,6 +251,7 @@ class Run:
                 "eval_seeds": {"base": int(self.evaluator.run_seed), "per_position": self.evaluator.seeds},
                 "train_data": [], "device": self.cfg.device, "machine": _machine(self.cfg.device),
                 "numerics": self.numerics(), "data_version": self.cfg.data_version or "small",
+                "obs_noise": self.cfg.obs_noise,
                 "python": platform.python_version(),
                 "torch": torch.__version__, "command": " ".join(sys.argv)}
 

@@ -73,7 +73,6 @@ from corl_bench.results.paired import (
     pair_runs,
     paired_markdown,
     summarize,
-    t_interval,
 )
 from corl_bench.results.plots import MARKERS, curves_figure, plot_curves, plot_matrix
 from corl_bench.results.publish import public_config, publish_run
@@ -145,5 +144,5 @@ __all__ = [
     'leaderboard_csv', 'leaderboard_latex', 'leaderboard_markdown', 'per_task_csv', 'slug', 'stream_tables',
     'MARKERS', 'curves_figure', 'plot_curves', 'plot_matrix', 'MARKER', 'Report', 'build_parser',
     'build_report', 'main', 'marked_args', 'marked_table', 'update_marked_tables', 'QUANTITIES', 'Pair',
-    'PairedSummary', 'PairingError', 'pair_runs', 'paired_markdown', 'summarize', 't_interval',
+    'PairedSummary', 'PairingError', 'pair_runs', 'paired_markdown', 'summarize',
 ]

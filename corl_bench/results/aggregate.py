@@ -75,7 +75,7 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
         key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), r.overrides,
-               _data_episodes_of(r))
+               _data_episodes_of(r), r.obs_noise or "")
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
@@ -105,11 +105,13 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
         if len({o[6] for o in others}) > 1:
             eps = sorted(set(g.data_episodes))
             parts.append(f"data {'/'.join(map(str, eps))} ep/task" if eps else "data not recorded")
+        if len({o[7] for o in others}) > 1:
+            parts.append(f"obs noise {k[7]}" if k[7] else "clean data")
         g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
         seeds = g.seeds
         if len(set(seeds)) != len(seeds):
             warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
-    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6]))]
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]))]
 
 
 RefKey = tuple[str, str | None, int, str]
@@ -158,19 +160,22 @@ def group_reference(g: Group, refs: Mapping[RefKey, float]) -> tuple[list[float]
 
 
 #: (key in the metrics dict, column title) of the leaderboard, success streams and return streams.
-SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("forgetting", "F"), ("total_score", "P+FT-F")]
+SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("ft_paper", "FT paper"), ("forgetting", "F"),
+                   ("total_score", "P+FT-F")]
 CW_COLUMNS = [("cw_performance", "CW P"), ("cw_forgetting", "CW F")]
 RETURN_COLUMNS = [("mean_return", "mean return")]
 NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
-CSV_METRICS = ["performance", "ft", "forgetting", "total_score", "bwt", "mean_return",
+CSV_METRICS = ["performance", "ft", "ft_paper", "forgetting", "total_score", "total_score_paper", "bwt", "mean_return",
                "cw_performance", "cw_forgetting", "cw_ft", "cw_ft_tasks", "wall_time_s"]
 
 
-def aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int) -> dict[str, M.Aggregate]:
+def aggregate_group(g: Group, confidence: float, n_resamples: int, seed: int,
+                    method: str = "t") -> dict[str, M.Aggregate]:
+    """Every metric of `g` over its seeds (`metrics.aggregate`: mean, std, CI by `method`)."""
     out = {}
     for key in CSV_METRICS:
         vals = [d.get(key) for d in g.per_run]
         vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
         if vals:
-            out[key] = M.aggregate(vals, confidence, n_resamples, np.random.default_rng(seed))
+            out[key] = M.aggregate(vals, confidence, n_resamples, np.random.default_rng(seed), method=method)
     return out

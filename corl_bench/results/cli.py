@@ -56,9 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Leaderboard and plots from corl-bench run directories. Runs are grouped by "
             "(algorithm, stream, preset, steps per task, evaluation episodes, overrides, training episodes per "
-            "task): runs of different presets or budgets are never averaged together; each group's "
-            "seeds are aggregated as the mean with a percentile-bootstrap confidence interval (std and CI "
-            "in the CSV). Success streams report P, FT (paper), F and P+FT-F, and Continual World's "
+            "task; a data version other than small is part of the stream's name, e.g. cw10@paper): runs of different "
+            "presets or budgets are never averaged together; each group's seeds are aggregated as the mean with a "
+            "Student-t confidence interval (--ci bootstrap: percentile bootstrap; std and CI in the CSV). Success "
+            "streams report P, FT (p_i(start) measured), FT paper (R[i-1][i] as the start), F and P+FT-F, and "
+            "Continual World's "
             "performance, forgetting and (with reference runs) forward transfer; return streams report the "
             "final mean return."
         ),
@@ -87,8 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="p_0(start) in the paper's FT: measured, or zero (t-DGR's convention); default: each "
                         "run's recorded choice (measured when none)")
     p.add_argument("--decimals", type=int, default=2, help="decimals in the markdown table")
-    p.add_argument("--confidence", type=float, default=0.9, help="bootstrap confidence level")
-    p.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
+    p.add_argument("--confidence", type=float, default=0.9, help="confidence level of the intervals")
+    p.add_argument("--ci", choices=M.CI_METHODS, default="t",
+                   help="interval over seeds: t (Student t of the mean) or bootstrap (percentile bootstrap)")
+    p.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples (--ci bootstrap)")
     p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap generator")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--normalize-returns", action="store_true",
@@ -176,6 +180,7 @@ class Report:
     groups: list[Group]
     aggs: dict[int, dict[str, M.Aggregate]]
     show_cw: bool
+    ci_method: str = "t"
 
 
 def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
@@ -214,9 +219,9 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
                      for r in g.runs]
         for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
             d["wall_time_s"] = _wall_time(r)
-    aggs = {i: aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed)
+    aggs = {i: aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed, args.ci)
             for i, g in enumerate(groups)}
-    return Report(groups, aggs, bool(refs))
+    return Report(groups, aggs, bool(refs), args.ci)
 
 
 MARKER = re.compile(r"^(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S | re.M)
@@ -296,8 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
     groups, aggs = rep.groups, rep.aggs
-    md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
-    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence)
+    md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
+                              method=rep.ci_method)
+    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
+                            method=rep.ci_method)
     table = leaderboard_csv(groups, aggs)
     sys.stdout.write({"markdown": md, "csv": table, "latex": tex}[args.format])
     if args.out is not None:

@@ -72,13 +72,25 @@ def _check_pair(a: RunResult, b: RunResult) -> None:
                            "differ); rerun one of them on the other's data")
 
 
+def is_default_arm(r: RunResult) -> bool:
+    """A run of its algorithm's defaults: no overrides, the protocol preset's own budget, clean data
+    (the cells of a grid or a factor table are compared by `corl-report --grid` / `--factors`)."""
+    rc = r.config.get("run_config")
+    steps = rc.get("steps_per_task") if isinstance(rc, dict) else None
+    return not r.overrides and steps is None and r.obs_noise is None
+
+
 def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]:
-    """Every (stream, preset, seed) where both algorithms have a run without overrides, in order;
+    """Every (stream, preset, seed) where both algorithms have a default-arm run (`is_default_arm`), in order;
     PairingError when a pair's goals or data differ, ValueError when no pair exists."""
     by_key: dict[tuple[str, str, int, str], RunResult] = {}
     for r in runs:
-        if r.algo in (algo_a, algo_b) and not r.overrides:
-            by_key[(r.stream, r.preset, r.seed, r.algo)] = r
+        if r.algo in (algo_a, algo_b) and is_default_arm(r):
+            key = (r.stream, r.preset, r.seed, r.algo)
+            if key in by_key:
+                raise PairingError(f"{r.stream} seed {r.seed}: two runs of {r.algo} with its defaults "
+                                   f"({by_key[key].path}, {r.path}); give corl-report one of them")
+            by_key[key] = r
     pairs = []
     for (stream, preset, seed, algo), ra in sorted(by_key.items()):
         if algo != algo_a or (stream, preset, seed, algo_b) not in by_key:
@@ -92,16 +104,18 @@ def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]
     return pairs
 
 
-def t_interval(values: Sequence[float], confidence: float = 0.9) -> tuple[float, float]:
-    """Student-t interval of the mean of `values` (NaN bounds for fewer than 2 values)."""
-    from scipy import stats
-
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size < 2:
-        return (float("nan"), float("nan"))
-    half = stats.t.ppf((1 + confidence) / 2, df=v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
-    return (float(v.mean() - half), float(v.mean() + half))
+def precision_mismatches(pairs: Sequence[Pair]) -> list[str]:
+    """One line per seed whose two runs trained or sampled at different precisions (or where either
+    run's precision is unknown): a paired difference then mixes numerics with the method."""
+    out = []
+    for p in pairs:
+        na, nb = p.a.numerics, p.b.numerics
+        if na != nb or "unknown" in (*na.values(), *nb.values()):
+            def desc(n: dict[str, str]) -> str:
+                return f"train {n['train']}, sample {n['sample']}"
+            verb = "pairs different precisions" if na != nb else "pairs runs of unrecorded precision"
+            out.append(f"{p.stream} seed {p.seed} {verb}: {p.a.algo} ({desc(na)}) against {p.b.algo} ({desc(nb)})")
+    return out
 
 
 def summarize(pairs: Sequence[Pair], quantity: str, confidence: float = 0.9) -> PairedSummary:
@@ -111,7 +125,7 @@ def summarize(pairs: Sequence[Pair], quantity: str, confidence: float = 0.9) -> 
     b = tuple(fn(p.b.matrix) for p in pairs)
     diff = tuple(x - y for x, y in zip(a, b))
     return PairedSummary(quantity, tuple(p.seed for p in pairs), a, b, diff, float(np.mean(diff)),
-                         t_interval(diff, confidence), confidence)
+                         M.t_interval(diff, confidence), confidence)
 
 
 def _f(x: float) -> str:
@@ -133,6 +147,13 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
+    mixed = precision_mismatches(pairs)
+    if mixed:
+        from corl_bench.results.aggregate import warn
+
+        for line in mixed:
+            warn(line)
+        out += ["*Precision*: " + "; ".join(mixed) + ".", ""]
     tasks = pairs[0].a.tasks
     per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
                 ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",

@@ -87,8 +87,51 @@ class RunResult:
         return str(self.config["algo"])
 
     @property
+    def data_version(self) -> str:
+        """The run's data version (`corl_bench.data.versions`; "small" for runs recorded before versions)."""
+        v = self.config.get("data_version")
+        if not isinstance(v, str):
+            rc = self.config.get("run_config")
+            v = rc.get("data_version") if isinstance(rc, Mapping) else None
+        return v if isinstance(v, str) and v else "small"
+
+    @property
     def stream(self) -> str:
-        return str(self.config["stream"])
+        """The stream's name, with `@<version>` for data other than the default version (cw10@paper):
+        runs on two data versions are two streams in every table."""
+        s, v = str(self.config["stream"]), self.data_version
+        return s if v == "small" else f"{s}@{v}"
+
+    @property
+    def obs_noise(self) -> str | None:
+        """The run's training-data observation noise 'ETA:RHO' (None: clean data)."""
+        rc = self.config.get("run_config")
+        v = rc.get("obs_noise") if isinstance(rc, Mapping) else None
+        return v if isinstance(v, str) else None
+
+    @property
+    def numerics(self) -> dict[str, str]:
+        """{'train': 'fp32' | 'bf16' | 'unknown', 'sample': ...}: the precision each phase used, from
+        config.json's `numerics`, else summary.json's record of the bf16 autocast, else the config's
+        explicit `precision`; a run that had no precision field trained in fp32. 'auto' with no record
+        is 'unknown', except on a CPU without bf16 instructions, where 'auto' is always fp32."""
+        n = self.config.get("numerics")
+        if isinstance(n, Mapping) and n.get("train") in ("fp32", "bf16"):
+            return {"train": str(n["train"]), "sample": str(n.get("sample", "unknown"))}
+        algo = self.summary.get("algorithm") if isinstance(self.summary, Mapping) else None
+        ac = algo.get("bf16_autocast") if isinstance(algo, Mapping) else None
+        if isinstance(ac, Mapping):
+            return {k: "bf16" if ac.get(k) else "fp32" for k in ("train", "sample")}
+        ac_cfg = self.config.get("algo_config")
+        p = ac_cfg.get("precision") if isinstance(ac_cfg, Mapping) else None
+        if p is None or p in ("fp32", "bf16"):
+            return {"train": p or "fp32", "sample": p or "fp32"}
+        m = self.config.get("machine")
+        isa = m.get("cpu_isa") if isinstance(m, Mapping) else None
+        if self.config.get("device", "cpu") == "cpu" and isinstance(isa, str) and not \
+                {"avx512_bf16", "amx_bf16"} & set(isa.split("+")):
+            return {"train": "fp32", "sample": "fp32"}
+        return {"train": "unknown", "sample": "unknown"}
 
     @property
     def seed(self) -> int:

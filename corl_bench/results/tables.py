@@ -22,15 +22,38 @@ from corl_bench.results.aggregate import (
     Group,
 )
 
+#: Beyond this magnitude a cell switches to 3 significant digits in scientific notation.
+_BIG = 1e6
+
 
 def _fmt(x: float, decimals: int) -> str:
+    """`x` at `decimals` decimals (no '-0.00'); huge values in scientific notation, never 300 digits."""
+    if not math.isfinite(x):
+        return "—"
+    if abs(x) >= _BIG:
+        return f"{x:.3g}"
     s = f"{x:.{decimals}f}"
     return s[1:] if re.fullmatch(r"-0\.?0*", s) else s
 
 
+def md_text(text: str, limit: int = 120) -> str:
+    """`text` safe inside a markdown table cell or caption: one line, `|`, backticks and angle
+    brackets escaped, at most `limit` characters (a name cannot break the table, add a heading or
+    run on for a megabyte)."""
+    one = " ".join(str(text).split())
+    if len(one) > limit:
+        one = one[:limit - 1] + "…"
+    return re.sub(r"([\\|`<>])", r"\\\1", one)
+
+
+def csv_number(x: float) -> str:
+    """A float for the CSV files: 12 significant digits (no binary noise such as -0.30000000000000004)."""
+    return f"{x:.12g}"
+
+
 def format_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
-    """'mean [CI low, CI high]' (the bootstrap CI of the mean over seeds; the mean alone for one
-    seed; an em dash when undefined)."""
+    """'mean [CI low, CI high]' (the CI of the mean over seeds; the mean alone for one seed; an em
+    dash when undefined)."""
     if agg is None:
         return "—"
     if n_seeds < 2:
@@ -52,21 +75,40 @@ def _primary(g: Group) -> str:
     return "mean_return" if g.metric_kind == "return" and not _normalized(g) else "total_score"
 
 
-def _legend(groups: Sequence[Group], confidence: float, show_cw: bool) -> str:
+def ci_phrase(confidence: float, method: str = "t") -> str:
+    """What a bracket is: '90% Student-t CI of the mean' or '90% percentile-bootstrap CI of the mean'."""
+    pct = round(100 * confidence)
+    return f"{pct}% {'percentile-bootstrap' if method == 'bootstrap' else 'Student-t'} CI of the mean"
+
+
+def ci_width_note(confidence: float, method: str = "t") -> str:
+    """How wide a Student-t bracket is at 3 seeds (a sentence; empty for the bootstrap)."""
+    if method == "bootstrap":
+        return ""
+    from scipy import stats
+
+    k3 = float(stats.t.ppf((1 + confidence) / 2, df=2)) / math.sqrt(3)
+    return f" At 3 seeds it is the mean ± {k3:.2f} sample standard deviations."
+
+
+def _legend(groups: Sequence[Group], confidence: float, show_cw: bool, method: str = "t") -> str:
     """What the cells are; the one- and two-seed clauses only where `groups` has such rows."""
     seed_counts = {len(g.runs) for g in groups}
     one_seed = "; one seed: the mean" if 1 in seed_counts else ""
     # two seeds a, b resample to the means a, (a + b) / 2, b with probabilities 1/4, 1/2, 1/4: above
     # 50% confidence the percentile interval is exactly [min, max]
     two_seeds = ("; two seeds: the bracket is the two seeds' range (all a bootstrap of two values can give)"
-                 if confidence > 0.5 and 2 in seed_counts else "")
+                 if method == "bootstrap" and confidence > 0.5 and 2 in seed_counts else "")
     return (
-        f"Cells: mean over seeds [{round(100 * confidence)}% percentile-bootstrap CI of the mean]"
-        f"{one_seed}{two_seeds}. episodes: evaluation episodes per task per evaluation; steps/task: gradient steps per "
+        f"Cells: mean over seeds [{ci_phrase(confidence, method)}]"
+        f"{one_seed}{two_seeds}.{ci_width_note(confidence, method)} episodes: evaluation episodes per task per "
+        "evaluation; steps/task: gradient steps per "
         "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
-        "joint learners). P: final average performance; FT: forward transfer (paper definition, "
+        "joint learners). P: final average performance; FT: forward transfer (paper formula, "
         "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
-        "update); F: forgetting; P+FT-F: total score. CW P / CW F: Continual World's performance and "
+        "update); FT paper: the same formula with the paper's and t-DGR's start, the model trained through "
+        "task i-1 evaluated on task i (0 for the first task); F: forgetting; P+FT-F: total score (with FT). "
+        "CW P / CW F: Continual World's performance and "
         "forgetting (means of the last 5 evaluations logged in a window; with one evaluation per "
         "task they equal P and F)."
         + (" CW FT: Continual World's forward transfer against single-task reference runs." if show_cw else "")
@@ -186,7 +228,7 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
     """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
     out: dict[str, str] = {}
     for t in _stream_table_data(groups, aggs, show_cw):
-        lines = [f"**{t.stream}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
+        lines = [f"**{md_text(t.stream)}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
         lines.append("| " + " | ".join(TABLE_HEAD) + " | " + " | ".join(title for _, title in t.columns)
                      + " | wall (min) |")
         lines.append("|---|---|---|---|---|" + "---|" * (len(t.columns) + 1))
@@ -194,7 +236,7 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
             g = groups[i]
             cells = _protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
             cells.append(_wall_cell(aggs[i]))
-            lines.append(f"| {g.label} | " + " | ".join(cells) + " |")
+            lines.append(f"| {md_text(g.label)} | " + " | ".join(cells) + " |")
         out[t.stream] = "\n".join(lines) + "\n"
     return out
 
@@ -219,16 +261,16 @@ def _latex_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
 
 
 def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
-                      show_cw: bool = False, confidence: float = 0.9) -> str:
+                      show_cw: bool = False, confidence: float = 0.9, method: str = "t") -> str:
     """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
     markdown: mean [CI] over seeds; the caption says what the cells are."""
     parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). "
-             f"{latex_escape(_legend(groups, confidence, show_cw))}"]
+             f"{latex_escape(_legend(groups, confidence, show_cw, method))}"]
     for t in _stream_table_data(groups, aggs, show_cw):
         head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
         lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
                  rf"\caption{{{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks): mean over seeds "
-                 rf"[{round(100 * confidence)}\% bootstrap CI]. {latex_escape(t.notes.strip())}}}",
+                 rf"[{latex_escape(ci_phrase(confidence, method))}]. {latex_escape(t.notes.strip())}}}",
                  rf"\label{{tab:corl-bench-{slug(t.stream)}}}",
                  r"\begin{tabular}{l" + "r" * (len(head) - 1) + "}", r"\toprule",
                  " & ".join(latex_escape(h) for h in head) + r" \\", r"\midrule"]
@@ -244,14 +286,14 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
 
 
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
-                         decimals: int = 2, show_cw: bool = False, confidence: float = 0.9) -> str:
+                         decimals: int = 2, show_cw: bool = False, confidence: float = 0.9, method: str = "t") -> str:
     """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
-    lines = ["# corl-bench leaderboard", "", _legend(groups, confidence, show_cw), ""]
+    lines = ["# corl-bench leaderboard", "", _legend(groups, confidence, show_cw, method), ""]
     streams = sorted({g.stream for g in groups})
     labels = sorted({g.label for g in groups})
     by = {(g.label, g.stream): i for i, g in enumerate(groups)}
     lines += ["## Overview (P+FT-F; mean return for return-metric streams)", ""]
-    lines.append("| algorithm | " + " | ".join(streams) + " |")
+    lines.append("| algorithm | " + " | ".join(md_text(s) for s in streams) + " |")
     lines.append("|---|" + "---|" * len(streams))
     for lab in labels:
         cells = []
@@ -259,9 +301,9 @@ def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M
             i = by.get((lab, s))
             cells.append("" if i is None else format_cell(aggs[i].get(_primary(groups[i])),
                                                           len(groups[i].runs), decimals))
-        lines.append(f"| {lab} | " + " | ".join(cells) + " |")
+        lines.append(f"| {md_text(lab)} | " + " | ".join(cells) + " |")
     for s, table in stream_tables(groups, aggs, decimals, show_cw).items():
-        lines += ["", f"## {s}", "", table.rstrip("\n")]
+        lines += ["", f"## {md_text(s)}", "", table.rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -282,14 +324,15 @@ def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggr
                           kept, conv, " ".join(g.overrides), ";".join(map(str, g.data_episodes))]
         for k in CSV_METRICS:
             a = aggs[i].get(k)
-            row += ["", "", "", ""] if a is None else [repr(a.mean), repr(a.std), repr(a.ci[0]), repr(a.ci[1])]
+            row += ["", "", "", ""] if a is None else [csv_number(a.mean), csv_number(a.std), csv_number(a.ci[0]),
+                                                       csv_number(a.ci[1])]
         w.writerow(row)
     return buf.getvalue()
 
 
 def per_task_csv(groups: Sequence[Group]) -> str:
     """One row per (group, stream position): mean and std over seeds of each per-task metric."""
-    keys = ["performance", "forgetting", "ft", "start", "cw_auc", "cw_forgetting", "cw_ft"]
+    keys = ["performance", "forgetting", "ft", "ft_paper", "start", "cw_auc", "cw_forgetting", "cw_ft"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["algo", "label", "stream", "preset", "position", "task_name", "n_seeds"]
@@ -302,7 +345,7 @@ def per_task_csv(groups: Sequence[Group]) -> str:
                 vals = [v[j] for v in vals if v is not None and v[j] is not None and math.isfinite(v[j])]
                 if vals:
                     std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
-                    row += [repr(float(np.mean(vals))), repr(std)]
+                    row += [csv_number(float(np.mean(vals))), csv_number(std)]
                 else:
                     row += ["", ""]
             w.writerow(row)
