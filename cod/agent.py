@@ -128,6 +128,8 @@ class CoDConfig:
     return_target: float = doc_field(1.0, "CoD-RCR: evaluation target as a fraction of the best return")
     precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
                                "it faster, per phase; cached), 'fp32' or 'bf16' (training and sampling)")
+    narrow_ok: bool = doc_field(False, "allow a U-Net narrower than the window's channels without a "
+                                       "NarrowNetworkWarning (the smoke preset: seconds-long runs not meant to fit)")
 
     def __post_init__(self) -> None:
         """Refuse an inconsistent config when it is made (every config of the project checks here)."""
@@ -248,6 +250,7 @@ class CoD(LearnerCore, Algorithm):
                              # leaderboard numbers must not depend on which CPU a run (or its resume) lands on
                              precision="fp32"),
             "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
+                               narrow_ok=True,
                                dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
                                ema_start=0, lora_rank=4),
         }
@@ -261,7 +264,8 @@ class CoD(LearnerCore, Algorithm):
         transition_dim, diffusion_obs, diffusion_act, self.cond_in = self.network_widths()
         if config.state_condition:
             self.cond_in += self.obs_dim
-        check_width(config.dim, transition_dim)
+        if not config.narrow_ok:
+            check_width(config.dim, transition_dim)
         s_np, s_train, s_sample, s_init = derive_seeds(seed, 4)
         self.np_rng = np.random.default_rng(int(s_np))
         self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))

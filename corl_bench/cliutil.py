@@ -4,7 +4,8 @@ that also read well in a log file.
 `corl-run --list | head` closes stdout before the listing ends; Python would then print a
 `BrokenPipeError` traceback (or "Exception ignored" at exit). `pipe_safe` wraps a `main(argv)`
 so that the command stops with exit status 141 (128 + SIGPIPE, what a shell reports for a
-program killed by SIGPIPE) and prints nothing more, as the Python documentation recommends.
+program killed by SIGPIPE) and prints nothing more, as the Python documentation recommends; it
+also prints the command's warnings as one line each, without the source line Python adds.
 
 `progress_bar` is tqdm's bar on a terminal; written to a file or a pipe (a background run's
 log), tqdm's carriage returns would make one ever longer line, so there it prints one plain line
@@ -12,7 +13,8 @@ at most every `LOG_INTERVAL_S` seconds instead.
 
 `ArgumentParser` is argparse's with close-match suggestions (`difflib`) for a mistyped option
 (`--qualty` -> `--quality`) or choice (`corl-data cards` -> `card`): argparse before Python 3.14
-names neither.
+names neither. Its usage errors are one line (no usage block before them), ending with where the
+help is.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import functools
 import os
 import re
 import sys
+import warnings
 from collections.abc import Callable
 from typing import IO, Any
 
@@ -62,7 +65,14 @@ class ArgumentParser(argparse.ArgumentParser):
                 near = difflib.get_close_matches(m.group(1), choices, n=3, cutoff=0.6)
                 if near:
                     hint = f". Did you mean: {', '.join(near)}?"
-        super().error(message + hint)
+        # one line, not argparse's usage block first: the mistake and its fix are what a reader needs
+        self.exit(2, f"{self.prog}: error: {message}{hint or f' (see {self.prog} --help)'}\n")
+
+
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      line: str | None = None) -> str:
+    """A warning as the commands print it: one line, without the source line Python shows."""
+    return f"warning: {' '.join(str(message).split())}\n"
 
 
 def pipe_safe(main: Callable[..., int]) -> Callable[..., int]:
@@ -70,6 +80,7 @@ def pipe_safe(main: Callable[..., int]) -> Callable[..., int]:
 
     @functools.wraps(main)
     def wrapper(*args: Any, **kwargs: Any) -> int:
+        warnings.formatwarning = _one_line_warning
         try:
             code = main(*args, **kwargs)
             sys.stdout.flush()   # a pipe closed after the last write fails here, not at exit

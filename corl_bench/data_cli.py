@@ -218,6 +218,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.dataset_id and len(paths) > 1:
         print("corl-data export: --dataset-id names one dataset; export several without it", file=sys.stderr)
         return 2
+    if args.dataset_id:
+        from corl_bench.data.minari_io import check_dataset_id
+
+        check_dataset_id(args.dataset_id)
     for p in paths:
         d = export_minari(p, args.dataset_id, root=args.minari_root, author=args.author)
         print(f"exported {p} -> Minari dataset {d.relative_to(d.parents[2]) if len(d.parents) > 2 else d} at {d}")
@@ -233,7 +237,8 @@ def cmd_import(args: argparse.Namespace) -> int:
     if args.format == "minari":
         from corl_bench.data.minari_io import import_minari
 
-        ds = import_minari(args.source, task=args.task, quality=args.quality, root=args.minari_root)
+        ds = import_minari(args.source, task=args.task, quality=args.quality, root=args.minari_root,
+                           allow_nonfinite=args.allow_nonfinite)
     else:
         from corl_bench.data.importers import import_d4rl_hdf5
 
@@ -363,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--minari-root", help="Minari datasets directory (default: $MINARI_DATASETS_PATH, else "
                                           "~/.minari/datasets)")
     sp.add_argument("--force", action="store_true", help="replace an existing file")
+    sp.add_argument("--allow-nonfinite", action="store_true",
+                    help="import data with NaN or infinite values (refused by default); their counts are recorded in "
+                         "the dataset's metadata and card")
     sp.set_defaults(fn=cmd_import)
     return p
 

@@ -16,7 +16,9 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "describe_os_error", "install_file",
+__all__ = ["atomic_copy", "atomic_path", "atomic_write_bytes", "atomic_write_text", "check_writable_dir",
+           "describe_os_error",
+           "install_file",
            "pid_alive",
            "remove_stale_temporaries", "temp_path"]
 
@@ -86,6 +88,14 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write `text` (UTF-8) to `path` atomically (temporary file, fsync, rename)."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Copy `src` onto `dst` atomically (a temporary beside `dst`, fsync, rename)."""
+    import shutil
+
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 def install_file(src: str | os.PathLike, dst: str | os.PathLike) -> None:
@@ -160,3 +170,26 @@ def describe_os_error(exc: OSError) -> str:
     if not cause:
         cause = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
     return f"{exc.filename}: {cause}" if exc.filename is not None else str(cause)
+
+
+def check_writable_dir(path: str | os.PathLike, option: str) -> None:
+    """ValueError (one line naming `option`) unless `path` is, or can be made as, a directory this
+    process may write: checked on the nearest existing ancestor, nothing is created."""
+    p = Path(path).expanduser().absolute()
+    probe = p
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"{option} {path}: {probe} is a file, not a directory; choose another {option}")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        why = "is on a read-only filesystem" if _read_only_fs(probe) else "is not writable by this user"
+        raise ValueError(f"{option} {path}: {probe} {why}; choose another {option}")
+
+
+def _read_only_fs(path: Path) -> bool:
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):
+        return False

@@ -6,6 +6,7 @@ dataset metadata (`json.dumps(..., default=json_default)`) need.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -43,3 +44,12 @@ def json_ready(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+def loads(text: str | bytes, what: str = "the JSON") -> Any:
+    """`json.loads`, with JSON nested too deeply for the parser (a hostile file, 100,000 brackets
+    deep) as the ValueError every caller already handles instead of a RecursionError."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError(f"{what} is nested too deeply to be a corl-bench file") from None

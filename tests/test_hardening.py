@@ -617,3 +617,4 @@ def test_a_mistyped_option_or_choice_is_one_line_with_the_closest_match(argv, hi
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"{argv[0]}") and err.endswith(hint), err
+

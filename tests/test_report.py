@@ -637,7 +637,8 @@ def test_docs_leaderboard_folder_is_what_corl_report_makes_from_results(tmp_path
 
     # every figure is built, none is rendered: only the plots' names are compared below, and rendering
     # them took most of this test's minute
-    monkeypatch.setattr(Figure, "savefig", lambda self, path, **kw: Path(path).write_bytes(b""))
+    monkeypatch.setattr(Figure, "savefig", lambda self, path, **kw: path.write(b"") if hasattr(path, "write")
+                        else Path(path).write_bytes(b""))
     fresh = tmp_path / "lb"
     assert res.main(["results/", "--out", str(fresh)]) == 0
     capsys.readouterr()

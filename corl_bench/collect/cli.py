@@ -333,7 +333,10 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
             notes.append(f"after training SAC for {args.sac_steps:,} steps, the longest part (its own bar shows "
                          "its rate); SAC rollouts take longer than this random-action estimate")
         elif pl.quality == "medium" and args.strength is None:
-            notes.append(f"after calibrating the perturbation (a few rounds of {args.calibration_episodes} episodes)")
+            n_cal = min(args.calibration_episodes, pl.episodes)  # the collector never calibrates on more than it keeps
+            notes.append(f"after calibrating the perturbation (a few rounds of {n_cal} episodes"
+                         + (f": --calibration-episodes {args.calibration_episodes} capped at --episodes {pl.episodes}"
+                            if n_cal < args.calibration_episodes else "") + ")")
         print(f"  {pl.task}/{pl.quality}: {pl.episodes:,} episodes, {pl.transitions:,} transitions (at most), about "
               f"{pl.mb:,.0f} MB, about {_fmt_time(secs)} ({pl.policy} policy, chunks of {chunk} episodes)"
               + "".join(f"; {n}" for n in notes) + f" -> {pl.target}")

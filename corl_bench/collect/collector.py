@@ -45,6 +45,7 @@ from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import DatasetError, read_dataset, write_dataset
 from corl_bench.envs import episode_seed
 from corl_bench.fsutil import atomic_write_text, describe_os_error, remove_stale_temporaries
+from corl_bench.jsonutil import loads
 from corl_bench.machine import git_revision
 from corl_bench.naming import unknown_name_error
 from corl_bench.suites import get_suite
@@ -240,7 +241,7 @@ def _keep_existing(target: Path, name: str, quality: str, settings: dict[str, An
         return False
     diffs = _settings_diff(meta, settings)
     if not diffs:
-        log.info("%s exists with these settings and verifies: kept (--force rebuilds it)", target)
+        log.debug("%s exists with these settings and verifies: kept (--force rebuilds it)", target)  # the CLI says so
         return True
     what = "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs)
     msg = (f"{target} already holds {name}/{quality} collected with other settings: {what}. "
@@ -261,7 +262,7 @@ def _settings_digest(config: dict[str, Any]) -> str:
 def _read_config(path: Path) -> dict[str, Any] | None:
     """A partial collection's config.json, or None when it is missing or unreadable."""
     try:
-        cfg = json.loads(path.read_text())
+        cfg = loads(path.read_text(), str(path))
     except (OSError, ValueError):
         return None
     return cfg if isinstance(cfg, dict) else None

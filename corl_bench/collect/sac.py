@@ -23,7 +23,6 @@ import hashlib
 import json
 import logging
 import re
-import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,7 +31,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from corl_bench.fsutil import atomic_path, atomic_write_text, remove_stale_temporaries
+from corl_bench.fsutil import atomic_copy, atomic_path, atomic_write_text, remove_stale_temporaries
 from corl_bench.tasks import TaskSpec, get_task
 
 log = logging.getLogger(__name__)
@@ -429,6 +428,6 @@ def actor_policy(doc: dict[str, Any], index: int) -> Any:
 def copy_provenance(sac_dir: Path, target: Path) -> Path:
     """Copy the final SAC policy beside a dataset (`<quality>.policy.zip`) with its train.json."""
     dst = target.with_name(f"{target.stem}.policy.zip")
-    shutil.copyfile(sac_dir / "final.zip", dst)
-    shutil.copyfile(sac_dir / "train.json", target.with_name(f"{target.stem}.policy.json"))
+    atomic_copy(sac_dir / "final.zip", dst)
+    atomic_copy(sac_dir / "train.json", target.with_name(f"{target.stem}.policy.json"))
     return dst

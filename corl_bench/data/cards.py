@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import math
 import os
 import re
-import shutil
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -27,7 +27,8 @@ import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import DatasetError, read_dataset
-from corl_bench.fsutil import atomic_write_text
+from corl_bench.fsutil import atomic_copy, atomic_write_bytes, atomic_write_text
+from corl_bench.jsonutil import loads
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "corl-bench-manifest"
@@ -119,9 +120,10 @@ def _save_small(fig: Any, ax: Any, xlabel: str, ylabel: str, title: str, png: Pa
     ax.set_title(title, fontsize=8)
     ax.tick_params(labelsize=6)
     fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, format="png")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
+    atomic_write_bytes(png, buf.getvalue())
 
 
 def _histogram(ds: OfflineDataset, title: str, png: Path) -> None:
@@ -208,6 +210,16 @@ def quality_meaning(quality: str, suite: str | None) -> tuple[str, str]:
     return m.get("paper", "not defined"), ours
 
 
+def _nonfinite_lines(meta: dict[str, Any]) -> list[str]:
+    """A warning paragraph for data imported with non-finite values (`corl-data import --allow-nonfinite`)."""
+    bad = meta.get("nonfinite")
+    if not isinstance(bad, dict) or not bad:
+        return []
+    counts = ", ".join(f"{int(v):,} in {k}" for k, v in bad.items() if isinstance(v, int))
+    return [f"**Non-finite values.** This data was imported with NaN or infinite values ({counts}), allowed "
+            "with `--allow-nonfinite`: normalizers and losses computed over it are not finite.", ""]
+
+
 def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None) -> str:
     """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`); `actors` is the
     committed actors file of the data, relative to the cards directory, if it has one."""
@@ -239,6 +251,7 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors
              f"metric `{meta.get('metric', 'success')}`.", "",
              "**What {} means.** In the paper: {}. Here: {}.".format(
                  quality, *quality_meaning(quality, summary["suite"])), "",
+             *_nonfinite_lines(meta),
              "## Statistics", "", "| | value |", "|---|---|",
              f"| episodes | {summary['episodes']} |", f"| transitions | {summary['transitions']} |",
              f"| observation dim | {summary['obs_dim']} |", f"| action dim | {summary['act_dim']} |"]
@@ -372,10 +385,10 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
     if committed is not None:  # chosen from an actors file already among the cards: named, not copied
         extra["actors"] = committed
     elif actors is not None and actors.exists():  # the SAC actors that made the data, committed with the card
-        shutil.copyfile(actors, out / f"{quality}_actors.pt")
+        atomic_copy(actors, out / f"{quality}_actors.pt")
         extra["actors"] = f"{task}/{quality}_actors.pt"
     card = DatasetCard(card_text(ds, summary, png.name, extra.get("actors")))
-    card.save(out / f"{quality}.md")
+    atomic_write_text(out / f"{quality}.md", str(card))
     return {**summary, "file": f"{task}/{quality}.hdf5", "card": f"{task}/{quality}.md",
             "histogram": f"{task}/{png.name}", "command": ds.metadata.get("command"),
             "policy": ds.metadata.get("policy", {}).get("kind"),
@@ -402,7 +415,7 @@ def write_manifest(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
     """A manifest's JSON; one that is not JSON or not a corl-bench manifest raises `DatasetError`."""
     try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        doc = loads(Path(path).read_text(encoding="utf-8"), str(path))
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{path} is not a readable manifest ({type(exc).__name__}: {str(exc)[:120]})") from exc
     if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT:
@@ -601,5 +614,5 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
               "load a policy file that came from a pull, and keep a datasets root unwritable by other "
               "users.", ""]
     path = out_dir / "README.md"
-    DatasetCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)).save(path)
+    atomic_write_text(path, str(DatasetCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines))))
     return path

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -28,14 +29,15 @@ from corl_bench.data.cache import QUALITIES, datasets_dir
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.errors import DatasetError, DatasetNotFoundError
 from corl_bench.fsutil import atomic_path
-from corl_bench.jsonutil import json_default
+from corl_bench.jsonutil import json_default, loads
 
 FORMAT_VERSION = 1
 FORMAT_NAME = "corl-bench-hdf5"
 METADATA_CHECKSUM_ATTR = "metadata_sha256"
 
 # what h5py and numpy raise on a damaged file (h5py raises RuntimeError for some header damage)
-_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, AttributeError, IndexError)
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, AttributeError, IndexError,
+                UnicodeError, MemoryError, OverflowError)
 
 
 def _known_task(name: Any) -> bool:
@@ -177,6 +179,61 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
     return digest
 
 
+_REQUIRED = ("observations", "actions", "rewards", "terminals", "timeouts")
+#: Array names a file may use (infos/<key> and episodes/<key> included): printable ASCII words.
+_NAME_OK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+#: numpy dtype kinds the format holds: bool, signed and unsigned integers, floats (never complex,
+#: strings or objects, which a foreign writer could plant).
+_KINDS = "biuf"
+
+
+def _check_layout(f: h5py.File, path: Path) -> None:
+    """Every array the reader would load, checked before one byte is allocated: a plain dataset
+    under a valid name, a bool/int/float dtype, at most 3 dimensions, and a declared size that
+    fits in the file (the format is uncompressed, so a (2^40, 39) header in a small file is a lie)."""
+    size = path.stat().st_size
+
+    def check(node: Any, name: str) -> None:
+        if not isinstance(node, h5py.Dataset):
+            raise ValueError(f"{name} is not an array")
+        dt = node.dtype
+        if dt.kind not in _KINDS or dt.fields is not None or dt.subdtype is not None:
+            raise ValueError(f"{name} has dtype {dt} (the format holds bool, integer and float arrays)")
+        if node.ndim > 3 or node.compression is not None:
+            raise ValueError(f"{name} has {node.ndim} dimensions{' and is compressed' if node.compression else ''}")
+        nbytes = int(np.prod(node.shape, dtype=object)) * dt.itemsize
+        if nbytes > size:
+            raise ValueError(f"{name} declares shape {node.shape} ({nbytes:,} bytes), more than the whole file "
+                             f"({size:,} bytes)")
+
+    def names(group: Any, prefix: str) -> list[str]:
+        out = []
+        for raw in group:
+            key = raw.decode("utf-8", "surrogateescape") if isinstance(raw, bytes) else str(raw)
+            if not _NAME_OK.fullmatch(key):
+                shown = repr(key.encode("utf-8", "surrogateescape"))[2:-1][:80]  # the raw bytes, escaped
+                raise ValueError(f"{prefix}{shown} is not a valid array name (letters, digits, '_', '.', '-')")
+            out.append(key)
+        return out
+
+    for k in _REQUIRED:
+        if k not in f:
+            raise ValueError(f"the array {k} is missing")
+        check(f[k], k)
+    if "episodes" not in f or not isinstance(f["episodes"], h5py.Group):
+        raise ValueError("the episode index is missing")
+    for group in ("infos", "episodes"):
+        if group in f:
+            if not isinstance(f[group], h5py.Group):
+                raise ValueError(f"{group} is not a group")
+            for k in names(f[group], f"{group}/"):
+                check(f[group][k], f"{group}/{k}")
+    n = f["observations"].shape[0] if f["observations"].ndim else -1
+    for k in _REQUIRED[1:]:
+        if not f[k].shape or f[k].shape[0] != n:
+            raise ValueError(f"{k} has {f[k].shape[0] if f[k].shape else 0} rows, observations {n}")
+
+
 def _text(value: Any) -> str:
     return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
@@ -186,7 +243,7 @@ def _header(f: h5py.File) -> tuple[dict[str, Any] | None, str | None, bool | Non
     if "metadata" not in f.attrs:
         return None, None, None
     text = _text(f.attrs["metadata"])
-    meta = json.loads(text)
+    meta = loads(text, "the metadata")
     if not isinstance(meta, dict):
         raise ValueError("the metadata is not a JSON object")
     if METADATA_CHECKSUM_ATTR not in f.attrs:
@@ -268,7 +325,8 @@ def read_dataset(path: str | os.PathLike, verify: bool = True, *, task: str | No
                 raise DatasetError(f"{path} has format version {version}, this corl-bench reads version "
                                    f"{FORMAT_VERSION}; rebuild it with: {rebuild_hint(meta, path)}")
             stored = _text(f.attrs["sha256"])
-            arrays = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+            _check_layout(f, path)
+            arrays = {k: f[k][()] for k in _REQUIRED}
             if "infos" in f:
                 arrays.update({f"infos/{k}": f["infos"][k][()] for k in f["infos"]})
             episodes = {k: f["episodes"][k][()] for k in f["episodes"]}

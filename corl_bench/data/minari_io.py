@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,7 +37,7 @@ import numpy as np
 
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import read_dataset, write_dataset
-from corl_bench.jsonutil import json_default
+from corl_bench.jsonutil import json_default, loads
 
 METADATA_KEY = "corl_bench_metadata"
 MINARI_MISSING = 'Minari interop needs Minari, which is not installed: pip install "corl-bench[minari]"'
@@ -96,6 +97,8 @@ def export_minari(source: str | os.PathLike | OfflineDataset, dataset_id: str | 
     `dataset_id` (default `corl-bench/<task>/<quality>-v0`) under `root` (default Minari's
     datasets directory); returns the Minari dataset's directory. An existing id is an error
     (Minari never overwrites a dataset): pick another version."""
+    if dataset_id is not None:
+        check_dataset_id(dataset_id)
     minari = import_minari_module()
     from gymnasium.envs.registration import EnvSpec
     from minari.data_collector.episode_buffer import EpisodeBuffer
@@ -167,9 +170,15 @@ def _open(source: str | os.PathLike, root: str | os.PathLike | None) -> Any:
     minari = import_minari_module()
     p = Path(source).expanduser()
     if p.is_dir():
-        return minari.MinariDataset(p / "data" if (p / "data").is_dir() else p)
+        data = p / "data" if (p / "data").is_dir() else p
+        _precheck(data, source)
+        return minari.MinariDataset(data)
+    check_dataset_id(str(source))
     with _datasets_root(root):
         try:
+            where = minari_dataset_dir(str(source), root) / "data"
+            if where.is_dir():
+                _precheck(where, source)
             return minari.load_dataset(str(source))
         except FileNotFoundError:
             local = sorted(minari.list_local_datasets())
@@ -178,14 +187,71 @@ def _open(source: str | os.PathLike, root: str | os.PathLike | None) -> Any:
             raise unknown_name_error("Minari dataset", str(source), local) from None
 
 
+#: A Minari dataset id: an optional namespace path and a name ending in -v<N>; no '..', no absolute path.
+_ID_RE = re.compile(r"(?:[A-Za-z0-9][A-Za-z0-9_.-]*/){0,4}[A-Za-z0-9][A-Za-z0-9_.-]*-v\d{1,6}")
+
+
+def check_dataset_id(dataset_id: str) -> str:
+    """`dataset_id` if it is a plain Minari id ('namespace/name-vN'); ValueError before anything
+    touches the disk otherwise (a '../..' id would make directories outside the Minari root)."""
+    if not isinstance(dataset_id, str) or not _ID_RE.fullmatch(dataset_id) or ".." in dataset_id.split("/"):
+        raise ValueError(f"{str(dataset_id)[:80]!r} is not a Minari dataset id (namespace/name-vN: letters, digits, "
+                         "'_', '.', '-', no '..')")
+    return dataset_id
+
+
+def _precheck(data_dir: Path, source: Any) -> int:
+    """Before Minari reads a dataset folder: its metadata.json is a JSON object of sane depth, and
+    the episode count it claims is the number of episode groups its data file really holds (a claim
+    of 10^12 episodes is refused, not allocated). Returns that count."""
+    import h5py
+
+    try:
+        meta = loads((data_dir / "metadata.json").read_text(encoding="utf-8"), f"{source}: its metadata.json")
+    except OSError as exc:
+        raise ValueError(f"{source}: its metadata.json cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{source}: its metadata.json is not UTF-8 text") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{source}: its metadata.json holds a JSON {type(meta).__name__}, not an object")
+    claimed = meta.get("total_episodes")
+    path = data_dir / "main_data.hdf5"
+    try:
+        with h5py.File(path, "r") as f:
+            held = sum(1 for k in f if str(k).startswith("episode_"))
+    except OSError as exc:
+        raise ValueError(f"{source}: its data file {path} cannot be read ({exc})") from None
+    if not isinstance(claimed, int) or isinstance(claimed, bool) or claimed != held:
+        raise ValueError(f"{source}: its metadata says {str(claimed)[:40]} episodes, its data file holds {held}")
+    return held
+
+
+def _episode_count(mds: Any, source: Any) -> int:
+    """The episode count of an opened dataset, checked again against its data file."""
+    return _precheck(Path(mds.storage.data_path), source)
+
+
+def _real_array(x: Any, what: str, dtype: Any) -> np.ndarray:
+    """`x` as a real array of `dtype`; complex, string or object data is refused (a cast would drop
+    the imaginary part silently)."""
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"{what} has dtype {a.dtype}; corl-bench imports real numbers only")
+    return a.astype(dtype)
+
+
 def import_minari(source: str | os.PathLike, *, task: str | None = None, quality: str | None = None,
-                  root: str | os.PathLike | None = None, out: str | os.PathLike | None = None) -> OfflineDataset:
+                  root: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
+                  allow_nonfinite: bool = False) -> OfflineDataset:
     """Read a Minari dataset (a local id, looked up under `root` or Minari's datasets directory, or a
     dataset directory) into an `OfflineDataset`, keeping episode boundaries, seeds, per-step
     `infos["success"]` and, for a corl-bench export, the exact returns and metadata; with `out`,
     also write it as a corl-bench file. `task`/`quality` name what the data is where the Minari
-    dataset does not say (they must agree with it where it does)."""
+    dataset does not say (they must agree with it where it does). Non-finite observations, actions,
+    rewards or returns are refused unless `allow_nonfinite`, which records their counts in the
+    metadata (`nonfinite`, shown on the data card)."""
     mds = _open(source, root)
+    n_episodes = _episode_count(mds, source)
     from gymnasium.spaces import Box
 
     if not isinstance(mds.observation_space, Box) or not isinstance(mds.action_space, Box):
@@ -195,7 +261,9 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
     raw = mds.storage.metadata
     meta: dict[str, Any] = {}
     if isinstance(raw.get(METADATA_KEY), str):
-        meta = json.loads(raw[METADATA_KEY])
+        meta = loads(raw[METADATA_KEY], f"{source}: its corl-bench metadata")
+        if not isinstance(meta, dict):
+            raise ValueError(f"{source}: its corl-bench metadata is a JSON {type(meta).__name__}, not an object")
     for key, given in (("task", task), ("quality", quality)):
         if given is not None and meta.get(key) not in (None, given):
             raise ValueError(f"{source} holds {key} {meta[key]!r} by its corl-bench metadata, not {given!r}")
@@ -203,13 +271,15 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
             meta[key] = given
     meta.update({"imported_from": f"minari:{mds.spec.dataset_id}", "importer": "minari",
                  "minari_version": str(raw.get("minari_version"))})
-    indices = list(mds.episode_indices)
+    indices = list(range(n_episodes))
     ep_meta = list(mds.storage.get_episode_metadata(indices))
     obs_l, act_l, rew_l, term_l, tout_l, succ_l = [], [], [], [], [], []
     finals, lengths, seeds, returns, successes = [], [], [], [], []
+    nonfinite = {"observations": 0, "actions": 0, "rewards": 0, "returns": 0}
     for episode, em in zip(mds.iterate_episodes(indices), ep_meta):
         t = len(episode.rewards)
-        obs = np.asarray(episode.observations, np.float32)
+        where = f"{source}: episode {episode.id}"
+        obs = _real_array(episode.observations, f"{where}: its observations", np.float32)
         if len(obs) != t + 1:
             raise ValueError(f"{source}: episode {episode.id} has {len(obs)} observations for {t} steps (expected "
                              f"{t + 1})")
@@ -218,8 +288,8 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
         succ = succ[1:] if len(succ) == t + 1 else succ
         obs_l.append(obs[:-1])
         finals.append(obs[-1])
-        act_l.append(np.asarray(episode.actions, np.float32).reshape(t, -1))
-        rew_l.append(np.asarray(episode.rewards, np.float32).reshape(t))
+        act_l.append(_real_array(episode.actions, f"{where}: its actions", np.float32).reshape(t, -1))
+        rew_l.append(_real_array(episode.rewards, f"{where}: its rewards", np.float32).reshape(t))
         term_l.append(np.asarray(episode.terminations, bool).reshape(t))
         tout = np.asarray(episode.truncations, bool).reshape(t).copy()
         if t and not term_l[-1][-1] and not tout[-1]:
@@ -227,11 +297,28 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
         tout_l.append(tout)
         succ_l.append(succ)
         lengths.append(t)
-        seeds.append(int(em["seed"]) if em.get("seed") is not None else -1)
-        returns.append(float(em["return"]) if "return" in em else float(np.sum(rew_l[-1], dtype=np.float64)))
+        seed = em.get("seed")
+        if seed is not None and (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+                                 or not 0 <= int(seed) < 2**63):
+            raise ValueError(f"{where}: seed {str(seed)[:40]} is not a seed (an integer in [0, 2^63))")
+        seeds.append(int(seed) if seed is not None else -1)
+        ret = em.get("return")
+        if ret is not None and (isinstance(ret, (bool, np.bool_)) or not isinstance(ret, (int, float, np.number))
+                                or np.iscomplexobj(ret)):
+            raise ValueError(f"{where}: return {str(ret)[:40]} is not a number")
+        returns.append(float(ret) if ret is not None else float(np.sum(rew_l[-1], dtype=np.float64)))
+        for key, arr in (("observations", obs), ("actions", act_l[-1]), ("rewards", rew_l[-1]),
+                         ("returns", np.asarray([returns[-1]]))):
+            nonfinite[key] += int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         successes.append(bool(em["success"]) if "success" in em else bool(succ.any()))
     if not lengths:
         raise ValueError(f"{source} holds no episodes")
+    bad = {k: v for k, v in nonfinite.items() if v}
+    if bad and not allow_nonfinite:
+        raise ValueError(f"{source} holds non-finite values ({', '.join(f'{v:,} in {k}' for k, v in bad.items())}); "
+                         "nothing was written. Import it anyway with --allow-nonfinite (the counts go on its card)")
+    if bad:
+        meta["nonfinite"] = bad
     arrays = {"observations": np.concatenate(obs_l), "actions": np.concatenate(act_l),
               "rewards": np.concatenate(rew_l), "terminals": np.concatenate(term_l),
               "timeouts": np.concatenate(tout_l), "infos/success": np.concatenate(succ_l)}

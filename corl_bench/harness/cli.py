@@ -107,8 +107,14 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Seeds are integers in [0, MAX_SEED); one command runs at most MAX_SEEDS of them.
+MAX_SEED = 2**31
+MAX_SEEDS = 1000
+
+
 def parse_seeds(text: str) -> list[int]:
-    """`0,1,2` or `0-4` (or both mixed) as a list of distinct seeds; a bad part names --seeds."""
+    """`0,1,2` or `0-4` (or both mixed) as a list of distinct seeds in [0, 2^31), at most 1,000
+    of them; a bad part names --seeds."""
     out: list[int] = []
     for part in text.split(","):
         part = part.strip()
@@ -120,15 +126,27 @@ def parse_seeds(text: str) -> list[int]:
                 lo, hi = int(a), int(b)
                 if hi < lo:
                     raise ValueError
+                if hi - lo + 1 > MAX_SEEDS:
+                    raise OverflowError
                 out.extend(range(lo, hi + 1))
             else:
                 out.append(int(part))
+        except OverflowError:
+            raise ValueError(f"--seeds {text!r}: {part!r} spans more than {MAX_SEEDS:,} seeds, the most one command "
+                             "runs (split it into several)") from None
         except ValueError:
             raise ValueError(f"--seeds {text!r}: {part!r} is not a seed or a range of seeds "
                              "(use e.g. 0,1,2 or 0-4)") from None
     if not out:
         raise ValueError(f"--seeds {text!r} names no seed")
-    return list(dict.fromkeys(out))  # a seed named twice is one run
+    bad = [s for s in out if not 0 <= s < MAX_SEED]
+    if bad:
+        raise ValueError(f"--seeds {text!r}: seed {bad[0]} is outside 0 to {MAX_SEED - 1:,} (use e.g. 0,1,2 or 0-4)")
+    seeds = list(dict.fromkeys(out))  # a seed named twice is one run
+    if len(seeds) > MAX_SEEDS:
+        raise ValueError(f"--seeds {text!r} names {len(seeds):,} seeds; one command runs at most {MAX_SEEDS:,} "
+                         "(split it into several)")
+    return seeds
 
 
 def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launcher: str) -> str:
@@ -143,7 +161,9 @@ def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launch
     for s in dict.fromkeys(c.stream for c in configs if not (c.name or "").startswith("reference/")):
         st = build_stream(dataclasses.replace(c0, stream=s))
         qual = "/".join(dict.fromkeys(st.qualities))
-        streams.append(f"{st.name} ({len(st)} task{'s' if len(st) > 1 else ''}, {qual} data)")
+        version = f", data version {c0.data_version}" if c0.data_version not in (None, "small") else ""
+        noise = f", observation noise {c0.obs_noise}" if c0.obs_noise else ""
+        streams.append(f"{st.name} ({len(st)} task{'s' if len(st) > 1 else ''}, {qual} data{version}{noise})")
     refs = sum(1 for c in configs if (c.name or "").startswith("reference/"))
     note = f" (default{'s' if len(defaulted) > 1 else ''}: {', '.join(defaulted)})" if defaulted else ""
     lines = [f"corl-run: {len(configs)} run(s){f', {refs} of them single-task references' if refs else ''}: "
@@ -214,6 +234,7 @@ def _collect(missing: Sequence[MissingData], episodes: int, root: str | None, pr
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from corl_bench.algorithms import get_algorithm, list_algorithms
+    from corl_bench.collect.collector import CollectionError
     from corl_bench.data.format import DatasetError
     from corl_bench.harness.checkpoint import CheckpointError
     from corl_bench.harness.launch import RunProcessDied, check_configs, expand, launch, needed_datasets, unique_configs
@@ -301,6 +322,20 @@ def main(argv: list[str] | None = None) -> int:
                          data_version=args.data_version, obs_noise=args.obs_noise,
                          out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
         seeds = parse_seeds(args.seeds)
+        check_device(args.device)
+        from corl_bench.fsutil import check_writable_dir
+
+        check_writable_dir(args.out, "--out")
+        if args.publish:
+            check_writable_dir(args.publish, "--publish")
+        if args.collect:
+            from corl_bench.data.cache import datasets_dir
+
+            check_writable_dir(datasets_dir(args.data_root), "--data-root" if args.data_root else "the data cache")
+        if args.tensorboard:
+            from corl_bench.harness.runner import check_tensorboard
+
+            check_tensorboard()
         if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):
             raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
         configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
@@ -332,15 +367,64 @@ def main(argv: list[str] | None = None) -> int:
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    except (CheckpointError, RunDirectoryBusy) as exc:
+    except (CheckpointError, RunDirectoryBusy, CollectionError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
+    except OSError as exc:  # a read-only, full or missing --out / data root, a checkpoint on a full disk
+        if isinstance(exc, BrokenPipeError):
+            raise  # a reader that closed stdout: pipe_safe ends quietly
+        from corl_bench.fsutil import describe_os_error
+
+        print(f"corl-run: error: {describe_os_error(exc)}{_resume_hint(exc.filename, argv)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"corl-run: interrupted; finished runs and the last checkpoint of each run in progress are kept. "
+              f"Continue with: {_again(argv)}", file=sys.stderr)
+        return 130
     except TrainingDiverged as exc:
         print(f"corl-run: training diverged: {exc}", file=sys.stderr)
         return 1
     except RunProcessDied as exc:
         print(f"corl-run: {exc}", file=sys.stderr)
         return 1
+
+
+def check_device(device: str) -> None:
+    """ValueError (one line, before anything is written) for a device this torch cannot use."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, ...)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA GPU; install a CUDA "
+                             "build of torch on a machine with one, or use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+    elif dev.type != "cpu":
+        raise ValueError(f"--device {device}: corl-bench runs on cpu or cuda")
+
+
+def _again(argv: Sequence[str] | None) -> str:
+    """The command line that continues this one (a killed run resumes from its checkpoint)."""
+    import shlex
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--resume" in args:
+        return "corl-run " + shlex.join(a for a in args if a != "--previous-checkpoint")
+    return "corl-run " + shlex.join(args) + " (the same command: it resumes unfinished runs)"
+
+
+def _resume_hint(filename: object, argv: Sequence[str] | None) -> str:
+    """'; once fixed, continue with: ...' when the failing file lies in a run directory that has a checkpoint."""
+    if not filename:
+        return ""
+    for d in Path(str(filename)).parents:
+        if (d / "checkpoints").is_dir() and (d / "config.json").exists():
+            return f"; once that is fixed, continue with: corl-run --resume {d}"
+    return ""
 
 
 def reference_configs(base: RunConfig, algos: Sequence[str], streams: Sequence[str],

@@ -86,7 +86,11 @@ def _step_envs(envs: list, rows: Sequence[int], actions: np.ndarray) -> tuple[np
 
 
 def _env_worker(conn_in: Any, conn_out: Any) -> None:
-    """A worker process: builds its environments, then answers reset/step/close messages."""
+    """A worker process: builds its environments, then answers reset/step/close messages. It
+    ignores Ctrl-C (the parent stops it, and a traceback per worker would bury the parent's line)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         specs = conn_in.recv()
         envs = [task.make_env(seed=seed) for task, seed in specs]
@@ -97,21 +101,26 @@ def _env_worker(conn_in: Any, conn_out: Any) -> None:
     while True:
         try:
             kind, payload = conn_in.recv()
-        except EOFError:  # the parent is gone
+        except (EOFError, OSError):  # the parent is gone
             return
         try:
-            if kind == "reset":
-                out: Any = np.stack([envs[r].reset(seed=s)[0] for r, s in payload])
-            elif kind == "step":
-                out = _step_envs(envs, *payload)
-            else:
-                for e in envs:
-                    e.close()
-                conn_out.send(("ok", None))
-                return
-            conn_out.send(("ok", out))
-        except Exception:  # noqa: BLE001
-            conn_out.send(("error", traceback.format_exc()))
+            try:
+                if kind == "reset":
+                    out: Any = np.stack([envs[r].reset(seed=s)[0] for r, s in payload])
+                elif kind == "step":
+                    out = _step_envs(envs, *payload)
+                else:
+                    for e in envs:
+                        e.close()
+                    conn_out.send(("ok", None))
+                    return
+                conn_out.send(("ok", out))
+            except (BrokenPipeError, EOFError):
+                raise
+            except Exception:  # noqa: BLE001
+                conn_out.send(("error", traceback.format_exc()))
+        except (BrokenPipeError, EOFError):  # the parent stopped listening (Ctrl-C): nothing left to tell it
+            return
 
 
 class _Worker:

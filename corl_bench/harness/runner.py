@@ -33,9 +33,11 @@ import torch
 from corl_bench import results
 from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
+from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import CheckpointStore
 from corl_bench.harness.evaluation import BatchedEvaluator
 from corl_bench.harness.lock import run_lock
+from corl_bench.jsonutil import loads
 from corl_bench.machine import cpu_model, cpu_vector_isa
 from corl_bench.metrics import FT_P0
 from corl_bench.naming import UnknownNameError
@@ -52,6 +54,8 @@ class TrainingDiverged(RuntimeError):
 #: Gradient steps per task of the `cpu` protocol, the same for every algorithm: what CoD's `cpu`
 #: preset trains in about 2.5 minutes per task on one core (docs/cod.md, "Calibration").
 CPU_STEPS_PER_TASK = 3000
+#: The largest batch a config may ask for: beyond it a step would exhaust a workstation's memory.
+MAX_BATCH = 65_536
 #: Gradient steps per task of the `paper` protocol (and of algorithm-only presets such as cod's `authors`).
 PAPER_STEPS_PER_TASK = 100_000
 
@@ -168,9 +172,22 @@ def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str],
             kind = types.get(key)
             kind = getattr(kind, "__name__", kind)
             raise ValueError(f"--set {item}: field {key!r} of {type(config).__name__} takes {kind}: {exc}") from None
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if f.name.endswith("batch_size") and isinstance(v, int) and not 1 <= v <= MAX_BATCH:
+            raise ValueError(f"{f.name} {v:,}: a batch holds 1 to {MAX_BATCH:,} samples (--set {f.name}=...)")
     if "steps_per_task" in types:
         config = dataclasses.replace(config, steps_per_task=steps_per_task)
     return config
+
+
+def check_tensorboard() -> None:
+    """ImportError naming the extra when TensorBoard logging is asked for but not installed."""
+    try:
+        import torch.utils.tensorboard  # noqa: F401
+    except ImportError:
+        raise ImportError('--tensorboard needs the tensorboard package: pip install "corl-bench[tensorboard]" '
+                          "(or drop --tensorboard)") from None
 
 
 def _peak_memory_mb() -> float:
@@ -302,7 +319,7 @@ class Run:
         g = self.state["global_step"]
         keep = [ln for ln in path.read_text().splitlines(keepends=True)
                 if ln.strip() and json.loads(ln).get("step", 0) <= g]
-        path.write_text("".join(keep))
+        atomic_write_text(path, "".join(keep))
 
     def close(self) -> None:
         if self._log_file is not None:
@@ -401,11 +418,7 @@ class Run:
 
     def _check_tensorboard(self) -> None:
         if self.cfg.tensorboard:
-            try:
-                import torch.utils.tensorboard  # noqa: F401
-            except ImportError:
-                raise ImportError('--tensorboard needs the tensorboard package: pip install "corl-bench[tensorboard]" '
-                                  "(or drop --tensorboard)") from None
+            check_tensorboard()
 
     def _begin_tb(self) -> None:
         if self.cfg.tensorboard:
@@ -446,7 +459,8 @@ class Run:
         last_eval = ""
         try:
             if st["phase"] == "start":
-                self._evaluate(after_task=-1, train_task=-1)
+                with _untimed(bar):
+                    self._evaluate(after_task=-1, train_task=-1)
                 st["phase"] = "train"
                 if algo.trains_jointly:
                     for e in self.stream:
@@ -461,7 +475,8 @@ class Run:
                         algo.begin_task(i, entry.task, entry.dataset())
                         st["began"] = [i]
                     if all(r["eval_task"] != i for r in st["start"]):
-                        self._evaluate_start(i)
+                        with _untimed(bar):
+                            self._evaluate_start(i)
                 while st["step_in_task"] < self.steps_per_task:
                     logs = algo.update()
                     loss = float(logs.get("loss", 0.0))
@@ -477,9 +492,12 @@ class Run:
                     if g % self.protocol.log_every == 0 or s == self.steps_per_task:
                         self._log({"event": "update", "step": g, "task": i,
                                    **{k: float(v) for k, v in logs.items()}})
-                        bar.set_postfix_str(f"task {i + 1}/{self.n} {entry.name} loss {loss:.4g}{last_eval}")
+                        # no refresh: in a log file the bar prints at its own pace (every 30 s), not per record
+                        bar.set_postfix_str(f"task {i + 1}/{self.n} {entry.name} loss {loss:.4g}{last_eval}",
+                                            refresh=False)
                     if s in self.eval_steps and s != self.steps_per_task:
-                        vals = self._evaluate(after_task=None, train_task=i)
+                        with _untimed(bar):
+                            vals = self._evaluate(after_task=None, train_task=i)
                         last_eval = f" eval {np.mean(vals):.3g}"
                     if s == self.steps_per_task:
                         break
@@ -494,7 +512,8 @@ class Run:
                 elif i == self.n - 1:
                     for e in self.stream:
                         algo.end_task(e.index, e.task, e.dataset())
-                vals = self._evaluate(after_task=i, train_task=i)
+                with _untimed(bar):
+                    vals = self._evaluate(after_task=i, train_task=i)
                 last_eval = f" eval {np.mean(vals):.3g}"
                 st["task"] += 1
                 st["step_in_task"] = 0
@@ -517,6 +536,20 @@ class Run:
         return self.dir
 
 
+@contextlib.contextmanager
+def _untimed(bar: Any) -> Any:
+    """Leave the time of the block (an evaluation) out of `bar`'s rate and ETA, which count
+    training steps: a 50-second evaluation before step 1 would otherwise read as 50 s per step."""
+    t0 = time.time()
+    try:
+        yield
+    finally:
+        dt = time.time() - t0
+        for attr in ("start_t", "last_print_t"):
+            if hasattr(bar, attr):
+                setattr(bar, attr, getattr(bar, attr) + dt)
+
+
 def run(cfg: RunConfig, progress: bool = True) -> Path:
     """Run `cfg` from the start; returns the run directory."""
     _set_threads()
@@ -530,7 +563,7 @@ def run(cfg: RunConfig, progress: bool = True) -> Path:
 
 def read_run_config(run_dir: str | os.PathLike) -> RunConfig:
     """The `RunConfig` stored in a run directory."""
-    record = json.loads((Path(run_dir) / "config.json").read_text())
+    record = loads((Path(run_dir) / "config.json").read_text(), f"{run_dir}/config.json")
     cfg = from_dict(RunConfig, record["run_config"])
     # the run continues in place, wherever the directory now lives
     return dataclasses.replace(cfg, out=str(Path(run_dir).parent), name=Path(run_dir).name,
@@ -545,8 +578,8 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
             and marker.exists() and (run_dir / results.CONFIG_FILE).exists()):
         return False
     try:
-        latest = json.loads(marker.read_text())
-        n = len(json.loads((run_dir / results.CONFIG_FILE).read_text())["tasks"])
+        latest = loads(marker.read_text())
+        n = len(loads((run_dir / results.CONFIG_FILE).read_text())["tasks"])
     except (OSError, ValueError, KeyError):
         return False
     return int(latest.get("task", -1)) >= n

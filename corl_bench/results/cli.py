@@ -173,6 +173,23 @@ def _wall_time(r: RunResult) -> float | None:
     return float(w)
 
 
+#: The longest algorithm or stream name a report shows (a longer one is refused before any file is written).
+MAX_NAME = 200
+
+
+def check_names(r: RunResult) -> None:
+    """RunFormatError when a run's algorithm or stream name is not a name: over `MAX_NAME`
+    characters, or holding line breaks or other control characters (a hostile config.json)."""
+    for what, value in (("algorithm", r.config.get("algo")), ("stream", r.config.get("stream"))):
+        text = str(value)
+        if len(text) > MAX_NAME or any(ord(c) < 32 or ord(c) == 127 for c in text):
+            shown = text[:40].encode("unicode_escape").decode("ascii")
+            more = "..." if len(text) > 40 else ""
+            raise RunFormatError(f"{r.path / 'config.json'}: its {what} name {shown!r}{more} "
+                                 f"is not a name (at most {MAX_NAME} characters, no control characters); nothing was "
+                                 "written")
+
+
 @dataclass
 class Report:
     """What `corl-report` computed: the groups with their per-run metrics and aggregates."""
@@ -195,6 +212,8 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
     if not runs:
         raise RunFormatError(f"no complete runs in {', '.join(args.runs)} (every run was incomplete or unreadable)")
+    for r in runs:
+        check_names(r)
     groups = group_runs(runs)
     refs: dict[RefKey, float] = {}
     if args.reference:
@@ -290,6 +309,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _docs(args.update_docs or args.check_docs, update=bool(args.update_docs))
         if not args.runs:
             parser.error("give run directories (or --check-docs / --update-docs)")
+        if args.out is not None:
+            from corl_bench.fsutil import check_writable_dir
+
+            check_writable_dir(args.out, "--out")
         if args.paired:
             sys.stdout.write(paired_report(args))
             return 0
@@ -300,6 +323,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RunFormatError, FileNotFoundError, ValueError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if isinstance(exc, BrokenPipeError):
+            raise  # a reader that closed stdout: pipe_safe ends quietly
+        from corl_bench.fsutil import describe_os_error
+
+        print(f"corl-report: error: {describe_os_error(exc)}", file=sys.stderr)
+        return 1
     groups, aggs = rep.groups, rep.aggs
     md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                               method=rep.ci_method)
@@ -308,16 +338,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     table = leaderboard_csv(groups, aggs)
     sys.stdout.write({"markdown": md, "csv": table, "latex": tex}[args.format])
     if args.out is not None:
-        out: Path = args.out
-        out.mkdir(parents=True, exist_ok=True)
-        for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
-                           ("per_task.csv", per_task_csv(groups))):
-            atomic_write_text(out / name, text)
-        if not args.no_plots:
-            for g in groups:
-                stem = slug(g.label, g.stream)
-                if plot_curves(g, out / f"curves_{stem}.png") is None:
-                    warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
-                plot_matrix(g, out / f"matrix_{stem}.png")
-        print(f"\nwrote {out}", file=sys.stderr)
+        try:
+            _write_outputs(args.out, groups, md, table, tex, plots=not args.no_plots)
+        except OSError as exc:
+            from corl_bench.fsutil import describe_os_error
+
+            print(f"corl-report: error: {describe_os_error(exc)}", file=sys.stderr)
+            return 1
+        print(f"\nwrote {args.out}", file=sys.stderr)
     return 0
+
+
+def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex: str, plots: bool) -> None:
+    """The report folder: leaderboard.{md,csv,tex}, per_task.csv and the plots, each file atomic."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
+                       ("per_task.csv", per_task_csv(groups))):
+        atomic_write_text(out / name, text)
+    if plots:
+        for g in groups:
+            stem = slug(g.label, g.stream)
+            if plot_curves(g, out / f"curves_{stem}.png") is None:
+                warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
+            plot_matrix(g, out / f"matrix_{stem}.png")

@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+import io
+import textwrap
 import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from corl_bench.fsutil import atomic_write_bytes
 from corl_bench.results.aggregate import Group
+
+
+def _title(ax: Any, fig: Any, text: str) -> None:
+    """A title wrapped to the figure's width (a long label and stream name is never cut off)."""
+    width = max(30, int(fig.get_figwidth() * 11))
+    ax.set_title("\n".join(textwrap.wrap(text, width)), fontsize=10)
+
+
+def _save(fig: Any, path: Path) -> None:
+    """The figure as a PNG at `path`, written atomically (a reader never sees half an image)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _task_boundaries(g: Group) -> list[float]:
@@ -55,7 +71,10 @@ def curves_figure(g: Group) -> Any | None:
                 ax.plot(r.curves.step[mine][order], r.curves.value[mine][order], color=color, lw=0.6, alpha=0.45,
                         gid=f"seed-{r.seed}-task-{j}")
             sd = np.sqrt(var)
-            ax.fill_between(s_u, mean - sd, mean + sd, color=color, alpha=0.12, lw=0)
+            lo, hi = mean - sd, mean + sd
+            if g.metric_kind == "success":  # a success rate lies in [0, 1], and so does its band
+                lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+            ax.fill_between(s_u, lo, hi, color=color, alpha=0.12, lw=0)
         ax.plot(s_u, mean, color=color, lw=1.5, marker=marker, ms=5, mfc="none", mew=1.2, alpha=0.9,
                 label=f"{j}: {g.tasks[j]}", gid=f"mean-task-{j}")
     for b in _task_boundaries(g):
@@ -65,7 +84,7 @@ def curves_figure(g: Group) -> Any | None:
     if g.metric_kind == "success":
         ax.set_ylim(-0.03, 1.03)
     what = f"mean of {len(runs)} seeds (markers), each seed (thin), ± std" if len(runs) > 1 else "one seed"
-    ax.set_title(f"{g.label} on {g.stream}: {what}")
+    _title(ax, fig, f"{g.label} on {g.stream}: {what}")
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
     return fig
 
@@ -75,7 +94,7 @@ def plot_curves(g: Group, path: Path) -> Path | None:
     fig = curves_figure(g)
     if fig is None:
         return None
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     return path
 
 
@@ -111,6 +130,6 @@ def plot_matrix(g: Group, path: Path) -> Path:
     ax.set_yticks(range(I + 1), ["before"] + [f"after {k}" for k in range(I)], fontsize=fs)
     ax.set_xlabel("evaluated task (stream position)")
     ax.set_ylabel("after training position")
-    ax.set_title(f"{g.label} on {g.stream}: evaluation matrix, mean over {len(g.runs)} seed(s)")
-    fig.savefig(path, dpi=110)
+    _title(ax, fig, f"{g.label} on {g.stream}: evaluation matrix, mean over {len(g.runs)} seed(s)")
+    _save(fig, path)
     return path

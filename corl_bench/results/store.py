@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 
 from corl_bench import metrics as M
 from corl_bench.fsutil import atomic_path, atomic_write_text
-from corl_bench.jsonutil import json_ready
+from corl_bench.jsonutil import json_ready, loads
 from corl_bench.machine import git_revision
 
 CONFIG_FILE = "config.json"
@@ -78,8 +78,8 @@ def write_json(path: Path, data: Mapping[str, Any]) -> Path:
 
 def read_json(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
+        data = loads(path.read_text(encoding="utf-8"), str(path))
+    except ValueError as exc:
         raise RunFormatError(f"{path} is not valid JSON: {exc}") from None
     if not isinstance(data, dict):
         raise RunFormatError(f"{path} must hold a JSON object")

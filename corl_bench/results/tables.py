@@ -353,4 +353,11 @@ def per_task_csv(groups: Sequence[Group]) -> str:
 
 
 def slug(*parts: str) -> str:
-    return "_".join(re.sub(r"[^A-Za-z0-9.+-]+", "-", p).strip("-") for p in parts)
+    """A file-name stem for `parts` (e.g. a label and a stream): safe characters only, at most 100
+    long (a longer one ends in a hash of the whole, so two long names never collide)."""
+    out = "_".join(re.sub(r"[^A-Za-z0-9.+-]+", "-", p).strip("-") for p in parts)
+    if len(out) > 100:
+        import hashlib
+
+        out = out[:90] + "-" + hashlib.sha256("\0".join(parts).encode("utf-8", "surrogateescape")).hexdigest()[:9]
+    return out

@@ -1,0 +1,578 @@
+"""Hardening II: run directories, checkpoints and imports under fault; every message one true line.
+
+One test per defect the probe found (each failed on the main before this change): two runs in one
+directory, damaged checkpoints, hostile HDF5 and Minari files, a hostile results tree, the inputs
+that ended in tracebacks, the writes that were not atomic, and what users read that was not true.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from corl_bench import results as res
+from corl_bench.collect import collect_dataset
+from corl_bench.collect.cli import main as collect_main
+from corl_bench.data.format import read_dataset
+from corl_bench.data_cli import main as data_main
+from corl_bench.harness.cli import main as run_main
+from corl_bench.harness.runner import PROTOCOLS
+from corl_bench.results.cli import main as report_main
+
+ROOT = Path(__file__).resolve().parents[1]
+STREAM = "push-v3,window-close-v3"
+
+
+def _one_line(err: str) -> bool:
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("INFO ", "WARNING ", "warning: "))]
+    return len(lines) == 1 and "Traceback" not in err
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    r = tmp_path_factory.mktemp("h2data")
+    for t in STREAM.split(","):
+        collect_dataset(t, "expert", episodes=3, root=r, progress=False)
+    return r
+
+
+def _run_args(data, out, *extra):
+    return ["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--steps-per-task", "12",
+            "--eval-episodes", "1", "--data-root", str(data), "--out", str(out), "--no-progress", *extra]
+
+
+def _cli(*args, cwd=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "corl_bench.harness.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout)
+
+
+# ------------------------------------------------------------------- 1: two runs, one directory
+def test_a_second_run_into_a_busy_directory_is_refused_naming_the_first(data, tmp_path):
+    """The issue's reproduction: two corl-runs into one --out, 0.3 s apart. Before: both exited 0 and
+    config.json (lr 0.001) described metrics of the lr 0.5 run. Now the second stops at once."""
+    first = subprocess.Popen([sys.executable, "-m", "corl_bench.harness.cli",
+                              *_run_args(data, tmp_path, "--steps-per-task", "600", "--set", "lr=0.5")],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run_dir = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    deadline = time.time() + 120
+    while not (run_dir / ".corl-run.owner.json").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    second = _cli(*_run_args(data, tmp_path, "--steps-per-task", "600"))
+    first.communicate(timeout=300)
+    assert first.returncode == 0
+    assert second.returncode != 0 and _one_line(second.stderr), second.stderr
+    assert "other settings" in second.stderr or "in use by another corl-run (pid" in second.stderr
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["run_config"]["overrides"] == ["lr=0.5"]
+    updates = [ln for ln in (run_dir / "log.jsonl").read_text().splitlines() if '"update"' in ln]
+    assert len(updates) == 2 * 600 // 10  # one run's records, not two runs' interleaved
+
+
+def test_the_lock_refuses_a_resume_while_the_run_lives(data, tmp_path):
+    from corl_bench.harness.lock import RunDirectoryBusy, run_lock
+    from corl_bench.harness.runner import resume
+
+    assert run_main(_run_args(data, tmp_path, "--steps-per-task", "40")) == 0
+    d = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    (d / "summary.json").unlink()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from corl_bench.harness.lock import run_lock\n"
+                               f"with run_lock({str(d)!r}):\n    print('held', flush=True); time.sleep(60)"],
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    try:
+        with pytest.raises(RunDirectoryBusy, match=rf"pid {holder.pid} "):
+            resume(d, progress=False)
+        with pytest.raises(RunDirectoryBusy):
+            with run_lock(d):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    resume(d, progress=False)  # the holder is gone: the OS released its lock
+    assert (d / "summary.json").exists()
+
+
+# ------------------------------------------------------------------- 2: checkpoints
+@pytest.fixture
+def broken_run(data, tmp_path):
+    """A run stopped mid-task 1 (global step 18, after the periodic checkpoint of step 12)."""
+    from corl_bench.harness.runner import RunConfig, run
+
+    cfg = RunConfig(algo="finetune", stream=STREAM, preset="smoke", steps_per_task=12, eval_episodes=1,
+                    checkpoint_every=6, data_root=str(data), out=str(tmp_path / "b"), stop_after_steps=20)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, progress=False)
+    full = run(RunConfig(**{**cfg.__dict__, "out": str(tmp_path / "f"), "stop_after_steps": None}), progress=False)
+    return cfg.run_dir(), full
+
+
+def _flip_bit(path: Path, offset: int | None = None) -> None:
+    b = bytearray(path.read_bytes())
+    b[len(b) // 2 if offset is None else offset] ^= 0x01
+    path.write_bytes(bytes(b))
+
+
+def test_a_flipped_bit_in_the_latest_checkpoint_is_refused_with_the_way_back(broken_run, capsys):
+    """Before: --resume took the damaged file, exit 0, different losses and weights."""
+    d, full = broken_run
+    _flip_bit(d / "checkpoints" / "latest.pt")
+    assert run_main(["--resume", str(d), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "latest.pt is damaged" in err and f"corl-run --resume {d} --previous-checkpoint" in err
+    assert run_main(["--resume", str(d), "--previous-checkpoint", "--no-progress"]) == 0
+    assert (d / "checkpoints" / "latest.pt.damaged").exists()  # kept, not deleted
+    np.testing.assert_array_equal(res.read_run(d).matrix, res.read_run(full).matrix)
+    a = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines() if '"update"' in x]
+    b = [json.loads(x) for x in (full / "log.jsonl").read_text().splitlines() if '"update"' in x]
+    assert a == b  # the steps redone from the previous checkpoint are logged once
+
+
+@pytest.mark.parametrize("damage", ["truncated", "pickle"])
+def test_a_truncated_or_foreign_checkpoint_is_one_line(broken_run, damage, capsys):
+    """Before: an OSError traceback (truncated), an UnpicklingError traceback advising weights_only=False (pickle)."""
+    import pickle
+
+    d, _ = broken_run
+    ck = d / "checkpoints" / "latest.pt"
+    if damage == "truncated":
+        ck.write_bytes(ck.read_bytes()[:1000])
+    else:
+        ck.write_bytes(pickle.dumps({"harness": object}))
+    assert run_main(["--resume", str(d), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "weights_only" not in err and "--previous-checkpoint" in err, err
+
+
+def test_a_kill_between_the_two_renames_loads_the_checkpoint_the_marker_names(broken_run):
+    """latest.json is replaced last: with the new latest.pt already in place but the marker still
+    describing the one before, the previous file (which the marker names by its sha256) is loaded."""
+    from corl_bench.harness.checkpoint import CheckpointStore
+
+    d, _ = broken_run
+    store = CheckpointStore(d / "checkpoints")
+    before = json.loads((d / "checkpoints" / "latest.json").read_text())
+    shutil.copyfile(d / "checkpoints" / "latest.pt", d / "checkpoints" / "previous.pt")
+    (d / "checkpoints" / "latest.pt").write_bytes(b"a newer checkpoint whose marker was never written")
+    assert store.load()["harness"]["global_step"] == before["global_step"]
+
+
+# ------------------------------------------------------------------- 3-4: hostile HDF5 files
+def _copy(data: Path, tmp_path: Path) -> Path:
+    p = tmp_path / "push-v3" / "expert.hdf5"
+    p.parent.mkdir(parents=True)
+    shutil.copyfile(data / "push-v3" / "expert.hdf5", p)
+    return p
+
+
+def test_a_non_utf8_array_name_is_refused_in_verify_and_list(data, tmp_path, capsys):
+    p = _copy(data, tmp_path)
+    with h5py.File(p, "a") as f:
+        f["infos"].create_dataset(b"bad\xff\xfename", data=np.zeros(len(f["rewards"])))
+    for argv in (["verify", str(p)], ["list", "--root", str(tmp_path)]):
+        assert data_main(argv) == 1
+        err = capsys.readouterr()
+        assert "Traceback" not in err.err and "bad\\xff\\xfename is not a valid array name" in err.out + err.err
+
+
+def test_declared_sizes_beyond_the_file_are_refused_before_allocation(data, tmp_path, capsys):
+    """Before: a 157 KB file declaring observations of shape (2^40, 39) gave ArrayMemoryError."""
+    p = _copy(data, tmp_path)
+    with h5py.File(p, "a") as f:
+        del f["observations"]
+        f.create_dataset("observations", shape=(2**40, 39), dtype="f4")
+    assert data_main(["verify", str(p)]) == 1
+    out = capsys.readouterr()
+    assert "more than the whole file" in out.out + out.err and "Traceback" not in out.err
+    with pytest.raises(Exception, match="more than the whole file"):
+        read_dataset(p)
+
+
+def test_a_complex_or_object_array_is_refused(data, tmp_path):
+    p = _copy(data, tmp_path)
+    with h5py.File(p, "a") as f:
+        a = f["rewards"][()].astype(np.complex64)
+        del f["rewards"]
+        f["rewards"] = a
+    with pytest.raises(Exception, match="dtype complex64"):
+        read_dataset(p)
+
+
+# ------------------------------------------------------------------- 5: Minari import
+@pytest.fixture(scope="module")
+def minari_source(data, tmp_path_factory):
+    pytest.importorskip("minari")
+    from corl_bench.data.minari_io import export_minari
+
+    root = tmp_path_factory.mktemp("minari")
+    return export_minari(data / "push-v3" / "expert.hdf5", root=root), root
+
+
+def _variant(src: Path, tmp_path: Path, fn) -> Path:
+    d = tmp_path / "variant"
+    shutil.copytree(src, d)
+    fn(d)
+    return d
+
+
+def _h5(fn):
+    def go(d):
+        with h5py.File(d / "data" / "main_data.hdf5", "a") as h:
+            fn(h)
+    return go
+
+
+def _replace(key, change):
+    def go(h):
+        a = change(h[key][()])
+        del h[key]
+        h[key] = a
+    return go
+
+
+def _nan_at(a):
+    a = a.astype(np.float64)
+    a.flat[7] = np.nan
+    return a
+
+
+def _meta(change):
+    def go(d):
+        p = d / "data" / "metadata.json"
+        m = json.loads(p.read_text())
+        change(m)
+        p.write_text(json.dumps(m))
+    return go
+
+
+MINARI_CASES = {
+    "nan observations": (_h5(_replace("episode_0/observations", _nan_at)), "non-finite values (1 in observations)"),
+    "inf rewards": (_h5(_replace("episode_0/rewards", lambda a: np.where(np.arange(a.size) == 3, np.inf, a))),
+                    "non-finite values (1 in rewards)"),
+    "nan return": (_h5(lambda h: h["episode_0"].attrs.__setitem__("return", np.nan)), "1 in returns"),
+    "complex observations": (_h5(_replace("episode_0/observations", lambda a: a.astype(np.complex64) + 1j)),
+                             "dtype complex64"),
+    "seed 2^63": (_h5(lambda h: h["episode_0"].attrs.__setitem__("seed", np.uint64(2**63))), "is not a seed"),
+    "metadata a JSON list": (_meta(lambda m: m.__setitem__("corl_bench_metadata", "[1, 2]")), "JSON list"),
+    "10^12 episodes": (_meta(lambda m: m.__setitem__("total_episodes", 10**12)), "its data file holds 3"),
+    "metadata 100k deep": (_meta(lambda m: m.__setitem__("corl_bench_metadata", "[" * 100_000 + "]" * 100_000)),
+                           "nested too deeply"),
+}
+
+
+@pytest.mark.parametrize("case", list(MINARI_CASES))
+def test_bad_minari_data_is_refused_before_anything_is_written(minari_source, tmp_path, case, capsys):
+    src, _ = minari_source
+    fn, words = MINARI_CASES[case]
+    d = _variant(src, tmp_path, fn)
+    out = tmp_path / "out.hdf5"
+    assert data_main(["import", str(d), "--format", "minari", "--out", str(out)]) != 0
+    err = capsys.readouterr().err
+    assert _one_line(err) and words in err, err
+    assert not out.exists()
+
+
+def test_non_finite_data_imports_with_the_flag_and_says_so_on_its_card(minari_source, tmp_path, capsys):
+    src, _ = minari_source
+    d = _variant(src, tmp_path, MINARI_CASES["nan observations"][0])
+    out = tmp_path / "push-v3" / "expert.hdf5"
+    assert data_main(["import", str(d), "--format", "minari", "--out", str(out), "--allow-nonfinite"]) == 0
+    ds = read_dataset(out)
+    assert ds.metadata["nonfinite"] == {"observations": 1}
+    from corl_bench.data.cards import _nonfinite_lines
+
+    assert "1 in observations" in " ".join(_nonfinite_lines(ds.metadata))
+
+
+def test_a_path_traversal_dataset_id_touches_nothing(data, tmp_path, capsys):
+    pytest.importorskip("minari")
+    root = tmp_path / "m" / "datasets"
+    root.mkdir(parents=True)
+    assert data_main(["export", str(data / "push-v3" / "expert.hdf5"), "--format", "minari",
+                      "--dataset-id", "../../escape-v0", "--minari-root", str(root)]) == 2
+    assert _one_line(capsys.readouterr().err)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["datasets", "m"]
+    assert data_main(["import", "../../escape-v0", "--format", "minari", "--minari-root", str(root),
+                      "--out", str(tmp_path / "x.hdf5")]) == 2
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["datasets", "m"]
+
+
+# ------------------------------------------------------------------- 6: a hostile results tree
+@pytest.fixture
+def one_run(data, tmp_path):
+    assert run_main(_run_args(data, tmp_path / "runs")) == 0
+    return tmp_path / "runs" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+
+
+def _set_config(d: Path, **change) -> None:
+    cfg = json.loads((d / "config.json").read_text())
+    cfg.update(change)
+    (d / "config.json").write_text(json.dumps(cfg))
+
+
+def test_report_escapes_a_pipe_and_refuses_a_newline_in_a_name(one_run, tmp_path, capsys):
+    _set_config(one_run, algo="evil|name")
+    assert report_main([str(one_run), "--no-plots"]) == 0
+    md = capsys.readouterr().out
+    assert "| evil\\|name |" in md
+    _set_config(one_run, algo="x\n## injected")
+    out = tmp_path / "rep"
+    assert report_main([str(one_run), "--out", str(out)]) == 2
+    assert _one_line(capsys.readouterr().err) and not out.exists()
+
+
+def test_report_refuses_a_megabyte_name_before_writing_any_file(one_run, tmp_path, capsys):
+    """Before: it failed after 4 of its 6 report files were written."""
+    _set_config(one_run, algo="a" * 1_000_000)
+    out = tmp_path / "rep"
+    assert report_main([str(one_run), "--out", str(out)]) == 2
+    assert _one_line(capsys.readouterr().err) and not out.exists()
+
+
+def test_report_bounds_huge_numbers(one_run, capsys):
+    from corl_bench.results.tables import _fmt
+
+    assert _fmt(-1e300, 2) == "-1e+300" and _fmt(12.345, 2) == "12.35"
+    assert len(_fmt(1e300, 2)) < 10
+
+
+def test_per_task_csv_has_no_float_noise(one_run, tmp_path):
+    out = tmp_path / "rep"
+    assert report_main([str(one_run), "--out", str(out), "--no-plots"]) == 0
+    text = (out / "per_task.csv").read_text() + (out / "leaderboard.csv").read_text()
+    assert not re.search(r"\d\.\d*0000000000\d|\d\.\d*9999999999\d", text), text
+
+
+# ------------------------------------------------------------------- 7-8: one line, nothing written
+@pytest.mark.parametrize("extra, words", [
+    (["--seeds", "0-1000000"], "spans more than 1,000 seeds"),
+    (["--seeds", "-1"], "--seeds '-1': seed -1 is outside"),
+    (["--seeds", "2147483648"], "outside 0 to 2,147,483,647"),
+    (["--set", "batch_size=100000000"], "a batch holds 1 to 65,536"),
+    (["--device", "cuda"], "--device cuda"),
+    (["--device", "tpu"], "--device 'tpu' is not a torch device"),
+])
+def test_bad_inputs_stop_before_the_plan_in_one_line(data, tmp_path, extra, words, capsys):
+    import torch
+
+    if extra == ["--device", "cuda"] and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    out = tmp_path / "out"
+    assert run_main(_run_args(data, out, *extra)) == 2
+    cap = capsys.readouterr()
+    assert _one_line(cap.err) and words in cap.err, cap.err
+    assert "corl-run: 1 run(s)" not in cap.out  # the plan is never printed for a bad input
+    assert not out.exists()
+
+
+def test_tensorboard_without_its_extra_stops_before_anything_is_written(data, tmp_path, capsys, monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_tb(name, *a, **k):
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError("no tensorboard")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_tb)
+    out = tmp_path / "out"
+    assert run_main(_run_args(data, out, "--tensorboard")) == 2
+    assert "corl-bench[tensorboard]" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize("where", ["out", "publish", "collect"])
+def test_an_unwritable_destination_is_one_line(data, tmp_path, where, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    if where == "out":
+        argv = _run_args(data, blocker / "runs")
+    elif where == "publish":
+        argv = _run_args(data, tmp_path / "runs", "--publish", str(blocker / "pub"))
+    else:
+        argv = ["--algo", "finetune", "--stream", "reach-v3", "--preset", "smoke", "--data-root", str(blocker / "d"),
+                "--collect", "2", "--out", str(tmp_path / "runs"), "--no-progress"]
+    assert run_main(argv) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "is a file, not a directory" in err, err
+
+
+def test_report_into_an_unwritable_folder_is_one_line(one_run, tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    assert report_main([str(one_run), "--out", str(blocker / "rep")]) == 2
+    assert _one_line(capsys.readouterr().err)
+
+
+def test_a_full_disk_at_a_checkpoint_is_one_line_with_the_resume_command(data, tmp_path, monkeypatch, capsys):
+    import errno
+
+    from corl_bench.harness import checkpoint
+
+    calls = {"n": 0}
+    real = checkpoint.CheckpointStore._write_verified
+
+    def full(self, data_bytes, name):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.dir / name))
+        return real(self, data_bytes, name)
+
+    monkeypatch.setattr(checkpoint.CheckpointStore, "_write_verified", full)
+    assert run_main(_run_args(data, tmp_path, "--checkpoint-every", "6")) == 1
+    err = capsys.readouterr().err
+    d = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    assert _one_line(err) and "No space left on device" in err and f"corl-run --resume {d}" in err, err
+
+
+def test_deeply_nested_config_json_is_one_line(one_run, capsys):
+    (one_run / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+    assert report_main([str(one_run), "--no-plots"]) == 2
+    err = capsys.readouterr().err  # the run skipped (why), then that nothing usable is left
+    assert "Traceback" not in err and "nested too deeply" in err and len(err.strip().splitlines()) == 2
+    (one_run / "summary.json").unlink()
+    assert run_main(["--resume", str(one_run), "--no-progress"]) == 2
+    assert _one_line(capsys.readouterr().err)
+
+
+def test_ctrl_c_prints_one_line_with_the_command_that_resumes(data, tmp_path):
+    """Before: two tracebacks (an evaluation worker's and the optimizer's) and no resume hint."""
+    argv = _run_args(data, tmp_path, "--steps-per-task", "100000", "--checkpoint-every", "50")
+    p = subprocess.Popen([sys.executable, "-m", "corl_bench.harness.cli", *argv], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env={**__import__("os").environ,
+                                                                 "CORL_BENCH_ENV_WORKERS": "1"})
+    d = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    deadline = time.time() + 120
+    while not (d / "checkpoints" / "latest.json").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130
+    assert "Traceback" not in err and _one_line(err), err
+    assert "corl-run --algo finetune" in err and "Continue with" in err
+
+
+# ------------------------------------------------------------------- 9: atomic writes
+def test_plots_cards_and_the_log_rewrite_go_through_the_atomic_writer(one_run, tmp_path, monkeypatch):
+    from corl_bench import fsutil
+    from corl_bench.data import cards
+    from corl_bench.results import plots
+
+    seen = []
+    real = fsutil.atomic_write_bytes
+
+    def spy(path, data):
+        seen.append(Path(path).name)
+        return real(path, data)
+
+    monkeypatch.setattr(plots, "atomic_write_bytes", spy)
+    monkeypatch.setattr(cards, "atomic_write_bytes", spy)
+    assert report_main([str(one_run), "--out", str(tmp_path / "rep")]) == 0
+    assert any(n.startswith("curves_") for n in seen) and any(n.startswith("matrix_") for n in seen)
+    import inspect
+
+    from corl_bench.collect import sac
+    from corl_bench.harness import runner
+
+    assert "atomic_copy" in inspect.getsource(sac.copy_provenance)
+    assert "atomic_write_text" in inspect.getsource(runner.Run._truncate_log)
+    src = inspect.getsource(cards)
+    assert ".save(" not in src and "shutil.copyfile" not in src and "fig.savefig(png" not in src
+
+
+# ------------------------------------------------------------------- 10-18: what users read
+def test_docs_state_the_protocol_presets_the_code_runs():
+    """docs/harness.md's protocol table and its sample plan line say what PROTOCOLS holds (the cpu
+    preset read 2,000 steps there while the code ran 3,000)."""
+    text = (ROOT / "docs" / "harness.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        m = re.match(r"\| (smoke|cpu|paper) \| ([\d ]+)[^|]*\| (\d+) \| (\d+)[^|]*\| (\d+) \|", line)
+        if m:
+            rows[m.group(1)] = (int(m.group(2).replace(" ", "")), int(m.group(3)), int(m.group(4)), int(m.group(5)))
+    assert set(rows) == set(PROTOCOLS)
+    for name, p in PROTOCOLS.items():
+        assert rows[name] == (p.steps_per_task, p.eval_episodes, p.evals_per_task, p.log_every), name
+    cpu = PROTOCOLS["cpu"]
+    assert f"preset cpu: {cpu.steps_per_task:,} gradient steps per task, {cpu.eval_episodes} evaluation" in text
+
+
+def test_a_progress_bar_in_a_log_file_prints_at_most_every_30_seconds(data, tmp_path):
+    """Before: `corl-run > file` wrote a line every 100 steps (68 lines in 38 s)."""
+    p = _cli(*[a for a in _run_args(data, tmp_path, "--steps-per-task", "3000") if a != "--no-progress"])
+    assert p.returncode == 0, p.stderr
+    bars = [ln for ln in p.stderr.splitlines() if ln.startswith("finetune:")]
+    assert len(bars) <= 4, bars  # the first, the last (and at most one per 30 s between)
+
+
+def test_the_eta_leaves_evaluations_out(data, tmp_path, monkeypatch):
+    """Before: the start-of-task evaluation counted as the first step (`1/2000 [00:53<29:32:05]`)."""
+    from corl_bench.harness import runner
+
+    class Bar:
+        start_t = 100.0
+        last_print_t = 100.0
+
+    bar = Bar()
+    t = iter([10.0, 60.0])
+    monkeypatch.setattr(runner.time, "time", lambda: next(t))
+    with runner._untimed(bar):
+        pass
+    assert bar.start_t == 150.0 and bar.last_print_t == 150.0
+
+
+def test_the_smoke_preset_of_cod_does_not_warn_against_itself(data, tmp_path, capsys):
+    import warnings
+
+    from cod.agent import NarrowNetworkWarning
+    from corl_bench.harness.runner import RunConfig, run
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NarrowNetworkWarning)
+        run(RunConfig(algo="cod", stream=STREAM, preset="smoke", steps_per_task=2, eval_episodes=1,
+                      data_root=str(data), out=str(tmp_path)), progress=False)
+
+
+def test_warnings_print_as_one_line_without_a_source_line():
+    import warnings
+
+    from corl_bench.cliutil import _one_line_warning
+
+    line = _one_line_warning(UserWarning("careful\nnow"), UserWarning, "f.py", 3, "x = 1")
+    assert line == "warning: careful now\n"
+    assert warnings.formatwarning is not None
+
+
+def test_the_medium_announcement_says_how_many_episodes_it_calibrates_on(tmp_path, capsys):
+    """Before: 'a few rounds of 30 episodes', then calibrating on 20 (--episodes 20)."""
+    assert collect_main(["--env", "reach-v3", "--quality", "medium", "--episodes", "4", "--out", str(tmp_path),
+                         "--no-progress"]) == 0
+    out = capsys.readouterr()
+    assert "a few rounds of 4 episodes: --calibration-episodes 30 capped at --episodes 4" in out.out
+    meta = read_dataset(tmp_path / "reach-v3" / "medium.hdf5").metadata
+    assert meta["calibration"]["episodes"] == 4 and "--calibration-episodes 30" in meta["command"]
+
+
+def test_recollecting_an_existing_dataset_says_so_once(data, capsys):
+    assert collect_main(["--env", "push-v3", "--episodes", "3", "--out", str(data), "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert (cap.out + cap.err).count("exists with these settings") == 1
+
+
+@pytest.mark.parametrize("prog, argv", [(collect_main, ["--qualty", "expert"]), (run_main, ["--algoo", "x"]),
+                                        (report_main, ["--formt", "csv"])])
+def test_a_mistyped_option_is_one_line_without_the_usage_block(prog, argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        prog(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "usage:" not in err and "Did you mean" in err, err
