@@ -64,6 +64,7 @@ from corl_bench.results.cli import (
     update_marked_tables,
 )
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
+from corl_bench.results.factors import FactorRow, factor_markdown, factor_rows, parse_factor_spec
 from corl_bench.results.normalize import data_return_range
 from corl_bench.results.paired import (
     QUANTITIES,
@@ -144,5 +145,6 @@ __all__ = [
     'leaderboard_csv', 'leaderboard_latex', 'leaderboard_markdown', 'per_task_csv', 'slug', 'stream_tables',
     'MARKERS', 'curves_figure', 'plot_curves', 'plot_matrix', 'MARKER', 'Report', 'build_parser',
     'build_report', 'main', 'marked_args', 'marked_table', 'update_marked_tables', 'QUANTITIES', 'Pair',
-    'PairedSummary', 'PairingError', 'pair_runs', 'paired_markdown', 'summarize',
+    'FactorRow', 'factor_markdown', 'factor_rows', 'parse_factor_spec', 'PairedSummary', 'PairingError',
+    'pair_runs', 'paired_markdown', 'summarize',
 ]

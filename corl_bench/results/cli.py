@@ -25,6 +25,7 @@ from corl_bench.results.aggregate import (
     warn,
 )
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
+from corl_bench.results.factors import factor_markdown, factor_rows, parse_factor_spec
 from corl_bench.results.grid import grid_cells, grid_markdown, parse_grid
 from corl_bench.results.normalize import data_return_range
 from corl_bench.results.paired import pair_runs, paired_markdown
@@ -113,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "data within a seed): forgetting before the last task, P and success right after each "
                         "task's own training, with each seed's difference A - B and a Student-t interval at "
                         "--confidence, e.g. --paired cod,cod-norehearsal results/cw4")
+    p.add_argument("--factors", metavar="STREAM:ALGO", default=None,
+                   help="instead of the leaderboard, every arm and cell among the runs against ALGO's default runs on "
+                        "STREAM, paired by seed: P, F and forgetting before the last task, each row's means and its "
+                        "differences with a Student-t interval; rows on the stream's first k tasks are compared with "
+                        "the base after task k-1, e.g. --factors cw10@paper:cod results/cw10@paper results/cw10")
     p.add_argument("--grid", metavar="ALGO:ROW,COL", default=None,
                    help="instead of the leaderboard, the sensitivity grid of one algorithm over two config "
                         "fields (each cell: P, forgetting before the last task and success right after each "
@@ -128,6 +134,15 @@ def grid_report(args: argparse.Namespace, root: Path | None = None) -> str:
                                         for p in args.runs])
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
     return grid_markdown(grid_cells(runs, algo, row, col), algo, row, col)
+
+
+def factors_report(args: argparse.Namespace, root: Path | None = None) -> str:
+    """The markdown of `--factors STREAM:ALGO` over the runs named by `args`."""
+    stream, algo = parse_factor_spec(args.factors)
+    run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
+                                        for p in args.runs])
+    runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    return factor_markdown(factor_rows(runs, stream, algo, args.confidence), stream, algo, args.confidence)
 
 
 def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
@@ -261,6 +276,8 @@ def marked_table(marker_args: str, root: Path | None = None) -> str:
         return paired_report(args, root)
     if args.grid:
         return grid_report(args, root)
+    if args.factors:
+        return factors_report(args, root)
     rep = build_report(args, root)
     tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
     return "\n".join(tables.values())
@@ -318,6 +335,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.grid:
             sys.stdout.write(grid_report(args))
+            return 0
+        if args.factors:
+            sys.stdout.write(factors_report(args))
             return 0
         rep = build_report(args)
     except (RunFormatError, FileNotFoundError, ValueError) as exc:

@@ -1,0 +1,110 @@
+"""`corl-report --factors`: arms and cells against one base, paired by seed; prefix streams."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from corl_bench import metrics as M
+from corl_bench import results as res
+from corl_bench.collect import collect_dataset
+from corl_bench.harness.runner import RunConfig, run
+
+TASKS = ["hammer-v3", "push-v3", "reach-v3"]
+
+
+def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", overrides=(), episodes=5000,
+         eval_base=7):
+    k = len(tasks)
+    stream = "s3" if k == 3 else "s3-prefix"
+    d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{seed}"
+    cfg = {"algo": algo, "stream": stream, "seed": seed, "preset": "cpu", "tasks": tasks, "metric": "success",
+           "steps_per_task": 100, "data_version": version,
+           "eval_seeds": {"base": eval_base + seed, "per_position": [[eval_base + seed, j] for j in range(k)]},
+           "train_data": [{"task": t, "episodes": episodes, "sha256": version} for t in tasks],
+           "run_config": {"overrides": list(overrides), "steps_per_task": None, "obs_noise": None}}
+    res.write_config(d, cfg)
+    R = np.asarray(R, float)
+    res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j], "value": float(R[a, j]),
+                          "step": a * 100, "episodes": 20} for a in range(k + 1) for j in range(k)])
+    return d
+
+
+BASE = {0: [[0, 0, 0], [1, 0, 0], [0.8, 1, 0], [0.6, 0.9, 1]],    # P 0.833, F (0.4 + 0.1 + 0) / 3
+        1: [[0, 0, 0], [1, 0, 0], [0.9, 1, 0], [0.7, 1.0, 0.9]]}   # P 0.867, F (0.3 + 0 + 0) / 3
+
+
+def test_factor_rows_pair_cells_versions_and_prefixes_with_the_base(tmp_path):
+    for seed, R in BASE.items():
+        _run(tmp_path, "cod", seed, R)
+        _run(tmp_path, "cod", seed, np.asarray(R) * 0.5, overrides=("rehearsal_fraction=0.01",))
+        _run(tmp_path, "cod", seed, np.asarray(R) - 0.1, version="small", episodes=50, eval_base=7)
+    # a two-task prefix run, seed 0 only: P 0.9 against the base's (0.8 + 1) / 2 after its task 1
+    _run(tmp_path, "cod", 0, [[0, 0], [1, 0], [0.8, 1.0]], tasks=TASKS[:2])
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    rows = res.factor_rows(runs, "s3@paper", "cod")
+    base = rows[0]
+    assert base.is_base and base.seeds == (0, 1)
+    assert base.means["performance"] == pytest.approx(np.mean([2.5 / 3, 2.6 / 3]))
+    by = {(r.stream, r.label): r for r in rows[1:]}
+    cell = next(r for (s, lab), r in by.items() if "rehearsal_fraction=0.01" in lab)
+    # every cell half the base: the paired difference of P is -P/2 per seed
+    d = [-(2.5 / 3) / 2, -(2.6 / 3) / 2]
+    assert cell.diffs["performance"][0] == pytest.approx(np.mean(d))
+    assert cell.diffs["performance"][1] == pytest.approx(M.t_interval(d))
+    small = by[("s3", "cod")]
+    assert small.data_episodes == "50" and small.diffs["performance"][0] == pytest.approx(-0.1)
+    assert small.diffs["forgetting"][0] == pytest.approx(0.0)
+    prefix = by[("s3-prefix@paper", "cod")]
+    assert prefix.paired_seeds == (0,)
+    assert prefix.diffs["performance"][0] == pytest.approx(0.0)  # 0.9 against the base's 0.9 after task 1
+    md = res.factor_markdown(rows, "s3@paper", "cod")
+    assert "| **cod (defaults)** (base) | s3@paper | 5000 | 0,1 |" in md and "(1 paired)" in md
+
+
+def test_factor_rows_refuse_different_goals_and_a_missing_base(tmp_path):
+    _run(tmp_path, "cod", 0, BASE[0])
+    _run(tmp_path, "finetune", 0, BASE[0], eval_base=99)
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    with pytest.raises(res.RunFormatError, match="different goals"):
+        res.factor_rows(runs, "s3@paper", "cod")
+    with pytest.raises(res.RunFormatError, match="no default-arm run of mas"):
+        res.factor_rows(runs, "s3@paper", "mas")
+
+
+def test_factors_through_the_command_line_and_marked_docs(tmp_path, capsys, monkeypatch):
+    for seed, R in BASE.items():
+        _run(tmp_path / "r", "cod", seed, R)
+        _run(tmp_path / "r", "finetune", seed, np.asarray(R) * 0.2)
+    assert res.main(["--factors", "s3@paper:cod", str(tmp_path / "r")]) == 0
+    assert "| finetune | s3@paper | 5000 | 0,1 (2 paired) |" in capsys.readouterr().out
+    assert res.main(["--factors", "nocolon", str(tmp_path / "r")]) == 2
+    assert "STREAM:ALGO" in capsys.readouterr().err
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- corl-report: --factors s3@paper:cod r -->\nold\n<!-- /corl-report -->\n")
+    monkeypatch.chdir(tmp_path)
+    assert res.main(["--update-docs", str(doc)]) == 0
+    assert "| finetune |" in doc.read_text() and res.main(["--check-docs", str(doc)]) == 0
+
+
+def test_a_prefix_stream_trains_as_the_full_stream_does_up_to_its_last_task(tmp_path):
+    """The steps cell of the paper-scale experiment runs on cw10's first five tasks and is paired
+    with the full cw10 run after its task 4: that is exact only because a run on the first k
+    tasks of a stream trains and evaluates bit for bit as the full stream's run does up to task
+    k - 1 (same seeds, same data order, same goals)."""
+    data = tmp_path / "data"
+    for t in ("push-v3", "window-close-v3", "reach-v3"):
+        collect_dataset(t, "expert", episodes=3, root=data, progress=False)
+    out = {}
+    for stream in ("push-v3,window-close-v3", "push-v3,window-close-v3,reach-v3"):
+        cfg = RunConfig(algo="cod", stream=stream, preset="smoke", steps_per_task=6, eval_episodes=1,
+                        data_root=str(data), out=str(tmp_path / "runs"))
+        d = run(cfg, progress=False)
+        logs = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines() if '"update"' in x]
+        out[stream.count(",") + 1] = (res.read_run(d), logs)
+    two, three = out[2], out[3]
+    assert two[1] == [e for e in three[1] if e["task"] < 2]
+    np.testing.assert_array_equal(two[0].matrix, three[0].matrix[:3, :2])
