@@ -9,7 +9,7 @@ import logging
 
 from corl_bench.entrypoints import group_entry_points
 from corl_bench.naming import unknown_name_error
-from corl_bench.suites.base import EPISODE_STEPS, Suite, TaskSpec, episode_seed
+from corl_bench.suites.base import EPISODE_STEPS, Suite, TaskSpec, bind_suite_lookup, episode_seed
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +70,8 @@ def get_suite(name: str) -> Suite:
         raise unknown_name_error("suite", name, list(_SUITES))
     return _SUITES[name]
 
+
+bind_suite_lookup(get_suite)  # how every TaskSpec finds its suite, without importing this module back
 
 __all__ = ["EPISODE_STEPS", "ENTRY_POINT_GROUP", "Suite", "TaskSpec", "episode_seed", "generation", "get_suite",
            "list_suites", "register_suite"]

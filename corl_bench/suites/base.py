@@ -4,7 +4,7 @@ defaults and its scripted experts. One `Suite` subclass in one module is a whole
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -43,12 +43,26 @@ class TaskSpec:
         return dict(self.params)
 
     def make_env(self, seed: int = 0, **kwargs: Any):
-        """A Gymnasium env of this task with a `max_episode_steps` limit, seeded reproducibly."""
-        from corl_bench.suites import get_suite
-
+        """A Gymnasium env of this task with a `max_episode_steps` limit, seeded reproducibly (by
+        the suite named `suite`, found through the suite registry)."""
         if kwargs:
             raise TypeError(f"make_env got unexpected options {sorted(kwargs)}")
-        return get_suite(self.suite).make_env(self, seed)
+        return _find_suite(self.suite).make_env(self, seed)
+
+
+def _no_registry(name: str) -> Suite:
+    raise LookupError(f"no suite registry is bound, so suite {name!r} cannot be found: import corl_bench.suites")
+
+
+#: How `TaskSpec.make_env` finds a suite by name. The registry (`corl_bench.suites`) imports this
+#: module and binds its lookup here with `bind_suite_lookup`, so this module never imports it back.
+_find_suite: Callable[[str], Suite] = _no_registry
+
+
+def bind_suite_lookup(lookup: Callable[[str], Suite]) -> None:
+    """Make `lookup` (the registry's `get_suite`) the way every `TaskSpec` finds its suite."""
+    global _find_suite
+    _find_suite = lookup
 
 
 #: Sources of scripted experts: "metaworld" (the suite's shipped ones, the default and what the
