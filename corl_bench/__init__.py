@@ -21,6 +21,13 @@ _EXPORTS = {
     "StreamInfo": "corl_bench.algorithms", "register_algorithm": "corl_bench.algorithms",
     "list_algorithms": "corl_bench.algorithms", "get_algorithm": "corl_bench.algorithms",
     "RehearsalBuffer": "corl_bench.rehearsal", "RehearsalSchedule": "corl_bench.rehearsal",
+    # the harness, as corl-run uses it (docs/harness.md, "From Python")
+    "run_experiment": "corl_bench.harness.api", "plan": "corl_bench.harness.api",
+    "leaderboard": "corl_bench.harness.api", "MissingDatasetsError": "corl_bench.harness.api",
+    "RunConfig": "corl_bench.harness.runner", "Protocol": "corl_bench.harness.runner",
+    "PROTOCOLS": "corl_bench.harness.runner", "run": "corl_bench.harness.runner",
+    "resume": "corl_bench.harness.runner",
+    "RunResult": "corl_bench.results", "read_run": "corl_bench.results", "find_runs": "corl_bench.results",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
