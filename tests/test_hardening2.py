@@ -58,24 +58,25 @@ def _cli(*args, cwd=None, timeout=300):
 
 # ------------------------------------------------------------------- 1: two runs, one directory
 def test_a_second_run_into_a_busy_directory_is_refused_naming_the_first(data, tmp_path):
-    """The issue's reproduction: two corl-runs into one --out, 0.3 s apart. Before: both exited 0 and
-    config.json (lr 0.001) described metrics of the lr 0.5 run. Now the second stops at once."""
+    """The issue's reproduction: two corl-runs into one --out, 0.3 s apart. Before: both exited 0, and
+    config.json (lr 0.001) described the metrics of the lr 0.5 run, with 2x the update records."""
     first = subprocess.Popen([sys.executable, "-m", "corl_bench.harness.cli",
-                              *_run_args(data, tmp_path, "--steps-per-task", "600", "--set", "lr=0.5")],
+                              *_run_args(data, tmp_path, "--steps-per-task", "200", "--set", "lr=0.5")],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    second = _cli(*_run_args(data, tmp_path, "--steps-per-task", "200"))
+    _, first_err = first.communicate(timeout=300)
+    codes = sorted([first.returncode, second.returncode])
+    assert codes[0] == 0 and codes[1] != 0, (first_err, second.stderr)  # exactly one of them ran
+    loser_err = second.stderr if second.returncode else first_err
+    assert _one_line(loser_err), loser_err
+    assert "in use by another corl-run (pid" in loser_err or "other settings" in loser_err, loser_err
     run_dir = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
-    deadline = time.time() + 120
-    while not (run_dir / ".corl-run.owner.json").exists() and time.time() < deadline:
-        time.sleep(0.1)
-    second = _cli(*_run_args(data, tmp_path, "--steps-per-task", "600"))
-    first.communicate(timeout=300)
-    assert first.returncode == 0
-    assert second.returncode != 0 and _one_line(second.stderr), second.stderr
-    assert "other settings" in second.stderr or "in use by another corl-run (pid" in second.stderr
     cfg = json.loads((run_dir / "config.json").read_text())
-    assert cfg["run_config"]["overrides"] == ["lr=0.5"]
+    winner_lr = ["lr=0.5"] if first.returncode == 0 else []
+    assert cfg["run_config"]["overrides"] == winner_lr
     updates = [ln for ln in (run_dir / "log.jsonl").read_text().splitlines() if '"update"' in ln]
-    assert len(updates) == 2 * 600 // 10  # one run's records, not two runs' interleaved
+    assert len(updates) == 2 * 200 // 10  # one run's records, not two runs' interleaved
 
 
 def test_the_lock_refuses_a_resume_while_the_run_lives(data, tmp_path):
