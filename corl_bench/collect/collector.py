@@ -389,29 +389,12 @@ def _other_partial(partial: Path, what: str, force: bool) -> None:
 def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, episodes: int, workers: int,
                     chunk_size: int, settings: dict[str, Any], target: Path, base_root: Path, partial: Path,
                     force: bool, progress: bool, opts: dict[str, Any]) -> Path:
-    """The collection proper, run while holding the dataset's lock (nobody else writes here)."""
+    """The collection proper, run while holding the dataset's lock (nobody else writes here): the
+    partial work checked, the policy built, every missing chunk rolled out, the chunks verified
+    and assembled, the dataset written."""
     name = spec_task.name
-    stale = remove_stale_temporaries(target.parent, names=(target.name,), only_dead=False)
-    stale += remove_stale_temporaries(partial, only_dead=False)
-    if stale:
-        log.info("removed %d temporary files left by an interrupted run: %s", len(stale),
-                 ", ".join(p.name for p in stale))
-    cfg_path = partial / "config.json"
     resume_settings = {k: v for k, v in settings.items() if k != "episodes"}  # a resume may change the count
-    old_cfg = _read_config(cfg_path) if partial.exists() else None
-    if partial.exists() and (old_cfg is None or "settings" not in old_cfg):
-        n_old = len(list(partial.glob("chunk-*.npz")))
-        if n_old:
-            why = "no readable config.json" if old_cfg is None else "a config.json of an older corl-bench"
-            log.warning("%s has %s recording what its %d chunks were collected with: discarding them", partial,
-                        why, n_old)
-        shutil.rmtree(partial)
-        old_cfg = None
-    if old_cfg is not None and old_cfg["settings"] != resume_settings:
-        diffs = [k for k in sorted(set(old_cfg["settings"]) | set(resume_settings))
-                 if old_cfg["settings"].get(k) != resume_settings.get(k)]
-        old_cfg = _other_partial(partial, f"other settings ({', '.join(diffs)})", force)
-
+    old_cfg = _partial_config(target, partial, resume_settings, force)
     successful_only = bool(opts.pop("successful_only", False))
     t_start = time.time()
     env = spec_task.make_env(seed)
@@ -429,62 +412,27 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
         partial.mkdir(parents=True, exist_ok=True)
         if "calibration" in metadata:
             config["calibration"] = metadata["calibration"]
-        atomic_write_text(cfg_path, json.dumps(config, indent=1))
+        atomic_write_text(partial / "config.json", json.dumps(config, indent=1))
 
         def chunk_path(b: tuple[int, int]) -> Path:
             return partial / f"chunk-{b[0]:07d}-{b[1]:07d}.npz"
 
-        # with successful_only, episodes 0, 1, 2, ... are rolled out in whole chunks until `episodes`
-        # of them succeeded (the first that did are kept); the count tried is then known
-        total = _round_up(episodes, chunk_size) if successful_only else episodes
         t_roll = time.time()
-        steps, first = 0, True
-        while True:
-            bounds = [(a, min(a + chunk_size, total)) for a in range(0, total, chunk_size)]
-            rolled, succeeded = _roll_missing(name, quality, spec, env, seed, digest, bounds, chunk_path, workers,
-                                              progress, spec_task.suite, episodes if successful_only else None,
-                                              announce_resume=first)
-            steps += rolled
-            first = False
-            if not successful_only or succeeded >= episodes:
-                break
-            if total >= MAX_TRIES_PER_EPISODE * episodes:
-                raise CollectionError(f"{name}: only {succeeded} of {total} episodes succeeded, short of the "
-                                      f"{episodes} asked with --successful-only; ask for fewer episodes, or drop "
-                                      "--successful-only")
-            rate = max(succeeded / total, 1.0 / MAX_TRIES_PER_EPISODE)
-            total = min(MAX_TRIES_PER_EPISODE * episodes,
-                        _round_up(total + math.ceil((episodes - succeeded) / rate), chunk_size))
+        bounds, steps = _roll_until_done(spec_task, quality, spec, env, seed, digest, episodes, chunk_size, workers,
+                                         progress, successful_only, chunk_path)
     finally:
         env.close()
     roll_seconds = time.time() - t_roll
-
-    chunks = []
-    for b in bounds:  # every chunk again, as it is on disk: one collection, one seed, every episode once
-        c = load_chunk(chunk_path(b))
-        problem = _chunk_problem(c, b, seed, digest)
-        if problem is not None:
-            chunk_path(b).unlink(missing_ok=True)
-            raise CollectionError(f"saved chunk {chunk_path(b)} is not part of this collection ({problem}); it was "
-                                  "removed: run the same command again to recompute it")
-        chunks.append(c)
-    ds = _assemble(chunks)
+    ds = _assemble(_saved_chunks(bounds, chunk_path, seed, digest))
     if successful_only:
-        tried = ds.episode_index["success"]
-        kept = np.flatnonzero(tried)[:episodes]
-        metadata["successful_only"] = {
-            "rule": "episodes k = 0, 1, ... rolled out in order; the first ones that succeeded are kept",
-            "episodes_tried": int(tried.size), "episodes_kept": int(kept.size),
-            "success_of_tried": float(np.mean(tried)), "kept_episode_indices": kept.tolist()}
-        ds = ds.select_episodes(kept)
+        ds = _keep_successes(ds, episodes, metadata)
         extra_cmd["successful_only"] = True
-    stats = episode_statistics(ds)
     metadata.update({
         "task": name, "quality": quality, "suite": spec_task.suite, "metric": spec_task.metric,
         "seed": seed, "episode_seeds": f"corl_bench.envs.episode_seed({seed}, k) for episode k",
         "episode_steps": spec_task.max_episode_steps, "policy": spec.describe(),
         "command": _command(name, quality, episodes, policy, seed, extra_cmd), "settings": settings,
-        "statistics": stats, "versions": _versions(),
+        "statistics": episode_statistics(ds), "versions": _versions(),
         "success_definition": "info['success'] was 1 at some step of the episode" if spec_task.suite == "metaworld"
         else "not defined for this suite (always false); use the return",
         "actions": "clipped to the action box before they were stored and stepped",
@@ -495,6 +443,83 @@ def _collect_locked(spec_task: TaskSpec, quality: str, policy: str, seed: int, e
     write_dataset(ds, target, metadata)
     shutil.rmtree(partial, ignore_errors=True)
     return target
+
+
+def _partial_config(target: Path, partial: Path, resume_settings: dict[str, Any], force: bool) -> dict[str, Any] | None:
+    """The config of the partial collection to resume (None: start afresh). Temporaries of killed
+    writers are removed; chunks that do not say what they were collected with are discarded, and
+    chunks of other settings are an error naming them (or dropped with `force`)."""
+    stale = remove_stale_temporaries(target.parent, names=(target.name,), only_dead=False)
+    stale += remove_stale_temporaries(partial, only_dead=False)
+    if stale:
+        log.info("removed %d temporary files left by an interrupted run: %s", len(stale),
+                 ", ".join(p.name for p in stale))
+    old_cfg = _read_config(partial / "config.json") if partial.exists() else None
+    if partial.exists() and (old_cfg is None or "settings" not in old_cfg):
+        n_old = len(list(partial.glob("chunk-*.npz")))
+        if n_old:
+            why = "no readable config.json" if old_cfg is None else "a config.json of an older corl-bench"
+            log.warning("%s has %s recording what its %d chunks were collected with: discarding them", partial,
+                        why, n_old)
+        shutil.rmtree(partial)
+        old_cfg = None
+    if old_cfg is not None and old_cfg["settings"] != resume_settings:
+        diffs = [k for k in sorted(set(old_cfg["settings"]) | set(resume_settings))
+                 if old_cfg["settings"].get(k) != resume_settings.get(k)]
+        old_cfg = _other_partial(partial, f"other settings ({', '.join(diffs)})", force)
+    return old_cfg
+
+
+def _roll_until_done(spec_task: TaskSpec, quality: str, spec: PolicySpec, env: Any, seed: int, digest: str,
+                     episodes: int, chunk_size: int, workers: int, progress: bool, successful_only: bool,
+                     chunk_path: Any) -> tuple[list[tuple[int, int]], int]:
+    """Roll out every missing chunk: (the chunks' episode bounds, env steps rolled here). With
+    `successful_only`, episodes 0, 1, 2, ... are rolled out in whole chunks until `episodes` of them
+    succeeded (the first that did are kept), so the count tried is known only at the end."""
+    total = _round_up(episodes, chunk_size) if successful_only else episodes
+    steps, first = 0, True
+    while True:
+        bounds = [(a, min(a + chunk_size, total)) for a in range(0, total, chunk_size)]
+        rolled, succeeded = _roll_missing(spec_task.name, quality, spec, env, seed, digest, bounds, chunk_path,
+                                          workers, progress, spec_task.suite, episodes if successful_only else None,
+                                          announce_resume=first)
+        steps += rolled
+        first = False
+        if not successful_only or succeeded >= episodes:
+            return bounds, steps
+        if total >= MAX_TRIES_PER_EPISODE * episodes:
+            raise CollectionError(f"{spec_task.name}: only {succeeded} of {total} episodes succeeded, short of the "
+                                  f"{episodes} asked with --successful-only; ask for fewer episodes, or drop "
+                                  "--successful-only")
+        rate = max(succeeded / total, 1.0 / MAX_TRIES_PER_EPISODE)
+        total = min(MAX_TRIES_PER_EPISODE * episodes,
+                    _round_up(total + math.ceil((episodes - succeeded) / rate), chunk_size))
+
+
+def _saved_chunks(bounds: list[tuple[int, int]], chunk_path: Any, seed: int, digest: str) -> list[Any]:
+    """Every chunk again, as it is on disk: one collection, one seed, every episode once (a chunk
+    that is not is removed, and the error says to run the command again)."""
+    chunks = []
+    for b in bounds:
+        c = load_chunk(chunk_path(b))
+        problem = _chunk_problem(c, b, seed, digest)
+        if problem is not None:
+            chunk_path(b).unlink(missing_ok=True)
+            raise CollectionError(f"saved chunk {chunk_path(b)} is not part of this collection ({problem}); it was "
+                                  "removed: run the same command again to recompute it")
+        chunks.append(c)
+    return chunks
+
+
+def _keep_successes(ds: OfflineDataset, episodes: int, metadata: dict[str, Any]) -> OfflineDataset:
+    """The first `episodes` episodes that succeeded (`--successful-only`), recorded in `metadata`."""
+    tried = ds.episode_index["success"]
+    kept = np.flatnonzero(tried)[:episodes]
+    metadata["successful_only"] = {
+        "rule": "episodes k = 0, 1, ... rolled out in order; the first ones that succeeded are kept",
+        "episodes_tried": int(tried.size), "episodes_kept": int(kept.size),
+        "success_of_tried": float(np.mean(tried)), "kept_episode_indices": kept.tolist()}
+    return ds.select_episodes(kept)
 
 
 def _round_up(n: int, multiple: int) -> int:
@@ -556,107 +581,138 @@ def _spec_json(spec: PolicySpec) -> dict[str, Any]:
 def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: int, base_root: Path,
                 target: Path, opts: dict[str, Any], env: Any, metadata: dict[str, Any],
                 progress: bool, old_cfg: dict[str, Any] | None = None) -> tuple[PolicySpec, dict[str, Any]]:
-    """The policy spec for this collection (training SAC or calibrating medium data as needed)."""
-    extra: dict[str, Any] = {}
+    """The policy spec for this collection (training SAC or calibrating medium data as needed), and
+    the settings the recorded command must name."""
     if policy == "random":
         _no_unused(opts)
-        return PolicySpec("random", task.name), extra
+        return PolicySpec("random", task.name), {}
     if policy == "scripted":
-        if not has_scripted_policy(task):
-            raise ValueError(f"{task.name} has no scripted expert (only Meta-World tasks do); use --policy sac")
-        expert = str(opts.pop("scripted_expert", "metaworld"))  # checked where the suite builds the expert
-        if expert != "metaworld":
-            extra["scripted_expert"] = expert
-        if quality == "expert":
-            _no_unused(opts)
-            return PolicySpec("scripted", task.name, expert=expert), extra
-        band = tuple(opts.pop("band", DEFAULT_BAND))
-        n_cal = int(opts.pop("calibration_episodes", CALIBRATION_EPISODES))
-        strength = opts.pop("strength", None)
+        return _scripted_spec(task, quality, seed, episodes, target, opts, env, metadata, progress, old_cfg)
+    sac = _sac_options(task, quality, opts)
+    if sac["actors_file"] is not None:  # the committed actors of a card: no training
+        return _actors_spec(task, quality, seed, target, sac, env, metadata, progress)
+    return _trained_sac_spec(task, quality, seed, base_root, target, sac, env, metadata, progress)
+
+
+def _scripted_spec(task: TaskSpec, quality: str, seed: int, episodes: int, target: Path, opts: dict[str, Any],
+                   env: Any, metadata: dict[str, Any], progress: bool,
+                   old_cfg: dict[str, Any] | None) -> tuple[PolicySpec, dict[str, Any]]:
+    """A scripted expert, for medium data perturbed at a strength calibrated here (or reused from
+    the partial collection, or given)."""
+    extra: dict[str, Any] = {}
+    if not has_scripted_policy(task):
+        raise ValueError(f"{task.name} has no scripted expert (only Meta-World tasks do); use --policy sac")
+    expert = str(opts.pop("scripted_expert", "metaworld"))  # checked where the suite builds the expert
+    if expert != "metaworld":
+        extra["scripted_expert"] = expert
+    if quality == "expert":
         _no_unused(opts)
-        base = PolicySpec("scripted", task.name, expert=expert)
-        if strength is not None:
-            cal = {"method": "given", "strength": float(strength)}
-            extra["strength"] = strength
-        elif old_cfg is not None and isinstance(old_cfg.get("calibration"), dict) and \
-                old_cfg["calibration"].get("episodes") == min(n_cal, episodes):
-            cal = old_cfg["calibration"]  # the partial run's (same settings, checked by the caller)
-            log.info("reusing the calibration saved with the partial collection of %s", target)
-        else:
-            n = min(n_cal, episodes)
-            if progress:
-                print(f"calibrating the medium perturbation of {task.name} on {n} episodes ...", file=sys.stderr)
-            cal = calibrate_strength(env, base, seed, episodes=n, band=band)  # type: ignore[arg-type]
-        extra["calibration_episodes"] = n_cal  # always in the recorded command: it decides the bytes
-        metadata["calibration"] = cal
-        return PolicySpec("scripted", task.name, perturbation=float(cal["strength"]), expert=expert), extra
+        return PolicySpec("scripted", task.name, expert=expert), extra
+    band = tuple(opts.pop("band", DEFAULT_BAND))
+    n_cal = int(opts.pop("calibration_episodes", CALIBRATION_EPISODES))
+    strength = opts.pop("strength", None)
+    _no_unused(opts)
+    base = PolicySpec("scripted", task.name, expert=expert)
+    if strength is not None:
+        cal = {"method": "given", "strength": float(strength)}
+        extra["strength"] = strength
+    elif old_cfg is not None and isinstance(old_cfg.get("calibration"), dict) and \
+            old_cfg["calibration"].get("episodes") == min(n_cal, episodes):
+        cal = old_cfg["calibration"]  # the partial run's (same settings, checked by the caller)
+        log.info("reusing the calibration saved with the partial collection of %s", target)
+    else:
+        n = min(n_cal, episodes)
+        if progress:
+            print(f"calibrating the medium perturbation of {task.name} on {n} episodes ...", file=sys.stderr)
+        cal = calibrate_strength(env, base, seed, episodes=n, band=band)  # type: ignore[arg-type]
+    extra["calibration_episodes"] = n_cal  # always in the recorded command: it decides the bytes
+    metadata["calibration"] = cal
+    return PolicySpec("scripted", task.name, perturbation=float(cal["strength"]), expert=expert), extra
 
-    # SAC
-    from corl_bench.collect.sac import (
-        DEFAULT_MEDIUM_POOL,
-        DEFAULT_SAC_STEPS,
-        behaviour_checkpoints,
-        copy_provenance,
-        export_actors,
-        read_actors,
-        subset_actors,
-        train_record,
-        train_sac,
-    )
 
-    steps = int(opts.pop("sac_steps", DEFAULT_SAC_STEPS))
-    group = [get_task(t).name for t in (opts.pop("sac_tasks", None) or [task.name])]
-    if task.name not in group:
-        raise ValueError(f"sac_tasks {group} must include the task being collected ({task.name})")
-    every = opts.pop("sac_checkpoint_every", None)
-    save_buffer = bool(opts.pop("sac_save_buffer", True))
-    starts = opts.pop("sac_learning_starts", None)
-    hyper = opts.pop("sac_hyperparameters", None)
-    deterministic = bool(opts.pop("sac_deterministic", quality == "expert"))
-    pool = opts.pop("sac_medium_pool", None)
-    if pool is not None and quality == "expert":
+def _sac_options(task: TaskSpec, quality: str, opts: dict[str, Any]) -> dict[str, Any]:
+    """The SAC options of a collection, taken out of `opts` and checked (every option used once)."""
+    from corl_bench.collect.sac import DEFAULT_SAC_STEPS
+
+    out: dict[str, Any] = {"steps": int(opts.pop("sac_steps", DEFAULT_SAC_STEPS))}
+    out["group"] = [get_task(t).name for t in (opts.pop("sac_tasks", None) or [task.name])]
+    if task.name not in out["group"]:
+        raise ValueError(f"sac_tasks {out['group']} must include the task being collected ({task.name})")
+    out["every"] = opts.pop("sac_checkpoint_every", None)
+    out["save_buffer"] = bool(opts.pop("sac_save_buffer", True))
+    out["starts"] = opts.pop("sac_learning_starts", None)
+    out["hyper"] = opts.pop("sac_hyperparameters", None)
+    out["deterministic"] = bool(opts.pop("sac_deterministic", quality == "expert"))
+    out["pool"] = opts.pop("sac_medium_pool", None)
+    if out["pool"] is not None and quality == "expert":
         raise ValueError("sac_medium_pool chooses the checkpoints of medium data; expert data uses the final policy")
-    band = opts.pop("sac_medium_band", None)
-    band_episodes = int(opts.pop("sac_band_episodes", BAND_EPISODES))
-    reference = None
-    if band is not None:
+    out["band"] = opts.pop("sac_medium_band", None)
+    out["band_episodes"] = int(opts.pop("sac_band_episodes", BAND_EPISODES))
+    out["reference"] = None
+    if out["band"] is not None:
         if quality != "medium":
             raise ValueError("sac_medium_band chooses the checkpoints of medium data; add --quality medium")
         from corl_bench.data.cards import paper_reference
 
-        reference = paper_reference(task.name, "expert").get("locomotion")
-        if reference is None:
+        out["reference"] = paper_reference(task.name, "expert").get("locomotion")
+        if out["reference"] is None:
             raise ValueError(f"sac_medium_band is a fraction of the paper's expert return, and the paper has none "
                              f"for {task.name} (Ant-dir and Cheetah-dir have one); use --sac-medium-pool")
-    actors_file = opts.pop("sac_actors", None)
+    out["actors_file"] = opts.pop("sac_actors", None)
     _no_unused(opts)
-    if actors_file is not None:  # the committed actors of a card: no training
-        doc = read_actors(actors_file)
-        train = doc["train"]
-        group = list(train.get("tasks") or [task.name])
-        if task.name not in group:
-            raise ValueError(f"{actors_file} holds the SAC of {group}, not of {task.name}")
-        extra["sac_actors"] = str(actors_file)
-        metadata["sac_training"] = dict(train)
-        condition = tuple(task.condition) if len(group) > 1 else None
-        paths_a = tuple(f"{actors_file}#{k}" for k in range(len(doc["actors"])))
-        if band is not None:  # e.g. a committed history of a SAC's actors, its checkpoints gone
-            names = [str(n) for n in doc["checkpoints"]]
-            chosen = _band_pool(env, task, list(paths_a), names, condition, seed, band, band_episodes, reference,
-                                (0.0, 1.0), None, progress, metadata, extra)
-            keep = [names.index(n) for n in chosen]
-            paths_a = tuple(paths_a[k] for k in keep)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            metadata["actors_file"] = subset_actors(doc, keep, target.with_name(f"{target.stem}.actors.pt")).name
-        elif quality != "expert":
-            metadata["behaviour_pool"] = {"checkpoints": list(doc["checkpoints"]),
-                                          "rule": f"the actors of {Path(actors_file).name}, one drawn per episode"}
-        return PolicySpec("sac", task.name, sac_paths=paths_a, deterministic=deterministic,
-                          condition=condition), extra
-    sac_dir = train_sac(group, base_root, steps=steps, seed=seed, checkpoint_every=every, save_buffer=save_buffer,
-                        learning_starts=starts, progress=progress, hyperparameters=hyper)
+    return out
+
+
+def _actors_spec(task: TaskSpec, quality: str, seed: int, target: Path, sac: dict[str, Any], env: Any,
+                 metadata: dict[str, Any], progress: bool) -> tuple[PolicySpec, dict[str, Any]]:
+    """Roll out the SAC actors a card committed (`--sac-actors`): no training."""
+    from corl_bench.collect.sac import read_actors, subset_actors
+
+    actors_file, band = sac["actors_file"], sac["band"]
+    extra: dict[str, Any] = {}
+    doc = read_actors(actors_file)
+    train = doc["train"]
+    group = list(train.get("tasks") or [task.name])
+    if task.name not in group:
+        raise ValueError(f"{actors_file} holds the SAC of {group}, not of {task.name}")
+    extra["sac_actors"] = str(actors_file)
+    metadata["sac_training"] = dict(train)
     condition = tuple(task.condition) if len(group) > 1 else None
-    extra["sac_steps"] = steps
+    paths_a = tuple(f"{actors_file}#{k}" for k in range(len(doc["actors"])))
+    if band is not None:  # e.g. a committed history of a SAC's actors, its checkpoints gone
+        names = [str(n) for n in doc["checkpoints"]]
+        chosen = _band_pool(env, task, list(paths_a), names, condition, seed, band, sac["band_episodes"],
+                            sac["reference"], (0.0, 1.0), None, progress, metadata, extra)
+        keep = [names.index(n) for n in chosen]
+        paths_a = tuple(paths_a[k] for k in keep)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        metadata["actors_file"] = subset_actors(doc, keep, target.with_name(f"{target.stem}.actors.pt")).name
+    elif quality != "expert":
+        metadata["behaviour_pool"] = {"checkpoints": list(doc["checkpoints"]),
+                                      "rule": f"the actors of {Path(actors_file).name}, one drawn per episode"}
+    return PolicySpec("sac", task.name, sac_paths=paths_a, deterministic=sac["deterministic"],
+                      condition=condition), extra
+
+
+def _trained_sac_spec(task: TaskSpec, quality: str, seed: int, base_root: Path, target: Path, sac: dict[str, Any],
+                      env: Any, metadata: dict[str, Any], progress: bool) -> tuple[PolicySpec, dict[str, Any]]:
+    """Train (or reuse) the SAC, then its final policy (expert) or a pool of its checkpoints (medium)."""
+    from corl_bench.collect.sac import (
+        DEFAULT_MEDIUM_POOL,
+        behaviour_checkpoints,
+        copy_provenance,
+        export_actors,
+        train_record,
+        train_sac,
+    )
+
+    group, pool, band = sac["group"], sac["pool"], sac["band"]
+    extra: dict[str, Any] = {}
+    sac_dir = train_sac(group, base_root, steps=sac["steps"], seed=seed, checkpoint_every=sac["every"],
+                        save_buffer=sac["save_buffer"], learning_starts=sac["starts"], progress=progress,
+                        hyperparameters=sac["hyper"])
+    condition = tuple(task.condition) if len(group) > 1 else None
+    extra["sac_steps"] = sac["steps"]
     if len(group) > 1:
         extra["sac_tasks"] = ",".join(group)
     train_info = json.loads((sac_dir / "train.json").read_text())
@@ -680,13 +736,14 @@ def _build_spec(task: TaskSpec, quality: str, policy: str, seed: int, episodes: 
         window = tuple(float(x) for x in (pool if pool is not None else (0.0, 1.0)))
         candidates = [str(p) for p in behaviour_checkpoints(sac_dir, window)]  # type: ignore[arg-type]
         names = [Path(p).name for p in candidates]
-        chosen = _band_pool(env, task, candidates, names, condition, seed, band, band_episodes, reference, window,
-                            pool, progress, metadata, extra)
+        chosen = _band_pool(env, task, candidates, names, condition, seed, band, sac["band_episodes"],
+                            sac["reference"], window, pool, progress, metadata, extra)
         paths = tuple(candidates[names.index(n)] for n in chosen)
     target.parent.mkdir(parents=True, exist_ok=True)
     metadata["policy_file"] = copy_provenance(sac_dir, target).name
     metadata["actors_file"] = export_actors(paths, target.with_name(f"{target.stem}.actors.pt"), train_info).name
-    return PolicySpec("sac", task.name, sac_paths=paths, deterministic=deterministic, condition=condition), extra
+    return PolicySpec("sac", task.name, sac_paths=paths, deterministic=sac["deterministic"],
+                      condition=condition), extra
 
 
 def _band_pool(env: Any, task: TaskSpec, candidates: list[str], names: list[str], condition: Any, seed: int,

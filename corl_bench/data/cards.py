@@ -220,17 +220,13 @@ def _nonfinite_lines(meta: dict[str, Any]) -> list[str]:
             "with `--allow-nonfinite`: normalizers and losses computed over it are not finite.", ""]
 
 
-def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None) -> str:
-    """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`); `actors` is the
-    committed actors file of the data, relative to the cards directory, if it has one."""
+def _card_data(meta: dict[str, Any], summary: dict[str, Any], paper: dict[str, Any]) -> Any:
+    """The card's front matter (`huggingface_hub.DatasetCardData`): license, tags, config, statistics."""
     from huggingface_hub import DatasetCardData
 
-    meta = ds.metadata
     task, quality = summary["task"], summary["quality"]
     rel = f"{task}/{quality}.hdf5"
-    policy = meta.get("policy", {})
-    paper = paper_reference(task, quality)
-    data = DatasetCardData(
+    return DatasetCardData(
         license=LICENSE, pretty_name=f"corl-bench {task} {quality}",
         task_categories=["reinforcement-learning"], size_categories=[_size_category(summary["transitions"])],
         tags=["offline-reinforcement-learning", "continual-learning", "corl-bench", summary["suite"] or "unknown",
@@ -240,10 +236,15 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors
                                                 "act_dim", "mean_success", "return_mean", "return_std",
                                                 "return_min", "return_median", "return_max", "length_mean",
                                                 "sha256", "file_sha256", "bytes") if k in summary},
-                    "file": rel, "policy": policy.get("kind"), "command": meta.get("command"),
+                    "file": rel, "policy": meta.get("policy", {}).get("kind"), "command": meta.get("command"),
                     "seed": meta.get("seed"), "created": meta.get("created"),
                     "format_version": meta.get("format_version"), "paper": paper or None},
     )
+
+
+def _statistics_lines(meta: dict[str, Any], summary: dict[str, Any], png_name: str) -> list[str]:
+    """The card's opening paragraph, what its quality means, and its statistics table."""
+    task, quality = summary["task"], summary["quality"]
     lines = [f"# {task} — {quality}", "",
              f"Offline RL dataset of the corl-bench task `{task}` ({summary['suite']}), quality **{quality}**: "
              f"{summary['episodes']} episodes, {summary['transitions']} transitions of at most "
@@ -257,19 +258,29 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors
              f"| observation dim | {summary['obs_dim']} |", f"| action dim | {summary['act_dim']} |"]
     if summary["suite"] == "metaworld":
         lines.append(f"| mean success | {summary['mean_success']:.3f} |")
-    lines += [f"| return mean ± std | {summary['return_mean']:.2f} ± {summary['return_std']:.2f} |",
-              f"| return min / median / max | {summary['return_min']:.2f} / {summary['return_median']:.2f} / "
-              f"{summary['return_max']:.2f} |", f"| mean episode length | {summary['length_mean']:.1f} |", "",
-              f"![episode returns]({png_name})", ""]
-    if paper:
-        lines += ["## The paper's dataset", "", "| source | episodes | mean success / return |", "|---|---|---|"]
-        for key, row in paper.items():
-            val = row.get("mean_success", row.get("mean_return"))
-            lines.append(f"| paper {row.get('task', key)} | {row['episodes']} | {_fmt(val)} |")
-        lines += ["", "The paper's Continual World data came from Meta-World v1/v2 and SAC; this dataset is "
-                      "Meta-World v3 (v1/v2 no longer exist)." if summary["suite"] == "metaworld" else
-                  "The paper's numbers are from its own SAC experts.", ""]
-    lines += ["## Behaviour policy", "", f"- kind: `{policy.get('kind')}`"]
+    return lines + [f"| return mean ± std | {summary['return_mean']:.2f} ± {summary['return_std']:.2f} |",
+                    f"| return min / median / max | {summary['return_min']:.2f} / {summary['return_median']:.2f} / "
+                    f"{summary['return_max']:.2f} |", f"| mean episode length | {summary['length_mean']:.1f} |", "",
+                    f"![episode returns]({png_name})", ""]
+
+
+def _paper_lines(paper: dict[str, Any], suite: str) -> list[str]:
+    """The paper's dataset of the same task and quality, where it has one."""
+    if not paper:
+        return []
+    lines = ["## The paper's dataset", "", "| source | episodes | mean success / return |", "|---|---|---|"]
+    for key, row in paper.items():
+        val = row.get("mean_success", row.get("mean_return"))
+        lines.append(f"| paper {row.get('task', key)} | {row['episodes']} | {_fmt(val)} |")
+    return lines + ["", "The paper's Continual World data came from Meta-World v1/v2 and SAC; this dataset is "
+                        "Meta-World v3 (v1/v2 no longer exist)." if suite == "metaworld" else
+                    "The paper's numbers are from its own SAC experts.", ""]
+
+
+def _policy_lines(meta: dict[str, Any]) -> list[str]:
+    """The behaviour policy, and how its episodes were chosen (successes only) or perturbed (medium)."""
+    policy = meta.get("policy", {})
+    lines = ["## Behaviour policy", "", f"- kind: `{policy.get('kind')}`"]
     for k, v in policy.items():
         if k != "kind":
             lines.append(f"- {k}: {json.dumps(v) if not isinstance(v, str) else v}")
@@ -290,58 +301,79 @@ def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors
                   f"({cal.get('episode_seeds', '')}).", ""]
         if cal.get("trace"):
             lines += ["| strength | success |", "|---|---|"] + [f"| {a:.4f} | {b:.3f} |" for a, b in cal["trace"]]
+    return lines
+
+
+def _sac_lines(meta: dict[str, Any], summary: dict[str, Any], actors: str | None) -> list[str]:
+    """The SAC that made the data: budget, hyperparameters, behaviour pool and learning curve."""
     sac = meta.get("sac_training")
-    if sac:
-        scope = ("one goal-conditioned policy over " + ", ".join(sac.get("tasks") or [])
-                 if sac.get("goal_conditioned") else "trained on this task alone")
-        lines += ["", "### SAC training", "",
-                  f"stable-baselines3 SAC, {sac.get('steps_done')} env steps, {scope}"
-                  f", {(sac.get('wall_seconds') or 0) / 60:.1f} min wall on a shared 2-core CPU. "
-                  f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`."
-                  + (f" The final policy is stored beside the dataset as `{meta['policy_file']}`."
-                     if meta.get("policy_file") else "")
-                  + _actors_sentence(meta, summary, actors) + _budget_sentence(sac, summary), ""]
-        pool = meta.get("behaviour_pool")
-        if pool and pool.get("band"):  # chosen by return: each checkpoint's own return, and which ones were kept
-            band = pool["band"]
-            kept = set(pool.get("checkpoints") or [])
-            lines += [f"Medium behaviour pool: {pool.get('rule')}: returns {band['returns'][0]:.1f}-"
-                      f"{band['returns'][1]:.1f}. Each checkpoint's mean return over the data's first "
-                      f"{band['episodes']} episodes (its stochastic actions):", "",
-                      "| checkpoint | mean return | in the pool |", "|---|---|---|"]
-            lines += [f"| {e['checkpoint']} | {e['mean_return']:.1f} | {'yes' if e['checkpoint'] in kept else ''} |"
-                      for e in band.get("evaluated", [])]
-        elif pool:
-            lines.append(f"Medium behaviour pool: {pool}")
-        curve = sac_curve(sac)
-        if curve:
-            first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
-            resumed = [r for r in sac.get("resumed_from") or [] if r < first]
-            late = (f" It starts after step {resumed[-1] if resumed else first - every}, where a training begun "
-                    "before curves were recorded was resumed." if every and first > 2 * every else "")
-            lines += ["", "Learning curve: the mean return of the training episodes (SAC's own stochastic "
-                      "actions) that ended before each checkpoint, as SB3's Monitor recorded them (the random-action "
-                      "warm-up left out)." + late, "",
-                      f"![learning curve]({summary['quality']}_sac_curve.png)", "",
-                      "| env steps | training episodes | mean return | wall min |", "|---|---|---|---|"]
-            lines += [f"| {c['step']} | {c['episodes']} | {c['mean_return']:.1f} | "
-                      f"{(c.get('wall_seconds') or 0) / 60:.1f} |" for c in curve]
-    lines += ["", "## Reproduce", "", "```", str(meta.get("command")), "```", "",
-              "## Format", "",
-              "One HDF5 file (corl-bench format version "
-              f"{meta.get('format_version')}): D4RL-named flat arrays `observations` (N, {summary['obs_dim']}) "
-              f"float32, `actions` (N, {summary['act_dim']}) float32 (clipped to the action box), `rewards`, "
-              "`terminals`, `timeouts`, `infos/success`; an episode index `episodes/{start,length,return,success,"
-              "seed,final_observations}` (episode k seeded `episode_seed(seed, k)`); JSON metadata with the full "
-              "provenance. Load it with", "", "```python",
-              "from corl_bench.data.loaders import load_dataset",
-              f"ds = load_dataset(\"{task}\", \"{quality}\")  # or source=\"hf://ORG/REPO\"", "```", "",
-              "## Checksums", "", f"- data sha256 (stored in the file, checked on load): `{summary['sha256']}`",
-              f"- file sha256: `{summary.get('file_sha256')}`", "", "## Provenance", "",
-              f"- created {meta.get('created')}, corl-bench {meta.get('package_version')}",
-              f"- versions: {json.dumps(meta.get('versions', {}))}",
-              f"- collection: {json.dumps(meta.get('collection', {}))}", ""]
-    return f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)
+    if not sac:
+        return []
+    scope = ("one goal-conditioned policy over " + ", ".join(sac.get("tasks") or [])
+             if sac.get("goal_conditioned") else "trained on this task alone")
+    lines = ["", "### SAC training", "",
+             f"stable-baselines3 SAC, {sac.get('steps_done')} env steps, {scope}"
+             f", {(sac.get('wall_seconds') or 0) / 60:.1f} min wall on a shared 2-core CPU. "
+             f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`."
+             + (f" The final policy is stored beside the dataset as `{meta['policy_file']}`."
+                if meta.get("policy_file") else "")
+             + _actors_sentence(meta, summary, actors) + _budget_sentence(sac, summary), ""]
+    pool = meta.get("behaviour_pool")
+    if pool and pool.get("band"):  # chosen by return: each checkpoint's own return, and which ones were kept
+        band = pool["band"]
+        kept = set(pool.get("checkpoints") or [])
+        lines += [f"Medium behaviour pool: {pool.get('rule')}: returns {band['returns'][0]:.1f}-"
+                  f"{band['returns'][1]:.1f}. Each checkpoint's mean return over the data's first "
+                  f"{band['episodes']} episodes (its stochastic actions):", "",
+                  "| checkpoint | mean return | in the pool |", "|---|---|---|"]
+        lines += [f"| {e['checkpoint']} | {e['mean_return']:.1f} | {'yes' if e['checkpoint'] in kept else ''} |"
+                  for e in band.get("evaluated", [])]
+    elif pool:
+        lines.append(f"Medium behaviour pool: {pool}")
+    curve = sac_curve(sac)
+    if curve:
+        first, every = curve[0]["step"], sac.get("checkpoint_every") or 0
+        resumed = [r for r in sac.get("resumed_from") or [] if r < first]
+        late = (f" It starts after step {resumed[-1] if resumed else first - every}, where a training begun "
+                "before curves were recorded was resumed." if every and first > 2 * every else "")
+        lines += ["", "Learning curve: the mean return of the training episodes (SAC's own stochastic "
+                  "actions) that ended before each checkpoint, as SB3's Monitor recorded them (the random-action "
+                  "warm-up left out)." + late, "",
+                  f"![learning curve]({summary['quality']}_sac_curve.png)", "",
+                  "| env steps | training episodes | mean return | wall min |", "|---|---|---|---|"]
+        lines += [f"| {c['step']} | {c['episodes']} | {c['mean_return']:.1f} | "
+                  f"{(c.get('wall_seconds') or 0) / 60:.1f} |" for c in curve]
+    return lines
+
+
+def _format_lines(meta: dict[str, Any], summary: dict[str, Any]) -> list[str]:
+    """How to reproduce and load the file, its checksums and provenance."""
+    task, quality = summary["task"], summary["quality"]
+    return ["", "## Reproduce", "", "```", str(meta.get("command")), "```", "",
+            "## Format", "",
+            "One HDF5 file (corl-bench format version "
+            f"{meta.get('format_version')}): D4RL-named flat arrays `observations` (N, {summary['obs_dim']}) "
+            f"float32, `actions` (N, {summary['act_dim']}) float32 (clipped to the action box), `rewards`, "
+            "`terminals`, `timeouts`, `infos/success`; an episode index `episodes/{start,length,return,success,"
+            "seed,final_observations}` (episode k seeded `episode_seed(seed, k)`); JSON metadata with the full "
+            "provenance. Load it with", "", "```python",
+            "from corl_bench.data.loaders import load_dataset",
+            f"ds = load_dataset(\"{task}\", \"{quality}\")  # or source=\"hf://ORG/REPO\"", "```", "",
+            "## Checksums", "", f"- data sha256 (stored in the file, checked on load): `{summary['sha256']}`",
+            f"- file sha256: `{summary.get('file_sha256')}`", "", "## Provenance", "",
+            f"- created {meta.get('created')}, corl-bench {meta.get('package_version')}",
+            f"- versions: {json.dumps(meta.get('versions', {}))}",
+            f"- collection: {json.dumps(meta.get('collection', {}))}", ""]
+
+
+def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None) -> str:
+    """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`); `actors` is the
+    committed actors file of the data, relative to the cards directory, if it has one."""
+    meta = ds.metadata
+    paper = paper_reference(summary["task"], summary["quality"])
+    lines = (_statistics_lines(meta, summary, png_name) + _paper_lines(paper, summary["suite"])
+             + _policy_lines(meta) + _sac_lines(meta, summary, actors) + _format_lines(meta, summary))
+    return f"---\n{_card_data(meta, summary, paper).to_yaml()}\n---\n\n" + "\n".join(lines)
 
 
 def dataset_key(meta: dict[str, Any], path: str | os.PathLike) -> tuple[str, str]:
@@ -510,11 +542,109 @@ def paper_ratio(e: dict[str, Any]) -> str:
     return f"{r:.2f} ({lo}-{hi}: {'met' if lo <= r <= hi else 'outside'})"
 
 
+def _size_sentence(rows: list[dict[str, Any]]) -> str:
+    """What the episode counts are: the paper's (`corl-collect`'s defaults) or smaller ones."""
+    from corl_bench.collect.collector import default_episodes
+    from corl_bench.tasks import get_task
+
+    paper = all(e["episodes"] >= default_episodes(get_task(e["task"]), e["quality"]) for e in rows)
+    if paper:
+        return ("Episode counts are the paper's (`corl-collect`'s defaults: 5,000 expert and 2,000 medium episodes "
+                "per Meta-World task).")
+    return ("Episode counts here are small (what a 2-core CPU could collect); the commands reproduce the "
+            "paper-sized datasets with the default `--episodes`.")
+
+
+def _metaworld_table(mw: list[dict[str, Any]]) -> list[str]:
+    """The Continual World table: ours beside the paper's v1 and v2 statistics."""
+    lines = ["## Continual World tasks (Meta-World v3)", "",
+             "| task | quality | streams | policy | episodes | transitions | mean success | return mean ± std | "
+             "paper v1: episodes / success | paper v2: episodes / success |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in mw:
+        ref = paper_reference(e["task"], e["quality"])
+        v1 = f"{ref['v1']['episodes']} / {ref['v1']['mean_success']:.4f}" if "v1" in ref else "-"
+        v2 = f"{ref['v2']['episodes']} / {ref['v2']['mean_success']:.4f}" if "v2" in ref else "-"
+        pol = e.get("policy") or "-"
+        if e.get("calibration"):
+            pol += f" + perturbation {e['calibration']['strength']:.3f}"
+        if e.get("successful_only"):
+            pol += f", successes of {e['successful_only']['episodes_tried']} episodes"
+        lines.append(f"| [{e['task']}]({e['card']}) | {e['quality']} | "
+                     f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
+                     f"{e['transitions']} | {e['mean_success']:.3f} | {e['return_mean']:.1f} ± "
+                     f"{e['return_std']:.1f} | {v1} | {v2} |")
+    return lines + [""]
+
+
+def _locomotion_table(loco: list[dict[str, Any]]) -> list[str]:
+    """The Ant-dir / Cheetah-dir table with the SAC budgets and the targets against the paper."""
+    from corl_bench.tasks import get_task
+
+    lines = ["## Locomotion (Ant-dir, Cheetah-dir)", "",
+             "| task | goal | quality | streams | policy | episodes | transitions | return mean ± std | "
+             "paper: episodes / mean return | return / paper's expert (target) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in loco:
+        spec = get_task(e["task"])
+        goal = (f"{math.degrees(spec.param['goal']):.1f}°" if spec.suite == "ant-dir"
+                else f"{spec.param['direction']:+.0f}")
+        ref = paper_reference(e["task"], e["quality"]).get("locomotion")
+        pref = f"{ref['episodes']} / {ref['mean_return']:.2f}" if ref else "-"
+        pol = e.get("policy") or "-"
+        sac = e.get("sac_training")
+        if sac:
+            pol += (f" ({sac['steps_done']} steps" + (", goal-conditioned" if sac.get("goal_conditioned") else "")
+                    + ")")
+        lines.append(f"| [{e['task']}]({e['card']}) | {goal} | {e['quality']} | "
+                     f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
+                     f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
+                     f"{paper_ratio(e)} |")
+    sacs = [e["sac_training"] for e in loco if e.get("sac_training")]
+    short = sorted({s.get("steps_done") or 0 for s in sacs if not s.get("goal_conditioned")})
+    if short and short[0] < 1_000_000:
+        lines += ["", f"SAC budgets of one task ({', '.join(f'{n:,}' for n in short)} steps) are below the "
+                      "paper's (about 1M steps per expert); the last column says where each dataset stands "
+                      "against the paper's expert all the same, and each card's SAC section gives the budget."]
+    shared = sorted({(s["steps_done"], s["goals"]) for s in sacs if s.get("goal_conditioned") and s.get("goals")})
+    lines += [line for steps, n in shared for line in ("", _shared_budget(steps, n))]
+    lines += ["", f"Targets: expert data at >= {EXPERT_TARGET} of the paper's expert return for its goal, medium "
+                  f"data within {MEDIUM_TARGET[0]}-{MEDIUM_TARGET[1]} of it (the paper gives no medium statistics "
+                  "for these tasks)."]
+    return lines + [""]
+
+
+def _scripted_table(scripted: dict[str, Any]) -> list[str]:
+    """The scripted experts' success on all 50 Meta-World tasks, beside the paper's v2 expert success."""
+    lines = ["## Scripted expert success within 200 steps (all 50 Meta-World v3 tasks)", "",
+             f"`{scripted.get('command')}`: {scripted.get('episodes')} episodes per task, episode k seeded "
+             f"episode_seed({scripted.get('seed')}, k) as in the collector, actions clipped, success = "
+             "info['success'] reached 1. Beside it the paper's v2 expert success (its SAC data).", "",
+             "| task | scripted success | median steps to success | paper v2 expert success |",
+             "|---|---|---|---|"]
+    for t, r in sorted(scripted["tasks"].items()):
+        ref = paper_reference(t, "expert").get("v2")
+        med = r.get("median_steps_to_success")
+        lines.append(f"| {t} | {r['success']:.2f} | {_fmt(med, 0)} | "
+                     f"{_fmt(ref['mean_success'], 2) if ref else '-'} |")
+    vals = [r["success"] for r in scripted["tasks"].values()]
+    below = ", ".join(t for t, r in sorted(scripted["tasks"].items()) if r["success"] < 0.9) or "none"
+    return lines + ["", f"Mean over {len(vals)} tasks: {np.mean(vals):.3f}; tasks below 0.9: {below}.", ""]
+
+
+_FILES_SECTION = ["## Files", "", "- `<task>/<quality>.hdf5`: the data (on the Hub; not in git)",
+                  "- `<task>/<quality>.md`, `<task>/<quality>_returns.png`: card and return histogram",
+                  "- `manifest.json`: sha256 of the data (as stored in the file) and of the file bytes", "",
+                  "`corl-data pull` refuses a manifest whose names are not known `task/quality` pairs with "
+                  "files `<task>/<quality>.hdf5` and `.md`. The `.policy.zip` files are provenance: "
+                  "stable-baselines3 loads them (and replay buffers) with pickle, which can run code, so never "
+                  "load a policy file that came from a pull, and keep a datasets root unwritable by other "
+                  "users.", ""]
+
+
 def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
     """`README.md`: the statistics tables (ours beside the paper's) and the scripted-expert table."""
     from huggingface_hub import DatasetCard, DatasetCardData
-
-    from corl_bench.tasks import get_task
 
     rows = sorted(entries.values(), key=lambda e: (e["suite"] != "metaworld", e["quality"], _natural_key(e["task"])))
     total = sum(e["transitions"] for e in rows)
@@ -528,91 +658,19 @@ def write_summary(entries: dict[str, dict[str, Any]], out_dir: Path) -> Path:
              "Offline datasets for continual offline RL (Continual World on Meta-World v3, Ant-dir, Cheetah-dir), "
              "collected with `corl-collect`. Every dataset has a card (`<task>/<quality>.md`) with its statistics, "
              "behaviour policy, command and checksums; `manifest.json` lists the checksums that `corl-data pull` "
-             "verifies. Episode counts here are small (what a 2-core CPU could collect); the commands reproduce "
-             "the paper-sized datasets with the default `--episodes`.", "",
+             f"verifies. {_size_sentence(rows)}", "",
              f"{len(rows)} datasets, {total} transitions.", "",
              "## What each quality means", "",
              "| quality | in the paper | here, Meta-World | here, Ant-dir / Cheetah-dir |", "|---|---|---|---|"]
     lines += [f"| {q} | {m['paper']} | {m['metaworld']} | {m['locomotion']} |" for q, m in QUALITY_MEANING.items()]
     lines.append("")
     mw = [e for e in rows if e["suite"] == "metaworld"]
-    if mw:
-        lines += ["## Continual World tasks (Meta-World v3)", "",
-                  "| task | quality | streams | policy | episodes | transitions | mean success | return mean ± std | "
-                  "paper v1: episodes / success | paper v2: episodes / success |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for e in mw:
-            ref = paper_reference(e["task"], e["quality"])
-            v1 = f"{ref['v1']['episodes']} / {ref['v1']['mean_success']:.4f}" if "v1" in ref else "-"
-            v2 = f"{ref['v2']['episodes']} / {ref['v2']['mean_success']:.4f}" if "v2" in ref else "-"
-            pol = e.get("policy") or "-"
-            if e.get("calibration"):
-                pol += f" + perturbation {e['calibration']['strength']:.3f}"
-            if e.get("successful_only"):
-                pol += f", successes of {e['successful_only']['episodes_tried']} episodes"
-            lines.append(f"| [{e['task']}]({e['card']}) | {e['quality']} | "
-                         f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
-                         f"{e['transitions']} | {e['mean_success']:.3f} | {e['return_mean']:.1f} ± "
-                         f"{e['return_std']:.1f} | {v1} | {v2} |")
-        lines.append("")
     loco = [e for e in rows if e["suite"] != "metaworld"]
-    if loco:
-        lines += ["## Locomotion (Ant-dir, Cheetah-dir)", "",
-                  "| task | goal | quality | streams | policy | episodes | transitions | return mean ± std | "
-                  "paper: episodes / mean return | return / paper's expert (target) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for e in loco:
-            spec = get_task(e["task"])
-            goal = (f"{math.degrees(spec.param['goal']):.1f}°" if spec.suite == "ant-dir"
-                    else f"{spec.param['direction']:+.0f}")
-            ref = paper_reference(e["task"], e["quality"]).get("locomotion")
-            pref = f"{ref['episodes']} / {ref['mean_return']:.2f}" if ref else "-"
-            pol = e.get("policy") or "-"
-            sac = e.get("sac_training")
-            if sac:
-                pol += (f" ({sac['steps_done']} steps" + (", goal-conditioned" if sac.get("goal_conditioned") else "")
-                        + ")")
-            lines.append(f"| [{e['task']}]({e['card']}) | {goal} | {e['quality']} | "
-                         f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
-                         f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
-                         f"{paper_ratio(e)} |")
-        sacs = [e["sac_training"] for e in loco if e.get("sac_training")]
-        short = sorted({s.get("steps_done") or 0 for s in sacs if not s.get("goal_conditioned")})
-        if short and short[0] < 1_000_000:
-            lines += ["", f"SAC budgets of one task ({', '.join(f'{n:,}' for n in short)} steps) are below the "
-                          "paper's (about 1M steps per expert); the last column says where each dataset stands "
-                          "against the paper's expert all the same, and each card's SAC section gives the budget."]
-        shared = sorted({(s["steps_done"], s["goals"]) for s in sacs if s.get("goal_conditioned") and s.get("goals")})
-        lines += [line for steps, n in shared for line in ("", _shared_budget(steps, n))]
-        lines += ["", f"Targets: expert data at >= {EXPERT_TARGET} of the paper's expert return for its goal, medium "
-                      f"data within {MEDIUM_TARGET[0]}-{MEDIUM_TARGET[1]} of it (the paper gives no medium statistics "
-                      "for these tasks)."]
-        lines.append("")
+    lines += _metaworld_table(mw) if mw else []
+    lines += _locomotion_table(loco) if loco else []
     scripted = _load_scripted(out_dir)
-    if scripted:
-        lines += ["## Scripted expert success within 200 steps (all 50 Meta-World v3 tasks)", "",
-                  f"`{scripted.get('command')}`: {scripted.get('episodes')} episodes per task, episode k seeded "
-                  f"episode_seed({scripted.get('seed')}, k) as in the collector, actions clipped, success = "
-                  "info['success'] reached 1. Beside it the paper's v2 expert success (its SAC data).", "",
-                  "| task | scripted success | median steps to success | paper v2 expert success |",
-                  "|---|---|---|---|"]
-        for t, r in sorted(scripted["tasks"].items()):
-            ref = paper_reference(t, "expert").get("v2")
-            med = r.get("median_steps_to_success")
-            lines.append(f"| {t} | {r['success']:.2f} | {_fmt(med, 0)} | "
-                         f"{_fmt(ref['mean_success'], 2) if ref else '-'} |")
-        vals = [r["success"] for r in scripted["tasks"].values()]
-        lines += ["", f"Mean over {len(vals)} tasks: {np.mean(vals):.3f}; tasks below 0.9: "
-                      f"{', '.join(t for t, r in sorted(scripted['tasks'].items()) if r['success'] < 0.9) or 'none'}.",
-                  ""]
-    lines += ["## Files", "", "- `<task>/<quality>.hdf5`: the data (on the Hub; not in git)",
-              "- `<task>/<quality>.md`, `<task>/<quality>_returns.png`: card and return histogram",
-              "- `manifest.json`: sha256 of the data (as stored in the file) and of the file bytes", "",
-              "`corl-data pull` refuses a manifest whose names are not known `task/quality` pairs with "
-              "files `<task>/<quality>.hdf5` and `.md`. The `.policy.zip` files are provenance: "
-              "stable-baselines3 loads them (and replay buffers) with pickle, which can run code, so never "
-              "load a policy file that came from a pull, and keep a datasets root unwritable by other "
-              "users.", ""]
+    lines += _scripted_table(scripted) if scripted else []
+    lines += _FILES_SECTION
     path = out_dir / "README.md"
     atomic_write_text(path, str(DatasetCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines))))
     return path

@@ -230,18 +230,172 @@ def _collect(missing: Sequence[MissingData], episodes: int, root: str | None, pr
         print(f"  {m.task}/{m.quality}: {path}")
 
 
+def _print_list() -> int:
+    """`--list`: the registered algorithms (and what composes), the named streams, the presets."""
+    from corl_bench.algorithms import get_algorithm, list_algorithms
+    from corl_bench.learner import refusal
+    from corl_bench.streams import NAMED_STREAMS
+
+    print("algorithms:")
+    for name in list_algorithms(available_only=False):
+        spec = get_algorithm(name)
+        try:
+            spec.load()
+            mark = ""
+        except (ImportError, AttributeError):
+            mark = "  (not available in this install)"
+        print(f"  {name:18s} {spec.description}{mark}")
+    composable = [n for n in list_algorithms() if refusal(get_algorithm(n)) is None]
+    print(f"  compositions: one learner and plugin methods joined with '+', e.g. ewc+agem, cod+ewc or "
+          f"dgr+mas (composable: {', '.join(composable)}; docs/baselines.md has the table)")
+    print("streams:")
+    for name, (tasks, q, setting, desc) in NAMED_STREAMS.items():
+        print(f"  {name:16s} {len(tasks):2d} tasks, {q}, {setting}: {desc}")
+    print("presets: smoke (seconds), cpu (a laptop), paper (the paper's budgets, for a GPU)")
+    return 0
+
+
+def _show_config(args: argparse.Namespace) -> int:
+    """`--show-config`: every config field of each --algo, resolved for --preset and --set."""
+    from corl_bench.algorithms import get_algorithm
+    from corl_bench.harness.runner import RunConfig, algorithm_config
+
+    for algo in args.algo.split(","):
+        spec = get_algorithm(algo)
+        cls = spec.load()
+        protocol = RunConfig(preset=args.preset, steps_per_task=args.steps_per_task).protocol()
+        resolved = algorithm_config(spec, args.preset, args.overrides, protocol.steps_per_task)
+        print(f"{algo}: {cls.__name__}, config {cls.Config.__name__}, preset {args.preset!r}"
+              f"{', variant overrides ' + str(spec.overrides) if spec.overrides else ''}")
+        print(describe(cls.Config, resolved))
+    return 0
+
+
+def _resume(args: argparse.Namespace) -> int:
+    """`--resume RUN_DIR [--previous-checkpoint]`."""
+    from corl_bench.harness.runner import is_finished, resume
+
+    if is_finished(args.resume) and not args.previous_checkpoint:
+        print(f"already finished, nothing to do: {args.resume}")
+        return 0
+    d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
+    print(f"run finished: {d}")
+    return 0
+
+
+def _names(args: argparse.Namespace) -> tuple[list[str], list[str]]:
+    """(algorithms, streams) of --algo and --stream; an unknown algorithm fails here, before any work."""
+    from corl_bench.algorithms import get_algorithm
+    from corl_bench.streams import NAMED_STREAMS
+
+    algos = list(dict.fromkeys(a.strip() for a in args.algo.split(",") if a.strip()))
+    for a in algos:
+        get_algorithm(a)
+    streams = [s.strip() for s in args.stream.split(";") if s.strip()]
+    if len(streams) == 1 and all(s in NAMED_STREAMS for s in streams[0].split(",")) and "," in streams[0]:
+        streams = streams[0].split(",")  # "cw10,cw4" means two named streams
+    return algos, list(dict.fromkeys(streams))
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Every option that needs no dataset, checked before the plan is printed (one line each)."""
+    if args.jobs < 1:
+        raise ValueError(f"--jobs {args.jobs}: give a number of runs at once >= 1")
+    if args.collect < 0:
+        raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
+    if args.obs_noise is not None:
+        from corl_bench.harness.runner import parse_obs_noise
+
+        parse_obs_noise(args.obs_noise)
+    if args.data_version is not None and args.data_root is not None:
+        raise ValueError(f"--data-version {args.data_version} chooses the datasets directory itself; "
+                         "drop --data-root or --data-version")
+    if args.data_version is not None and args.collect:
+        raise ValueError(f"--collect makes small datasets; a --data-version's are made by corl-collect "
+                         f"--data-version {args.data_version} (drop --collect)")
+    if args.launcher == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ImportError('--launcher ray needs Ray: pip install "corl-bench[ray]" '
+                              "(or use --launcher local)") from None
+    check_device(args.device)
+    from corl_bench.fsutil import check_writable_dir
+
+    check_writable_dir(args.out, "--out")
+    if args.publish:
+        check_writable_dir(args.publish, "--publish")
+    if args.collect:
+        from corl_bench.data.cache import datasets_dir
+
+        check_writable_dir(datasets_dir(args.data_root), "--data-root" if args.data_root else "the data cache")
+    if args.tensorboard:
+        from corl_bench.harness.runner import check_tensorboard
+
+        check_tensorboard()
+    if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):
+        raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
+
+
+def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
+    """(the base RunConfig, every run's RunConfig) of the command line, options checked."""
+    from corl_bench.harness.launch import expand, unique_configs
+    from corl_bench.harness.runner import RunConfig
+
+    algos, streams = _names(args)
+    seeds = parse_seeds(args.seeds)
+    _check_options(args)
+    base = RunConfig(preset=args.preset, overrides=tuple(args.overrides), quality=args.quality,
+                     steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
+                     evals_per_task=args.evals_per_task,
+                     checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
+                     data_version=args.data_version, obs_noise=args.obs_noise,
+                     out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
+    configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
+    if args.reference:
+        configs += reference_configs(base, algos, streams, seeds)
+    return base, unique_configs(configs)
+
+
+def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
+    """Check every input, print the plan, collect what --collect allows, launch, publish, report."""
+    from corl_bench.harness.launch import check_configs, launch, needed_datasets
+
+    base, configs = _configs(args)
+    missing = check_configs(configs)  # every input checked; nothing is written before this passes
+    print(describe_plan(configs, defaulted, args.launcher), flush=True)
+    if missing:
+        if not args.collect:
+            print(_missing_message(missing, base.datasets_root(), needed_datasets(configs), args.data_version),
+                  file=sys.stderr)
+            return 2
+        _collect(missing, args.collect, args.data_root, not args.no_progress)
+    published: list[Path] = []
+
+    def publish_one(d: Path) -> None:  # as each run finishes: a later failure loses nothing
+        if args.publish:
+            published.extend(publish([d], args.out, args.publish))
+
+    dirs = launch(configs, args.launcher, progress=not args.no_progress, jobs=args.jobs, on_done=publish_one)
+    print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
+    for d in dirs:
+        print(f"  {d}")
+    for d in published:
+        print(f"  published {d}")
+    print(f"leaderboard and plots: corl-report {args.out} --out {Path(args.out) / 'report'}")
+    return 0
+
+
 @pipe_safe
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from corl_bench.algorithms import get_algorithm, list_algorithms
     from corl_bench.collect.collector import CollectionError
     from corl_bench.data.format import DatasetError
     from corl_bench.harness.checkpoint import CheckpointError
-    from corl_bench.harness.launch import RunProcessDied, check_configs, expand, launch, needed_datasets, unique_configs
+    from corl_bench.harness.launch import RunProcessDied
     from corl_bench.harness.lock import RunDirectoryBusy
-    from corl_bench.harness.runner import RunConfig, TrainingDiverged, algorithm_config, is_finished, resume
+    from corl_bench.harness.runner import TrainingDiverged
     from corl_bench.naming import UnknownNameError
-    from corl_bench.streams import NAMED_STREAMS
 
     defaulted = [f"{k} {v}" for k, v, given in (("stream", "cw10", args.stream), ("preset", "cpu", args.preset),
                                                 ("algo", "finetune", args.algo)) if given is None]
@@ -250,120 +404,14 @@ def main(argv: list[str] | None = None) -> int:
     args.algo = args.algo or "finetune"
     try:
         if args.list:
-            print("algorithms:")
-            for name in list_algorithms(available_only=False):
-                spec = get_algorithm(name)
-                try:
-                    spec.load()
-                    mark = ""
-                except (ImportError, AttributeError):
-                    mark = "  (not available in this install)"
-                print(f"  {name:18s} {spec.description}{mark}")
-            from corl_bench.learner import refusal
-
-            composable = [n for n in list_algorithms() if refusal(get_algorithm(n)) is None]
-            print(f"  compositions: one learner and plugin methods joined with '+', e.g. ewc+agem, cod+ewc or "
-                  f"dgr+mas (composable: {', '.join(composable)}; docs/baselines.md has the table)")
-            print("streams:")
-            for name, (tasks, q, setting, desc) in NAMED_STREAMS.items():
-                print(f"  {name:16s} {len(tasks):2d} tasks, {q}, {setting}: {desc}")
-            print("presets: smoke (seconds), cpu (a laptop), paper (the paper's budgets, for a GPU)")
-            return 0
+            return _print_list()
         if args.show_config:
-            for algo in args.algo.split(","):
-                spec = get_algorithm(algo)
-                cls = spec.load()
-                protocol = RunConfig(preset=args.preset, steps_per_task=args.steps_per_task).protocol()
-                resolved = algorithm_config(spec, args.preset, args.overrides, protocol.steps_per_task)
-                print(f"{algo}: {cls.__name__}, config {cls.Config.__name__}, preset {args.preset!r}"
-                      f"{', variant overrides ' + str(spec.overrides) if spec.overrides else ''}")
-                print(describe(cls.Config, resolved))
-            return 0
+            return _show_config(args)
         if args.previous_checkpoint and not args.resume:
             raise ValueError("--previous-checkpoint goes with --resume RUN_DIR")
         if args.resume:
-            if is_finished(args.resume) and not args.previous_checkpoint:
-                print(f"already finished, nothing to do: {args.resume}")
-                return 0
-            d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
-            print(f"run finished: {d}")
-            return 0
-        algos = list(dict.fromkeys(a.strip() for a in args.algo.split(",") if a.strip()))
-        for a in algos:
-            get_algorithm(a)  # unknown names fail before any work
-        streams = [s.strip() for s in args.stream.split(";") if s.strip()]
-        if len(streams) == 1 and all(s in NAMED_STREAMS for s in streams[0].split(",")) and "," in streams[0]:
-            streams = streams[0].split(",")  # "cw10,cw4" means two named streams
-        streams = list(dict.fromkeys(streams))
-        if args.jobs < 1:
-            raise ValueError(f"--jobs {args.jobs}: give a number of runs at once >= 1")
-        if args.collect < 0:
-            raise ValueError(f"--collect {args.collect}: give a number of episodes >= 1")
-        if args.obs_noise is not None:
-            from corl_bench.harness.runner import parse_obs_noise
-
-            parse_obs_noise(args.obs_noise)
-        if args.data_version is not None and args.data_root is not None:
-            raise ValueError(f"--data-version {args.data_version} chooses the datasets directory itself; "
-                             "drop --data-root or --data-version")
-        if args.data_version is not None and args.collect:
-            raise ValueError(f"--collect makes small datasets; a --data-version's are made by corl-collect "
-                             f"--data-version {args.data_version} (drop --collect)")
-        if args.launcher == "ray":
-            try:
-                import ray  # noqa: F401
-            except ImportError:
-                raise ImportError('--launcher ray needs Ray: pip install "corl-bench[ray]" '
-                                  "(or use --launcher local)") from None
-        base = RunConfig(preset=args.preset, overrides=tuple(args.overrides), quality=args.quality,
-                         steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
-                         evals_per_task=args.evals_per_task,
-                         checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
-                         data_version=args.data_version, obs_noise=args.obs_noise,
-                         out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
-        seeds = parse_seeds(args.seeds)
-        check_device(args.device)
-        from corl_bench.fsutil import check_writable_dir
-
-        check_writable_dir(args.out, "--out")
-        if args.publish:
-            check_writable_dir(args.publish, "--publish")
-        if args.collect:
-            from corl_bench.data.cache import datasets_dir
-
-            check_writable_dir(datasets_dir(args.data_root), "--data-root" if args.data_root else "the data cache")
-        if args.tensorboard:
-            from corl_bench.harness.runner import check_tensorboard
-
-            check_tensorboard()
-        if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):
-            raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
-        configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
-        if args.reference:
-            configs += reference_configs(base, algos, streams, seeds)
-        configs = unique_configs(configs)
-        missing = check_configs(configs)  # every input checked; nothing is written before this passes
-        print(describe_plan(configs, defaulted, args.launcher), flush=True)
-        if missing:
-            if not args.collect:
-                print(_missing_message(missing, base.datasets_root(), needed_datasets(configs), args.data_version),
-                      file=sys.stderr)
-                return 2
-            _collect(missing, args.collect, args.data_root, not args.no_progress)
-        published: list[Path] = []
-
-        def publish_one(d: Path) -> None:  # as each run finishes: a later failure loses nothing
-            if args.publish:
-                published.extend(publish([d], args.out, args.publish))
-
-        dirs = launch(configs, args.launcher, progress=not args.no_progress, jobs=args.jobs, on_done=publish_one)
-        print(f"{len(dirs)} run(s) finished under {Path(args.out)}:")
-        for d in dirs:
-            print(f"  {d}")
-        for d in published:
-            print(f"  published {d}")
-        print(f"leaderboard and plots: corl-report {args.out} --out {Path(args.out) / 'report'}")
-        return 0
+            return _resume(args)
+        return _run_all(args, defaulted)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
