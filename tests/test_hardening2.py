@@ -346,11 +346,19 @@ def test_report_bounds_huge_numbers(one_run, capsys):
     assert len(_fmt(1e300, 2)) < 10
 
 
-def test_per_task_csv_has_no_float_noise(one_run, tmp_path):
+def test_per_task_csv_has_no_float_noise(tmp_path):
+    """Before: per_task.csv held `-0.30000000000000004` (0.7 - 1.0 in binary floating point)."""
+    d = tmp_path / "runs" / "r"
+    tasks = ["push-v3", "window-close-v3"]
+    res.write_config(d, {"algo": "a", "stream": "s", "seed": 0, "preset": "cpu", "tasks": tasks,
+                         "metric": "success", "steps_per_task": 10})
+    R = [[0.0, 0.0], [0.7, 0.0], [1.0, 1.0]]  # F_0 = 0.7 - 1.0
+    res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j], "value": R[a][j],
+                          "step": a * 10, "episodes": 20} for a in range(3) for j in range(2)])
     out = tmp_path / "rep"
-    assert report_main([str(one_run), "--out", str(out), "--no-plots"]) == 0
+    assert report_main([str(d), "--out", str(out), "--no-plots"]) == 0
     text = (out / "per_task.csv").read_text() + (out / "leaderboard.csv").read_text()
-    assert not re.search(r"\d\.\d*0000000000\d|\d\.\d*9999999999\d", text), text
+    assert "-0.3," in text and "0000000000" not in text and "9999999999" not in text, text
 
 
 # ------------------------------------------------------------------- 7-8: one line, nothing written
