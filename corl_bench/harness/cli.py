@@ -100,7 +100,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--previous-checkpoint", action="store_true",
                    help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
                         "it is kept as latest.pt.damaged) and continue from there")
-    p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars")
+    p.add_argument("--tensorboard", action="store_true",
+                   help='also write TensorBoard scalars, the log.jsonl records (pip install "corl-bench[tensorboard]")')
+    p.add_argument("--wandb", action="store_true",
+                   help="also log to Weights & Biases in offline mode under <run>/wandb (no account or network; "
+                        'wandb sync later; pip install "corl-bench[wandb]")')
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="list algorithms, streams and presets, then exit")
     p.add_argument("--show-config", action="store_true", help="print the config fields of --algo, then exit")
@@ -329,10 +333,11 @@ def _check_options(args: argparse.Namespace) -> None:
         from corl_bench.data.cache import datasets_dir
 
         check_writable_dir(datasets_dir(args.data_root), "--data-root" if args.data_root else "the data cache")
-    if args.tensorboard:
-        from corl_bench.harness.runner import check_tensorboard
+    from corl_bench.harness.tracking import check_tracker
 
-        check_tensorboard()
+    for name in ("tensorboard", "wandb"):
+        if getattr(args, name):
+            check_tracker(name)
     if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.tag):
         raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
 
@@ -350,7 +355,7 @@ def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
                      evals_per_task=args.evals_per_task,
                      checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
                      data_version=args.data_version, obs_noise=args.obs_noise,
-                     out=args.out, tensorboard=args.tensorboard, ft_p0=args.ft_p0)
+                     out=args.out, tensorboard=args.tensorboard, wandb=args.wandb, ft_p0=args.ft_p0)
     configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
     if args.reference:
         configs += reference_configs(base, algos, streams, seeds)

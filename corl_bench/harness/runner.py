@@ -104,6 +104,7 @@ class RunConfig:
     out: str = doc_field("runs", "directory under which the run directory is created")
     name: str | None = doc_field(None, "run directory name (default: <stream>/<algo>/<preset>-seed<seed>)")
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
+    wandb: bool = doc_field(False, "also log to Weights & Biases in offline mode (needs wandb; `wandb sync` later)")
     stop_after_steps: int | None = doc_field(None, "testing aid: stop (as if killed) after this many global steps")
 
     def datasets_root(self) -> str | None:
@@ -181,13 +182,17 @@ def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str],
     return config
 
 
-def check_tensorboard() -> None:
-    """ImportError naming the extra when TensorBoard logging is asked for but not installed."""
-    try:
-        import torch.utils.tensorboard  # noqa: F401
-    except ImportError:
-        raise ImportError('--tensorboard needs the tensorboard package: pip install "corl-bench[tensorboard]" '
-                          "(or drop --tensorboard)") from None
+def tracker_names(cfg: RunConfig) -> tuple[str, ...]:
+    """The experiment trackers a run logs to besides log.jsonl (`corl_bench.harness.tracking`)."""
+    return tuple(n for n, on in (("tensorboard", cfg.tensorboard), ("wandb", cfg.wandb)) if on)
+
+
+def check_trackers(cfg: RunConfig) -> None:
+    """ImportError naming the extra when a tracker is asked for but not installed."""
+    from corl_bench.harness.tracking import check_tracker
+
+    for name in tracker_names(cfg):
+        check_tracker(name)
 
 
 def _peak_memory_mb() -> float:
@@ -243,7 +248,7 @@ class Run:
                                       "matrix": [], "curves": [], "start": [], "wall_time_s": 0.0, "began": [],
                                       "log_bytes": 0}
         self._log_file = None
-        self._tb = None
+        self._trackers: list[Any] = []
         self.store = CheckpointStore(self.dir / "checkpoints")
         self._held = contextlib.ExitStack()
 
@@ -299,10 +304,8 @@ class Run:
             self._log_file = open(self.log_path, "a")  # noqa: SIM115 - closed in close()
         self._log_file.write(json.dumps(record) + "\n")
         self._log_file.flush()
-        if self._tb is not None and record.get("event") == "update":
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k not in ("step", "task"):
-                    self._tb.add_scalar(f"train/{k}", v, record["step"])
+        for t in self._trackers:  # the same record, under the same names (corl_bench.harness.tracking)
+            t.log(record)
 
     def _truncate_log(self) -> None:
         """Cut log.jsonl back to what it held at the checkpoint, so that the steps redone after a
@@ -325,8 +328,9 @@ class Run:
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
-        if self._tb is not None:
-            self._tb.close()
+        for t in self._trackers:
+            t.close()
+        self._trackers = []
         self.evaluator.close()
         self._held.close()
 
@@ -344,6 +348,7 @@ class Run:
             with contextlib.suppress(FileNotFoundError):
                 (self.dir / name).unlink()
         shutil.rmtree(self.dir / "tensorboard", ignore_errors=True)
+        shutil.rmtree(self.dir / "wandb", ignore_errors=True)
 
     # ------------------------------------------------------------ evaluation
     def _evaluate(self, after_task: int | None, train_task: int) -> np.ndarray:
@@ -406,7 +411,7 @@ class Run:
 
     def start(self) -> None:
         self._refuse_existing()
-        self._check_tensorboard()
+        check_trackers(self.cfg)
         self.algo = self._build_algo()
         record = self.config_record()
         self._check_seeds_disjoint(record)  # loads every dataset: nothing is written before they are good
@@ -414,22 +419,19 @@ class Run:
         self._refuse_existing()  # another run may have checkpointed here while this one loaded its data
         self._clear_unstarted()
         results.write_config(self.dir, record)
-        self._begin_tb()
+        self._begin_trackers()
 
-    def _check_tensorboard(self) -> None:
-        if self.cfg.tensorboard:
-            check_tensorboard()
+    def _begin_trackers(self) -> None:
+        names = tracker_names(self.cfg)
+        if names:
+            from corl_bench.harness.tracking import open_trackers
 
-    def _begin_tb(self) -> None:
-        if self.cfg.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._tb = SummaryWriter(str(self.dir / "tensorboard"))
+            self._trackers = open_trackers(names, self.dir, results.read_json(self.dir / results.CONFIG_FILE))
 
     def load(self, previous: bool = False) -> None:
         """Restore from the latest checkpoint, verified (with `previous`, first make the previous
         one the latest again); the caller then calls `train`. The log is cut back to the checkpoint."""
-        self._check_tensorboard()
+        check_trackers(self.cfg)
         self.lock()
         if previous:
             self.store.restore_previous()
@@ -442,7 +444,7 @@ class Run:
         for i in self.state["began"]:
             self.algo.begin_task(i, self.stream[i].task, self.stream[i].dataset())
         self.algo.load_state_dict(ckpt["algo"])
-        self._begin_tb()
+        self._begin_trackers()
         self._log({"event": "resume", "step": self.state["global_step"], "task": self.state["task"],
                    "step_in_task": self.state["step_in_task"]})
 
