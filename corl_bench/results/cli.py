@@ -27,6 +27,7 @@ from corl_bench.results.aggregate import (
 from corl_bench.results.discover import REFERENCE_DIR, find_runs, split_reference_runs
 from corl_bench.results.factors import factor_markdown, factor_rows, parse_factor_spec
 from corl_bench.results.grid import grid_cells, grid_markdown, parse_grid
+from corl_bench.results.html import leaderboard_html
 from corl_bench.results.normalize import data_return_range
 from corl_bench.results.paired import pair_runs, paired_markdown
 from corl_bench.results.plots import plot_curves, plot_matrix
@@ -80,9 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run directories, or folders searched recursively for them (by config.json)")
     p.add_argument("--out", metavar="DIR", type=Path, default=None,
                    help="write leaderboard.md, leaderboard.csv, leaderboard.tex, per_task.csv and PNG plots here")
-    p.add_argument("--format", choices=["markdown", "csv", "latex"], default="markdown",
-                   help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric) or LaTeX "
-                        "tables (booktabs)")
+    p.add_argument("--format", choices=["markdown", "csv", "latex", "html"], default="markdown",
+                   help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric), LaTeX "
+                        "tables (booktabs) or one self-contained HTML page (sortable tables, curves, matrices, "
+                        "each run's command, data sha256 and machine; --out writes it as index.html)")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
                         "transfer, matched by task, quality and steps per task; repeatable")
@@ -356,10 +358,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                             method=rep.ci_method)
     table = leaderboard_csv(groups, aggs)
-    sys.stdout.write({"markdown": md, "csv": table, "latex": tex}[args.format])
+    page = leaderboard_html(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
+                            method=rep.ci_method)
+    sys.stdout.write({"markdown": md, "csv": table, "latex": tex, "html": page}[args.format])
     if args.out is not None:
         try:
-            _write_outputs(args.out, groups, md, table, tex, plots=not args.no_plots)
+            _write_outputs(args.out, groups, md, table, tex, page, plots=not args.no_plots)
         except OSError as exc:
             from corl_bench.fsutil import describe_os_error
 
@@ -369,11 +373,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex: str, plots: bool) -> None:
-    """The report folder: leaderboard.{md,csv,tex}, per_task.csv and the plots, each file atomic."""
+def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex: str, page: str,
+                   plots: bool) -> None:
+    """The report folder: leaderboard.{md,csv,tex}, index.html, per_task.csv and the plots, each file atomic."""
     out.mkdir(parents=True, exist_ok=True)
     for name, text in (("leaderboard.md", md), ("leaderboard.csv", table), ("leaderboard.tex", tex),
-                       ("per_task.csv", per_task_csv(groups))):
+                       ("index.html", page), ("per_task.csv", per_task_csv(groups))):
         atomic_write_text(out / name, text)
     if plots:
         for g in groups:

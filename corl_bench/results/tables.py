@@ -91,7 +91,7 @@ def ci_width_note(confidence: float, method: str = "t") -> str:
     return f" At 3 seeds it is the mean ± {k3:.2f} sample standard deviations."
 
 
-def _legend(groups: Sequence[Group], confidence: float, show_cw: bool, method: str = "t") -> str:
+def legend(groups: Sequence[Group], confidence: float, show_cw: bool, method: str = "t") -> str:
     """What the cells are; the one- and two-seed clauses only where `groups` has such rows."""
     seed_counts = {len(g.runs) for g in groups}
     one_seed = "; one seed: the mean" if 1 in seed_counts else ""
@@ -181,7 +181,7 @@ def _cw_equals_matrix(members: Sequence[Group]) -> bool:
                               for d in runs)
 
 
-def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
+def stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
                        show_cw: bool = False) -> list[StreamTable]:
     """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric."""
     out = []
@@ -210,12 +210,12 @@ def _stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.A
     return out
 
 
-def _protocol_cells(g: Group) -> list[str]:
+def protocol_cells(g: Group) -> list[str]:
     return [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
             _fraction_cell(g.kept_data_fractions)]
 
 
-def _wall_cell(aggs: Mapping[str, M.Aggregate]) -> str:
+def wall_cell(aggs: Mapping[str, M.Aggregate]) -> str:
     wall = aggs.get("wall_time_s")
     return "—" if wall is None else _fmt(wall.mean / 60, 1)
 
@@ -227,15 +227,15 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
                   show_cw: bool = False) -> dict[str, str]:
     """One paper-style markdown table per stream (caption line, blank line, table), by stream name."""
     out: dict[str, str] = {}
-    for t in _stream_table_data(groups, aggs, show_cw):
+    for t in stream_table_data(groups, aggs, show_cw):
         lines = [f"**{md_text(t.stream)}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
         lines.append("| " + " | ".join(TABLE_HEAD) + " | " + " | ".join(title for _, title in t.columns)
                      + " | wall (min) |")
         lines.append("|---|---|---|---|---|" + "---|" * (len(t.columns) + 1))
         for i in t.members:
             g = groups[i]
-            cells = _protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
-            cells.append(_wall_cell(aggs[i]))
+            cells = protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
+            cells.append(wall_cell(aggs[i]))
             lines.append(f"| {md_text(g.label)} | " + " | ".join(cells) + " |")
         out[t.stream] = "\n".join(lines) + "\n"
     return out
@@ -265,8 +265,8 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
     """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
     markdown: mean [CI] over seeds; the caption says what the cells are."""
     parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). "
-             f"{latex_escape(_legend(groups, confidence, show_cw, method))}"]
-    for t in _stream_table_data(groups, aggs, show_cw):
+             f"{latex_escape(legend(groups, confidence, show_cw, method))}"]
+    for t in stream_table_data(groups, aggs, show_cw):
         head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
         lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
                  rf"\caption{{{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks): mean over seeds "
@@ -276,9 +276,9 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
                  " & ".join(latex_escape(h) for h in head) + r" \\", r"\midrule"]
         for i in t.members:
             g = groups[i]
-            cells = [latex_escape(c) for c in [g.label] + _protocol_cells(g)]
+            cells = [latex_escape(c) for c in [g.label] + protocol_cells(g)]
             cells += [_latex_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
-            cells.append(latex_escape(_wall_cell(aggs[i])))
+            cells.append(latex_escape(wall_cell(aggs[i])))
             lines.append(" & ".join(cells) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
         parts.append("\n".join(lines))
@@ -288,7 +288,7 @@ def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
 def leaderboard_markdown(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
                          decimals: int = 2, show_cw: bool = False, confidence: float = 0.9, method: str = "t") -> str:
     """The leaderboard: an algorithm x stream overview, then one paper-style table per stream."""
-    lines = ["# corl-bench leaderboard", "", _legend(groups, confidence, show_cw, method), ""]
+    lines = ["# corl-bench leaderboard", "", legend(groups, confidence, show_cw, method), ""]
     streams = sorted({g.stream for g in groups})
     labels = sorted({g.label for g in groups})
     by = {(g.label, g.stream): i for i, g in enumerate(groups)}
