@@ -16,13 +16,15 @@ this model supplies the denoising loss (`backward`). EMA weights (`corl_bench.nn
 are evaluated. `act()` replans at every call: it samples a window whose first state is the
 observation and returns its first action.
 
-Variants (registry names -> config): `cod`; `cod-norehearsal` (rehearsal=False: the planner without
-the rehearsal plugin, Diffuser trained sequentially); `cod-multitask` (multitask=True: every
-update samples all tasks' data, each row with its own condition; `trains_jointly`); `cod-lora`
-(lora=True: the base is frozen after task 0, task j >= 1 trains only its own rank-`lora_rank`
-adapters in the down, middle and up blocks);
-`cod-rcr` (condition="return": the condition embedding sees the scaled return-to-go of the window
-start instead of the task vector).
+Variants: `cod`; `cod-norehearsal` (rehearsal=False: the planner without the rehearsal plugin,
+Diffuser trained sequentially); `cod-rcr` (condition="return": the condition embedding sees the
+scaled return-to-go of the window start instead of the task vector); and, as subclasses in
+`cod/variants.py` (as DD and MTDiff in `cod/planners.py`), `cod-multitask` (`CoDMultitask`: every
+update samples all tasks' data, each row with its own condition; `trains_jointly`) and `cod-lora`
+(`CoDLoRA`: the base is frozen after task 0, task j >= 1 trains only its own rank-`lora_rank`
+adapters in the down, middle and up blocks). Each variant changes the planner through its hooks
+(`build_unet`, `build_optimizer`, `training_batch`, `adapter_slots`, `fit_task`, `after_task`, ...),
+never through flags read across this module.
 
 Deliberate deviations from the authors' code:
 - Task conditions are the stream's distinct condition vectors (`StreamInfo.conditions`), also on
@@ -47,38 +49,38 @@ Deliberate deviations from the authors' code:
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 
-from corl_bench.algorithms import Algorithm, StreamInfo
+from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field, from_dict, to_dict
-from corl_bench.learner import LearnerCore, TaskBook, TaskIO, derive_seeds
+from corl_bench.learner import STATE_FORMAT, LearnerCore, compose_config, derive_seeds
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
 from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
-from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin, check_rehearsal_settings
+from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
-    from corl_bench.tasks import TaskSpec
 
-STATE_FORMAT = 3  # 3: the rehearsal buffer in the plugins' state; 2: the task book's counters (1 and 2 still load)
-_REHEARSAL = {f.name: f.default for f in dataclasses.fields(RehearsalConfig)}  # the plugin's defaults
+#: The planner's own checkpoint layouts before the learner core's skeleton (`upgrade_state` reads
+#: them): 3 the rehearsal buffer in the plugins' state; 2 the task book's counters; 1 neither.
+OLD_FORMATS = (1, 2, 3)
 
 
 @dataclass(frozen=True)
-class CoDConfig:
-    """Configuration of Continual Diffuser and its variants (one dataclass for all of them)."""
+class DiffuserConfig:
+    """Configuration of Continual Diffuser and its variants: the planner's own fields (`CoDConfig`
+    adds its rehearsal plugin's)."""
 
     steps_per_task: int = doc_field(500_000, "optimizer steps per task (update() calls)")
     batch_size: int = doc_field(32, "windows per micro-batch")
@@ -114,16 +116,7 @@ class CoDConfig:
     ema_decay: float = doc_field(0.995, "EMA decay of the evaluated weights")
     ema_every: int = doc_field(10, "optimizer steps between EMA updates")
     ema_start: int = doc_field(2000, "global step before which the EMA copies the live weights")
-    rehearsal: bool = doc_field(True, "run the rehearsal plugin (ignored with multitask or lora)")
-    rehearsal_every: int = doc_field(_REHEARSAL["rehearsal_every"],
-                                     "upsilon: every upsilon-th step of task j > 0 rehearses")
-    rehearsal_fraction: float = doc_field(_REHEARSAL["rehearsal_fraction"],
-                                          "xi: fraction of each task's episodes kept (the benchmark's one memory "
-                                          "budget by default, 10%)")
-    rehearsal_where: str = doc_field(_REHEARSAL["rehearsal_where"], "which episodes are kept: random, head or tail")
-    multitask: bool = doc_field(False, "train on every task's data at once (Multitask CoD)")
-    lora: bool = doc_field(False, "freeze the base after task 0; per-task LoRA adapters (CoD-LoRA)")
-    lora_rank: int = doc_field(64, "rank of each LoRA adapter")
+    rehearsal: bool = doc_field(True, "run the rehearsal plugin (ignored by cod-multitask and cod-lora)")
     condition: str = doc_field("task", "'task' (condition vector) or 'return' (CoD-RCR)")
     return_target: float = doc_field(1.0, "CoD-RCR: evaluation target as a fraction of the best return")
     precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
@@ -147,8 +140,6 @@ class CoDConfig:
             raise ValueError("lr_warmup must be >= 0 and lr_final in [0, 1]")
         if self.sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
-        if self.multitask and self.lora:
-            raise ValueError("multitask and lora are exclusive variants")
         if self.horizon % (2 ** (len(self.dim_mults) - 1)):
             raise ValueError(f"horizon {self.horizon} must be divisible by {2 ** (len(self.dim_mults) - 1)}")
         if not 1 <= self.actions_per_plan <= self.horizon:
@@ -159,15 +150,18 @@ class CoDConfig:
             raise ValueError("batch_size, grad_accum and ema_every must be >= 1")
         if not 0 <= self.cond_dropout < 1:
             raise ValueError("cond_dropout must be in [0, 1)")
-        check_rehearsal_settings(self.rehearsal_every, self.rehearsal_fraction, self.rehearsal_where)
-        if self.lora and self.lora_rank < 1:
-            raise ValueError("lora_rank must be >= 1")
+
+
+#: The planner's fields, then its rehearsal plugin's (`corl_bench.rehearsal.RehearsalConfig`:
+#: upsilon, xi, which episodes), merged by the core's one config composition.
+CoDConfig = compose_config("CoDConfig", DiffuserConfig, [RehearsalConfig], module=__name__,
+                           owners=["the rehearsal plugin"], base_owner="the planner")
 
 
 LR_DECAYS = ("constant", "cosine")
 
 
-def lr_at(cfg: CoDConfig, step: int) -> float:
+def lr_at(cfg: DiffuserConfig, step: int) -> float:
     """The learning rate of a task's `step`-th update (0-based): warm-up, then constant or cosine.
 
     A pure function of the step within the task, so a resumed run continues the same schedule
@@ -206,60 +200,73 @@ def check_width(dim: int, transition_dim: int) -> None:
                       "(e.g. --set dim=64)", NarrowNetworkWarning, stacklevel=3)
 
 
-def _paper() -> CoDConfig:
-    return CoDConfig()
+#: What a legacy checkpoint (formats 1 to 3) held at its top level for the skeleton; the rest of
+#: its keys were the planner's own (`own_state`).
+_LEGACY_SKELETON = ("format", "model", "optimizer", "rng", "train_gen", "sample_gen", "normalizers", "data_low",
+                    "data_high", "task", "step_in_task", "total_steps", "active_tasks", "plugins", "buffer",
+                    "task_open", "global_step")
 
 
-class CoD(LearnerCore, Algorithm):
+def config_record_without_variant_flags(record: dict[str, Any], joint: bool, lora: bool,
+                                        fields: set[str]) -> dict[str, Any]:
+    """A config record of a checkpoint written while `multitask` and `lora` were flags of one
+    config (formats 1 to 3), as the variant classes' configs have it now: the flags dropped once
+    they agree with this planner (`joint`, `lora`), `lora_rank` kept only where the config has it.
+    A checkpoint of another variant is refused."""
+    record = dict(record)
+    saved_joint, saved_lora = bool(record.pop("multitask", joint)), bool(record.pop("lora", lora))
+    if (saved_joint, saved_lora) != (joint, lora):
+        raise ValueError(f"checkpoint of another variant (multitask={saved_joint}, lora={saved_lora}) than this "
+                         f"planner's (multitask={joint}, lora={lora})")
+    if "lora_rank" not in fields:
+        record.pop("lora_rank", None)
+    return record
+
+
+class CoD(LearnerCore):
     """Continual Diffuser: task-conditioned diffusion planning with experience rehearsal."""
 
     Config = CoDConfig
     model = "diffusion"
-    composable = True
+    refusal_reason = None   # it takes plugins
     builtin_plugins = (RehearsalPlugin,)
     builtin_why = ("the planner runs the rehearsal plugin itself, as its config says: cod is the planner with it, "
                    "cod-norehearsal without (set rehearsal_every, rehearsal_fraction, rehearsal_where on cod)")
+    #: Whether this planner may run its built-in rehearsal plugin (the config's `rehearsal` says if it does).
+    rehearses: ClassVar[bool] = True
+    #: Whether its U-Net carries per-task LoRA adapters (`CoDLoRA`).
+    uses_lora: ClassVar[bool] = False
+    #: Config fields a checkpoint must share with this planner (the network's shape and inputs).
+    arch_fields: ClassVar[tuple[str, ...]] = ("horizon", "dim", "dim_mults", "diffusion_steps", "condition",
+                                              "state_condition", "prediction")
 
     @classmethod
-    def presets(cls) -> dict[str, CoDConfig]:
-        base = CoD.own_presets()
-        if cls.Config is CoDConfig or not cls.plugins:
-            return base
-        extra = cls.plugin_preset_overrides()  # a composition (cod+ewc): the plugins' fields join each preset
-        return {name: cls.Config(**{**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)},
-                                    **extra.get(name, {})}) for name, cfg in base.items()}
-
-    @classmethod
-    def own_presets(cls) -> dict[str, CoDConfig]:
-        """The planner's presets (`paper`, `authors`, `cpu`, `smoke`) as `CoDConfig`s."""
-        paper = _paper()
+    def learner_presets(cls) -> dict[str, dict[str, Any]]:
+        """The planner's presets (`paper`, `authors`, `cpu`, `smoke`) over `CoDConfig`'s defaults,
+        which are the paper's."""
         return {
-            "paper": paper,
-            "authors": dataclasses.replace(paper, rehearsal_every=14, rehearsal_fraction=0.01,
-                                           rehearsal_where="tail"),
+            "paper": {},
+            "authors": {"rehearsal_every": 14, "rehearsal_fraction": 0.01, "rehearsal_where": "tail"},
             # calibrated on one 2-core CPU (docs/cod.md, benchmarks/calibrate_cod.py): x0-prediction,
             # a U-Net wider than Meta-World's 43-channel transition, two levels, short windows in
             # large batches (more first-action targets per step), the first state in the condition
             # and no condition dropout (w = 1 never uses an unconditional model; inpainting alone
             # left the first action bimodal), a cosine-decayed lr, deterministic DDIM (eta 0), and
             # an EMA window (~200 steps) shorter than a task, so the evaluated weights are its own
-            "cpu": CoDConfig(steps_per_task=3000, batch_size=256, grad_accum=1, lr=2e-3, lr_warmup=100,
-                             lr_decay="cosine", lr_final=0.05, horizon=8, dim=64, dim_mults=(1, 2),
-                             prediction="x0", state_condition=True, cond_dropout=0.0, guidance=1.0, eta=0.0,
-                             sampling_steps=5, ema_every=1, ema_start=500,
-                             # leaderboard numbers must not depend on which CPU a run (or its resume) lands on
-                             precision="fp32"),
-            "smoke": CoDConfig(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
-                               narrow_ok=True,
-                               dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
-                               ema_start=0, lora_rank=4),
+            "cpu": dict(steps_per_task=3000, batch_size=256, grad_accum=1, lr=2e-3, lr_warmup=100,
+                        lr_decay="cosine", lr_final=0.05, horizon=8, dim=64, dim_mults=(1, 2),
+                        prediction="x0", state_condition=True, cond_dropout=0.0, guidance=1.0, eta=0.0,
+                        sampling_steps=5, ema_every=1, ema_start=500,
+                        # leaderboard numbers must not depend on which CPU a run (or its resume) lands on
+                        precision="fp32"),
+            "smoke": dict(steps_per_task=20, batch_size=8, grad_accum=1, horizon=8, dim=8, precision="fp32",
+                          narrow_ok=True, dim_mults=(1, 2), diffusion_steps=20, sampling_steps=2, ema_every=2,
+                          ema_start=0),
         }
 
-    def __init__(self, info: StreamInfo, config: CoDConfig | None = None, *, device: str = "cpu",
-                 seed: int = 0) -> None:
-        config = config if config is not None else CoDConfig()
+    def __init__(self, info: StreamInfo, config: Any = None, *, device: str = "cpu", seed: int = 0) -> None:
+        config = config if config is not None else self.Config()
         super().__init__(info, config, device=device, seed=seed)
-        self.dev = torch.device(device)
         self.obs_dim, self.act_dim, self.num_tasks = info.obs_dim, info.act_dim, info.num_tasks
         transition_dim, diffusion_obs, diffusion_act, self.cond_in = self.network_widths()
         if config.state_condition:
@@ -267,39 +274,32 @@ class CoD(LearnerCore, Algorithm):
         if not config.narrow_ok:
             check_width(config.dim, transition_dim)
         s_np, s_train, s_sample, s_init = derive_seeds(seed, 4)
-        self.np_rng = np.random.default_rng(int(s_np))
-        self.train_gen = torch.Generator(device=self.dev).manual_seed(int(s_train))
-        self.sample_gen = torch.Generator(device=self.dev).manual_seed(int(s_sample))
+        self.init_rngs(s_np, s_train)
+        self.sample_gen = torch.Generator(device=self.torch_device).manual_seed(int(s_sample))
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(s_init))
-            net = TemporalUnet(transition_dim, self.cond_in, config.dim, config.dim_mults)
-            if config.lora and self.num_tasks > 1:
-                net.add_lora(self.num_tasks - 1, config.lora_rank)
-        self.net = net.to(self.dev)
-        self.ema = WarmupEMA(self.net, config.ema_decay, every=config.ema_every, copy_below=config.ema_start)
-        self.diffusion = GaussianDiffusion(self.net, diffusion_obs, diffusion_act, config.diffusion_steps,
-                                           config.prediction, config.action_weight).to(self.dev)
+            net = self.build_unet(transition_dim)
+        self.network = net.to(self.torch_device)
+        self.ema = WarmupEMA(self.network, config.ema_decay, every=config.ema_every, copy_below=config.ema_start)
+        self.diffusion = GaussianDiffusion(self.network, diffusion_obs, diffusion_act, config.diffusion_steps,
+                                           config.prediction, config.action_weight).to(self.torch_device)
         self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
                                                config.diffusion_steps, config.prediction,
-                                               config.action_weight).to(self.dev)
+                                               config.action_weight).to(self.torch_device)
 
         self._transition_dim = transition_dim
         self._autocast: dict[tuple[str, str], dict[str, bool]] = {}  # (precision, shapes key) -> choice
         self.autocast  # noqa: B018 -- choose (and for 'auto' measure) now, not in the first update
 
-        self.io = TaskIO(info)
-        self.normalizers = self.io.normalizers
         self.conditions = self.io.conditions
         self.return_scale = np.ones(self.num_tasks, np.float32)
         self.return_best = np.ones(self.num_tasks, np.float32)
-        self.uses_rehearsal = config.rehearsal and not config.multitask and not config.lora
+        self.uses_rehearsal = bool(config.rehearsal) and self.rehearses
 
-        self.book = TaskBook(joint=bool(config.multitask))
-        self.opt_scope = "all"  # "all", "base" or "slot:<s>"
         self._queue: np.ndarray | None = None  # per evaluation episode: queued plan actions (actions_per_plan > 1)
         self._queue_pos = np.zeros(0, np.int64)
-        self.optimizer = self._make_optimizer(self.opt_scope)
+        self.optimizer = self.build_optimizer()
         self.init_plugins()
 
     def init_plugins(self) -> None:
@@ -310,11 +310,21 @@ class CoD(LearnerCore, Algorithm):
         if self.rehearsal is not None:
             self.plugin_objects.append(self.rehearsal)
 
+    # ------------------------------------------------ construction hooks (variants and planners)
     def network_widths(self) -> tuple[int, int, int, int]:
         """(U-Net channels, observed-state channels, action channels, condition width) of the
         network the constructor builds (a planner hook: DD and MTDiff change the widths)."""
         cond_in = 1 if self.config.condition == "return" else self.info.cond_dim
         return self.obs_dim + self.act_dim, self.obs_dim, self.act_dim, cond_in
+
+    def build_unet(self, transition_dim: int) -> TemporalUnet:
+        """The U-Net, built under the initialization seed (CoD-LoRA adds its adapters here)."""
+        c = self.config
+        return TemporalUnet(transition_dim, self.cond_in, c.dim, c.dim_mults)
+
+    def build_optimizer(self) -> torch.optim.Optimizer:
+        """Adam over every weight of the U-Net (CoD-LoRA: over the part the task trains)."""
+        return make_adam(list(self.network.parameters()), self.config.lr)
 
     @property
     def autocast(self) -> dict[str, bool]:
@@ -323,7 +333,7 @@ class CoD(LearnerCore, Algorithm):
         planner built at one precision can be evaluated at another, 'auto' included."""
         p, key = self.config.precision, self._autocast_key(self._transition_dim)
         if (p, key) not in self._autocast:  # the key holds the shapes the choice was measured for
-            self._autocast[(p, key)] = precision.choose(p, self.dev, key,
+            self._autocast[(p, key)] = precision.choose(p, self.torch_device, key,
                                                         lambda: self._probe_autocast(self._transition_dim))
         return self._autocast[(p, key)]
 
@@ -334,12 +344,12 @@ class CoD(LearnerCore, Algorithm):
     def _autocast_key(self, transition_dim: int) -> str:
         c = self.config
         return (f"{type(self).__name__} unet transition {transition_dim} cond {self.cond_in} dim {c.dim} "
-                f"mults {list(c.dim_mults)} horizon {c.horizon} batch {c.batch_size} lora {c.lora} "
+                f"mults {list(c.dim_mults)} horizon {c.horizon} batch {c.batch_size} lora {self.uses_lora} "
                 f"guided {c.guidance not in (0.0, 1.0)} sample-batch {PROBE_SAMPLE_BATCH}")
 
     def _probe_autocast(self, transition_dim: int) -> dict[str, float]:
         """Time a training and a sampling forward of a copy of this U-Net, fp32 against bf16."""
-        c, dev = self.config, self.dev
+        c, dev = self.config, self.torch_device
         g = torch.Generator(device=dev).manual_seed(0)
         rows = PROBE_SAMPLE_BATCH * (1 if c.guidance in (0.0, 1.0) else 2)
 
@@ -349,50 +359,38 @@ class CoD(LearnerCore, Algorithm):
                     torch.randn(b, self.cond_in, device=dev, generator=g), torch.ones(b, device=dev))
 
         train_in, sample_in = inputs(c.batch_size), inputs(rows)
-        return precision.probe_network(self.net, lambda net: net(*train_in).float().square().mean(),
+        return precision.probe_network(self.network, lambda net: net(*train_in).float().square().mean(),
                                        lambda net: net(*sample_in))
 
     # ------------------------------------------------------------ contract
-    @property
-    def trains_jointly(self) -> bool:
-        return bool(self.config.multitask)
+    def torch_generators(self) -> dict[str, torch.Generator]:
+        return {**super().torch_generators(), "sample_gen": self.sample_gen}
 
     def num_parameters(self) -> int:
-        return sum(p.numel() for p in self.net.parameters())
+        return sum(p.numel() for p in self.network.parameters())
 
     def run_details(self) -> dict[str, Any]:
         """The bf16 autocast in force: with `precision = 'auto'` the machine chooses it (bf16 on a
         CPU where it measured faster), so the config alone does not say which numerics trained."""
         return {"precision": self.config.precision, "bf16_autocast": dict(self.autocast)}
 
-    def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
-        """Attach task `i`'s data, fit its normalizer and data range; for a task in progress (a
-        resume, before or after `load_state_dict`) only re-attach the data (`TaskBook`)."""
-        self.io.check_data(i, data)
+    def check_task_data(self, i: int, data: OfflineDataset) -> None:
         data.window_starts(self.config.horizon)  # fails early when no episode is long enough
-        if not self.book.begin(i, data):
-            self.on_resume_task(i, data)
-            return
+
+    def fit_task(self, i: int, data: OfflineDataset) -> None:
+        """Task `i`'s normalizer and data range, and its return scale and best return (CoD-RCR)."""
         self.io.fit(i, data.normalizer(), data)
         self.return_scale[i] = max(float(np.abs(data.returns_to_go).max()), 1e-8)
         self.return_best[i] = float(data.episode_index["return"].max())
-        if self.config.lora and i >= 1:
-            self._set_optimizer_scope(f"slot:{i - 1}")
-        elif self.config.lora:
-            self._set_optimizer_scope("base")
-        self.on_begin_task(i, data)
 
-    def end_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
-        self.on_end_task(i, data)   # the rehearsal plugin, last, keeps xi of the task's episodes
+    def after_task(self, i: int) -> None:
+        """After the plugins' end of task (the rehearsal plugin, last, has kept xi of its episodes)."""
         if self.total_steps < self.config.ema_start:
             self.ema.copy_live_to_ema()
-        if self.config.lora:
-            self.ema.copy_ema_to_live()
-        self.book.end(i)
 
     def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], list[torch.Tensor]]:
         """`grad_accum` micro-batches of the denoising loss (of `source`'s data when the rehearsal
-        plugin names it, else the current task's), then the plugins' penalty, each backpropagated."""
+        plugin names it, else the current task's), then the penalty, each backpropagated."""
         cfg = self.config
         rehearse = source is not None
         task, data = source if source is not None else (self.task, self.data[self.task])
@@ -404,18 +402,18 @@ class CoD(LearnerCore, Algorithm):
             x0 = self.diffused(full)
             if cfg.state_condition:
                 cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
-            keep = (torch.rand(x0.shape[0], device=self.dev, generator=self.train_gen)
+            keep = (torch.rand(x0.shape[0], device=self.torch_device, generator=self.train_gen)
                     >= cfg.cond_dropout).float()
-            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
-                loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self._slots(tasks))
+            with torch.autocast(self.torch_device.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
+                loss = self.diffusion.loss(x0, cond, keep, self.train_gen, self.adapter_slots(tasks))
             (loss / cfg.grad_accum).backward()
             total += float(loss.detach())
-        pen = self.plugin_penalty()  # once per optimizer step, beside the accumulated diffusion loss
+        pen = self.penalty()  # once per optimizer step, beside the accumulated diffusion loss
         if pen is not None:
             pen.backward()
         kept = self.rehearsal.buffer.num_transitions if self.rehearsal is not None else 0
         out = {"loss": total / cfg.grad_accum, "rehearsal": float(rehearse),
-               "batch_task": float(-1 if cfg.multitask else task), "rehearsal_transitions": float(kept)}
+               "batch_task": float(-1 if self.trains_jointly else task), "rehearsal_transitions": float(kept)}
         if pen is not None:
             out["penalty"] = float(pen.detach())
         return out, windows
@@ -439,14 +437,14 @@ class CoD(LearnerCore, Algorithm):
         unnormalized and clipped to the action box."""
         obs, ti = self.io.observations(obs, task_index)
         cfg = self.config
-        first = torch.from_numpy(self.io.normalize_obs(obs, ti)).to(self.dev)
+        first = torch.from_numpy(self.io.normalize_obs(obs, ti)).to(self.torch_device)
         cond = self.eval_condition(ti)
         if cfg.state_condition:
             cond = torch.cat([cond, first], dim=-1)
         plan = self.ema_diffusion.sample(first, cond, cfg.horizon, self.sample_gen, guidance=cfg.guidance,
                                          sampler=cfg.sampler, steps=cfg.sampling_steps, eta=cfg.eta,
                                          grid=cfg.sampling_grid, temperature=cfg.temperature,
-                                         slots=self._slots(ti),
+                                         slots=self.adapter_slots(ti),
                                          autocast=self._bf16("sample"), **self.x0_bounds(ti))
         act_n = self.plan_actions(plan, k).float().cpu().numpy()
         return self.io.actions(act_n.reshape(-1, self.act_dim), np.repeat(ti, k)).reshape(len(ti), k, -1)
@@ -485,19 +483,12 @@ class CoD(LearnerCore, Algorithm):
     # ------------------------------------------------------------- helpers
     # ------------------------------------------- hooks of planners built on this one (cod/planners.py)
     def training_batch(self, task: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        """One micro-batch of `data` (task `task`'s, or its kept episodes when rehearsing; every
-        task in progress for multitask): normalized [obs | act] windows [B, H, D], conditions
-        [B, c], task of each row (a planner with another condition, e.g. MTDiff's prompts,
+        """One micro-batch of `data` (task `task`'s, or its kept episodes when rehearsing):
+        normalized [obs | act] windows [B, H, D], conditions [B, c], task of each row (CoD-Multitask
+        draws every task in progress; a planner with another condition, e.g. MTDiff's prompts,
         overrides this)."""
         cfg = self.config
-        if cfg.multitask:
-            tasks_avail = sorted(self.data)
-            counts = self.np_rng.multinomial(cfg.batch_size, np.full(len(tasks_avail), 1 / len(tasks_avail)))
-            parts = [(t, self.data[t].sample_sequences(int(n), cfg.horizon, self.np_rng))
-                     for t, n in zip(tasks_avail, counts, strict=True) if n > 0]
-        else:
-            parts = [(task, data.sample_sequences(cfg.batch_size, cfg.horizon, self.np_rng))]
-        return self._window_batch(parts)
+        return self._window_batch([(task, data.sample_sequences(cfg.batch_size, cfg.horizon, self.np_rng))])
 
     def diffused(self, windows: torch.Tensor) -> torch.Tensor:
         """What the U-Net diffuses of normalized [obs | act] windows (all of it; DD: the states)."""
@@ -522,62 +513,26 @@ class CoD(LearnerCore, Algorithm):
             cond = (rtg / self.return_scale[tasks])[:, None].astype(np.float32)
         else:
             cond = self.conditions[tasks]
-        return (torch.from_numpy(x0).to(self.dev), torch.from_numpy(np.ascontiguousarray(cond)).to(self.dev),
-                tasks)
+        dev = self.torch_device
+        return torch.from_numpy(x0).to(dev), torch.from_numpy(np.ascontiguousarray(cond)).to(dev), tasks
 
     def eval_condition(self, ti: np.ndarray) -> torch.Tensor:
         if self.config.condition == "return":
             c = (self.config.return_target * self.return_best[ti] / self.return_scale[ti])[:, None]
         else:
             c = self.conditions[ti]
-        return torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(self.dev)
+        return torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(self.torch_device)
 
     def x0_bounds(self, ti: np.ndarray) -> dict[str, torch.Tensor]:
         """Per-row bounds of the x0 estimates (the task's normalized data range), if enabled."""
         if not self.config.clip_denoised:
             return {}
-        return {"x0_low": torch.from_numpy(self.io.data_low[ti]).to(self.dev),
-                "x0_high": torch.from_numpy(self.io.data_high[ti]).to(self.dev)}
+        return {"x0_low": torch.from_numpy(self.io.data_low[ti]).to(self.torch_device),
+                "x0_high": torch.from_numpy(self.io.data_high[ti]).to(self.torch_device)}
 
-    def _slots(self, tasks: np.ndarray) -> torch.Tensor | None:
-        """LoRA slot of each row: task j >= 1 uses slot j - 1, task 0 the base alone."""
-        if not self.net.lora_slots:
-            return None
-        return torch.from_numpy(np.asarray(tasks, np.int64) - 1).to(self.dev)
-
-    def _params_of_scope(self, scope: str) -> list[torch.nn.Parameter]:
-        if scope == "all":
-            return list(self.net.parameters())
-        if scope == "base":
-            return self.net.base_parameters()
-        return self.net.lora_parameters(int(scope.split(":")[1]))
-
-    def _make_optimizer(self, scope: str) -> torch.optim.Optimizer:
-        trainable = {id(p) for p in self._params_of_scope(scope)}
-        for p in self.net.parameters():
-            p.requires_grad_(id(p) in trainable)
-        return make_adam([p for p in self.net.parameters() if id(p) in trainable], self.config.lr)
-
-    def _set_optimizer_scope(self, scope: str) -> None:
-        if scope != self.opt_scope:
-            self.opt_scope = scope
-            self.optimizer = self._make_optimizer(scope)
-
-    # ------------------------------------------------------ the plugins' view
-    @property
-    def network(self) -> torch.nn.Module:
-        """The trained network: the U-Net (live weights; the EMA copy is what is evaluated)."""
-        return self.net
-
-    @property
-    def torch_device(self) -> torch.device:
-        return self.dev
-
-    @property
-    def kept_data_fraction(self) -> float:
-        """What the plugins keep of each finished task's episodes: the rehearsal buffer's share (0
-        without rehearsal), plus e.g. A-GEM's memory in cod+agem."""
-        return float(min(1.0, self.plugins_kept_fraction()))
+    def adapter_slots(self, tasks: np.ndarray) -> torch.Tensor | None:
+        """The adapter slot of each row, for a U-Net with per-task adapters (CoD-LoRA); None: none."""
+        return None
 
     def _loss_rows(self, parts: list[tuple[int, dict[str, np.ndarray]]]) -> tuple[torch.Tensor, ...]:
         """(x0, cond, t, noise) of sampled windows, the condition as the training step builds it
@@ -586,8 +541,9 @@ class CoD(LearnerCore, Algorithm):
         x0 = self.diffused(full)
         if self.config.state_condition:
             cond = torch.cat([cond, x0[:, 0, : self.obs_dim]], dim=-1)
-        t = torch.randint(0, self.config.diffusion_steps, (x0.shape[0],), device=self.dev, generator=self.train_gen)
-        noise = torch.randn(x0.shape, device=self.dev, generator=self.train_gen, dtype=x0.dtype)
+        dev, gen = self.torch_device, self.train_gen
+        t = torch.randint(0, self.config.diffusion_steps, (x0.shape[0],), device=dev, generator=gen)
+        noise = torch.randn(x0.shape, device=dev, generator=gen, dtype=x0.dtype)
         return x0, cond, t, noise, tasks
 
     def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
@@ -600,10 +556,8 @@ class CoD(LearnerCore, Algorithm):
         if kind not in ("fisher", "mas"):
             raise ValueError(f"importance {kind!r} is not defined for the diffusion planner: 'fisher' (empirical, "
                              "of the denoising loss) or 'mas'; set fisher=empirical")
-        if self.net.lora_slots:
-            raise ValueError("importances of a LoRA planner are not supported: its base is frozen after task 0")
         x0, cond, t, noise, _ = self._loss_rows([(i, data.sample_sequences(samples, self.config.horizon, self.np_rng))])
-        net, diffusion = self.net, self.diffusion
+        net, diffusion = self.network, self.diffusion
 
         def row_value(params, buffers, x0_i, cond_i, t_i, noise_i):
             def model(*args):
@@ -624,61 +578,48 @@ class CoD(LearnerCore, Algorithm):
         parts = [(t, memory[t].sample_sequences(int(c), self.config.horizon, self.np_rng))
                  for t, c in zip(tasks, counts, strict=True) if c > 0]
         x0, cond, t, noise, rows = self._loss_rows(parts)
-        with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
-            loss = self.diffusion.loss_at(x0, cond, torch.ones(len(x0), device=self.dev), t, noise,
-                                          self._slots(rows))
+        with torch.autocast(self.torch_device.type, dtype=torch.bfloat16, enabled=self._bf16("train")):
+            loss = self.diffusion.loss_at(x0, cond, torch.ones(len(x0), device=self.torch_device), t, noise,
+                                          self.adapter_slots(rows))
         return loss, (x0, cond, rows)
 
     # --------------------------------------------------------- checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        def tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-            return {k: v.detach().clone() for k, v in sd.items()}
+    def own_state(self) -> dict[str, Any]:
+        """The config (a checkpoint of another variant or shape is refused), the EMA weights and
+        the per-task return scales."""
+        return {"config": to_dict(self.config), "ema": self.ema.state_dict(), "return_scale": self.return_scale.copy(),
+                "return_best": self.return_best.copy()}
 
-        return {
-            "format": STATE_FORMAT,
-            "config": to_dict(self.config),
-            "model": tensors(self.net.state_dict()),
-            "ema": self.ema.state_dict(),
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-            "opt_scope": self.opt_scope,
-            **self.io.state_dict(),
-            "return_scale": self.return_scale.copy(),
-            "return_best": self.return_best.copy(),
-            "rng": copy.deepcopy(self.np_rng.bit_generator.state),
-            "train_gen": self.train_gen.get_state().clone(),
-            "sample_gen": self.sample_gen.get_state().clone(),
-            **self.book.state_dict(),
-            **({"plugins": self.plugins_state()} if self.plugin_objects else {}),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("format") not in (1, 2, STATE_FORMAT):
-            raise ValueError(f"unknown CoD state format {state.get('format')!r}")
-        if state["format"] == 1:  # before the task book: one open task, or every begun one (multitask)
-            open_tasks = (list(range(int(state["task"]) + 1)) if self.config.multitask else [int(state["task"])])
-            state = {**state, "total_steps": state["global_step"],
-                     "active_tasks": open_tasks if state["task_open"] else []}
-        if state["format"] in (1, 2) and self.rehearsal is not None:  # the buffer was the planner's own
-            state = {**state, "plugins": {**state.get("plugins", {}), self.rehearsal.name: {"buffer": state["buffer"]}}}
-        saved = from_dict(type(self.config), state["config"])  # a checkpoint of another variant is refused
-        arch = ("horizon", "dim", "dim_mults", "diffusion_steps", "lora", "lora_rank", "condition", "state_condition",
-                "prediction")
-        diff = [k for k in arch if getattr(saved, k) != getattr(self.config, k)]
-        if diff:
-            raise ValueError(f"checkpoint config differs from this agent's in {diff}")
-        self.net.load_state_dict(state["model"])
+    def load_own_state(self, state: dict[str, Any]) -> None:
         self.ema.load_state_dict(state["ema"])
-        self.opt_scope = state["opt_scope"]
-        self.optimizer = self._make_optimizer(self.opt_scope)
-        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never alias the caller's tensors
-        self.io.load_state_dict(state)
         self.return_scale = np.asarray(state["return_scale"], np.float32).copy()
         self.return_best = np.asarray(state["return_best"], np.float32).copy()
-        self.np_rng.bit_generator.state = copy.deepcopy(state["rng"])
-        self.train_gen.set_state(state["train_gen"].cpu())
-        self.sample_gen.set_state(state["sample_gen"].cpu())
-        self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
-        if self.plugin_objects:
-            self.load_plugins_state(state["plugins"])
-        for i in sorted(self.data):
-            self.on_resume_task(i, self.data[i])
+
+    def check_state(self, state: dict[str, Any]) -> None:
+        saved = from_dict(type(self.config), state["own"]["config"])  # a checkpoint of another variant is refused
+        diff = [k for k in self.arch_fields if getattr(saved, k) != getattr(self.config, k)]
+        if diff:
+            raise ValueError(f"checkpoint config differs from this agent's in {diff}")
+
+    def upgrade_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """A checkpoint of the planner's own layouts before the core's skeleton (formats 1 to 3) in
+        today's: format 1 had no task book (task, task_open, global_step), formats 1 and 2 kept the
+        rehearsal buffer at the top level, and all three kept `multitask` and `lora` in the config."""
+        fmt = state.get("format")
+        if fmt not in OLD_FORMATS:
+            return state
+        plugins = dict(state.get("plugins", {}))
+        book = {k: state[k] for k in ("task", "step_in_task", "total_steps", "active_tasks") if k in state}
+        if fmt == 1:  # before the task book: one open task, or every begun one (multitask)
+            task = int(state["task"])
+            open_tasks = list(range(task + 1)) if self.joint else [task]
+            book.update(total_steps=state["global_step"], active_tasks=open_tasks if state["task_open"] else [])
+        if fmt in (1, 2) and self.rehearsal is not None:  # the buffer was the planner's own
+            plugins[self.rehearsal.name] = {"buffer": state["buffer"]}
+        own = {k: v for k, v in state.items() if k not in _LEGACY_SKELETON}
+        own["config"] = config_record_without_variant_flags(
+            own["config"], self.joint, self.uses_lora, {f.name for f in dataclasses.fields(self.config)})
+        io = {k: state[k] for k in ("normalizers", "data_low", "data_high") if k in state}
+        generators = {"train_gen": state["train_gen"], "sample_gen": state["sample_gen"]}
+        return {"format": STATE_FORMAT, "network": state["model"], "optimizer": state["optimizer"],
+                "np_rng": state["rng"], "generators": generators, **io, **book, "plugins": plugins, "own": own}

@@ -10,7 +10,8 @@ Papers:
 Both appear in the Continual Diffuser paper (Hu et al. 2024) as "DD-w/o rehearsal" and "MTDIFF".
 Written for this project from the papers; no code was copied.
 
-Both are the CoD agent (`cod.agent.CoD`) with a different network input and condition: the
+Both are the CoD agent (`cod.agent.CoD`; MTDiff on its multitask variant,
+`cod.variants.CoDMultitask`) with a different network input and condition: the
 U-Net (`corl_bench.nn.unet.TemporalUnet`), the diffusion process, DDIM/DDPM sampling, classifier-free
 guidance, inpainting of the observed first state, EMA, per-task normalizers, x0 clipping to the
 task's data range and the optional rehearsal (the core's rehearsal plugin) are CoD's own. Each
@@ -54,7 +55,6 @@ Deliberate deviations:
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -63,8 +63,10 @@ import torch
 import torch.nn.functional as F
 
 from cod.agent import CoD, CoDConfig
+from cod.variants import CoDMultitask
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
+from corl_bench.learner import OWN_WAY_REFUSAL
 from corl_bench.nn.mlp import MLP
 
 if TYPE_CHECKING:
@@ -79,14 +81,10 @@ if TYPE_CHECKING:
 SMOKE_PLANNER: dict[str, Any] = {"dim_mults": (1,), "horizon": 4, "diffusion_steps": 1, "sampling_steps": 1}
 
 
-def _presets_as(config_cls: type, **fixed: Any) -> dict[str, Any]:
-    """CoD's smoke / cpu / paper presets as instances of `config_cls`, with `fixed` fields set."""
-    names = {f.name for f in dataclasses.fields(CoDConfig)}
-    out = {}
-    for name in ("smoke", "cpu", "paper"):
-        base = CoD.own_presets()[name]
-        out[name] = config_cls(**{**{k: getattr(base, k) for k in names}, **fixed})
-    return out
+def _planner_presets(**fixed: Any) -> dict[str, dict[str, Any]]:
+    """CoD's smoke / cpu / paper presets (field values over the defaults) with `fixed` fields set."""
+    base = CoD.learner_presets()
+    return {name: {**base[name], **fixed} for name in ("smoke", "cpu", "paper")}
 
 
 # ----------------------------------------------------------------------------- Decision Diffuser
@@ -103,8 +101,6 @@ class DecisionDiffuserConfig(CoDConfig):
         super().__post_init__()
         if self.condition != "return":
             raise ValueError("the Decision Diffuser is conditioned on returns (condition='return')")
-        if self.multitask or self.lora:
-            raise ValueError("dd-norehearsal has no multitask or LoRA variant")
         if self.horizon < 2:
             raise ValueError("the inverse dynamics model needs windows of at least 2 states (horizon >= 2)")
         if self.actions_per_plan >= self.horizon:
@@ -116,24 +112,23 @@ class DecisionDiffuser(CoD):
     """Decision Diffuser trained on each task in turn (DD-w/o rehearsal)."""
 
     Config = DecisionDiffuserConfig
-    composable = False  # a second network (inverse dynamics) beside the U-Net: no plugin sees it yet
+    refusal_reason = OWN_WAY_REFUSAL  # a second network (inverse dynamics) beside the U-Net: no plugin sees it yet
 
     @classmethod
-    def presets(cls) -> dict[str, DecisionDiffuserConfig]:
-        out = _presets_as(DecisionDiffuserConfig, rehearsal=False, condition="return")
-        out["smoke"] = dataclasses.replace(out["smoke"], inv_hidden_sizes=(32,), **SMOKE_PLANNER)
-        out["cpu"] = dataclasses.replace(out["cpu"], inv_hidden_sizes=(128, 128), inv_lr=1e-3)
+    def learner_presets(cls) -> dict[str, dict[str, Any]]:
+        out = _planner_presets(rehearsal=False, condition="return")
+        out["smoke"].update(inv_hidden_sizes=(32,), **SMOKE_PLANNER)
+        out["cpu"].update(inv_hidden_sizes=(128, 128), inv_lr=1e-3)
         return out
 
     def __init__(self, info: StreamInfo, config: DecisionDiffuserConfig | None = None, *, device: str = "cpu",
                  seed: int = 0) -> None:
-        config = config if config is not None else DecisionDiffuserConfig()
         super().__init__(info, config, device=device, seed=seed)
         (inv_seed,) = np.random.SeedSequence([seed, 31]).generate_state(1)
         gen = torch.Generator().manual_seed(int(inv_seed))
-        self.inverse_dynamics = MLP(2 * self.obs_dim, self.act_dim, tuple(config.inv_hidden_sizes), "relu", False,
-                                    gen).to(self.dev)
-        self.inv_optimizer = torch.optim.Adam(self.inverse_dynamics.parameters(), lr=config.inv_lr)
+        self.inverse_dynamics = MLP(2 * self.obs_dim, self.act_dim, tuple(self.config.inv_hidden_sizes), "relu",
+                                    False, gen).to(self.torch_device)
+        self.inv_optimizer = torch.optim.Adam(self.inverse_dynamics.parameters(), lr=self.config.inv_lr)
 
     def network_widths(self) -> tuple[int, int, int, int]:
         """States only (every channel inpaintable, no action channels), a scalar return condition."""
@@ -183,14 +178,13 @@ class DecisionDiffuser(CoD):
         return acts.reshape(b, k, -1)
 
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        out = super().state_dict()
-        out["inverse_dynamics"] = {k: v.detach().clone() for k, v in self.inverse_dynamics.state_dict().items()}
-        out["inv_optimizer"] = copy.deepcopy(self.inv_optimizer.state_dict())
-        return out
+    def own_state(self) -> dict[str, Any]:
+        return {**super().own_state(),
+                "inverse_dynamics": {k: v.detach().clone() for k, v in self.inverse_dynamics.state_dict().items()},
+                "inv_optimizer": copy.deepcopy(self.inv_optimizer.state_dict())}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
+    def load_own_state(self, state: dict[str, Any]) -> None:
+        super().load_own_state(state)
         self.inverse_dynamics.load_state_dict(state["inverse_dynamics"])
         self.inv_optimizer.load_state_dict(copy.deepcopy(state["inv_optimizer"]))
 
@@ -200,7 +194,6 @@ class DecisionDiffuser(CoD):
 class MTDiffConfig(CoDConfig):
     """MTDiff: a multi-task diffusion planner conditioned on task prompts (trained on all tasks)."""
 
-    multitask: bool = doc_field(True, "always True: trained on every task's data at once")
     rehearsal: bool = doc_field(False, "unused (multitask)")
     condition: str = doc_field("return", "'return': prompt + scaled return-to-go; 'task': the prompt alone")
     prompt_segments: int = doc_field(2, "trajectory segments in one prompt")
@@ -210,30 +203,25 @@ class MTDiffConfig(CoDConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not self.multitask or self.lora:
-            raise ValueError("MTDiff trains on all tasks at once (multitask=True, lora=False)")
         if min(self.prompt_segments, self.prompt_length, self.prompts_per_task, self.prompt_episodes) < 1:
             raise ValueError("prompt_segments, prompt_length, prompts_per_task and prompt_episodes must be >= 1")
 
 
-class MTDiff(CoD):
+class MTDiff(CoDMultitask):
     """Multi-task diffusion planner with task prompts (MTDIFF in the CoD paper)."""
 
     Config = MTDiffConfig
-    joint = True
 
     @classmethod
-    def presets(cls) -> dict[str, MTDiffConfig]:
-        out = _presets_as(MTDiffConfig, multitask=True, rehearsal=False, condition="return")
-        out["smoke"] = dataclasses.replace(out["smoke"], **SMOKE_PLANNER, prompt_segments=1, prompt_length=2,
-                                           prompts_per_task=2, prompt_episodes=2)
+    def learner_presets(cls) -> dict[str, dict[str, Any]]:
+        out = _planner_presets(rehearsal=False, condition="return")
+        out["smoke"].update(**SMOKE_PLANNER, prompt_segments=1, prompt_length=2, prompts_per_task=2, prompt_episodes=2)
         return out
 
     def __init__(self, info: StreamInfo, config: MTDiffConfig | None = None, *, device: str = "cpu",
                  seed: int = 0) -> None:
-        config = config if config is not None else MTDiffConfig()
         super().__init__(info, config, device=device, seed=seed)
-        c = config
+        c = self.config
         self.prompts = np.zeros((self.num_tasks, c.prompts_per_task, self.prompt_dim), np.float32)
         self.has_prompt = np.zeros(self.num_tasks, bool)
 
@@ -279,7 +267,7 @@ class MTDiff(CoD):
         tasks = np.asarray(tasks, np.int64)  # a task not begun yet has the zero prompt (evaluation before training)
         n = self.config.prompts_per_task
         k = self.np_rng.integers(0, n, size=len(tasks)) if random else np.zeros(len(tasks), int)
-        p = torch.from_numpy(np.ascontiguousarray(self.prompts[tasks, k])).to(self.dev)
+        p = torch.from_numpy(np.ascontiguousarray(self.prompts[tasks, k])).to(self.torch_device)
         return torch.cat([p, cond], dim=-1) if self.config.condition == "return" else p
 
     def training_batch(self, task: int, data: OfflineDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
@@ -290,16 +278,16 @@ class MTDiff(CoD):
         return self.prompt_condition(ti, super().eval_condition(ti), random=False)
 
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        out = super().state_dict()
-        out["prompts"] = self.prompts.copy()
-        out["has_prompt"] = self.has_prompt.copy()
-        return out
+    def own_state(self) -> dict[str, Any]:
+        return {**super().own_state(), "prompts": self.prompts.copy(), "has_prompt": self.has_prompt.copy()}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        prompts = np.asarray(state["prompts"], np.float32)
+    def check_state(self, state: dict[str, Any]) -> None:
+        prompts = np.asarray(state["own"]["prompts"])
         if prompts.shape != self.prompts.shape:
             raise ValueError(f"checkpoint prompts have shape {prompts.shape}, this agent {self.prompts.shape}")
-        super().load_state_dict(state)
-        self.prompts = prompts.copy()
+        super().check_state(state)
+
+    def load_own_state(self, state: dict[str, Any]) -> None:
+        super().load_own_state(state)
+        self.prompts = np.asarray(state["prompts"], np.float32).copy()
         self.has_prompt = np.asarray(state["has_prompt"], bool).copy()

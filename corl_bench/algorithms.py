@@ -1,11 +1,20 @@
-"""The `Algorithm` contract and the algorithm registry.
+"""The `Algorithm` contract and the registry of algorithms and plugins.
 
 An algorithm is built from the stream's dimensions (`StreamInfo`) and its own config dataclass.
 The harness drives it: `begin_task`, `update()` many times, `end_task`, and batched `act` calls
 for evaluation. The registry names no algorithm itself: every package, this project's own
-(`corl_bench_baselines`, `cod`) and third-party ones alike, registers through the
-`corl_bench.algorithms` entry-point group of its `pyproject.toml`, whose value names either an
-`AlgorithmSpec` or an `Algorithm` subclass; `register_algorithm` adds one at run time.
+(`corl_bench_baselines`, `cod`) and third-party ones alike, registers through entry points of its
+`pyproject.toml`:
+
+- the `corl_bench.algorithms` group: learners, each value an `AlgorithmSpec` or an `Algorithm`
+  subclass (`register_algorithm` adds one at run time);
+- the `corl_bench.plugins` group: continual-learning methods that ride on a learner
+  (`corl_bench.learner.Plugin` subclasses), each value a plugin class or a `PluginSpec`
+  (`register_plugin` adds one at run time).
+
+Every registered name runs as an algorithm: a plugin named alone runs on the learner it names
+(`Plugin.learner`, e.g. `ewc` is the BC learner with the EWC plugin), and `a+b+c` composes one
+learner with plugins (`get_algorithm`).
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "corl_bench.algorithms"
+PLUGIN_ENTRY_POINT_GROUP = "corl_bench.plugins"
 
 
 @dataclass(frozen=True)
@@ -132,10 +142,7 @@ class AlgorithmSpec:
     description: str = ""
 
     def load(self) -> type[Algorithm]:
-        if isinstance(self.target, str):
-            module, _, attr = self.target.partition(":")
-            return getattr(importlib.import_module(module), attr)
-        return self.target
+        return _import_target(self.target) if isinstance(self.target, str) else self.target
 
     def make_config(self, preset: str = "cpu", overrides: dict[str, str] | list[str] | None = None) -> Any:
         """The resolved config: the named preset, then this variant's overrides, then the user's."""
@@ -152,18 +159,80 @@ class AlgorithmSpec:
         return self.load()(info, config, device=device, seed=seed)
 
 
+def _import_target(target: str) -> Any:
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+@dataclass(frozen=True)
+class PluginSpec:
+    """A plugin's registry entry: the plugin class (or its import path, or the path of another
+    `PluginSpec`), the registry name of the learner it runs on when named alone (empty: the
+    class's own `learner`) and a one-line description (empty: the class docstring's first line)."""
+
+    name: str
+    target: str | type
+    learner: str = ""
+    description: str = ""
+
+    def _entry(self) -> PluginSpec:
+        obj = _import_target(self.target) if isinstance(self.target, str) else self.target
+        if isinstance(obj, PluginSpec):  # an entry point naming a spec: its fields fill in this one's blanks
+            inner = obj._entry()
+            return PluginSpec(self.name, inner.target, self.learner or inner.learner,
+                              self.description or inner.description)
+        return PluginSpec(self.name, obj, self.learner, self.description)
+
+    def load(self) -> type:
+        """The plugin class."""
+        return self._entry().target  # type: ignore[return-value]
+
+    def alone_on(self) -> str:
+        """The registry name of the learner this plugin runs on when named alone."""
+        entry = self._entry()
+        return entry.learner or str(getattr(entry.target, "learner", "") or "")
+
+    def describe(self) -> str:
+        entry = self._entry()
+        return entry.description or (getattr(entry.target, "__doc__", None) or "").strip().split("\n")[0]
+
+
 _REGISTRY: dict[str, AlgorithmSpec] = {}
+_PLUGINS: dict[str, PluginSpec] = {}
 _ENTRY_POINTS_LOADED = False
+#: compositions made so far: name -> (the registry entries of its parts, the composed entry)
+_COMPOSED: dict[str, tuple[tuple[Any, ...], AlgorithmSpec]] = {}
 
 
 def register_algorithm(name: str, factory: str | type, *, overrides: dict[str, Any] | None = None,
                        description: str = "", replace: bool = False) -> AlgorithmSpec:
     """Register an algorithm under `name`; `factory` is an `Algorithm` subclass or `"module:Class"`."""
-    if not replace and name in _all_specs():
-        raise ValueError(f"algorithm {name!r} is already registered; pass replace=True to override it")
+    _check_new_name(name, replace, _PLUGINS, "a plugin")
     spec = AlgorithmSpec(name, factory, dict(overrides or {}), description)
     _REGISTRY[name] = spec
     return spec
+
+
+def register_plugin(name: str, plugin: str | type, *, learner: str = "", description: str = "",
+                    replace: bool = False) -> PluginSpec:
+    """Register a continual-learning plugin under `name`: `plugin` is a `corl_bench.learner.Plugin`
+    subclass or `"module:Class"`; `learner` the registry name of the learner it runs on when named
+    alone (default: the class's `learner`). It then runs as `name`, `learner+name` and in any
+    composition of one learner and plugins."""
+    _check_new_name(name, replace, _REGISTRY, "an algorithm")
+    spec = PluginSpec(name, plugin, learner, description)
+    _PLUGINS[name] = spec
+    return spec
+
+
+def _check_new_name(name: str, replace: bool, other: dict[str, Any], other_kind: str) -> None:
+    _load_entry_points()
+    if "+" in name or not name.strip():
+        raise ValueError(f"{name!r} cannot be a registry name: '+' joins the parts of a composition")
+    if name in other:
+        raise ValueError(f"{name!r} is already registered as {other_kind}")
+    if not replace and (name in _REGISTRY or name in _PLUGINS):
+        raise ValueError(f"{name!r} is already registered; pass replace=True to override it")
 
 
 def _load_entry_points() -> None:
@@ -171,6 +240,7 @@ def _load_entry_points() -> None:
     if _ENTRY_POINTS_LOADED:
         return
     _ENTRY_POINTS_LOADED = True
+    _COMPOSED.clear()
     for ep in group_entry_points(ENTRY_POINT_GROUP):
         if ep.name in _REGISTRY:
             continue
@@ -183,6 +253,13 @@ def _load_entry_points() -> None:
             _REGISTRY[ep.name] = dataclasses.replace(obj, name=ep.name)
         else:
             _REGISTRY[ep.name] = AlgorithmSpec(ep.name, obj, {}, (obj.__doc__ or "").strip().split("\n")[0])
+    for ep in group_entry_points(PLUGIN_ENTRY_POINT_GROUP):
+        if ep.name in _PLUGINS:
+            continue
+        if ep.name in _REGISTRY:
+            log.warning("plugin %r (%s) is not registered: an algorithm has that name", ep.name, ep.value)
+            continue
+        _PLUGINS[ep.name] = PluginSpec(ep.name, ep.value)  # loaded on first use: listing imports no torch
 
 
 def _all_specs() -> dict[str, AlgorithmSpec]:
@@ -190,40 +267,80 @@ def _all_specs() -> dict[str, AlgorithmSpec]:
     return dict(_REGISTRY)
 
 
+def list_plugins() -> list[str]:
+    """Names of the registered plugins."""
+    _load_entry_points()
+    return sorted(_PLUGINS)
+
+
+def get_plugin(name: str) -> PluginSpec:
+    """The registry entry of plugin `name`; an unknown name suggests close ones."""
+    _load_entry_points()
+    if name not in _PLUGINS:
+        raise unknown_name_error("plugin", name, sorted(_PLUGINS))
+    return _PLUGINS[name]
+
+
 def list_algorithms(available_only: bool = True) -> list[str]:
-    """Names of registered algorithms; with `available_only`, only those whose module imports."""
-    names = sorted(_all_specs())
+    """Every name `get_algorithm` runs: the algorithms and the plugins (each on its learner); with
+    `available_only`, only those whose modules import."""
+    _load_entry_points()
+    names = sorted({*_REGISTRY, *_PLUGINS})
     if not available_only:
         return names
     out = []
     for n in names:
         try:
-            get_algorithm(n).load()
+            (_REGISTRY[n] if n in _REGISTRY else _PLUGINS[n]).load()
         except (ImportError, AttributeError):
             continue
         out.append(n)
     return out
 
 
-def get_algorithm(name: str) -> AlgorithmSpec:
-    """The registry entry for `name`; an unknown name suggests close ones. `a+b+...` composes
-    registered algorithms: the first part whose class has a `compose(name, specs)` classmethod
-    decides how, or refuses with the reason (`CompositionError`)."""
-    if "+" in name:
-        parts = [p.strip() for p in name.split("+")]
-        if any(not p for p in parts):
-            raise CompositionError(f"{name!r}: an empty part; compose registered names like ewc+agem")
-        specs = [get_algorithm(p) for p in parts]
-        composers = [getattr(spec.load(), "compose", None) for spec in specs]
-        compose = next((c for c in composers if c is not None), None)
-        if compose is None:
-            raise CompositionError(f"{name}: none of {', '.join(parts)} composes with other algorithms")
-        return compose(name, specs)
+def _entry(name: str) -> AlgorithmSpec | PluginSpec:
+    """The registry entry of one part of a name: an algorithm's, or a plugin's."""
     specs = _all_specs()
     if not specs:
         raise LookupError(f"no algorithm is registered, so {name!r} cannot be found: the registry is filled "
-                          f"from the {ENTRY_POINT_GROUP!r} entry points of installed packages; install "
-                          "this project (pip install -e .) rather than running it from a bare source tree")
-    if name not in specs:
-        raise unknown_name_error("algorithm", name, sorted(specs))
-    return specs[name]
+                          f"from the {ENTRY_POINT_GROUP!r} and {PLUGIN_ENTRY_POINT_GROUP!r} entry points of "
+                          "installed packages; install this project (pip install -e .) rather than running it "
+                          "from a bare source tree")
+    if name in specs:
+        return specs[name]
+    if name in _PLUGINS:
+        return _PLUGINS[name]
+    raise unknown_name_error("algorithm", name, sorted({*specs, *_PLUGINS}))
+
+
+def get_algorithm(name: str) -> AlgorithmSpec:
+    """The registry entry for `name`; an unknown name suggests close ones. A plugin's name is that
+    plugin on the learner it names (`PluginSpec.alone_on`). `a+b+...` composes one learner with
+    plugins; with no learner named, the first plugin's. The learner's class decides how (its
+    `compose(name, parts)` classmethod), or refuses with the reason (`CompositionError`).
+    Compositions are made once and kept while their parts stay registered."""
+    parts = [p.strip() for p in name.split("+")]
+    if any(not p for p in parts):
+        raise CompositionError(f"{name!r}: an empty part; compose registered names like ewc+agem")
+    entries = [_entry(p) for p in parts]
+    if len(entries) == 1 and isinstance(entries[0], AlgorithmSpec):
+        return entries[0]
+    if not any(isinstance(e, AlgorithmSpec) for e in entries):
+        first = entries[0]
+        assert isinstance(first, PluginSpec)
+        learner = first.alone_on()
+        if not learner:
+            raise CompositionError(f"{name}: plugin {first.name} names no learner to run on alone; name one with it "
+                                   f"(learner+{first.name})")
+        entries.insert(0, _entry(learner))
+    key = tuple(entries)
+    kept = _COMPOSED.get(name)
+    if kept is not None and len(kept[0]) == len(key) and all(a is b for a, b in zip(kept[0], key)):
+        return kept[1]
+    learner_spec = next(e for e in entries if isinstance(e, AlgorithmSpec))
+    compose = getattr(learner_spec.load(), "compose", None)
+    if compose is None:
+        raise CompositionError(f"{name}: {learner_spec.name} does not compose with plugins")
+    spec = compose(name, entries)
+    _COMPOSED[name] = (key, spec)
+    return spec

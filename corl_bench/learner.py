@@ -7,35 +7,53 @@ the diffusion planner (`cod.agent.CoD`). Both take from here
 - `TaskIO`: the stream's per-task input and output (per-task normalizers, condition vectors, the
   action box, each task's normalized data range) and the one act path: check the observations,
   normalize them, and turn the model's normalized actions into clipped actions;
-- `LearnerCore`: what both models inherit: the plugin host with the task book's counters, the
-  default task and update hooks, and the one `update()`: the order in which every model draws its
-  batch, steps its optimizer and calls the plugins (a model supplies only `backward`);
+- `LearnerCore`: what both models inherit: the plugin host, the one `begin_task` / `end_task`,
+  the one `update()` (the order in which every model draws its batch, steps its optimizer and
+  calls the plugins; a model supplies `backward`), the random streams (`np_rng`, `train_gen`),
+  the one checkpoint skeleton and the one way presets are made (`merge_presets`), with small
+  model hooks; both models name the same things alike (`network`, `optimizer`, `torch_device`,
+  `np_rng`, `train_gen`) and hooks of one name have one signature;
 - `corl_bench.nn.ema.WarmupEMA`: the evaluated weights of a model that keeps an EMA (the planner,
   the generative replays' generators);
-- `PluginHost`: continual-learning methods as `Plugin`s that see the learner's hooks, keep their
-  own state under their name in the checkpoint, and compose on the command line (`ewc+agem`,
-  `cod+ewc`) through `PluginHost.compose`, which refuses an invalid composition with its reason.
+- `Plugin`: a continual-learning method as a registry entry of its own (the `corl_bench.plugins`
+  entry-point group or `register_plugin`, `corl_bench.algorithms`) whose config holds only its
+  own fields; `PluginHost.compose` makes `a+b+c` one learner running plugins, with one config
+  (`compose_config`), or refuses with the reason a part declares.
 
 A plugin reaches the learner only through the names of the `Learner` protocol below, so one
-plugin (rehearsal, EWC, L2, MAS, A-GEM) runs on either model: `cod` is the planner with the
+plugin (rehearsal, EWC, L2, MAS, SI, A-GEM) runs on either model: `cod` is the planner with the
 rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`), `il-rehearsal` the BC policy with the
 same plugin. A plugin that needs one model's batches or policy (the generative replays' labelled
-BC rows) says so in `Plugin.models`.
+BC rows) says so in `Plugin.models`. This module names no algorithm, variant or field of a
+downstream package: what it shows users (what composes) is read from the registry.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
-from corl_bench.algorithms import AlgorithmSpec, CompositionError, StreamInfo
+from corl_bench.algorithms import (
+    Algorithm,
+    AlgorithmSpec,
+    CompositionError,
+    PluginSpec,
+    StreamInfo,
+    get_algorithm,
+    get_plugin,
+    list_algorithms,
+    list_plugins,
+)
 from corl_bench.data.dataset import GaussianNormalizer, TaskNormalizers
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
+    from corl_bench.tasks import TaskSpec
 
 
 def derive_seeds(seed: int, n: int) -> list[int]:
@@ -193,12 +211,10 @@ class Learner(Protocol):
     task: int                 # the task being trained (the last one begun)
     step_in_task: int         # updates since it began
     torch_device: torch.device
-    np_rng: np.random.Generator   # the learner's data-order generator (batches, rehearsal choices)
-
-    @property
-    def network(self) -> torch.nn.Module:
-        """The trained network (its parameters are what regularizers hold and A-GEM projects)."""
-        ...
+    np_rng: np.random.Generator     # the learner's data-order generator (batches, rehearsal choices)
+    train_gen: torch.Generator      # the learner's training-noise generator
+    network: torch.nn.Module        # the trained network (what regularizers hold and A-GEM projects)
+    optimizer: torch.optim.Optimizer
 
     def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
                    chunk: int) -> dict[str, torch.Tensor]:
@@ -215,20 +231,22 @@ class Learner(Protocol):
 
 
 class Plugin:
-    """A continual-learning method as a plugin of a learner (`PluginHost`).
+    """A continual-learning method as a plugin of a learner (`PluginHost`), and a registry entry of
+    its own (the `corl_bench.plugins` entry-point group, or `corl_bench.algorithms.register_plugin`).
 
-    It sees the learner's hooks, keeps its own state (`extra_state`, saved under `name`), and
-    reads its settings from the learner's config, whose extra fields it declares in `Config`
-    (a dataclass; with `config_base` set, only the fields beyond that base are the plugin's)."""
+    It sees the learner's hooks, keeps its own state (`extra_state`, saved under `name`), and reads
+    its settings from the learner's config, which holds every field of its `Config` (a frozen
+    dataclass of this plugin's own fields only, checked in its `__post_init__`)."""
 
-    #: Registry-facing name of the method (the key of its state in the checkpoint).
+    #: Name of the method inside a learner (the key of its state in the checkpoint).
     name: ClassVar[str] = ""
     #: Keys its state had in older checkpoints (still read).
     former_names: ClassVar[tuple[str, ...]] = ()
-    #: A dataclass holding this method's fields (plus those of `config_base`, if set).
+    #: A frozen dataclass of this method's own settings (None: it has none).
     Config: ClassVar[type | None] = None
-    #: The learner config `Config` extends, whose fields are not this plugin's own.
-    config_base: ClassVar[type | None] = None
+    #: The registry name of the learner this plugin runs on when named alone (`ewc` = this learner
+    #: with the plugin); a registration (`PluginSpec.learner`) may say it instead.
+    learner: ClassVar[str] = ""
     #: The models (`PluginHost.model`) this plugin can ride on.
     models: ClassVar[tuple[str, ...]] = ("bc", "diffusion")
     #: Why not on the other models (shown when a composition is refused).
@@ -236,6 +254,9 @@ class Plugin:
     #: True for a method that decides which rows of a step are replayed (at most one per learner):
     #: through `batch_source` (rehearsal) or the BC learner's `replay_rows` (generative replays).
     replays: ClassVar[bool] = False
+    #: Log keys that show this method at work: from the second task on, every update's logs hold
+    #: at least one of them (which one may depend on the model).
+    log_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, learner: Any) -> None:
         self.learner = learner
@@ -245,15 +266,9 @@ class Plugin:
         return self.learner.config
 
     @classmethod
-    def own_fields(cls) -> list[dataclasses.Field]:
-        if cls.Config is None:
-            return []
-        base = {f.name for f in dataclasses.fields(cls.config_base)} if cls.config_base else set()
-        return [f for f in dataclasses.fields(cls.Config) if f.name not in base]
-
-    @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        """This method's field overrides per preset, merged over the learner's."""
+        """This method's own fields per preset ({preset: {field: value}}), merged over the
+        learner's preset by `merge_presets`; a field not in `Config` is refused there."""
         return {}
 
     @property
@@ -265,7 +280,8 @@ class Plugin:
         """Parameters of the networks this method adds (a generator, a dynamics model)."""
         return 0
 
-    # hooks, in the order one task and one update call them
+    # hooks, in the order one task and one update call them (the learner's own hooks of the same
+    # names, in `LearnerCore`, have the same signatures and call these)
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
         """Task i starts (not when its data is handed back after a resume)."""
 
@@ -302,6 +318,7 @@ class Plugin:
         pass
 
 
+# ------------------------------------------------------------------------ configs and presets
 def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
     if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
         new = dataclasses.field(default_factory=f.default_factory, metadata=f.metadata)  # type: ignore[misc]
@@ -310,47 +327,112 @@ def _copy_field(f: dataclasses.Field) -> tuple[str, Any, dataclasses.Field]:
     return f.name, f.type, new
 
 
-def _checked_by_every_part(base: type, plugins: list[type[Plugin]]) -> Any:
-    """The `__post_init__` of a composed config: the learner's own checks, then each plugin's
-    config built from its own fields (so `--set retrain_fraction=2` is refused in packnet+ewc as
-    in packnet)."""
-    learner_check = getattr(base.Config, "__post_init__", None)
+def compose_config(name: str, base: type, parts: Sequence[type], *, module: str,
+                   owners: Sequence[str] = (), base_owner: str = "the learner") -> type:
+    """One frozen dataclass: `base` (a learner's config, which it subclasses) with every field of
+    each of `parts` (the plugins' own configs) after its own, checked by every part when made: the
+    base's `__post_init__`, then each part built from its fields (so a value a part refuses alone
+    is refused in the composition, with the same message). Two parts with one field are refused,
+    naming their `owners` (one per part; `base_owner` for the base's fields)."""
+    seen = {f.name: base_owner for f in dataclasses.fields(base)}
+    fields = []
+    for k, part in enumerate(parts):
+        owner = owners[k] if k < len(owners) else part.__name__
+        for f in dataclasses.fields(part):
+            if f.name in seen:
+                raise CompositionError(f"{name}: {seen[f.name]} and {owner} both have the setting {f.name!r} "
+                                       "(two methods of the same kind)")
+            seen[f.name] = owner
+            fields.append(_copy_field(f))
+    base_check = getattr(base, "__post_init__", None)
+    own = [(part, [f.name for f in dataclasses.fields(part)]) for part in parts]
 
     def __post_init__(self: Any) -> None:
-        if learner_check is not None:
-            learner_check(self)
-        for p in plugins:
-            if p.Config is not None:
-                p.Config(**{f.name: getattr(self, f.name) for f in p.own_fields()})
+        if base_check is not None:
+            base_check(self)
+        for part, names in own:
+            part(**{n: getattr(self, n) for n in names})
 
-    return __post_init__
+    return dataclasses.make_dataclass(name, fields, bases=(base,), frozen=True,
+                                      namespace={"__module__": module, "__post_init__": __post_init__,
+                                                 "__doc__": base.__doc__})
+
+
+def merge_presets(config: type, learner: dict[str, dict[str, Any]], plugins: Sequence[type[Plugin]],
+                  learner_name: str = "the learner") -> dict[str, Any]:
+    """The named presets of a learner running `plugins`, as instances of `config`: each preset of
+    the learner (its field values over the config's defaults), then each plugin's values for that
+    preset in order. The one way every model's presets are made; a value for a field its part does
+    not own is refused (never dropped)."""
+    names = {f.name for f in dataclasses.fields(config)}
+    out = {}
+    for preset, values in learner.items():
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"{learner_name}'s preset {preset!r} sets {unknown}, not fields of {config.__name__}")
+        merged = dict(values)
+        for plugin in plugins:
+            kw = plugin.preset_overrides().get(preset, {})
+            own = {f.name for f in dataclasses.fields(plugin.Config)} if plugin.Config is not None else set()
+            foreign = sorted(set(kw) - own)
+            if foreign:
+                raise ValueError(f"{plugin.__name__}.preset_overrides sets {foreign} in preset {preset!r}: a plugin's "
+                                 f"presets set only its own fields ({sorted(own)})")
+            merged.update(kw)
+        out[preset] = config(**merged)
+    return out
+
+
+# ------------------------------------------------------------------------------- composition
+#: The refusal of a learner that trains on every task at once (a joint learner's default).
+JOINT_REFUSAL = "trains on every task at once: there is nothing earlier to protect"
+#: The refusal of a learner that changes itself rather than going through the plugin hooks.
+OWN_WAY_REFUSAL = "changes the learner itself (its network or its training), not through the plugin hooks"
 
 
 def refusal(spec: AlgorithmSpec) -> str | None:
-    """Why the registry entry `spec` cannot be a part of an `a+b` composition (None: it can)."""
+    """Why the registry entry `spec` cannot be the learner of an `a+b` composition (None: it can):
+    what its class declares (`PluginHost.refusal_reason`)."""
     c = spec.load()
     if not (isinstance(c, type) and issubclass(c, PluginHost)):
         return "is not built on the learner core's plugin hooks"
-    if c.joint or spec.overrides.get("multitask"):
-        return "trains on every task at once: there is nothing earlier to protect"
-    if spec.overrides.get("lora"):
-        return "freezes the shared weights after task 0 and trains per-task adapters: nothing shared is left to protect"
-    if not c.composable:
-        return "changes the learner itself (its network or its training), not through the plugin hooks"
-    return None
+    return c.refusal_reason
+
+
+def what_composes() -> str:
+    """The registry's learners that take plugins and its plugins (with the models they fit), for
+    a refusal's message: derived from the registry, never written by hand."""
+    plugins = list_plugins()
+    learners = []
+    for n in list_algorithms():
+        if n in plugins:
+            continue
+        try:
+            if refusal(get_algorithm(n)) is None:
+                learners.append(f"{n} ({get_algorithm(n).load().model})")
+        except (ImportError, AttributeError, CompositionError):
+            continue
+    described = []
+    for n in plugins:
+        try:
+            models = get_plugin(n).load().models
+        except (ImportError, AttributeError):
+            continue
+        described.append(n if set(models) >= {"bc", "diffusion"} else f"{n} ({', '.join(models)} only)")
+    return f"one learner of {', '.join(learners)} plus any plugins of {', '.join(described)}"
 
 
 class PluginHost:
     """Mixin of a learner that runs `plugins` (a tuple of `Plugin` classes, in order).
 
-    A learner class sets `model` (which plugins fit it), `composable` (whether `compose` may use
-    it as a part) and, for a plugin-only method, `plugins`. `init_plugins()` at the end of the
-    constructor makes the plugin objects; `run_plugins(hook)` calls a hook of each."""
+    A learner class sets `model` (which plugins fit it) and `refusal_reason` (None: `compose` may
+    give it plugins; else why not). `init_plugins()` at the end of the constructor makes the
+    plugin objects; `run_plugins(hook)` calls a hook of each."""
 
-    #: The plugins this learner runs, in order.
+    #: The plugins this learner runs, in order (`compose` sets them).
     plugins: ClassVar[tuple[type[Plugin], ...]] = ()
-    #: Whether `compose` may combine this algorithm with others.
-    composable: ClassVar[bool] = False
+    #: Why this learner takes no plugins (None: it takes them), shown when a composition is refused.
+    refusal_reason: ClassVar[str | None] = OWN_WAY_REFUSAL
     #: The model plugins see ("bc" or "diffusion"); `Plugin.models` must name it.
     model: ClassVar[str] = ""
     #: A class that trains on every task at once (there is nothing earlier to protect).
@@ -418,97 +500,154 @@ class PluginHost:
         return float(sum(p.kept_data_fraction for p in self.plugin_objects))
 
     @classmethod
-    def plugin_preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        """The plugins' preset overrides merged in order: {preset: {field: value}}."""
-        out: dict[str, dict[str, Any]] = {}
-        for plugin in cls.plugins:
-            for preset, kw in plugin.preset_overrides().items():
-                out[preset] = {**out.get(preset, {}), **kw}
-        return out
-
-    # ------------------------------------------------------------------ composition
-    #: Shown in a refusal: which registry names compose.
-    COMPOSABLE_NAMES: ClassVar[str] = ("a learner (finetune, cod, cod-norehearsal, cod-rcr) plus any of the "
-                                       "plugin methods l2, ewc, mas, agem (and il-rehearsal, dgr, tdgr, cril "
-                                       "on BC)")
-
-    @classmethod
-    def compose(cls, name: str, specs: list[AlgorithmSpec]) -> AlgorithmSpec:
-        """The registry entry of `name` = "a+b+...": one learner (the part without plugins of its
-        own; BC when every part is a plugin method) running the plugins of every other part, in
-        order, with one config holding every part's fields. Refused with the reason when a part is
-        not composable, trains on all tasks at once, two learners are named, a plugin does not fit
-        the learner, two parts both choose the replayed rows, or two parts share a setting."""
-        classes = [spec.load() for spec in specs]
-        for spec in specs:
+    def compose(cls, name: str, parts: Sequence[AlgorithmSpec | PluginSpec]) -> AlgorithmSpec:
+        """The registry entry of `name` = "a+b+...": the one learner among `parts` (registry
+        entries; `get_algorithm` puts a plugin's learner first when none is named) running the
+        plugins of the other parts, in order, with one config holding every part's fields
+        (`compose_config`). Refused with the reason when the learner declares one, two learners
+        are named, a part is not a plugin, a plugin does not fit the learner, two parts both choose
+        the replayed rows, or two parts share a setting."""
+        learners = [p for p in parts if isinstance(p, AlgorithmSpec)]
+        for spec in learners:
             why = refusal(spec)
             if why:
-                raise CompositionError(f"{name}: {spec.name} {why}; what composes: {cls.COMPOSABLE_NAMES}")
-        learners = [(s, c) for s, c in zip(specs, classes) if not c.plugins]
+                raise CompositionError(f"{name}: {spec.name} {why}; what composes: {what_composes()}")
         if len(learners) > 1:
-            raise CompositionError(f"{name}: {' and '.join(s.name for s, _ in learners)} are two learners; "
+            raise CompositionError(f"{name}: {' and '.join(s.name for s in learners)} are two learners; "
                                    "name one learner and plugin methods")
-        if learners:
-            base_spec, base = learners[0]
-        else:  # only plugin methods: they ride on the BC learner they were written for
-            base_spec, base = None, classes[0].plugin_root()
+        base_spec = learners[0]
+        base = base_spec.load()
         plugins: list[type[Plugin]] = list(base.plugins)
-        part_of = {p: base_spec.name if base_spec else p.name for p in plugins}  # plugin -> the part naming it
-        for spec, c in zip(specs, classes):
-            for p in c.plugins:
-                if p in base.builtin_plugins:
-                    raise CompositionError(f"{name}: {spec.name} does not fit the {base.model} learner: "
-                                           f"{base.builtin_why}")
-                if p in plugins:
-                    raise CompositionError(f"{name}: {spec.name} is named twice")
-                if base.model not in p.models:
-                    raise CompositionError(f"{name}: {spec.name} does not fit the {base.model} learner"
-                                           f"{': ' + p.models_why if p.models_why else ''}")
-                plugins.append(p)
-                part_of[p] = spec.name
+        part_of = {p: base_spec.name for p in plugins}  # plugin -> the registry part naming it
+        for part in parts:
+            if part is base_spec:
+                continue
+            p = part.load()
+            if not (isinstance(p, type) and issubclass(p, Plugin)):
+                raise CompositionError(f"{name}: {part.name} is not a plugin of the learner core")
+            if p in base.builtin_plugins:
+                raise CompositionError(f"{name}: {part.name} does not fit the {base.model} learner: {base.builtin_why}")
+            if p in plugins:
+                raise CompositionError(f"{name}: {part.name} is named twice")
+            if base.model not in p.models:
+                raise CompositionError(f"{name}: {part.name} does not fit the {base.model} learner"
+                                       f"{': ' + p.models_why if p.models_why else ''}")
+            plugins.append(p)
+            part_of[p] = part.name
         replayers = [part_of[p] for p in plugins if p.replays]
         if len(replayers) > 1:
             raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
                                    "combine at most one replay method with others")
-        base_fields = {f.name for f in dataclasses.fields(base.Config)}
-        seen: dict[str, str] = {}
-        fields = []
-        for p in plugins:
-            for f in p.own_fields():
-                if f.name in seen or f.name in base_fields:
-                    other = seen.get(f.name, base_spec.name if base_spec else "the learner")
-                    raise CompositionError(f"{name}: {other} and {part_of[p]} both have the setting {f.name!r} "
-                                           "(two methods of the same kind)")
-                seen[f.name] = part_of[p]
-                fields.append(_copy_field(f))
+        added = [p for p in plugins if p not in base.plugins and p.Config is not None]
         title = "".join(part.title().replace("-", "") for part in name.split("+"))
-        config = dataclasses.make_dataclass(f"{title}Config", fields, bases=(base.Config,), frozen=True,
-                                            namespace={"__module__": base.__module__,
-                                                       "__post_init__": _checked_by_every_part(base, plugins)})
-        described = " + ".join(p.name for p in plugins) or "nothing"
-        learner = type(title, (base,), {"plugins": tuple(plugins), "Config": config, "composable": True,
-                                        "__module__": base.__module__,
+        config = compose_config(f"{title}Config", base.Config, [p.Config for p in added], module=base.__module__,
+                                owners=[part_of[p] for p in added], base_owner=base_spec.name)
+        described = " + ".join(part_of[p] for p in plugins) or "nothing"
+        learner = type(title, (base,), {"plugins": tuple(plugins), "Config": config, "__module__": base.__module__,
                                         "__doc__": f"{base.__name__} + {described} (composed)"})
-        overrides: dict[str, Any] = {}
-        for spec in specs:
-            overrides.update(spec.overrides)
-        root = base_spec.name if base_spec else "BC"
-        return AlgorithmSpec(name, learner, overrides, f"{root} + {described}")
+        named = [p.strip() for p in name.split("+")]
+        alone = [p for p in parts if not isinstance(p, AlgorithmSpec)]
+        if base_spec.name not in named and len(alone) == 1:   # a plugin named alone: its own description
+            description = f"{alone[0].describe().rstrip('.')} (a plugin, on {base_spec.name})"
+        else:
+            description = f"{base_spec.name} + {described}"
+        return AlgorithmSpec(name, learner, dict(base_spec.overrides), description)
+
+
+# -------------------------------------------------------------------------------- the core
+#: The layout of `LearnerCore.state_dict` (1 to 3 were the planner's own layouts before the one
+#: skeleton; the BC learner's had no format key; each model's `upgrade_state` still reads them).
+STATE_FORMAT = 4
+
+
+def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in sd.items()}
+
+
+class LearnerCore(PluginHost, Algorithm):
+    """The learner core both models inherit: the plugin host, the per-task I/O (`io`), the task
+    book (`book`), the random streams (`init_rngs`: `np_rng`, `train_gen`), the one `begin_task`
+    / `end_task`, the one `update()`, the one checkpoint skeleton (`state_dict`) and the one way
+    presets are made (`presets`). A model builds `network` and `optimizer` in its constructor,
+    ends it with `init_plugins()`, and implements `backward(source)`; its small hooks are
+    `check_task_data`, `fit_task`, `after_task`, `learner_presets`, `learning_rate`,
+    `after_optimizer_step`, `finish_update`, `torch_generators`, `own_state` / `load_own_state`,
+    `check_state` and `upgrade_state`."""
+
+    network: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    np_rng: np.random.Generator
+    train_gen: torch.Generator
+
+    def __init__(self, info: StreamInfo, config: Any, *, device: str = "cpu", seed: int = 0) -> None:
+        super().__init__(info, config, device=device, seed=seed)
+        self.torch_device = torch.device(device)
+        self.io = TaskIO(info)
+        self.normalizers = self.io.normalizers
+        self.book = TaskBook(joint=self.joint)
+
+    def init_rngs(self, np_seed: int, train_seed: int) -> None:
+        """The learner's data-order generator `np_rng` and training-noise generator `train_gen`
+        (both saved with every checkpoint, with any others `torch_generators` names)."""
+        self.np_rng = np.random.default_rng(int(np_seed))
+        self.train_gen = torch.Generator(device=self.torch_device).manual_seed(int(train_seed))
+
+    def torch_generators(self) -> dict[str, torch.Generator]:
+        """The torch generators a checkpoint keeps, by name (a model adds its own, e.g. sampling)."""
+        return {"train_gen": self.train_gen}
+
+    # ---------------------------------------------------------------------- presets
+    @classmethod
+    def learner_presets(cls) -> dict[str, dict[str, Any]]:
+        """This model's field values per preset (`smoke`, `cpu`, `paper`, ...) over its config's
+        defaults; the plugins' values are merged over them (`presets`)."""
+        return {"smoke": {}, "cpu": {}, "paper": {}}
 
     @classmethod
-    def plugin_root(cls) -> type[PluginHost]:
-        """The learner a plugin-only composition runs on (the BC learner overrides this)."""
-        return cls
+    def presets(cls) -> dict[str, Any]:
+        return merge_presets(cls.Config, cls.learner_presets(), cls.plugins, cls.__name__)
 
+    @property
+    def trains_jointly(self) -> bool:
+        return type(self).joint
 
-class LearnerCore(PluginHost):
-    """The learner core both models inherit: the plugin host, the task book's counters (`book` is
-    made in the model's constructor: `TaskBook(joint=...)`), the task and update hooks and the one
-    `update()`. A model implements `backward(source)`; it may override `learning_rate`,
-    `after_optimizer_step` (an EMA) and `finish_update`."""
+    @property
+    def kept_data_fraction(self) -> float:
+        """Fraction of each finished task's episodes kept for later tasks (the memory budget):
+        1.0 for a joint learner, which holds all data; else the sum of its plugins' memories."""
+        if self.trains_jointly:
+            return 1.0
+        return float(min(1.0, self.plugins_kept_fraction()))
 
-    book: TaskBook
-    optimizer: torch.optim.Optimizer
+    # ---------------------------------------------------------------------- tasks
+    def begin_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
+        """Attach task `i`'s data; when it starts now, fit what the model keeps per task
+        (`fit_task`) and run the plugins' `on_begin_task`; for a task in progress (a resume,
+        before or after `load_state_dict`) only re-attach the data (`TaskBook`)."""
+        self.io.check_data(i, data)
+        self.check_task_data(i, data)
+        if not self.book.begin(i, data):
+            self.on_resume_task(i, data)
+            return
+        self.fit_task(i, data)
+        self.on_begin_task(i, data)
+
+    def end_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
+        """The plugins' `on_end_task` (anchors, importances, memories), the model's `after_task`,
+        then task `i`'s data is released."""
+        self.on_end_task(i, data)
+        self.after_task(i)
+        self.book.end(i)
+
+    def check_task_data(self, i: int, data: OfflineDataset) -> None:
+        """Refuse data this model cannot train on (the planner: no episode as long as its window)."""
+
+    def fit_task(self, i: int, data: OfflineDataset) -> None:
+        """Task `i` starts: fit its normalizer (and whatever else the model keeps per task)."""
+        self.io.fit(i, data.normalizer())
+
+    def after_task(self, i: int) -> None:
+        """After the plugins' end of task `i` (the planner's EMA copies)."""
 
     # ---------------------------------------------------------------- hooks (a method may override)
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
@@ -527,9 +666,13 @@ class LearnerCore(PluginHost):
         """The start of every update, before the batch is drawn (PackNet prunes here)."""
         self.run_plugins("before_update")
 
-    def after_backward(self, step: Any) -> dict[str, float]:
-        """Between backward and the optimizer step, with what `backward` returned for the step:
-        may change `.grad` (A-GEM projects, PackNet masks); returns extra logs."""
+    def penalty(self) -> torch.Tensor | None:
+        """The term `backward` adds to the step's loss: the plugins' penalties (VCL: its KL)."""
+        return self.plugin_penalty()
+
+    def after_backward(self) -> dict[str, float]:
+        """Between backward and the optimizer step: may change `.grad` (A-GEM projects, PackNet
+        masks); returns extra logs."""
         return self.plugin_after_backward()
 
     def after_step(self) -> dict[str, float] | None:
@@ -542,8 +685,8 @@ class LearnerCore(PluginHost):
 
             before_update()                   # plugins, PackNet's pruning
             source = plugin_batch_source()    # rehearsal: the whole batch from an earlier task
-            zero_grad; logs, step = backward(source)   # the model: batch, loss + penalty, backward
-            after_backward(step)              # A-GEM's projection, PackNet's masks
+            zero_grad; logs, step = backward(source)   # the model: batch, loss + penalty(), backward
+            after_backward()                  # A-GEM's projection, PackNet's masks
             learning rate; optimizer.step(); after_step()
             book.step(); after_optimizer_step()        # the counters, then the EMA
         """
@@ -552,7 +695,7 @@ class LearnerCore(PluginHost):
         source = self.plugin_batch_source()
         self.optimizer.zero_grad(set_to_none=True)
         logs, step = self.backward(source)
-        extra = dict(self.after_backward(step))
+        extra = dict(self.after_backward())
         lr = self.learning_rate()
         if lr is not None:
             for group in self.optimizer.param_groups:
@@ -566,8 +709,8 @@ class LearnerCore(PluginHost):
 
     def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], Any]:
         """Draw this step's batch (from `source` when a plugin names one, else the task in
-        progress), add the plugins' penalty to the loss and backpropagate; returns the step's logs
-        and what `after_backward` and `finish_update` get (the BC batch, the planner's windows)."""
+        progress), add `penalty()` to the loss and backpropagate; returns the step's logs and
+        what `finish_update` gets (the BC batch, the planner's windows)."""
         raise NotImplementedError(f"{type(self).__name__} implements no backward()")
 
     def learning_rate(self) -> float | None:
@@ -581,6 +724,57 @@ class LearnerCore(PluginHost):
         """The step's logs, after anything the model trains beside its network (DD's inverse dynamics)."""
         return logs
 
+    # ---------------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """The one checkpoint skeleton: network, optimizer, random streams, per-task I/O, task
+        book, each plugin's state under its name, and the model's own (`own_state`); tensors,
+        arrays and plain values only."""
+        return {
+            "format": STATE_FORMAT,
+            "network": _tensors(self.network.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "np_rng": copy.deepcopy(self.np_rng.bit_generator.state),
+            "generators": {n: g.get_state().clone() for n, g in self.torch_generators().items()},
+            **self.io.state_dict(),
+            **self.book.state_dict(),
+            "plugins": self.plugins_state(),
+            "own": self.own_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore `state_dict()` (or an older layout, through `upgrade_state`); data handed over
+        by `begin_task` before this call is kept, and the tasks in progress are resumed."""
+        state = self.upgrade_state(state)
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"unknown {type(self).__name__} state format {state.get('format')!r}")
+        self.check_state(state)
+        self.network.load_state_dict(state["network"])
+        self.load_own_state(state["own"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))  # never alias the caller's tensors
+        self.np_rng.bit_generator.state = copy.deepcopy(state["np_rng"])
+        for n, g in self.torch_generators().items():
+            g.set_state(state["generators"][n].cpu())
+        self.io.load_state_dict(state)
+        self.book.load_state_dict(state)
+        self.load_plugins_state(state["plugins"])
+        for i in sorted(self.data):
+            self.on_resume_task(i, self.data[i])
+
+    def own_state(self) -> dict[str, Any]:
+        """What this model keeps beside the skeleton (an EMA, per-task values, a second network)."""
+        return {}
+
+    def load_own_state(self, state: dict[str, Any]) -> None:
+        """Restore `own_state()`; runs after the network and before the optimizer is loaded."""
+
+    def check_state(self, state: dict[str, Any]) -> None:
+        """Refuse a checkpoint this learner cannot continue (another variant's), before loading."""
+
+    def upgrade_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """A checkpoint of an older layout in the current one (the current: unchanged)."""
+        return state
+
+    # ---------------------------------------------------------------------- counters
     @property
     def task(self) -> int:
         """The task being trained (the last one begun)."""

@@ -4,7 +4,8 @@ and one plugin (`RehearsalPlugin`) that both models of the learner core run.
 After task i, a fraction xi of task i's episodes is kept (memory really bounded: only those
 rows are copied). While training task j > 0, every upsilon-th gradient step draws its batch
 from the buffer of one previous task, chosen uniformly, carrying that task's condition.
-`cod` is the diffusion planner with this plugin, `il-rehearsal` the BC policy with it.
+`cod` is the diffusion planner with this plugin, `il-rehearsal` the BC policy with it (the registry
+entry `corl_bench_baselines.registry.IL_REHEARSAL` names it on that learner).
 
 `MEMORY_FRACTION` (the paper's xi = 10% of each task's episodes) is the one default memory
 budget of every method that keeps old data, so that methods are compared at equal memory;
@@ -169,9 +170,6 @@ class RehearsalConfig:
 
     def __post_init__(self) -> None:
         check_rehearsal_settings(self.rehearsal_every, self.rehearsal_fraction, self.rehearsal_where)
-        later = getattr(super(), "__post_init__", None)   # a learner config this one is combined with
-        if later is not None:
-            later()
 
 
 class RehearsalPlugin(Plugin):
@@ -184,6 +182,7 @@ class RehearsalPlugin(Plugin):
     former_names = ("il-rehearsal",)   # the key of its state in checkpoints written before it was shared
     Config = RehearsalConfig
     replays = True
+    log_keys = ("rehearsal_task", "rehearsal")   # the BC learner's and the planner's (as before it was shared)
 
     def __init__(self, learner: Any) -> None:
         super().__init__(learner)

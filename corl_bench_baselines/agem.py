@@ -1,4 +1,4 @@
-"""A-GEM: averaged gradient episodic memory on the BC learner.
+"""A-GEM: averaged gradient episodic memory, a plugin of either learner (named alone: on BC).
 
 Paper: Chaudhry, Ranzato, Rohrbach, Elhoseiny, "Efficient Lifelong Learning with A-GEM",
 ICLR 2019; recipe as in Wolczyk et al., "Continual World", NeurIPS 2021.
@@ -28,9 +28,10 @@ import torch
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.learner import Plugin
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
 
-from .bc import BCConfig, BCLearner, BCPlugin
+from .bc import BC_LEARNER
 
 
 def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -42,23 +43,26 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor
 
 
 @dataclass(frozen=True)
-class AGEMConfig(BCConfig):
+class AGEMConfig:
+    """A-GEM's own settings."""
+
     memory_fraction: float = doc_field(MEMORY_FRACTION, "Fraction of each finished task's episodes kept in "
                                                         "episodic memory (the shared budget xi).")
     memory_batch_size: int = doc_field(128, "Memory rows for each reference gradient (CW: 128).")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not 0 < self.memory_fraction <= 1 or self.memory_batch_size < 1:
             raise ValueError(f"memory_fraction must be in (0, 1] and memory_batch_size >= 1, got "
                              f"{self.memory_fraction} and {self.memory_batch_size}")
 
 
-class AGEMPlugin(BCPlugin):
-    """A-GEM: the gradient never points against the episodic memory's gradient."""
+class AGEMPlugin(Plugin):
+    """Averaged gradient episodic memory: the gradient never points against the memory's gradient."""
 
     name = "agem"
     Config = AGEMConfig
+    learner = BC_LEARNER
+    log_keys = ("agem_dot",)
 
     def __init__(self, learner: Any) -> None:
         super().__init__(learner)
@@ -99,11 +103,3 @@ class AGEMPlugin(BCPlugin):
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.memory.load_state_dict(state["memory"])
-
-
-class AGEM(BCLearner):
-    """BC whose gradient never points against the episodic memory's gradient."""
-
-    Config = AGEMConfig
-    plugins = (AGEMPlugin,)
-    composable = True

@@ -6,21 +6,23 @@ trained with MSE on the dataset's actions, the task one-hot appended to the obse
 Reference implementation: github.com/WilliamYue37/t-DGR (PyTorch).
 
 `BCLearner` is the BC model on the learner core (`corl_bench.learner.LearnerCore`), whose one
-`update()` orders every step; this model supplies the batch and the loss (`backward`):
+`update()` orders every step and whose skeleton holds the task hooks, the random streams and the
+checkpoint; this model supplies the network (`network`, the policy), the batch and the loss
+(`backward`), and is `finetune` in the registry:
 
-    before_update()                         # e.g. PackNet prunes when the retrain phase starts
-    source = plugin_batch_source()          # rehearsal: the whole batch from an earlier task
-    batch = compose_batch(source)           # else current-task rows + replay_batches(replay_rows())
-    loss = MSE(policy(batch)) + penalty()   # L2 / EWC / MAS / VCL add their term here
-    loss.backward(); after_backward()       # A-GEM projects, PackNet masks gradients
-    optimizer.step(); after_step()          # PackNet restores frozen weights bit for bit
+    before_update()                           # e.g. PackNet prunes when the retrain phase starts
+    source = plugin_batch_source()            # rehearsal: the whole batch from an earlier task
+    batch = compose_batch(source)             # else current-task rows + replay_batches(replay_rows())
+    loss = MSE(network(batch)) + penalty()    # L2 / EWC / MAS / SI / VCL add their term here
+    loss.backward(); after_backward()         # A-GEM projects, PackNet masks gradients
+    optimizer.step(); after_step()            # PackNet restores frozen weights bit for bit
 
-A method is a plugin (`BCPlugin`, or the core's `Plugin` when it fits the planner too) that
-implements a few of these hooks, plus `on_begin_task` / `on_end_task` (anchors, importances,
-memories, pruning) and `extra_state` / `load_extra_state` for what it adds to the checkpoint;
-only VCL, whose network is another one, is a subclass. IL-rehearsal is this model with the
-core's rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the
-step's batch source.
+A method is a plugin (the core's `Plugin` when it fits the planner too, `BCPlugin` when it needs
+this learner's own hooks) registered in the `corl_bench.plugins` entry-point group; named alone it
+runs on this learner (`BC_LEARNER`), so the registry's `ewc` is BC with the EWC plugin and no class
+of its own. Only VCL, whose network is another one, and Multitask, which trains on every task at
+once, are subclasses. IL-rehearsal is this model with the core's rehearsal plugin
+(`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the step's batch source.
 Generative replays (DGR, t-DGR and CRIL in `generative.py`) override `replay_rows()` (how many rows
 of this step's batch are replayed) and `replay_batches(n)` (those rows, as `Batch`es in normalized
 units, each row carrying its own task index so it gets its own condition); `predict_normalized`
@@ -47,28 +49,29 @@ only re-attaches its data and leaves the progress (anchors, step counters, masks
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from corl_bench.algorithms import Algorithm, StreamInfo
+from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
-from corl_bench.learner import LearnerCore, Plugin, PluginHost, TaskBook, TaskIO, derive_seeds
+from corl_bench.learner import JOINT_REFUSAL, STATE_FORMAT, LearnerCore, Plugin, derive_seeds
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
 from corl_bench.rehearsal import RehearsalPlugin
 
-__all__ = ["ACTIVATIONS", "MLP", "init_linear_", "make_linear", "BCConfig", "BCLearner", "BCPlugin", "Batch",
-           "Finetune", "Multitask"]
+from .registry import FINETUNE
 
-if TYPE_CHECKING:
-    from corl_bench.tasks import TaskSpec
+__all__ = ["ACTIVATIONS", "MLP", "init_linear_", "make_linear", "BC_LEARNER", "BCConfig", "BCLearner", "BCPlugin",
+           "Batch", "Finetune", "Multitask"]
+
+#: The registry name of this learner: the plugins of this package run on it when named alone.
+BC_LEARNER = FINETUNE.name
 
 # ----------------------------------------------------------------------------------------- config
 @dataclass(frozen=True)
@@ -115,13 +118,12 @@ class Batch:
 
 # ---------------------------------------------------------------------------------------- plugins
 class BCPlugin(Plugin):
-    """A plugin written with the BC learner's config (`Config` extends `BCConfig`; only the fields
-    beyond it are the plugin's own). Replay methods also implement `replay_rows` /
-    `replay_batches`, and PackNet `forward_eval`, the BC learner's own hooks; other hooks are the
-    core's (`Plugin`)."""
+    """A plugin of the BC learner alone: besides the core's hooks (`Plugin`) it may implement this
+    learner's own, `replay_rows` / `replay_batches` (the generative replays) and `forward_eval`
+    (PackNet), and use its batches (`make_batch`, `policy_input`, `predict_normalized`)."""
 
-    Config: ClassVar[type] = BCConfig
-    config_base: ClassVar[type] = BCConfig
+    learner = BC_LEARNER
+    models = ("bc",)
 
     def replay_rows(self) -> int:
         return 0
@@ -136,26 +138,22 @@ class BCPlugin(Plugin):
 
 
 # ---------------------------------------------------------------------------------------- learner
-class BCLearner(LearnerCore, Algorithm):
-    """Deterministic MLP behaviour cloning with hooks for continual-learning methods."""
+class BCLearner(LearnerCore):
+    """Deterministic MLP behaviour cloning with hooks for continual-learning methods (`finetune`:
+    each task in turn, nothing against forgetting, the lower bound)."""
 
     Config = BCConfig
     model = "bc"
+    refusal_reason = None   # it takes plugins
 
     def __init__(self, info: StreamInfo, config: BCConfig, *, device: str = "cpu", seed: int = 0) -> None:
         super().__init__(info, config, device=device, seed=seed)
         init_seed, noise_seed, np_seed = derive_seeds(seed, 3)
-        self.torch_device = torch.device(device)
-        self.np_rng = np.random.default_rng(np_seed)
-        self.torch_gen = torch.Generator(device=self.torch_device)
-        self.torch_gen.manual_seed(noise_seed)
-        self.io = TaskIO(info)
-        self.normalizers = self.io.normalizers
+        self.init_rngs(np_seed, noise_seed)
         self.conditions = torch.as_tensor(self.io.conditions, device=self.torch_device)
         init_gen = torch.Generator().manual_seed(init_seed)
-        self.policy = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen).to(self.torch_device)
+        self.network = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen).to(self.torch_device)
         self.optimizer = self.build_optimizer()
-        self.book = TaskBook(joint=self.trains_jointly)
         self.last_batch: Batch | None = None
         self.init_plugins()
         #: the one plugin that mixes replayed rows into the batch (a generative replay), if any
@@ -173,33 +171,20 @@ class BCLearner(LearnerCore, Algorithm):
         return MLP(in_dim, out_dim, tuple(c.hidden_sizes), c.activation, c.layer_norm, generator)
 
     def build_optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.policy.parameters(), lr=self.config.lr)
+        return torch.optim.Adam(self.network.parameters(), lr=self.config.lr)
 
     @classmethod
-    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        """Field overrides of each preset over the Config defaults (the defaults are `cpu`)."""
-        out: dict[str, dict[str, Any]] = {
+    def learner_presets(cls) -> dict[str, dict[str, Any]]:
+        """Field values of each preset over the Config defaults (the defaults are `cpu`)."""
+        return {
             "smoke": {"steps_per_task": 20, "batch_size": 16, "hidden_sizes": (32, 32)},
             "cpu": {},
             "paper": {"steps_per_task": 100_000, "batch_size": 32, "hidden_sizes": (512, 512, 512, 512),
                       "lr": 1e-4},
         }
-        for preset, kw in cls.plugin_preset_overrides().items():
-            out[preset] = {**out.get(preset, {}), **kw}
-        return out
-
-    @classmethod
-    def plugin_root(cls) -> type[PluginHost]:
-        return BCLearner
-
-    @classmethod
-    def presets(cls) -> dict[str, Any]:
-        names = {f.name for f in dataclasses.fields(cls.Config)}
-        return {p: cls.Config(**{k: v for k, v in kw.items() if k in names})
-                for p, kw in cls.preset_overrides().items()}
 
     # ------------------------------------------------------------------- update hooks
-    # (the task hooks, before_update, after_backward and after_step are the core's: LearnerCore)
+    # (the task hooks, penalty, before_update, after_backward and after_step are the core's: LearnerCore)
     def replay_rows(self) -> int:
         """How many of this step's `batch_size` rows come from `replay_batches` (default none)."""
         return 0 if self.replayer is None else self.replayer.replay_rows()
@@ -210,13 +195,9 @@ class BCLearner(LearnerCore, Algorithm):
             return self.replayer.replay_batches(n)
         raise NotImplementedError(f"{type(self).__name__} asked for {n} replay rows but replays nothing")
 
-    def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
-        """A term added to the BC loss (regularizers, VCL's KL); None for none."""
-        return self.plugin_penalty()
-
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output during training (VCL samples weights here)."""
-        return self.policy(x)
+        return self.network(x)
 
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """The policy's output for acting (VCL: posterior mean; the PackNet plugin: the row's task
@@ -225,26 +206,9 @@ class BCLearner(LearnerCore, Algorithm):
             out = p.forward_eval(x, task)
             if out is not None:
                 return out
-        return self.policy(x)
-
-    def extra_state(self) -> dict[str, Any]:
-        """What a subclass adds to `state_dict()` (tensors, arrays and plain values only); the
-        plugins' states, each under its name."""
-        return {"plugins": self.plugins_state()} if self.plugin_objects else {}
-
-    def load_extra_state(self, state: dict[str, Any]) -> None:
-        """Restore what `extra_state` returned."""
-        if self.plugin_objects and "plugins" not in state and len(self.plugin_objects) == 1:
-            state = {"plugins": {self.plugin_objects[0].name: state}}  # a checkpoint from before plugins
-        if self.plugin_objects:
-            self.load_plugins_state(state["plugins"])
+        return self.network(x)
 
     # ------------------------------------------------------------------- the plugins' view
-    @property
-    def network(self) -> nn.Module:
-        """The trained network: the policy."""
-        return self.policy
-
     def importance(self, kind: str, i: int, data: OfflineDataset, samples: int,
                    chunk: int) -> dict[str, torch.Tensor]:
         """EWC's and MAS's importances of the policy on `samples` transitions of task i: the
@@ -253,10 +217,10 @@ class BCLearner(LearnerCore, Algorithm):
         b = self.make_batch(s["observations"], s["actions"], i)
         x = self.policy_input(b.obs, b.task)
         if kind == "mas":
-            return mas_importance(self.policy, x, chunk=chunk)
+            return mas_importance(self.network, x, chunk=chunk)
         if kind not in ("fisher", "fisher-exact"):
             raise ValueError(f"unknown importance {kind!r}: fisher, fisher-exact or mas")
-        return fisher_diagonal(self.policy, x, b.act, kind="empirical" if kind == "fisher" else "exact", chunk=chunk)
+        return fisher_diagonal(self.network, x, b.act, kind="empirical" if kind == "fisher" else "exact", chunk=chunk)
 
     def memory_loss(self, memory: Any, n: int) -> tuple[torch.Tensor, Batch]:
         """The BC loss of the current policy on `n` transitions drawn uniformly from `memory`."""
@@ -286,7 +250,7 @@ class BCLearner(LearnerCore, Algorithm):
 
     def frozen_copy(self) -> nn.Module:
         """A detached copy of the current policy (a teacher for generative replay)."""
-        teacher = copy.deepcopy(self.policy)
+        teacher = copy.deepcopy(self.network)
         for p in teacher.parameters():
             p.requires_grad_(False)
         return teacher
@@ -324,13 +288,8 @@ class BCLearner(LearnerCore, Algorithm):
                                   np.ones_like(norm.act_std))
 
     # ------------------------------------------------------------------ Algorithm
-    def begin_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
-        self.io.check_data(i, data)
-        if not self.book.begin(i, data):
-            self.on_resume_task(i, data)
-            return
+    def fit_task(self, i: int, data: OfflineDataset) -> None:
         self.io.fit(i, self.task_normalizer(data))
-        self.on_begin_task(i, data)
 
     def backward(self, source: tuple[int, OfflineDataset] | None) -> tuple[dict[str, float], Batch]:
         """The BC loss (plus the penalty) on this step's batch, backpropagated."""
@@ -338,7 +297,7 @@ class BCLearner(LearnerCore, Algorithm):
         self.last_batch = batch
         pred = self.forward_train(self.policy_input(batch.obs, batch.task), batch.task)
         bc = self.bc_loss(pred, batch)
-        pen = self.penalty(batch, pred)
+        pen = self.penalty()
         loss = bc if pen is None else bc + pen
         loss.backward()
         out = {"loss": float(loss.detach()), "bc_loss": float(bc.detach())}
@@ -348,10 +307,6 @@ class BCLearner(LearnerCore, Algorithm):
             out["rehearsal_task"] = float(source[0] if source is not None else -1)
         return out, batch
 
-    def end_task(self, i: int, task: TaskSpec | None, data: OfflineDataset) -> None:
-        self.on_end_task(i, data)
-        self.book.end(i)
-
     def act(self, obs: np.ndarray, task_index: np.ndarray) -> np.ndarray:
         obs, ti = self.io.observations(obs, task_index)
         on = torch.as_tensor(self.io.normalize_obs(obs, ti), device=self.torch_device)
@@ -359,56 +314,37 @@ class BCLearner(LearnerCore, Algorithm):
         return self.io.actions(self.predict_normalized(on, t).cpu().numpy(), ti)
 
     def num_parameters(self) -> int:
-        own = sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
+        own = sum(p.numel() for p in self.network.parameters() if p.requires_grad)
         return int(own + sum(p.num_parameters() for p in self.plugin_objects))
 
-    @property
-    def kept_data_fraction(self) -> float:
-        """Fraction of each finished task's episodes kept for later tasks (the memory budget):
-        none for plain BC and the regularizers; 1.0 for a joint learner, which holds all data; the
-        sum of its plugins' memories otherwise."""
-        if self.trains_jointly:
-            return 1.0
-        return float(min(1.0, sum(p.kept_data_fraction for p in self.plugin_objects)))
-
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "policy": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-            "np_rng": copy.deepcopy(self.np_rng.bit_generator.state),
-            "torch_gen": self.torch_gen.get_state().clone(),
-            **self.io.state_dict(ranges=False),
-            **self.book.state_dict(),
-            "extra": self.extra_state(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-        self.np_rng.bit_generator.state = copy.deepcopy(state["np_rng"])
-        self.torch_gen.set_state(state["torch_gen"].clone())
-        self.io.load_state_dict(state)
-        self.book.load_state_dict(state)  # data handed over by begin_task before this call is kept
-        self.load_extra_state(state["extra"])
-        for i in sorted(self.data):
-            self.on_resume_task(i, self.data[i])
+    def upgrade_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """A checkpoint written before the core's skeleton (no format; `policy`, `torch_gen`, and
+        `extra` holding the plugins' states, or the one plugin's flat before there were plugins,
+        or a subclass's own) in today's layout."""
+        if "format" in state:
+            return state
+        extra = state["extra"]
+        if not self.plugin_objects:
+            plugins, own = {}, extra
+        elif "plugins" in extra:
+            plugins, own = extra["plugins"], {}
+        else:
+            plugins, own = {self.plugin_objects[0].name: extra}, {}
+        rest = {k: v for k, v in state.items() if k not in ("policy", "torch_gen", "extra")}
+        return {**rest, "format": STATE_FORMAT, "network": state["policy"],
+                "generators": {"train_gen": state["torch_gen"]}, "plugins": plugins, "own": own}
 
 
-class Finetune(BCLearner):
-    """BC trained on each task in turn, nothing against forgetting (the lower bound)."""
-
-    composable = True
+#: The name the registry's `finetune` had as a class of its own (entry points of other packages name it).
+Finetune = BCLearner
 
 
 class Multitask(BCLearner):
     """BC trained on all tasks at once, every row's task drawn uniformly (the upper bound)."""
 
     joint = True
-
-    @property
-    def trains_jointly(self) -> bool:
-        return True
+    refusal_reason = JOINT_REFUSAL
 
     def sample_current(self, n: int) -> Batch:
         tasks = np.asarray(sorted(self.data), np.int64)

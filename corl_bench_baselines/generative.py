@@ -89,7 +89,7 @@ from corl_bench.nn.diffusion import GaussianDiffusion
 from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.unet import SinusoidalPosEmb, TemporalUnet
 
-from .bc import MLP, Batch, BCConfig, BCLearner, BCPlugin
+from .bc import MLP, Batch, BCLearner, BCPlugin
 
 GENERATION_CHUNK = 512  # windows per sampling call when a pool is generated
 
@@ -176,8 +176,8 @@ class StateGenerator:
 
 # --------------------------------------------------------------------------------------- config
 @dataclass(frozen=True)
-class GenerativeReplayConfig(BCConfig):
-    """BC plus a diffusion generator of previous tasks' states (fields shared by DGR, t-DGR, CRIL)."""
+class GenerativeReplayConfig:
+    """A diffusion generator of previous tasks' states (the settings DGR, t-DGR and CRIL share)."""
 
     replay_ratio: float = doc_field(0.85, "Fraction of each learner (and generator) batch that is replay once "
                                           "there are previous tasks.")
@@ -195,7 +195,6 @@ class GenerativeReplayConfig(BCConfig):
     gen_clip: bool = doc_field(True, "Clip generated x0 estimates to the task's normalized data range.")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not 0 <= self.replay_ratio < 1:
             raise ValueError(f"replay_ratio must be in [0, 1), got {self.replay_ratio}")
         if self.gen_sampler not in ("ddim", "ddpm"):
@@ -263,8 +262,8 @@ class GenerativeReplayPlugin(BCPlugin):
 
     Config = GenerativeReplayConfig
     replays = True
-    models = ("bc",)
     models_why = "it labels its generated states with the BC policy's actions"
+    log_keys = ("gen_loss",)
     gen_horizon: int = 1
 
     def _previous_rows(self, pool_task: np.ndarray, n: int) -> np.ndarray:
@@ -510,6 +509,7 @@ class CRILPlugin(GenerativeReplayPlugin):
     name = "cril"
     Config = CRILConfig
     gen_horizon = 1
+    log_keys = ("dyn_loss",)
 
     def __init__(self, learner: BCLearner) -> None:
         super().__init__(learner)
@@ -665,30 +665,4 @@ class CRILPlugin(GenerativeReplayPlugin):
 
     def num_parameters(self) -> int:
         return super().num_parameters() + sum(p.numel() for p in self.dynamics.parameters())
-
-
-# ------------------------------------------------------------------------------------- learners
-class DGR(BCLearner):
-    """BC + deep generative replay (a diffusion model of state windows, labelled by the learner)."""
-
-    Config = DGRConfig
-    plugins = (DGRPlugin,)
-    composable = True
-
-
-class TDGR(BCLearner):
-    """BC + t-DGR (DGR with a generator conditioned on the trajectory timestep)."""
-
-    Config = TDGRConfig
-    plugins = (TDGRPlugin,)
-    composable = True
-
-
-class CRIL(BCLearner):
-    """BC + CRIL (generated start states rolled out through a learned dynamics model)."""
-
-    Config = CRILConfig
-    plugins = (CRILPlugin,)
-    composable = True
-
 

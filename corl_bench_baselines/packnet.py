@@ -38,16 +38,17 @@ from torch.func import functional_call
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 
-from .bc import BCConfig, BCLearner, BCPlugin
+from .bc import BCLearner, BCPlugin
 
 
 @dataclass(frozen=True)
-class PackNetConfig(BCConfig):
+class PackNetConfig:
+    """PackNet's own setting."""
+
     retrain_fraction: float = doc_field(0.2, "Fraction of steps_per_task, at the end of each task but the "
                                              "last, spent retraining the kept weights after pruning.")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not 0.0 <= self.retrain_fraction < 1.0:
             raise ValueError(f"retrain_fraction must be in [0, 1), got {self.retrain_fraction}")
 
@@ -57,7 +58,7 @@ class PackNetPlugin(BCPlugin):
 
     name = "packnet"
     Config = PackNetConfig
-    models = ("bc",)
+    log_keys = ("retraining",)
     models_why = "its per-task weight views act in the BC policy's forward pass (forward_eval)"
 
     def __init__(self, learner: BCLearner) -> None:
@@ -179,10 +180,3 @@ class PackNetPlugin(BCPlugin):
         if self.learner.task >= 0:
             self._refresh_masks()   # frozen entries equal their snapshot, so the current values are it
 
-
-class PackNet(BCLearner):
-    """BC with PackNet's per-task weight masks."""
-
-    Config = PackNetConfig
-    plugins = (PackNetPlugin,)
-    composable = True

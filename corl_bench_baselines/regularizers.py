@@ -23,11 +23,13 @@ each computed at the end of its task on `importance_samples` of that task's tran
 Every parameter is shared (one output head, the task condition appended to the input), so every
 parameter is regularized.
 
-The plugins are model-agnostic: theta is the learner's `network` and the importances come from
-its `importance(kind, ...)`, so on the diffusion planner (`cod+ewc`, `cod+mas`, `cod+l2`) theta is
-the U-Net, EWC's Fisher is the empirical Fisher of the denoising loss over `importance_samples`
-windows (each noised at a random step), and MAS's sensitivity is that of the U-Net's output at
-those noised windows (see `cod.agent.CoD.importance`). The lambdas are the BC defaults there too.
+The plugins are model-agnostic (registered in the `corl_bench.plugins` entry-point group; named
+alone, each runs on the BC learner, so `ewc` is BC with `EWCPlugin`): theta is the learner's
+`network` and the importances come from its `importance(kind, ...)`, so on the diffusion planner
+(`cod+ewc`, `cod+mas`, `cod+l2`) theta is the U-Net, EWC's Fisher is the empirical Fisher of the
+denoising loss over `importance_samples` windows (each noised at a random step), and MAS's
+sensitivity is that of the U-Net's output at those noised windows (see
+`cod.agent.CoD.importance`). The lambdas are the BC defaults there too.
 
 Deliberate deviations from Continual World: a BC learner instead of SAC, so there is no critic
 to leave unregularized; lambda defaults re-chosen for a per-element MSE loss in normalized
@@ -46,38 +48,43 @@ import torch
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.learner import Plugin
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 
-from .bc import BCConfig, BCLearner, BCPlugin
+from .bc import BC_LEARNER
 
 
 # ---------------------------------------------------------------------------------------- configs
 @dataclass(frozen=True)
-class L2Config(BCConfig):
+class L2Config:
+    """L2's own setting."""
+
     reg_lambda: float = doc_field(1e-2, "Penalty weight lambda on sum_j w_j (theta_j - theta*_j)^2 "
                                         "(w_j = number of earlier tasks).")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if self.reg_lambda < 0:
             raise ValueError(f"reg_lambda must be >= 0, got {self.reg_lambda}")
 
 
 @dataclass(frozen=True)
-class ImportanceConfig(BCConfig):
+class ImportanceConfig:
+    """The settings of a regularizer whose importances are per-sample gradients of a finished task."""
+
     reg_lambda: float = doc_field(1.0, "Penalty weight lambda on sum_j w_j (theta_j - theta*_j)^2.")
     importance_samples: int = doc_field(1024, "Rows of the finished task used for its importances (transitions for "
                                                   "the BC policy, windows for the planner).")
     importance_chunk: int = doc_field(64, "Per-sample gradients computed this many rows at a time (memory).")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if self.reg_lambda < 0 or self.importance_samples < 1 or self.importance_chunk < 1:
             raise ValueError("reg_lambda must be >= 0, importance_samples and importance_chunk >= 1")
 
 
 @dataclass(frozen=True)
 class EWCConfig(ImportanceConfig):
+    """EWC's own settings."""
+
     reg_lambda: float = doc_field(400.0, "Penalty weight lambda on sum_j F_j (theta_j - theta*_j)^2 "
                                          "(t-DGR's value; CW used 1e4 for SAC).")
     fisher: str = doc_field("empirical", "Fisher diagonal: 'empirical' (squared per-sample gradient of the "
@@ -93,18 +100,24 @@ class EWCConfig(ImportanceConfig):
 
 @dataclass(frozen=True)
 class MASConfig(ImportanceConfig):
+    """MAS's own settings."""
+
     reg_lambda: float = doc_field(1.0, "Penalty weight lambda on sum_j Omega_j (theta_j - theta*_j)^2 "
                                        "(CW used 1e4 for SAC).")
 
 
 # ---------------------------------------------------------------------------------------- plugins
-class ParameterRegularizerPlugin(BCPlugin):
-    """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is.
+class ParameterRegularizerPlugin(Plugin):
+    """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is
+    (`compute_importance`, at the end of each task; summed over tasks) and set a `Config` with a
+    `reg_lambda` field.
 
     Model-agnostic: theta is the learner's `network` (the BC policy or the planner's U-Net) and
-    the importances come from the learner's `importance`, so `cod+ewc` is the same method."""
+    the importances come from the learner (its `importance`, or the updates it makes), so
+    `cod+ewc` is the same method."""
 
-    Config = L2Config
+    learner = BC_LEARNER
+    log_keys = ("penalty",)
 
     def __init__(self, learner: Any) -> None:
         super().__init__(learner)
@@ -113,11 +126,8 @@ class ParameterRegularizerPlugin(BCPlugin):
         self.importance = {n: torch.zeros_like(p) for n, p in network.named_parameters()}
         self.consolidated = 0   # tasks whose importances are in `self.importance`
 
-    @classmethod
-    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        return {"smoke": {"importance_samples": 64, "importance_chunk": 32}, "paper": {"importance_samples": 10_000}}
-
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
+        """Task i's importances w, keyed like `network.named_parameters()` (added to the sum)."""
         raise NotImplementedError
 
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
@@ -158,59 +168,45 @@ class L2Plugin(ParameterRegularizerPlugin):
     name = "l2"
     Config = L2Config
 
-    @classmethod
-    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
-        return {}
-
     def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
         return {n: torch.ones_like(p) for n, p in self.learner.network.named_parameters()}
 
 
-class EWCPlugin(ParameterRegularizerPlugin):
+class ImportancePlugin(ParameterRegularizerPlugin):
+    """A regularizer whose w is the learner's `importance(kind, ...)` on samples of the finished task."""
+
+    @classmethod
+    def preset_overrides(cls) -> dict[str, dict[str, Any]]:
+        return {"smoke": {"importance_samples": 64, "importance_chunk": 32}, "paper": {"importance_samples": 10_000}}
+
+    def importance_kind(self) -> str:
+        """Which importance of the learner (`Learner.importance`): 'fisher', 'fisher-exact' or 'mas'."""
+        raise NotImplementedError
+
+    def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
+        c = self.config
+        return self.learner.importance(self.importance_kind(), i, data, c.importance_samples, c.importance_chunk)
+
+
+class EWCPlugin(ImportancePlugin):
     """Elastic weight consolidation (diagonal Fisher of the learner's training likelihood)."""
 
     name = "ewc"
     Config = EWCConfig
 
-    def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        kind = "fisher" if self.config.fisher == "empirical" else "fisher-exact"
-        return self.learner.importance(kind, i, data, self.config.importance_samples, self.config.importance_chunk)
+    def importance_kind(self) -> str:
+        return "fisher" if self.config.fisher == "empirical" else "fisher-exact"
 
 
-class MASPlugin(ParameterRegularizerPlugin):
+class MASPlugin(ImportancePlugin):
     """Memory aware synapses (sensitivity of the squared output norm)."""
 
     name = "mas"
     Config = MASConfig
 
-    def compute_importance(self, i: int, data: OfflineDataset) -> dict[str, torch.Tensor]:
-        return self.learner.importance("mas", i, data, self.config.importance_samples, self.config.importance_chunk)
+    def importance_kind(self) -> str:
+        return "mas"
 
 
-# --------------------------------------------------------------------------------------- learners
-class L2(BCLearner):
-    """BC + L2 pull towards the parameters at the start of the task (w = 1 per earlier task)."""
-
-    Config = L2Config
-    plugins = (L2Plugin,)
-    composable = True
-
-
-class EWC(BCLearner):
-    """BC + elastic weight consolidation (diagonal Fisher of the BC likelihood)."""
-
-    Config = EWCConfig
-    plugins = (EWCPlugin,)
-    composable = True
-
-
-class MAS(BCLearner):
-    """BC + memory aware synapses (sensitivity of the squared output norm)."""
-
-    Config = MASConfig
-    plugins = (MASPlugin,)
-    composable = True
-
-
-__all__ = ["L2", "EWC", "MAS", "L2Config", "EWCConfig", "MASConfig", "fisher_diagonal", "mas_importance",
-           "ParameterRegularizerPlugin", "L2Plugin", "EWCPlugin", "MASPlugin"]
+__all__ = ["L2Config", "EWCConfig", "MASConfig", "ImportanceConfig", "fisher_diagonal", "mas_importance",
+           "ParameterRegularizerPlugin", "ImportancePlugin", "L2Plugin", "EWCPlugin", "MASPlugin"]

@@ -33,8 +33,9 @@ from torch import nn
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.learner import OWN_WAY_REFUSAL
 
-from .bc import MLP, Batch, BCConfig, BCLearner
+from .bc import MLP, BCConfig, BCLearner
 
 
 def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor,
@@ -91,6 +92,7 @@ class VCL(BCLearner):
     """Variational continual learning: mean-field Gaussian BC with KL to the previous posterior."""
 
     Config = VCLConfig
+    refusal_reason = OWN_WAY_REFUSAL   # Bayesian layers with sampled weights: another network, not hooks on it
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -106,7 +108,7 @@ class VCL(BCLearner):
                    layer_factory=factory)
 
     def bayes_layers(self) -> list[BayesLinear]:
-        return [m for m in self.policy.modules() if isinstance(m, BayesLinear)]
+        return [m for m in self.network.modules() if isinstance(m, BayesLinear)]
 
     def kl(self) -> torch.Tensor:
         """KL(q || prior) summed over every Gaussian parameter of the policy."""
@@ -121,24 +123,24 @@ class VCL(BCLearner):
             self.kl_scale = 0.0
 
     def forward_train(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return self.policy(x, generator=self.torch_gen)
+        return self.network(x, generator=self.train_gen)
 
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return self.policy(x)
+        return self.network(x)
 
-    def penalty(self, batch: Batch, pred: torch.Tensor) -> torch.Tensor | None:
+    def penalty(self) -> torch.Tensor | None:
         if self.kl_scale == 0.0:
             return None
         return self.kl_scale * self.kl()
 
-    def after_backward(self, batch: Batch) -> dict[str, float]:
-        if self.task > 0 and self.policy.norm is not None:
-            for p in self.policy.norm.parameters():
+    def after_backward(self) -> dict[str, float]:
+        if self.task > 0 and self.network.norm is not None:
+            for p in self.network.norm.parameters():
                 p.grad = None
         return {}
 
-    def extra_state(self) -> dict[str, Any]:
+    def own_state(self) -> dict[str, Any]:
         return {"kl_scale": self.kl_scale}
 
-    def load_extra_state(self, state: dict[str, Any]) -> None:
+    def load_own_state(self, state: dict[str, Any]) -> None:
         self.kl_scale = float(state["kl_scale"])

@@ -19,29 +19,26 @@ from helpers import stream_info
 from corl_bench.algorithms import StreamInfo, get_algorithm, list_algorithms
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
-from corl_bench_baselines.agem import AGEM, project_gradient
-from corl_bench_baselines.bc import BCConfig, Finetune
-from corl_bench_baselines.packnet import PackNet
-from corl_bench_baselines.regularizers import EWC, L2, fisher_diagonal, mas_importance
-from corl_bench_baselines.rehearsal import ILRehearsal
+from corl_bench_baselines.agem import project_gradient
+from corl_bench_baselines.bc import BCConfig, BCLearner
+from corl_bench_baselines.regularizers import fisher_diagonal, mas_importance
 from corl_bench_baselines.vcl import VCL, gaussian_kl
 
 OBS, ACT = 6, 2
-MY_MODULES = {f"corl_bench_baselines.{m}" for m in ("bc", "regularizers", "vcl", "packnet", "agem", "rehearsal")}
-EXPECTED = {"finetune", "multitask", "l2", "ewc", "mas", "vcl", "packnet", "agem", "il-rehearsal"}
+#: this package's registry names on the BC learner (the generative replays have tests of their own too)
+EXPECTED = {"finetune", "multitask", "l2", "ewc", "mas", "vcl", "packnet", "agem", "il-rehearsal", "dgr", "tdgr",
+            "cril"}
 
 
-def _my_names() -> list[str]:
-    names = []
-    for n in list_algorithms(available_only=False):
-        target = get_algorithm(n).target
-        module = target.partition(":")[0] if isinstance(target, str) else target.__module__
-        if module in MY_MODULES:
-            names.append(n)
-    return sorted(names)
+def _bc_names() -> list[str]:
+    """Every registered name that runs on the BC learner: this package's and any other's plugins."""
+    return sorted(n for n in list_algorithms() if issubclass(get_algorithm(n).load(), BCLearner))
 
 
-NAMES = _my_names()
+NAMES = _bc_names()
+# the registry's learners of the plugin methods: the BC learner with each plugin, no class of their own
+L2, EWC, PackNet, AGEM, ILRehearsal = (get_algorithm(n).load() for n in ("l2", "ewc", "packnet", "agem",
+                                                                         "il-rehearsal"))
 
 
 def make_info(num_tasks: int = 3, low: float = -1.0, high: float = 1.0) -> StreamInfo:
@@ -76,7 +73,7 @@ def run_task(algo, i: int, data: OfflineDataset, steps: int | None = None) -> li
 
 # ------------------------------------------------------------------------------------ registry
 def test_registry_names_are_the_expected_ones():
-    assert set(NAMES) == EXPECTED
+    assert EXPECTED <= set(NAMES)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -116,12 +113,12 @@ def test_smoke_every_registered_baseline(name):
 # --------------------------------------------------------------------------------- importances
 def _tiny_net_and_samples():
     info = make_info(num_tasks=2)
-    algo = Finetune(info, BCConfig(hidden_sizes=(3,), steps_per_task=1, batch_size=4), seed=3)
+    algo = BCLearner(info, BCConfig(hidden_sizes=(3,), steps_per_task=1, batch_size=4), seed=3)
     rng = np.random.default_rng(0)
     x = torch.as_tensor(rng.normal(size=(7, OBS + 2)).astype(np.float32))
     a = torch.as_tensor(rng.normal(size=(7, ACT)).astype(np.float32))
-    p = {n: v.detach().numpy().astype(np.float64) for n, v in algo.policy.named_parameters()}
-    return algo.policy, x, a, p
+    p = {n: v.detach().numpy().astype(np.float64) for n, v in algo.network.named_parameters()}
+    return algo.network, x, a, p
 
 
 def _hand_forward(p, xi):
@@ -200,23 +197,23 @@ def test_l2_penalty_zero_at_anchor_and_gradient():
     lam = 0.37
     algo = tiny(L2, info, steps_per_task=4, reg_lambda=lam)
     run_task(algo, 0, make_task_data(0))
-    assert algo.penalty(None, None) is not None
+    assert algo.penalty() is not None
     algo.begin_task(1, None, make_task_data(1))
-    for n, p in algo.policy.named_parameters():   # theta* is the start of the task
+    for n, p in algo.network.named_parameters():   # theta* is the start of the task
         assert torch.equal(algo.plugin("l2").anchor[n], p.detach())
-    assert float(algo.penalty(None, None).detach()) == 0.0
+    assert float(algo.penalty().detach()) == 0.0
     gen = torch.Generator().manual_seed(0)
     deltas = {}
     with torch.no_grad():
-        for n, p in algo.policy.named_parameters():
+        for n, p in algo.network.named_parameters():
             deltas[n] = 0.01 * torch.randn(p.shape, generator=gen)
             p.add_(deltas[n])
-    pen = algo.penalty(None, None)
+    pen = algo.penalty()
     expect = lam * sum(float((d.double() ** 2).sum()) for d in deltas.values())
     assert float(pen.detach()) == pytest.approx(expect, rel=1e-4)
-    params = list(algo.policy.parameters())
+    params = list(algo.network.parameters())
     grads = torch.autograd.grad(pen, params)
-    for (n, p), g in zip(algo.policy.named_parameters(), grads):
+    for (n, p), g in zip(algo.network.named_parameters(), grads):
         torch.testing.assert_close(g, 2 * lam * (p.detach() - algo.plugin("l2").anchor[n]), rtol=1e-4, atol=1e-8)
     # importances add up: after two tasks every L2 weight is 2
     for _ in range(2):
@@ -241,7 +238,7 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
     d0, d1 = make_task_data(0), make_task_data(1)
     logs = run_task(algo, 0, d0)
     assert [log["retraining"] for log in logs] == [0.0] * 30 + [1.0] * 10
-    params = dict(algo.policy.named_parameters())
+    params = dict(algo.network.named_parameters())
     for n in pk.prunable:
         share = float((pk.owner[n] == 0).float().mean())
         assert share == pytest.approx(1 / 3, abs=0.02)
@@ -254,7 +251,7 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
     masked = []
 
     def checked_step(*args, **kwargs):   # gradients never reach task 0's weights or the biases
-        for n, p in algo.policy.named_parameters():
+        for n, p in algo.network.named_parameters():
             if n in pk.prunable:
                 masked.append(bool(torch.all(p.grad[owner0[n]] == 0)))
             else:
@@ -266,7 +263,7 @@ def test_packnet_freezes_previous_tasks_weights_and_actions():
     assert len(masked) > 0 and all(masked)
     assert logs[-1]["retraining"] == 1.0
     changed = False
-    for n, p in algo.policy.named_parameters():
+    for n, p in algo.network.named_parameters():
         if n in pk.prunable:
             assert torch.equal(p.detach()[owner0[n]], before[n][owner0[n]]), n
             changed |= not torch.equal(p.detach()[~owner0[n]], before[n][~owner0[n]])
@@ -327,10 +324,10 @@ def test_agem_learner_gradient_never_conflicts_with_memory():
     seen = []
 
     def checked_step(*args, **kwargs):
-        params = [p for p in algo.policy.parameters() if p.grad is not None]
+        params = [p for p in algo.network.parameters() if p.grad is not None]
         g = torch.cat([p.grad.reshape(-1) for p in params])
         mb = algo.plugin("agem").last_memory_batch
-        ref = algo.bc_loss(algo.policy(algo.policy_input(mb.obs, mb.task)), mb)
+        ref = algo.bc_loss(algo.network(algo.policy_input(mb.obs, mb.task)), mb)
         g_ref = torch.cat([x.reshape(-1) for x in torch.autograd.grad(ref, params)])
         seen.append(float(torch.dot(g, g_ref)) / float(g.norm() * g_ref.norm()))
         return step(*args, **kwargs)
@@ -351,7 +348,7 @@ def test_every_method_that_keeps_old_data_shares_one_memory_budget():
     assert MEMORY_FRACTION == 0.1
     expected = {"agem": 0.1, "il-rehearsal": 0.1, "multitask": 1.0}
     info = make_info(num_tasks=2)
-    for name in NAMES:
+    for name in sorted(EXPECTED):
         algo = get_algorithm(name).build(info, get_algorithm(name).make_config("cpu"), seed=0)
         assert kept_data_fraction(algo) == expected.get(name, 0.0), name
     agem = tiny(AGEM, info, memory_fraction=0.25)
@@ -400,7 +397,7 @@ def test_vcl_acts_with_posterior_mean_and_trains_with_samples():
     b = algo.make_batch(probe, d.actions[:8], 0)
     x = algo.policy_input(b.obs, b.task)
     with torch.no_grad():
-        mean = algo.policy(x)
+        mean = algo.network(x)
         s1, s2 = algo.forward_train(x, b.task), algo.forward_train(x, b.task)
     assert not torch.equal(s1, s2) and not torch.equal(s1, mean)
     expect = np.clip(algo.normalizers.unnormalize_act(mean.numpy(), np.zeros(8, int)), -1, 1)
@@ -448,7 +445,7 @@ def test_il_rehearsal_draws_scheduled_batches_from_previous_tasks_only():
 # ------------------------------------------------------------------------------------- learning
 def test_finetune_learns_a_simple_mapping():
     info = make_info(num_tasks=1)
-    algo = tiny(Finetune, info, steps_per_task=300, batch_size=32, lr=3e-3)
+    algo = tiny(BCLearner, info, steps_per_task=300, batch_size=32, lr=3e-3)
     d = make_task_data(0, episodes=10)
     logs = run_task(algo, 0, d)
     first = np.mean([log["loss"] for log in logs[:10]])
@@ -533,7 +530,7 @@ def test_state_dict_round_trip_continues_identically(name, order, tmp_path):
     np.testing.assert_array_equal(other.act(probe, ti), algo.act(probe, ti))
     for _ in range(2):
         assert other.update() == algo.update()
-    for (n, p), (_, q) in zip(algo.policy.named_parameters(), other.policy.named_parameters()):
+    for (n, p), (_, q) in zip(algo.network.named_parameters(), other.network.named_parameters()):
         assert torch.equal(p, q), n
     if not algo.trains_jointly:
         algo.end_task(1, None, data[1])
@@ -546,10 +543,10 @@ def test_state_dict_round_trip_continues_identically(name, order, tmp_path):
 
 def test_update_before_begin_task_after_resume_is_an_error():
     info = make_info()
-    algo = tiny(Finetune, info, steps_per_task=3)
+    algo = tiny(BCLearner, info, steps_per_task=3)
     algo.begin_task(0, None, make_task_data(0))
     algo.update()
-    other = tiny(Finetune, info)
+    other = tiny(BCLearner, info)
     other.load_state_dict(algo.state_dict())
     with pytest.raises(RuntimeError):
         other.update()
@@ -619,17 +616,28 @@ def test_an_unknown_part_suggests_names():
         get_algorithm("ewc+agen")
 
 
-@pytest.mark.parametrize("layout", ["flat", "il-rehearsal key"])
+def _before_the_skeleton(state: dict, extra: dict) -> dict:
+    """`state` (today's layout) as the BC learner wrote it before the core's checkpoint skeleton:
+    no format, the weights under `policy`, the noise generator under `torch_gen`, `extra` holding
+    the plugins' or the subclass's state."""
+    skeleton = ("format", "network", "generators", "plugins", "own", "data_low", "data_high")
+    old = {k: v for k, v in state.items() if k not in skeleton}
+    return {**old, "policy": state["network"], "torch_gen": state["generators"]["train_gen"], "extra": extra}
+
+
+@pytest.mark.parametrize("layout", ["flat", "il-rehearsal key", "plugins"])
 def test_a_checkpoint_from_before_plugins_still_loads(layout):
-    """Checkpoints of ewc/agem/il-rehearsal/packnet written before the plugins held the method's
-    state flat in `extra`, and il-rehearsal's written before its plugin was the shared rehearsal
-    one kept it under "il-rehearsal"; both load into the plugin."""
+    """Checkpoints of the BC learner written before the core's skeleton load into today's:
+    ewc/agem/il-rehearsal/packnet written before the plugins held the method's state flat in
+    `extra`, il-rehearsal's written before its plugin was the shared rehearsal one kept it under
+    "il-rehearsal", and later ones under "plugins"; all load into the plugin."""
     info = make_info(num_tasks=2)
     a = tiny(ILRehearsal, info, steps_per_task=3)
     run_task(a, 0, make_task_data(0))
-    state = a.state_dict()
-    own = state["extra"]["plugins"]["rehearsal"]
-    state["extra"] = own if layout == "flat" else {"plugins": {"il-rehearsal": own}}
+    own = a.state_dict()["plugins"]["rehearsal"]
+    extra = {"flat": own, "il-rehearsal key": {"plugins": {"il-rehearsal": own}},
+             "plugins": {"plugins": {"rehearsal": own}}}[layout]
+    state = _before_the_skeleton(a.state_dict(), extra)
     b = tiny(ILRehearsal, info, steps_per_task=3)
     b.load_state_dict(state)
     assert b.plugin("rehearsal").buffer.num_transitions == a.plugin("rehearsal").buffer.num_transitions > 0
@@ -642,12 +650,27 @@ def test_a_packnet_checkpoint_from_before_its_plugin_resumes_bit_for_bit():
     a.begin_task(1, None, make_task_data(1))
     a.update()
     state = a.state_dict()
-    state["extra"] = state["extra"]["plugins"]["packnet"]  # PackNet's masks, flat, as a learner of its own kept them
+    state = _before_the_skeleton(state, state["plugins"]["packnet"])  # the masks, flat, as PackNet's learner kept them
     b = tiny(PackNet, info, steps_per_task=8, retrain_fraction=0.5)
     b.begin_task(1, None, make_task_data(1))
     b.load_state_dict(state)
     assert all(torch.equal(b.plugin("packnet").owner[n], o) for n, o in a.plugin("packnet").owner.items())
     assert [a.update() for _ in range(3)] == [b.update() for _ in range(3)]
+
+
+def test_a_vcl_checkpoint_from_before_the_skeleton_resumes_bit_for_bit():
+    """VCL kept its own state (the KL scale) in `extra`; it is the model's own state now."""
+    info = make_info(num_tasks=2)
+    a = tiny(VCL, info, steps_per_task=4)
+    run_task(a, 0, make_task_data(0))
+    a.begin_task(1, None, make_task_data(1))
+    a.update()
+    state = _before_the_skeleton(a.state_dict(), a.state_dict()["own"])
+    assert state["extra"]["kl_scale"] > 0
+    b = tiny(VCL, info, steps_per_task=4, seed=9)
+    b.begin_task(1, None, make_task_data(1))
+    b.load_state_dict(state)
+    assert b.kl_scale == a.kl_scale and [a.update() for _ in range(2)] == [b.update() for _ in range(2)]
 
 
 def test_task_io_checks_observations_and_clips_actions():
@@ -715,3 +738,88 @@ def test_a_composed_config_is_checked_by_every_part(name, bad, match):
     cfg = get_algorithm(name).make_config("smoke")
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(cfg, **bad)
+
+
+# ------------------------------------------------------------------------------ plugins as entries
+def test_plugins_are_registry_entries_with_no_learner_class_of_their_own():
+    """Each method is a `corl_bench.plugins` entry whose config holds only its own fields; named
+    alone it is the BC learner running it (one composed class, the same at each lookup)."""
+    from corl_bench.algorithms import get_plugin, list_plugins
+    from corl_bench.learner import Plugin
+
+    bc_fields = {f.name for f in dataclasses.fields(BCConfig)}
+    for name in {"l2", "ewc", "mas", "packnet", "agem", "il-rehearsal", "dgr", "tdgr", "cril"}:
+        assert name in list_plugins()
+        plugin = get_plugin(name).load()
+        assert issubclass(plugin, Plugin) and get_plugin(name).alone_on() == "finetune"
+        own = {f.name for f in dataclasses.fields(plugin.Config)}
+        assert own and not own & bc_fields, (name, own & bc_fields)   # never the learner's fields
+        cls = get_algorithm(name).load()
+        assert cls.__bases__ == (BCLearner,) and cls.plugins == (plugin,) and get_algorithm(name).load() is cls
+        assert own | bc_fields == {f.name for f in dataclasses.fields(cls.Config)}
+
+
+def test_a_plugin_registered_in_process_runs_alone_and_composes(monkeypatch):
+    """`register_plugin` adds a method at run time: it runs on its learner, composes, and its
+    config holds its one field beside the learner's."""
+    from corl_bench import algorithms as registry
+    from corl_bench.config import doc_field
+    from corl_bench.learner import Plugin
+
+    @dataclasses.dataclass(frozen=True)
+    class ScaleConfig:
+        scale: float = doc_field(0.5, "a made-up setting")
+
+    class Shrink(Plugin):
+        """Pulls every weight towards zero (a test plugin)."""
+
+        name = "shrink"
+        Config = ScaleConfig
+        learner = "finetune"
+
+        def penalty(self):
+            return self.config.scale * sum((p ** 2).sum() for p in self.learner.network.parameters())
+
+    monkeypatch.setattr(registry, "_PLUGINS", dict(registry._PLUGINS))
+    registry.register_plugin("shrink", Shrink)
+    with pytest.raises(ValueError, match="already registered"):
+        registry.register_plugin("shrink", Shrink)
+    with pytest.raises(ValueError, match="as an algorithm"):
+        registry.register_plugin("finetune", Shrink)
+    assert "shrink" in list_algorithms() and get_algorithm("shrink").make_config("smoke").scale == 0.5
+    algo = tiny(get_algorithm("shrink+agem").load(), make_info(2), steps_per_task=2)
+    assert [p.name for p in algo.plugin_objects] == ["shrink", "agem"]
+    assert all("penalty" in log for log in run_task(algo, 0, make_task_data(0)))
+
+
+def test_preset_values_for_fields_a_part_does_not_own_are_refused_not_dropped():
+    """One core function merges every model's presets: a plugin's preset naming a field it does
+    not own is refused with its name, on either learner (it was dropped on BC and a TypeError on
+    the planner)."""
+    from corl_bench.learner import merge_presets
+    from corl_bench_baselines.regularizers import L2Config, L2Plugin
+
+    class Sloppy(L2Plugin):
+        @classmethod
+        def preset_overrides(cls):
+            return {"smoke": {"importance_samples": 8}}
+
+    composed = get_algorithm("l2").load()
+    with pytest.raises(ValueError, match="Sloppy.preset_overrides sets .'importance_samples'. in preset 'smoke'"):
+        merge_presets(composed.Config, BCLearner.learner_presets(), [Sloppy])
+    with pytest.raises(ValueError, match="not fields of"):
+        merge_presets(composed.Config, {"smoke": {"no_such_field": 1}}, [])
+    assert merge_presets(composed.Config, BCLearner.learner_presets(), [L2Plugin])["smoke"].reg_lambda == \
+        L2Config().reg_lambda
+
+
+def test_a_refusal_lists_what_composes_from_the_registry():
+    """The learners and plugins a refusal names are read from the registry (packnet included),
+    with the models a plugin is limited to."""
+    from corl_bench.algorithms import CompositionError, list_plugins
+
+    with pytest.raises(CompositionError) as err:
+        get_algorithm("vcl+ewc")
+    text = str(err.value)
+    assert "finetune (bc)" in text and "cod (diffusion)" in text and "packnet (bc only)" in text
+    assert all(p in text for p in list_plugins()) and "vcl (" not in text and "multitask (" not in text

@@ -14,6 +14,7 @@ import torch
 from helpers import stream_info
 
 from cod.agent import CoD, CoDConfig, NarrowNetworkWarning
+from cod.variants import CoDLoRA, CoDMultitask
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
@@ -41,7 +42,7 @@ def make_info(num_tasks: int = 3, obs_dim: int = OBS, act_dim: int = ACT) -> Str
 
 def tiny(**kw) -> CoDConfig:
     base = dict(steps_per_task=6, batch_size=4, grad_accum=1, horizon=8, dim=8, dim_mults=(1, 2),
-                diffusion_steps=10, sampling_steps=2, ema_every=1, ema_start=0, lora_rank=2, precision="fp32")
+                diffusion_steps=10, sampling_steps=2, ema_every=1, ema_start=0, precision="fp32")
     base.update(kw)
     return CoDConfig(**base)
 
@@ -301,7 +302,7 @@ def test_no_rehearsal_variant_and_multitask_sample_every_task():
     assert agent.rehearsal is None and agent.kept_data_fraction == 0.0
 
     mt = get_algorithm("cod-multitask").make_config("smoke")
-    agent = CoD(info, dataclasses.replace(mt, batch_size=60, horizon=8), seed=0)
+    agent = CoDMultitask(info, dataclasses.replace(mt, batch_size=60, horizon=8), seed=0)
     assert agent.trains_jointly
     spy = LossSpy(agent)
     for i in range(3):
@@ -316,7 +317,7 @@ def test_return_conditioning_uses_scaled_return_to_go():
     cfg = get_algorithm("cod-rcr").make_config("smoke")
     assert cfg.condition == "return"
     agent = CoD(info, dataclasses.replace(cfg, horizon=8), seed=0)
-    assert agent.net.cond_mlp[0].in_features == 1
+    assert agent.network.cond_mlp[0].in_features == 1
     spy = LossSpy(agent)
     data = make_dataset()
     agent.begin_task(0, None, data)
@@ -332,22 +333,22 @@ def test_lora_leaves_base_weights_and_old_tasks_unchanged_to_the_bit():
     info = make_info(3)
     cfg = dataclasses.replace(get_algorithm("cod-lora").make_config("smoke"), horizon=8, ema_every=1,
                               ema_start=0, ema_decay=0.5)
-    agent = CoD(info, cfg, seed=0)
-    assert agent.net.lora_slots == 2 and not agent.uses_rehearsal
+    agent = CoDLoRA(info, cfg, seed=0)
+    assert agent.network.lora_slots == 2 and not agent.uses_rehearsal
     datas = [make_dataset(seed=i) for i in range(3)]
     _run_task(agent, 0, datas[0], 5)
-    base = [p.detach().clone() for p in agent.net.base_parameters()]
+    base = [p.detach().clone() for p in agent.network.base_parameters()]
     ema_base = [p.detach().clone() for p in agent.ema.module.base_parameters()]
-    slot0 = [p.detach().clone() for p in agent.net.lora_parameters(0)]
-    slot1 = [p.detach().clone() for p in agent.net.lora_parameters(1)]
+    slot0 = [p.detach().clone() for p in agent.network.lora_parameters(0)]
+    slot1 = [p.detach().clone() for p in agent.network.lora_parameters(1)]
     obs = datas[0].observations[:4]
     gen_state = agent.sample_gen.get_state()
     before = agent.act(obs, np.zeros(4, np.int64))
     _run_task(agent, 1, datas[1], 8)
-    assert all(torch.equal(a, b) for a, b in zip(base, agent.net.base_parameters(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(base, agent.network.base_parameters(), strict=True))
     assert all(torch.equal(a, b) for a, b in zip(ema_base, agent.ema.module.base_parameters(), strict=True))
-    assert not all(torch.equal(a, b) for a, b in zip(slot0, agent.net.lora_parameters(0), strict=True))
-    assert all(torch.equal(a, b) for a, b in zip(slot1, agent.net.lora_parameters(1), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(slot0, agent.network.lora_parameters(0), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(slot1, agent.network.lora_parameters(1), strict=True))
     agent.sample_gen.set_state(gen_state)
     np.testing.assert_array_equal(agent.act(obs, np.zeros(4, np.int64)), before)
     agent.sample_gen.set_state(gen_state)
@@ -373,7 +374,8 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates(variant, tmp_
     cfg = dataclasses.replace(get_algorithm(variant).make_config("smoke"), horizon=8, rehearsal_every=2,
                               ema_every=2, ema_start=4)
     datas = [make_dataset(seed=i) for i in range(3)]
-    a = CoD(info, cfg, seed=1)
+    cls = get_algorithm(variant).load()
+    a = cls(info, cfg, seed=1)
     _run_task(a, 0, datas[0], 5)
     a.begin_task(1, None, datas[1])
     for _ in range(3):
@@ -383,7 +385,7 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates(variant, tmp_
     save_checkpoint(tmp_path / "ckpt.pt", {"algo": state})  # the harness's format (weights_only load)
     state = load_checkpoint(tmp_path / "ckpt.pt")["algo"]
 
-    b = CoD(info, cfg, seed=99)  # a different seed: everything must come from the state
+    b = cls(info, cfg, seed=99)  # a different seed: everything must come from the state
     b.begin_task(1, None, datas[1])  # the harness's resume order: begin_task, then load_state_dict
     b.load_state_dict(state)
     obs = np.concatenate([datas[0].observations[:3], datas[1].observations[:3]])
@@ -391,11 +393,11 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates(variant, tmp_
     np.testing.assert_array_equal(a.act(obs, ti), b.act(obs, ti))
     la, lb = [a.update() for _ in range(4)], [b.update() for _ in range(4)]
     assert la == lb and any(lg["rehearsal"] for lg in la) != (variant == "cod-lora")
-    for pa, pb in zip(a.net.parameters(), b.net.parameters(), strict=True):
+    for pa, pb in zip(a.network.parameters(), b.network.parameters(), strict=True):
         assert torch.equal(pa, pb)
     np.testing.assert_array_equal(a.act(obs, ti), b.act(obs, ti))
 
-    c = CoD(info, cfg, seed=99)  # a fresh agent without the state acts differently
+    c = cls(info, cfg, seed=99)  # a fresh agent without the state acts differently
     c.begin_task(1, None, datas[1])
     assert not np.array_equal(c.act(obs, ti), b.act(obs, ti))
 
@@ -404,7 +406,7 @@ def test_bf16_autocast_trains_and_acts_on_cpu():
     info = make_info(2)
     agent = CoD(info, tiny(precision="bf16"), seed=0)
     dtypes = []
-    for net in (agent.net, agent.ema.module):
+    for net in (agent.network, agent.ema.module):
         net.register_forward_hook(lambda mod, inp, out: dtypes.append(out.dtype))
     data = make_dataset()
     logs = _run_task(agent, 0, data, 3)
@@ -450,7 +452,7 @@ def test_auto_precision_probe_leaves_the_agent_untouched(monkeypatch):
     monkeypatch.setenv("CORL_BENCH_AUTOCAST_PROBE_S", "0.01")
     auto, plain = CoD(make_info(2), tiny(precision="auto"), seed=3), CoD(make_info(2), tiny(), seed=3)
     assert set(auto.autocast) == {"train", "sample"}
-    for a, b in zip(auto.net.state_dict().values(), plain.net.state_dict().values(), strict=True):
+    for a, b in zip(auto.network.state_dict().values(), plain.network.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     assert torch.equal(auto.train_gen.get_state(), plain.train_gen.get_state())
 
@@ -479,19 +481,24 @@ def test_presets_and_registry_variants():
     assert set(presets) >= {"smoke", "cpu", "paper", "authors"}
     p, au = presets["paper"], presets["authors"]
     assert (p.dim, p.dim_mults, p.horizon, p.diffusion_steps, p.steps_per_task) == (128, (1, 4, 8), 48, 200, 500_000)
-    assert (p.batch_size, p.grad_accum, p.guidance, p.cond_dropout, p.lora_rank) == (32, 2, 1.2, 0.25, 64)
+    assert (p.batch_size, p.grad_accum, p.guidance, p.cond_dropout) == (32, 2, 1.2, 0.25)
     assert (p.rehearsal_every, p.rehearsal_fraction) == (2, 0.1)
     assert (au.rehearsal_every, au.rehearsal_fraction) == (14, 0.01)
     assert presets["cpu"].dim < p.dim and presets["smoke"].steps_per_task < presets["cpu"].steps_per_task
-    for name, flag in [("cod-lora", "lora"), ("cod-multitask", "multitask")]:
-        assert getattr(get_algorithm(name).make_config("cpu"), flag) is True
+    # the variants that train differently are subclasses, as DD and MTDiff are; no flag selects them
     assert get_algorithm("cod").load() is CoD
-    for f in dataclasses.fields(CoDConfig):
+    assert get_algorithm("cod-lora").load() is CoDLoRA and get_algorithm("cod-multitask").load() is CoDMultitask
+    assert not {"lora", "multitask", "lora_rank"} & {f.name for f in dataclasses.fields(CoDConfig)}
+    lora = CoDLoRA.presets()
+    assert (lora["paper"].lora_rank, lora["smoke"].lora_rank) == (64, 4) and lora["cpu"] == CoDLoRA.Config(
+        **{f.name: getattr(presets["cpu"], f.name) for f in dataclasses.fields(CoDConfig)})
+    assert CoDMultitask.presets()["cpu"] == presets["cpu"] and CoDMultitask.joint and not CoD.joint
+    for f in dataclasses.fields(CoDLoRA.Config):
         assert f.metadata.get("doc"), f.name
     with pytest.raises(ValueError):
         CoD(make_info(2), tiny(horizon=6, dim_mults=(1, 2, 4)))
-    with pytest.raises(ValueError):
-        CoD(make_info(2), tiny(multitask=True, lora=True))
+    with pytest.raises(ValueError, match="lora_rank"):
+        dataclasses.replace(lora["smoke"], lora_rank=0)
     with pytest.raises(ValueError, match="prediction"):
         CoD(make_info(2), tiny(prediction="noise"))
 
@@ -541,7 +548,7 @@ def test_state_condition_feeds_the_first_state_to_the_condition_in_training_and_
     agent = CoD(info, tiny(state_condition=True), seed=0)
     assert agent.cond_in == info.cond_dim + OBS
     seen = []
-    agent.net.register_forward_hook(lambda mod, inp, out: seen.append((inp[0].detach(), inp[2].detach())))
+    agent.network.register_forward_hook(lambda mod, inp, out: seen.append((inp[0].detach(), inp[2].detach())))
     data = make_dataset()
     _run_task(agent, 0, data, 1)
     x, cond = seen[-1]
@@ -589,13 +596,14 @@ def test_resume_with_load_state_dict_before_begin_task(variant):
     info = make_info(2)
     cfg = dataclasses.replace(get_algorithm(variant).make_config("smoke"), horizon=8)
     datas = [make_dataset(seed=i) for i in range(2)]
-    a = CoD(info, cfg, seed=1)
+    cls = get_algorithm(variant).load()
+    a = cls(info, cfg, seed=1)
     tasks = [0, 1] if a.trains_jointly else [0]
     for i in tasks:
         a.begin_task(i, None, datas[i])
     for _ in range(3):
         a.update()
-    b = CoD(info, cfg, seed=7)
+    b = cls(info, cfg, seed=7)
     b.load_state_dict(a.state_dict())
     for i in tasks:  # re-attaching the data of the task(s) in progress keeps the counters
         b.begin_task(i, None, datas[i])
@@ -644,7 +652,7 @@ def test_cod_plus_ewc_consolidates_penalizes_and_resumes_exactly(tmp_path):
     ewc = a.plugin("ewc")
     assert ewc.consolidated == 1 and sum(float(v.sum()) for v in ewc.importance.values()) > 0
     a.begin_task(1, None, datas[1])
-    assert all(torch.equal(ewc.anchor[n], p.detach()) for n, p in a.net.named_parameters())
+    assert all(torch.equal(ewc.anchor[n], p.detach()) for n, p in a.network.named_parameters())
     logs = [a.update() for _ in range(2)]
     assert all(lg["penalty"] > 0 for lg in logs[1:])
     state = save_checkpoint(tmp_path / "c.pt", {"algo": a.state_dict()})
@@ -667,16 +675,16 @@ def test_cod_fisher_is_the_mean_squared_per_window_gradient_of_the_denoising_los
         agent.np_rng.bit_generator.state, _ = state
         agent.train_gen.set_state(state[1])
         x0, cond, t, noise, _ = agent._loss_rows([(0, data.sample_sequences(6, 8, agent.np_rng))])
-        want = {n: torch.zeros_like(p) for n, p in agent.net.named_parameters()}
+        want = {n: torch.zeros_like(p) for n, p in agent.network.named_parameters()}
         for k in range(6):
             one = torch.ones(1)
             if kind == "fisher":
                 value = agent.diffusion.loss_at(x0[k:k + 1], cond[k:k + 1], one, t[k:k + 1], noise[k:k + 1])
             else:
                 xt = agent.diffusion.noised(x0[k:k + 1], t[k:k + 1], noise[k:k + 1])
-                value = (agent.net(xt, t[k:k + 1], cond[k:k + 1], one, None) ** 2).sum()
-            grads = torch.autograd.grad(value, list(agent.net.parameters()))
-            for (n, _), g in zip(agent.net.named_parameters(), grads, strict=True):
+                value = (agent.network(xt, t[k:k + 1], cond[k:k + 1], one, None) ** 2).sum()
+            grads = torch.autograd.grad(value, list(agent.network.parameters()))
+            for (n, _), g in zip(agent.network.named_parameters(), grads, strict=True):
                 want[n] += (g.abs() if kind == "mas" else g ** 2) / 6
         scale = max(float(v.abs().max()) for v in want.values())
         for n in want:  # conv biases before a one-channel GroupNorm have zero gradient up to rounding
@@ -703,14 +711,36 @@ def test_the_rehearsal_buffer_is_the_plugins_state_and_a_planner_without_plugins
     state = CoD(make_info(2), tiny(), seed=0).state_dict()
     assert "buffer" not in state and list(state["plugins"]) == ["rehearsal"]
     bare = CoD(make_info(2), tiny(rehearsal=False), seed=0)
-    assert "plugins" not in bare.state_dict() and bare.plugin_objects == [] and bare.rehearsal is None
+    assert bare.state_dict()["plugins"] == {} and bare.plugin_objects == [] and bare.rehearsal is None
 
 
-@pytest.mark.parametrize("fmt", [1, 2])
+def _planner_format(state: dict, fmt: int, lora: bool = False, joint: bool = False) -> dict:
+    """`state` (today's layout) as the planner wrote it in its own format `fmt` (1 to 3, before the
+    core's skeleton): weights under `model`, `rng`, the generators and its own keys at the top level,
+    `multitask`/`lora` as config flags; formats 1 and 2 with the buffer at the top level, format 1
+    without the task book's counters."""
+    own = dict(state["own"])
+    config = {**own.pop("config"), "multitask": joint, "lora": lora}
+    config.setdefault("lora_rank", 64)
+    old = {k: v for k, v in state.items() if k not in ("format", "network", "np_rng", "generators", "own", "plugins")}
+    old.update(own, format=fmt, config=config, model=state["network"], rng=state["np_rng"], **state["generators"])
+    old.setdefault("opt_scope", "all")
+    if state["plugins"]:
+        old["plugins"] = state["plugins"]
+    if fmt in (1, 2):
+        old.update(buffer=old.pop("plugins")["rehearsal"]["buffer"])
+    if fmt == 1:
+        old = {k: v for k, v in old.items() if k not in ("total_steps", "active_tasks")}
+        old.update(task_open=True, global_step=state["total_steps"])
+    return old
+
+
+@pytest.mark.parametrize("fmt", [1, 2, 3])
 def test_older_checkpoint_formats_still_load(fmt):
-    """Checkpoints written before the task book (format 1: task, task_open, global_step) and
-    before the rehearsal plugin (formats 1 and 2: the buffer at the top level) resume into the
-    same training as the current format."""
+    """Checkpoints written before the task book (format 1: task, task_open, global_step), before
+    the rehearsal plugin (formats 1 and 2: the buffer at the top level) and before the core's
+    skeleton (formats 1 to 3: the planner's own keys, the variant flags in the config) resume into
+    the same training as the current format."""
     info = make_info(2)
     datas = [make_dataset(seed=i) for i in range(2)]
     a = CoD(info, tiny(), seed=1)
@@ -718,11 +748,7 @@ def test_older_checkpoint_formats_still_load(fmt):
     a.begin_task(1, None, datas[1])
     a.update()
     state = a.state_dict()
-    old = {k: v for k, v in state.items() if k != "plugins"}
-    old.update(format=fmt, buffer=state["plugins"]["rehearsal"]["buffer"])
-    if fmt == 1:
-        old = {k: v for k, v in old.items() if k not in ("total_steps", "active_tasks")}
-        old.update(task_open=True, global_step=state["total_steps"])
+    old = _planner_format(state, fmt)
     b, c = CoD(info, tiny(), seed=5), CoD(info, tiny(), seed=5)
     for agent, st in ((b, state), (c, old)):
         agent.begin_task(1, None, datas[1])
@@ -730,6 +756,24 @@ def test_older_checkpoint_formats_still_load(fmt):
     assert c.rehearsal.buffer.num_transitions == a.rehearsal.buffer.num_transitions > 0
     assert [b.update() for _ in range(2)] == [c.update() for _ in range(2)]
     assert (c.total_steps, c.book.active) == (b.total_steps, [1])
+    with pytest.raises(ValueError, match="another variant"):   # a CoD-LoRA checkpoint is refused by CoD
+        CoD(info, tiny(), seed=5).load_state_dict(_planner_format(state, fmt, lora=True))
+
+
+def test_a_lora_checkpoint_of_the_planners_own_format_resumes_its_adapters_bit_for_bit():
+    info = make_info(3)
+    cfg = dataclasses.replace(get_algorithm("cod-lora").make_config("smoke"), horizon=8)
+    datas = [make_dataset(seed=i) for i in range(3)]
+    a = CoDLoRA(info, cfg, seed=1)
+    _run_task(a, 0, datas[0], 3)
+    a.begin_task(1, None, datas[1])
+    a.update()
+    old = _planner_format(a.state_dict(), 3, lora=True)
+    assert old["opt_scope"] == "slot:0" and old["config"]["lora_rank"] == 4
+    b = CoDLoRA(info, cfg, seed=5)
+    b.begin_task(1, None, datas[1])
+    b.load_state_dict(old)
+    assert b.opt_scope == "slot:0" and [a.update() for _ in range(2)] == [b.update() for _ in range(2)]
 
 
 @pytest.mark.parametrize("bad, match", [({"rehearsal_every": 0}, "upsilon"), ({"rehearsal_fraction": 0.0}, "xi"),
@@ -737,7 +781,7 @@ def test_older_checkpoint_formats_still_load(fmt):
                                         ({"rehearsal_where": "mid"}, "head or tail")])
 def test_rehearsal_settings_are_checked_alike_on_both_models(bad, match):
     """The planner's config and IL-rehearsal's refuse the same bad rehearsal settings, with one message."""
-    from corl_bench_baselines.rehearsal import ILRehearsalConfig
+    ILRehearsalConfig = get_algorithm("il-rehearsal").load().Config
 
     for config in (CoDConfig, ILRehearsalConfig):
         with pytest.raises(ValueError, match=match):

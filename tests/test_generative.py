@@ -21,7 +21,11 @@ from helpers import stream_info
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
-from corl_bench_baselines.generative import CRIL, DGR, TDGR
+from corl_bench_baselines.bc import BCLearner
+from corl_bench_baselines.generative import CRILPlugin, DGRPlugin, TDGRPlugin
+
+# the registry's learners: the BC learner with each plugin (no learner class of their own)
+DGR, TDGR, CRIL = (get_algorithm(name).load() for name in ("dgr", "tdgr", "cril"))
 
 OBS, ACT = 3, 2
 # a generator small and fast enough to learn a 3-d distribution in a few hundred steps on a busy CPU
@@ -92,10 +96,9 @@ def train(algo, i: int, data: OfflineDataset, steps: int, end: bool = True) -> l
 
 # ------------------------------------------------------------------------------------- registry
 def test_registry_entries_presets_and_paper_ratios():
-    assert get_algorithm("dgr").load() is DGR
-    assert get_algorithm("tdgr").load() is TDGR
-    assert get_algorithm("cril").load() is CRIL
-    for cls in (DGR, TDGR, CRIL):
+    for cls, plugin in ((DGR, DGRPlugin), (TDGR, TDGRPlugin), (CRIL, CRILPlugin)):
+        assert issubclass(cls, BCLearner) and cls.plugins == (plugin,)   # the BC learner running the plugin
+        assert get_algorithm(plugin.name).load() is cls                   # made once, the same each lookup
         presets = cls.presets()
         assert {"smoke", "cpu", "paper"} <= set(presets)
         assert all(isinstance(p, cls.Config) for p in presets.values())
@@ -292,5 +295,5 @@ def test_a_generative_replay_composes_with_a_regularizer():
     train(algo, 0, task_data(0), steps=3)
     logs = train(algo, 1, task_data(1), steps=3, end=False)
     assert all("gen_loss" in lg and "penalty" in lg and lg["replay_rows"] > 0 for lg in logs)
-    assert set(algo.state_dict()["extra"]["plugins"]) == {"dgr", "ewc"}
-    assert algo.num_parameters() > sum(p.numel() for p in algo.policy.parameters())  # the generator counts
+    assert set(algo.state_dict()["plugins"]) == {"dgr", "ewc"}
+    assert algo.num_parameters() > sum(p.numel() for p in algo.network.parameters())  # the generator counts

@@ -50,13 +50,16 @@ def _cfg(data_root, out, **kw):
 
 @pytest.mark.parametrize("algo", list_algorithms())
 def test_every_registered_algorithm_runs(algo, data_root, tmp_path):
-    """The smoke run of each algorithm is whole; it is also the golden run, so where a golden file
-    was recorded on this CPU model it must equal it to the bit (tests/test_golden.py)."""
+    """The smoke run of each registered name (algorithms and plugins, third-party entry points
+    included) is whole; it is also the golden run, so where a golden file recorded on this CPU
+    model holds the algorithm it must equal it to the bit (tests/test_golden.py notes the others)."""
     golden = helpers.golden()
     with golden.every_step_logged():
         d = run(golden.golden_config(algo, data_root, tmp_path), progress=False)
     for f in golden.matching_files():
-        want = golden.load(f)["algorithms"][algo]
+        want = golden.load(f)["algorithms"].get(algo)
+        if want is None:   # a file holds the algorithms registered when it was recorded, or added since
+            continue
         diff = golden.first_difference(want, golden.golden_of_run(d), algo)
         assert diff is None, f"{f.name}: {diff}; if the change means to alter results, re-record the golden file"
     r = results.read_run(d)
@@ -630,7 +633,8 @@ def test_no_import_runs_up_the_floors():
 def test_every_builtin_algorithm_comes_from_an_entry_point():
     from corl_bench.entrypoints import group_entry_points
 
-    declared = {ep.name: ep.value for ep in group_entry_points(registry.ENTRY_POINT_GROUP)}
+    declared = {ep.name: ep.value for group in (registry.ENTRY_POINT_GROUP, registry.PLUGIN_ENTRY_POINT_GROUP)
+                for ep in group_entry_points(group)}
     for name in ("finetune", "ewc", "agem", "packnet", "cril", "cod", "cod-norehearsal", "cod-rcr", "mtdiff"):
         assert name in declared, f"{name} is not declared in pyproject.toml's entry points (reinstall?)"
         assert declared[name].split(".")[0] in ("cod", "corl_bench_baselines")
@@ -708,9 +712,8 @@ def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root
     assert r.complete and r.algo == name and np.isfinite(r.matrix).all()
     logs = [json.loads(line) for line in (d / "log.jsonl").read_text().splitlines()]
     second = [e for e in logs if e.get("event") == "update" and e.get("task") == 1]
-    mark = {"l2": "penalty", "ewc": "penalty", "mas": "penalty", "agem": "agem_dot", "il-rehearsal": "rehearsal_task",
-            "dgr": "gen_loss", "tdgr": "gen_loss", "cril": "dyn_loss", "packnet": "retraining"}
-    assert second and all(mark[plugin] in e for e in second)
+    marks = registry.get_plugin(plugin).load().log_keys   # what the plugin declares it logs once it acts
+    assert marks and second and all(any(k in e for k in marks) for e in second)
 
 
 def test_a_progress_bar_written_to_a_log_file_is_plain_lines(monkeypatch):

@@ -19,6 +19,7 @@ import torch
 from helpers import stream_info
 
 from cod.planners import DecisionDiffuser, DecisionDiffuserConfig, MTDiff, MTDiffConfig
+from cod.variants import CoDMultitask
 from corl_bench.algorithms import StreamInfo, get_algorithm
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.harness.checkpoint import load_checkpoint, save_checkpoint
@@ -76,18 +77,18 @@ def test_registry_presets_and_configs():
         assert presets["smoke"].steps_per_task < presets["cpu"].steps_per_task < presets["paper"].steps_per_task
         assert presets["smoke"].sampling_steps <= 2
     assert all(not p.rehearsal and p.condition == "return" for p in DecisionDiffuser.presets().values())
-    assert all(p.multitask for p in MTDiff.presets().values())
+    assert issubclass(MTDiff, CoDMultitask) and not any(f.name == "multitask" for f in dataclasses.fields(MTDiffConfig))
     with pytest.raises(ValueError):
         smoke(DecisionDiffuser, make_info(), condition="task")
-    with pytest.raises(ValueError):
-        smoke(MTDiff, make_info(), multitask=False)
+    with pytest.raises(ValueError, match="prompt_segments"):
+        smoke(MTDiff, make_info(), prompt_segments=0)
     assert smoke(MTDiff, make_info()).trains_jointly and not smoke(DecisionDiffuser, make_info()).trains_jointly
 
 
 # ---------------------------------------------------------------------------- Decision Diffuser
 def test_dd_diffuses_states_only_conditioned_on_the_return_to_go():
     dd = smoke(DecisionDiffuser, make_info())
-    assert dd.net.transition_dim == OBS and dd.net.cond_dim == 1
+    assert dd.network.transition_dim == OBS and dd.network.cond_dim == 1
     assert dd.diffusion.obs_dim == OBS and dd.diffusion.act_dim == 0
     length = 12
     data = encoded(length=length)
@@ -144,7 +145,7 @@ def test_mtdiff_prompts_are_segments_of_the_best_episodes_and_follow_each_row():
     for i in range(2):
         mt.begin_task(i, None, data[i])
     d = OBS + ACT
-    assert mt.prompt_dim == c.prompt_segments * c.prompt_length * d and mt.net.cond_dim == mt.prompt_dim + 1
+    assert mt.prompt_dim == c.prompt_segments * c.prompt_length * d and mt.network.cond_dim == mt.prompt_dim + 1
     for i in range(2):
         seg = mt.prompts[i].reshape(c.prompts_per_task * c.prompt_segments, c.prompt_length, d)
         obs = seg[..., :OBS] * mt.normalizers.obs_std[i] + mt.normalizers.obs_mean[i]
