@@ -11,8 +11,13 @@ without AVX-512) it was recorded on, and `--check` refuses another machine.
 
     python benchmarks/golden.py --record golden.json
     python benchmarks/golden.py --check golden.json       # exit 1 on any difference
+    python benchmarks/golden.py --record golden.json --algo si,der   # add algorithms to an existing file
 
-Prints one JSON line per algorithm (name, seconds, number of values, status).
+A file holds the algorithms registered when it was recorded; `--record FILE --algo X` on an
+existing file (recorded on this machine and torch) adds or replaces X there and notes, under
+`added`, the git revision each was recorded at. `--check` compares the algorithms the file holds
+(or those `--algo` names, each of which it must hold). Prints one JSON line per algorithm (name,
+seconds, number of values, status).
 """
 
 from __future__ import annotations
@@ -127,22 +132,37 @@ def first_difference(want: Any, got: Any, where: str = "") -> str | None:
     return None if same else f"{where}: {want!r} != {got!r}"
 
 
+def _refuse_other_machine(path: Path, doc: dict[str, Any]) -> str | None:
+    """Why golden file `doc` cannot be checked or extended here (another CPU or torch), or None."""
+    if not same_machine(doc):
+        return (f"{path} was recorded on {doc['machine']!r} ({doc.get('isa')}), this is "
+                f"{this_machine()['machine']!r} ({this_machine()['isa']}): floats differ between instruction sets; "
+                "record a new file here before the change")
+    if doc["torch"] != torch.__version__:
+        return f"{path} was recorded with torch {doc['torch']}, this is {torch.__version__}: record a new file"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     from corl_bench.algorithms import list_algorithms
     from corl_bench.collect import collect_dataset
+    from corl_bench.machine import git_revision
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--record", metavar="FILE", type=Path)
+    g.add_argument("--record", metavar="FILE", type=Path,
+                   help="write FILE; with --algo and an existing FILE, add those algorithms to it")
     g.add_argument("--check", metavar="FILE", type=Path)
-    p.add_argument("--algo", default=None, help="comma-separated algorithms (default: every registered one)")
+    p.add_argument("--algo", default=None, help="comma-separated algorithms (default: every registered one, or "
+                   "with --check every one the file holds)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     want = json.loads(args.check.read_text()) if args.check else None
-    if want is not None and not same_machine(want):
-        print(f"golden: {args.check} was recorded on {want['machine']!r} ({want.get('isa')}), this is "
-              f"{this_machine()['machine']!r} ({this_machine()['isa']}): floats differ between instruction sets; "
-              "record a new file here before the change", file=sys.stderr)
-        return 2
+    extend = json.loads(args.record.read_text()) if args.record and args.algo and args.record.exists() else None
+    for path, doc in ((args.check, want), (args.record, extend)):
+        why = _refuse_other_machine(path, doc) if doc is not None else None
+        if why:
+            print(f"golden: {why}", file=sys.stderr)
+            return 2
     algos = args.algo.split(",") if args.algo else (sorted(want["algorithms"]) if want else list_algorithms())
     got: dict[str, Any] = {}
     failed = 0
@@ -155,13 +175,25 @@ def main(argv: list[str] | None = None) -> int:
             got[algo] = golden_of(algo, str(root), Path(tmp) / "runs")
             line: dict[str, Any] = {"algo": algo, "seconds": round(time.perf_counter() - t0, 1),
                                     "updates": len(got[algo]["updates"])}
-            if want is not None:
-                diff = first_difference(want["algorithms"].get(algo), got[algo], algo)
+            if want is not None and algo not in want["algorithms"]:
+                line["status"] = f"ABSENT: {args.check.name} holds no {algo} (add it: --record FILE --algo {algo})"
+                failed += 1
+            elif want is not None:
+                diff = first_difference(want["algorithms"][algo], got[algo], algo)
                 line["status"] = "identical" if diff is None else f"DIFFERENT {diff}"
                 failed += diff is not None
+            elif extend is not None:
+                diff = first_difference(extend["algorithms"].get(algo), got[algo], algo)
+                line["status"] = ("added" if algo not in extend["algorithms"] else
+                                  "identical to the file's" if diff is None else f"replaced: {diff}")
             print(json.dumps(line), flush=True)
-    if args.record:
+    if args.record and extend is not None:
+        revision = git_revision(Path(__file__).resolve().parents[1]) or "unknown"
+        added = {**extend.get("added", {}), **{algo: revision for algo in got}}
+        doc = {**extend, "algorithms": {**extend["algorithms"], **got}, "added": added}
+    elif args.record:
         doc = {**this_machine(), "torch": torch.__version__, "stream": STREAM, "algorithms": got}
+    if args.record:
         from corl_bench.fsutil import atomic_write_text
 
         atomic_write_text(args.record, json.dumps(doc, indent=1) + "\n")

@@ -20,17 +20,57 @@ from corl_bench.machine import VECTOR_FLAGS, cpu_model, cpu_vector_isa, vector_i
 FILES = sorted(helpers.golden().GOLDEN_DIR.glob("*.json"))
 
 
-def test_golden_files_name_their_machine_and_every_algorithm():
-    from corl_bench.algorithms import list_algorithms
-
+def test_golden_files_name_their_machine_and_hold_whole_runs():
+    """Each file names the machine, instruction sets and torch it was recorded with, and holds whole
+    runs (12 updates and a matrix) of the algorithms it holds; those added to it later say at which
+    revision (`added`)."""
     assert FILES, "no golden file under benchmarks/golden/"
     for f in FILES:
         doc = json.loads(f.read_text())
         assert doc["machine"] and doc["torch"] and doc["stream"] == "push-v3,window-close-v3"
         assert doc.get("isa") is not None, f"{f.name}: name the instruction sets it was recorded with"
-        assert set(doc["algorithms"]) == set(list_algorithms()), f"{f.name}: re-record it for the registry"
+        assert doc["algorithms"], f.name
         for algo, g in doc["algorithms"].items():
             assert len(g["updates"]) == 12 and g["matrix"], algo
+        assert set(doc.get("added", {})) <= set(doc["algorithms"]), f.name
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda f: f.name)
+def test_a_golden_file_checks_what_it_holds_and_notes_the_rest(path):
+    """A file checks the algorithms it holds (every one of them still registered); a registered
+    algorithm it lacks (a new method, a third-party plugin) is not an error: the skip says which
+    and how to add them."""
+    from corl_bench.algorithms import list_algorithms
+
+    held = set(json.loads(path.read_text())["algorithms"])
+    registered = set(list_algorithms())
+    assert held <= registered, f"{path.name} holds algorithms no longer registered: {sorted(held - registered)}"
+    missing = sorted(registered - held)
+    if missing:
+        pytest.skip(f"{path.name} holds no golden run of {', '.join(missing)} (unchecked to the bit there); on its "
+                    f"machine: python benchmarks/golden.py --record benchmarks/golden/{path.name} "
+                    f"--algo {','.join(missing)}")
+
+
+def test_golden_record_adds_an_algorithm_to_an_existing_file(tmp_path, monkeypatch):
+    """`--record FILE --algo X` on an existing file keeps what it holds, adds X with the revision,
+    and refuses a file of another machine; `--check` of an algorithm a file lacks fails, saying so."""
+    golden = helpers.golden()
+    here = golden.this_machine()
+    path = tmp_path / "g.json"
+    kept = {"matrix": [[0.0]], "start": None, "updates": [{"loss": 1.0}] * 12}
+    path.write_text(json.dumps({**here, "torch": torch.__version__, "stream": golden.STREAM,
+                                "algorithms": {"kept": kept}}))
+    monkeypatch.setattr(golden, "golden_of", lambda algo, root, out: {**kept, "updates": [{"loss": 2.0}] * 12})
+    monkeypatch.setattr("corl_bench.collect.collect_dataset", lambda *a, **k: None)
+    assert golden.main(["--record", str(path), "--algo", "new"]) == 0
+    doc = json.loads(path.read_text())
+    assert set(doc["algorithms"]) == {"kept", "new"} and doc["algorithms"]["kept"] == kept
+    assert set(doc["added"]) == {"new"} and doc["machine"] == here["machine"]
+    assert golden.main(["--check", str(path), "--algo", "absent"]) == 1
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**doc, "machine": "another CPU"}))
+    assert golden.main(["--record", str(other), "--algo", "new"]) == 2
 
 
 def test_a_golden_file_applies_to_this_machine():
