@@ -40,3 +40,22 @@ NAMED_STREAMS: dict[str, tuple[tuple[str, ...], str, str, str]] = {
     "quickstart": (_v3(("push", "window-close")), "expert", "DICORL",
                    "two short tasks for the README quick start"),
 }
+
+
+STREAMS_TABLE_BEGIN = "<!-- generated: corl_bench.stream_defs.streams_markdown() -->"
+STREAMS_TABLE_END = "<!-- /generated -->"
+
+
+def streams_markdown() -> str:
+    """The named streams as the markdown table of docs/streams.md (a test keeps that page equal to
+    it; print it with `python -m corl_bench.stream_defs`)."""
+    lines = ["| name | tasks | quality | setting | what |", "| --- | --- | --- | --- | --- |"]
+    for name, (tasks, quality, setting, desc) in NAMED_STREAMS.items():
+        short = [t.removesuffix("-v3") for t in tasks]
+        shown = ", ".join(short) + (" (v3)" if all(t.endswith("-v3") for t in tasks) else "")
+        lines.append(f"| `{name}` | {len(tasks)}: {shown} | {quality} | {setting} | {desc} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(streams_markdown(), end="")
