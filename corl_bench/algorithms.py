@@ -193,8 +193,10 @@ class PluginSpec:
         return entry.learner or str(getattr(entry.target, "learner", "") or "")
 
     def describe(self) -> str:
+        """The registration's description, else the first paragraph of the class docstring."""
         entry = self._entry()
-        return entry.description or (getattr(entry.target, "__doc__", None) or "").strip().split("\n")[0]
+        doc = (getattr(entry.target, "__doc__", None) or "").strip().split("\n\n")[0]
+        return entry.description or " ".join(doc.split())
 
 
 _REGISTRY: dict[str, AlgorithmSpec] = {}

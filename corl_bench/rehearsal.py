@@ -159,6 +159,13 @@ def check_rehearsal_settings(every: int, fraction: float, where: str) -> None:
         raise ValueError(f"rehearsal_where must be random, head or tail, got {where!r}")
 
 
+def check_memory_settings(fraction: float, batch: int, fraction_field: str, batch_field: str) -> None:
+    """Refuse an episodic memory's settings no buffer could use (A-GEM's, DER++'s): a kept fraction
+    outside (0, 1] or a memory batch below one row, naming the config's fields."""
+    if not 0 < fraction <= 1 or batch < 1:
+        raise ValueError(f"{fraction_field} must be in (0, 1] and {batch_field} >= 1, got {fraction} and {batch}")
+
+
 @dataclass(frozen=True)
 class RehearsalConfig:
     """The rehearsal plugin's settings (the paper's defaults: upsilon 2, xi 10%, random episodes)."""

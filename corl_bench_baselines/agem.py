@@ -29,7 +29,7 @@ import torch
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.learner import Plugin
-from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
+from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, check_memory_settings
 
 from .bc import BC_LEARNER
 
@@ -51,9 +51,7 @@ class AGEMConfig:
     memory_batch_size: int = doc_field(128, "Memory rows for each reference gradient (CW: 128).")
 
     def __post_init__(self) -> None:
-        if not 0 < self.memory_fraction <= 1 or self.memory_batch_size < 1:
-            raise ValueError(f"memory_fraction must be in (0, 1] and memory_batch_size >= 1, got "
-                             f"{self.memory_fraction} and {self.memory_batch_size}")
+        check_memory_settings(self.memory_fraction, self.memory_batch_size, "memory_fraction", "memory_batch_size")
 
 
 class AGEMPlugin(Plugin):

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
-from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer
+from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, check_memory_settings
 
 from .bc import Batch, BCPlugin
 
@@ -56,9 +56,7 @@ class DERConfig:
     def __post_init__(self) -> None:
         if self.der_alpha < 0 or self.der_beta < 0:
             raise ValueError(f"der_alpha and der_beta must be >= 0, got {self.der_alpha} and {self.der_beta}")
-        if not 0 < self.der_memory_fraction <= 1 or self.der_batch_size < 1:
-            raise ValueError(f"der_memory_fraction must be in (0, 1] and der_batch_size >= 1, got "
-                             f"{self.der_memory_fraction} and {self.der_batch_size}")
+        check_memory_settings(self.der_memory_fraction, self.der_batch_size, "der_memory_fraction", "der_batch_size")
 
 
 class DERPlugin(BCPlugin):

@@ -109,7 +109,7 @@ def test_the_replay_term_is_the_bc_loss_on_the_stored_actions():
     assert logs["penalty"] == pytest.approx(1.5 * logs["der_replay"])
     pen = der.penalty().detach()
     rows = der.last_rows["replay"]
-    want = algo.bc_loss(algo.network(algo.policy_input(rows.obs, rows.task)), rows)
+    want = algo.bc_loss(algo.network(algo.policy_input(rows.obs, rows.task)), rows).detach()
     assert float(pen) == pytest.approx(1.5 * float(want), rel=1e-6)
 
 
