@@ -1,0 +1,226 @@
+"""Probe the commands with hostile and mistaken input, as a first-time user (or an attacker) would:
+damaged checkpoints, two runs in one directory, hostile HDF5 and Minari files, a hostile results
+tree, bad options and unwritable places. Each trial runs a real command in a fresh process and is
+classified: refused cleanly (non-zero exit, one line on stderr, no traceback), accepted (exit 0),
+or a traceback. Prints one JSON object with the counts and every trial.
+
+    python benchmarks/probe_hardening.py [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+BIN = Path(sys.executable).parent  # the commands as users type them, from this environment
+
+
+def cli(command: str, *args: str, cwd: Path, env: dict, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / command), *args], capture_output=True, text=True, cwd=cwd, env=env,
+                          timeout=timeout)
+
+
+def classify(p: subprocess.CompletedProcess) -> str:
+    err = p.stderr
+    if "Traceback" in err:
+        return "traceback"
+    if p.returncode == 0:
+        return "accepted"
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("INFO ", "WARNING ", "warning: "))]
+    return "refused cleanly" if len(lines) <= 1 else "refused with a report"  # verify/list: a line per file
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--keep", help="work in this directory and keep it (default: a temporary one)")
+    args = ap.parse_args()
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="corl-probe-"))
+    work.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "CORL_BENCH_HOME": str(work / "home"), "CORL_BENCH_THREADS": "1",
+           "MINARI_DATASETS_PATH": str(work / "minari")}
+    data = work / "data"
+    trials: list[dict] = []
+
+    def trial(name: str, module: str, *a: str, expect: str = "refused cleanly", after=None) -> None:
+        t = time.perf_counter()
+        p = cli(module, *a, cwd=work, env=env)
+        got = classify(p)
+        ok = got == expect and (after is None or after())
+        trials.append({"trial": name, "outcome": got, "expected": expect, "as_expected": bool(ok),
+                       "seconds": round(time.perf_counter() - t, 1),
+                       "line": (p.stderr.strip().splitlines() or [""])[-1][:220]})
+
+    collect, run, data_cli, report = "corl-collect", "corl-run", "corl-data", "corl-report"
+    assert cli(collect, "--env", "push-v3,window-close-v3", "--episodes", "3", "--out", str(data), "--no-progress",
+               cwd=work, env=env).returncode == 0
+    smoke = ["--algo", "finetune", "--stream", "push-v3,window-close-v3", "--preset", "smoke", "--steps-per-task",
+             "40", "--eval-episodes", "1", "--checkpoint-every", "10", "--data-root", str(data), "--no-progress"]
+
+    # -- run directories and checkpoints
+    first = subprocess.Popen([str(BIN / run), *smoke, "--out", "busy", "--steps-per-task", "400", "--set", "lr=0.5"],
+                             cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    second = cli(run, *smoke, "--out", "busy", "--steps-per-task", "400", cwd=work, env=env)
+    first.communicate(timeout=600)
+    trials.append({"trial": "two corl-runs into one --out, 0.3 s apart", "outcome": classify(second),
+                   "expected": "refused cleanly", "as_expected": classify(second) == "refused cleanly",
+                   "line": second.stderr.strip().splitlines()[-1][:220] if second.stderr.strip() else ""})
+    d = work / "ck" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    for damage in ("one flipped bit", "truncated", "a pickle payload"):
+        shutil.rmtree(work / "ck", ignore_errors=True)
+        assert cli(run, *smoke, "--out", "ck", cwd=work, env=env).returncode == 0
+        (d / "summary.json").unlink()
+        ck = d / "checkpoints" / "latest.pt"
+        b = bytearray(ck.read_bytes())
+        if damage == "one flipped bit":
+            b[len(b) // 2] ^= 1
+            ck.write_bytes(bytes(b))
+        elif damage == "truncated":
+            ck.write_bytes(bytes(b[:1000]))
+        else:
+            ck.write_bytes(pickle.dumps({"harness": {}}))
+        trial(f"--resume of a checkpoint with {damage}", run, "--resume", str(d), "--no-progress")
+    trial("--resume --previous-checkpoint after the damage", run, "--resume", str(d), "--previous-checkpoint",
+          "--no-progress", expect="accepted")
+
+    # -- hostile HDF5 files
+    def hdf5_variant(name: str, change) -> Path:
+        p = work / "hostile" / name / "push-v3" / "expert.hdf5"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(data / "push-v3" / "expert.hdf5", p)
+        with h5py.File(p, "a") as f:
+            change(f)
+        return p
+
+    def replace(key, make):
+        def go(f):
+            a = make(f[key])
+            del f[key]
+            f[key] = a if isinstance(a, np.ndarray) else a
+        return go
+
+    variants = {
+        "a non-UTF-8 array name": lambda f: f["infos"].create_dataset(b"bad\xff\xfe", data=np.zeros(len(f["rewards"]))),
+        "observations declared (2^40, 39)": lambda f: (f.__delitem__("observations"),
+                                                       f.create_dataset("observations", shape=(2**40, 39), dtype="f4")),
+        "complex rewards": replace("rewards", lambda a: a[()].astype(np.complex64)),
+        "string actions": replace("actions", lambda a: np.array([b"x"] * len(a))),
+        "a 5-D observation array": replace("observations", lambda a: a[()].reshape(len(a), -1, 1, 1, 1)),
+        "a missing array": lambda f: f.__delitem__("terminals"),
+    }
+    for name, change in variants.items():
+        p = hdf5_variant(name.replace(" ", "_"), change)
+        trial(f"corl-data verify: {name}", data_cli, "verify", str(p), expect="refused with a report")
+        trial(f"corl-data list: {name}", data_cli, "list", "--root", str(p.parent.parent),
+              expect="refused with a report")
+
+    # -- hostile Minari datasets
+    if cli(data_cli, "export", str(data / "push-v3" / "expert.hdf5"), "--format", "minari",
+           cwd=work, env=env).returncode == 0:
+        src = work / "minari" / "corl-bench" / "push-v3" / "expert-v0"
+
+        def minari_variant(name: str, change) -> Path:
+            v = work / "minari-hostile" / name
+            shutil.rmtree(v, ignore_errors=True)
+            shutil.copytree(src, v)
+            change(v)
+            return v
+
+        def h5(fn):
+            def go(v):
+                with h5py.File(v / "data" / "main_data.hdf5", "a") as h:
+                    fn(h)
+            return go
+
+        def meta(fn):
+            def go(v):
+                p = v / "data" / "metadata.json"
+                m = json.loads(p.read_text())
+                fn(m)
+                p.write_text(json.dumps(m))
+            return go
+
+        def nan_obs(h):
+            o = h["episode_0/observations"][()].astype(np.float64)
+            o[3, 2] = np.nan
+            del h["episode_0/observations"]
+            h["episode_0/observations"] = o
+
+        mv = {"NaN observations": h5(nan_obs),
+              "an infinite reward": h5(lambda h: (lambda r: (h.__delitem__("episode_0/rewards"),
+                                                             h.__setitem__("episode_0/rewards", np.where(
+                                                                 np.arange(r.size) == 2, np.inf, r))))(
+                  h["episode_0/rewards"][()])),
+              "a NaN return": h5(lambda h: h["episode_0"].attrs.__setitem__("return", np.nan)),
+              "complex observations": h5(lambda h: (lambda o: (h.__delitem__("episode_0/observations"),
+                                                               h.__setitem__("episode_0/observations",
+                                                                             o.astype(np.complex64) + 1j)))(
+                  h["episode_0/observations"][()])),
+              "a seed of 2^63": h5(lambda h: h["episode_0"].attrs.__setitem__("seed", np.uint64(2**63))),
+              "metadata that is a JSON list": meta(lambda m: m.__setitem__("corl_bench_metadata", "[1]")),
+              "10^12 episodes claimed": meta(lambda m: m.__setitem__("total_episodes", 10**12)),
+              "metadata nested 100k deep": meta(lambda m: m.__setitem__("corl_bench_metadata",
+                                                                        "[" * 100_000 + "]" * 100_000))}
+        for name, change in mv.items():
+            v = minari_variant(name.replace(" ", "_").replace("^", ""), change)
+            out = work / "imported" / f"{v.name}.hdf5"
+            trial(f"Minari import: {name}", data_cli, "import", str(v), "--format", "minari", "--out", str(out),
+                  after=lambda o=out: not o.exists())
+        outside = work / "escape-v0"
+        trial("Minari export --dataset-id ../../escape-v0", data_cli, "export", str(data / "push-v3" / "expert.hdf5"),
+              "--format", "minari", "--dataset-id", "../../escape-v0", after=lambda: not outside.exists())
+
+    # -- a hostile results tree
+    assert cli(run, *smoke, "--out", "rep", cwd=work, env=env).returncode == 0
+    rd = work / "rep" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    cfg0 = json.loads((rd / "config.json").read_text())
+    for name, algo in (("a name with | and a newline", "a|b\n## injected"), ("a 1 MB name", "a" * 1_000_000)):
+        (rd / "config.json").write_text(json.dumps({**cfg0, "algo": algo}))
+        outdir = work / f"report-{len(trials)}"
+        trial(f"corl-report: {name}", report, str(rd), "--out", str(outdir), after=lambda o=outdir: not o.exists())
+    (rd / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+    trial("corl-report: config.json nested 100k deep", report, str(rd), "--no-plots",
+          expect="refused with a report")  # the skipped run, then "no complete runs"
+    (rd / "config.json").write_text(json.dumps(cfg0))
+
+    # -- bad options and places
+    blocker = work / "a-file"
+    blocker.write_text("not a directory")
+    bad = {"--seeds 0-1000000": ["--seeds", "0-1000000"], "--seeds -1": ["--seeds", "-1"],
+           "--set batch_size=100000000": ["--set", "batch_size=100000000"], "--device cuda (CPU torch)":
+           ["--device", "cuda"], "--out under a file": ["--out", str(blocker / "x")],
+           "--publish under a file": ["--publish", str(blocker / "x")], "--obs-noise 0.1": ["--obs-noise", "0.1"],
+           "--tag ../x": ["--tag", "../x"]}
+    for name, extra in bad.items():
+        trial(f"corl-run {name}", run, *smoke, "--out", "bad", *extra, after=lambda: not (work / "bad").exists())
+    trial("corl-run --collect with a data root under a file", run, "--algo", "finetune", "--stream", "reach-v3",
+          "--preset", "smoke", "--data-root", str(blocker / "d"), "--collect", "2", "--no-progress")
+    trial("corl-report --out under a file", report, str(work / "rep"), "--out", str(blocker / "r"))
+    trial("corl-collect --qualty expert (a typo)", collect, "--qualty", "expert")
+    trial("corl-collect --data-version paper --episodes 30", collect, "--stream", "cw4", "--data-version", "paper",
+          "--episodes", "30")
+    trial("corl-run --algo codd", run, "--algo", "codd")
+
+    counts: dict[str, int] = {}
+    for t in trials:
+        counts[t["outcome"]] = counts.get(t["outcome"], 0) + 1
+    print(json.dumps({"trials": len(trials), "counts": counts,
+                      "as_expected": sum(t["as_expected"] for t in trials), "tracebacks": counts.get("traceback", 0),
+                      "details": trials}, indent=1))
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
