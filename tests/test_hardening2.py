@@ -585,3 +585,31 @@ def test_a_mistyped_option_is_one_line_without_the_usage_block(prog, argv, capsy
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert _one_line(err) and "usage:" not in err and "Did you mean" in err, err
+
+
+def test_plot_titles_wrap_and_the_std_band_stays_on_the_success_axis(tmp_path):
+    """Before: long titles were cut off at the figure's edge and the ± std band went below 0."""
+    from matplotlib.collections import PolyCollection
+
+    from corl_bench.results.aggregate import group_runs
+    from corl_bench.results.plots import curves_figure
+
+    tasks = ["push-v3", "window-close-v3"]
+    for seed, v in ((0, 0.0), (1, 0.0), (2, 0.9)):  # mean 0.3, std 0.42: unclipped, the band reaches -0.12
+        d = tmp_path / f"a-very-long-algorithm-name-that-used-to-run-off-the-figure-{seed}"
+        res.write_config(d, {"algo": "a-very-long-algorithm-name-that-used-to-run-off-the-figure", "stream":
+                             "a-long-stream-name-" * 3, "seed": seed, "preset": "cpu", "tasks": tasks,
+                             "metric": "success", "steps_per_task": 10})
+        res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j], "value": 0.0,
+                              "step": a * 10, "episodes": 20} for a in range(3) for j in range(2)])
+        res.write_curves(d, [{"step": s, "train_task": s // 10 - 1 if s else -1, "eval_task": j,
+                              "task_name": tasks[j], "value": v if s else 0.05} for s in (0, 10, 20) for j in range(2)])
+    (g,) = group_runs([res.read_run(d) for d in res.find_runs([tmp_path])])
+    fig = curves_figure(g)
+    ax = fig.axes[0]
+    assert "\n" in ax.get_title()  # wrapped, not cut
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert bands
+    for b in bands:
+        ys = np.concatenate([p.vertices[:, 1] for p in b.get_paths()])
+        assert ys.min() >= 0.0 and ys.max() <= 1.0
