@@ -20,6 +20,8 @@ _EXPORTS = {
     "Algorithm": "corl_bench.algorithms", "AlgorithmSpec": "corl_bench.algorithms",
     "StreamInfo": "corl_bench.algorithms", "register_algorithm": "corl_bench.algorithms",
     "list_algorithms": "corl_bench.algorithms", "get_algorithm": "corl_bench.algorithms",
+    "register_plugin": "corl_bench.algorithms", "get_plugin": "corl_bench.algorithms",
+    "list_plugins": "corl_bench.algorithms", "PluginSpec": "corl_bench.algorithms",
     "RehearsalBuffer": "corl_bench.rehearsal", "RehearsalSchedule": "corl_bench.rehearsal",
     # the harness, as corl-run uses it (docs/harness.md, "From Python")
     "run_experiment": "corl_bench.harness.api", "plan": "corl_bench.harness.api",

@@ -544,10 +544,10 @@ def paper_ratio(e: dict[str, Any]) -> str:
 
 def _size_sentence(rows: list[dict[str, Any]]) -> str:
     """What the episode counts are: the paper's (`corl-collect`'s defaults) or smaller ones."""
-    from corl_bench.collect.collector import default_episodes
+    from corl_bench.suites import get_suite
     from corl_bench.tasks import get_task
 
-    paper = all(e["episodes"] >= default_episodes(get_task(e["task"]), e["quality"]) for e in rows)
+    paper = all(e["episodes"] >= get_suite(get_task(e["task"]).suite).default_episodes(e["quality"]) for e in rows)
     if paper:
         return ("Episode counts are the paper's (`corl-collect`'s defaults: 5,000 expert and 2,000 medium episodes "
                 "per Meta-World task).")
