@@ -277,16 +277,17 @@ class CoD(LearnerCore):
         self.init_rngs(s_np, s_train)
         self.sample_gen = torch.Generator(device=self.torch_device).manual_seed(int(s_sample))
 
-        with torch.random.fork_rng(devices=[]):
+        # weights initialized on the CPU from the run's seed (the same on every device), then moved
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
             torch.manual_seed(int(s_init))
             net = self.build_unet(transition_dim)
         self.network = net.to(self.torch_device)
         self.ema = WarmupEMA(self.network, config.ema_decay, every=config.ema_every, copy_below=config.ema_start)
-        self.diffusion = GaussianDiffusion(self.network, diffusion_obs, diffusion_act, config.diffusion_steps,
-                                           config.prediction, config.action_weight).to(self.torch_device)
-        self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
-                                               config.diffusion_steps, config.prediction,
-                                               config.action_weight).to(self.torch_device)
+        with torch.device(self.torch_device):  # the noise schedule's buffers
+            self.diffusion = GaussianDiffusion(self.network, diffusion_obs, diffusion_act, config.diffusion_steps,
+                                               config.prediction, config.action_weight)
+            self.ema_diffusion = GaussianDiffusion(self.ema.module, diffusion_obs, diffusion_act,
+                                                   config.diffusion_steps, config.prediction, config.action_weight)
 
         self._transition_dim = transition_dim
         self._autocast: dict[tuple[str, str], dict[str, bool]] = {}  # (precision, shapes key) -> choice

@@ -126,8 +126,9 @@ class DecisionDiffuser(CoD):
         super().__init__(info, config, device=device, seed=seed)
         (inv_seed,) = np.random.SeedSequence([seed, 31]).generate_state(1)
         gen = torch.Generator().manual_seed(int(inv_seed))
-        self.inverse_dynamics = MLP(2 * self.obs_dim, self.act_dim, tuple(self.config.inv_hidden_sizes), "relu",
-                                    False, gen).to(self.torch_device)
+        with torch.device("cpu"):  # initialized on the CPU from its seed, then moved
+            mlp = MLP(2 * self.obs_dim, self.act_dim, tuple(self.config.inv_hidden_sizes), "relu", False, gen)
+        self.inverse_dynamics = mlp.to(self.torch_device)
         self.inv_optimizer = torch.optim.Adam(self.inverse_dynamics.parameters(), lr=self.config.inv_lr)
 
     def network_widths(self) -> tuple[int, int, int, int]:

@@ -152,7 +152,9 @@ class BCLearner(LearnerCore):
         self.init_rngs(np_seed, noise_seed)
         self.conditions = torch.as_tensor(self.io.conditions, device=self.torch_device)
         init_gen = torch.Generator().manual_seed(init_seed)
-        self.network = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen).to(self.torch_device)
+        with torch.device("cpu"):  # initialized on the CPU from the run's seed (the same on every device), then moved
+            policy = self.build_policy(info.obs_dim + info.cond_dim, info.act_dim, init_gen)
+        self.network = policy.to(self.torch_device)
         self.optimizer = self.build_optimizer()
         self.last_batch: Batch | None = None
         self.init_plugins()

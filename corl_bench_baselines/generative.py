@@ -122,13 +122,14 @@ class StateGenerator:
         self.state_dim, self.cond_dim, self.horizon = state_dim, cond_dim, horizon
         self.time_embed_dim = time_embed_dim
         self.device = torch.device(device)
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
             torch.manual_seed(init_seed)
             net = TemporalUnet(state_dim, cond_dim + time_embed_dim, dim, tuple(dim_mults))
         self.net = net.to(self.device)
         self.ema = WarmupEMA(self.net, ema_decay, copy_below=ema_start + 1)  # steps 1..ema_start copy
-        self.diffusion = GaussianDiffusion(self.net, 0, state_dim, diffusion_steps).to(self.device)
-        self.ema_diffusion = GaussianDiffusion(self.ema.module, 0, state_dim, diffusion_steps).to(self.device)
+        with torch.device(self.device):
+            self.diffusion = GaussianDiffusion(self.net, 0, state_dim, diffusion_steps)
+            self.ema_diffusion = GaussianDiffusion(self.ema.module, 0, state_dim, diffusion_steps)
         self.time_emb = SinusoidalPosEmb(time_embed_dim) if time_embed_dim else None
         self.steps = 0
 
@@ -517,8 +518,9 @@ class CRILPlugin(GenerativeReplayPlugin):
         d, a = self.learner.info.obs_dim, self.learner.info.act_dim
         (dyn_seed,) = _seed_list(self.learner.seed, 23, 1)
         gen = torch.Generator().manual_seed(dyn_seed)
-        self.dynamics = MLP(d + a + self.learner.info.cond_dim, d, tuple(c.dyn_hidden_sizes), "relu", False,
-                            gen).to(self.learner.torch_device)
+        with torch.device("cpu"):  # initialized on the CPU from its seed, then moved
+            mlp = MLP(d + a + self.learner.info.cond_dim, d, tuple(c.dyn_hidden_sizes), "relu", False, gen)
+        self.dynamics = mlp.to(self.learner.torch_device)
         self.dyn_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=c.dyn_lr)
         # the dynamics model's replay is the learner's (s, a) pool plus the next state of each row
         self.replay_next = np.zeros((0, d), np.float32)

@@ -22,7 +22,9 @@ class WarmupEMA:
         if every < 1:
             raise ValueError(f"EMA interval must be >= 1, got {every}")
         self.net, self.every, self.copy_below = net, every, copy_below
-        self.averaged = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay))
+        device = next(net.parameters()).device
+        with torch.device(device):  # its update counter lives with the weights it averages
+            self.averaged = AveragedModel(net, device=device, multi_avg_fn=get_ema_multi_avg_fn(decay))
 
     @property
     def module(self) -> torch.nn.Module:
