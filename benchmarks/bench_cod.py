@@ -9,7 +9,7 @@ ratio to the reference is printed. Synthetic data with Meta-World's sizes (obs 3
 nothing is downloaded. One torch thread by default (the harness's default).
 
     python benchmarks/bench_cod.py [--configs cpu,paper] [--steps 30] [--paper-steps 3] [--threads 1]
-        [--plan-batches 1,64,200] [--out f.json]
+        [--plan-batches 1,64,200] [--device cpu|cuda] [--out f.json]
 
 Prints one JSON object: `machine` (CPU model, whether it has bf16 instructions, torch, threads,
 load average), and per config `train` and `plan` rows with `*_per_s` and `speedup_vs_reference`.
@@ -52,24 +52,35 @@ def stream_info() -> StreamInfo:
                       np.ones(ACT, np.float32), tuple(f"t{i}" for i in range(TASKS)), "success")
 
 
+DEVICE = torch.device("cpu")
+
+
+def _sync() -> None:
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize(DEVICE)
+
+
 def _rate(fn, n: int, warmup: int = 2) -> float:
     for _ in range(warmup):
         fn()
+    _sync()
     t = time.perf_counter()
     for _ in range(n):
         fn()
+    _sync()
     return n / (time.perf_counter() - t)
 
 
 def reference_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
     """The plain fp32 eager reference: same U-Net, default Adam, eps loss, two-pass guidance."""
     torch.manual_seed(0)
-    net = TemporalUnet(OBS + ACT, TASKS, cfg.dim, cfg.dim_mults)
-    diff = GaussianDiffusion(net, OBS, ACT, cfg.diffusion_steps, "eps")
+    with torch.device(DEVICE):
+        net = TemporalUnet(OBS + ACT, TASKS, cfg.dim, cfg.dim_mults)
+        diff = GaussianDiffusion(net, OBS, ACT, cfg.diffusion_steps, "eps")
+        x0 = torch.randn(cfg.batch_size, cfg.horizon, OBS + ACT)
+        cond, keep = torch.eye(TASKS)[torch.arange(cfg.batch_size) % TASKS], torch.ones(cfg.batch_size)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    g = torch.Generator().manual_seed(0)
-    x0 = torch.randn(cfg.batch_size, cfg.horizon, OBS + ACT)
-    cond, keep = torch.eye(TASKS)[torch.arange(cfg.batch_size) % TASKS], torch.ones(cfg.batch_size)
+    g = torch.Generator(device=DEVICE).manual_seed(0)
 
     def step() -> None:
         opt.zero_grad()
@@ -79,7 +90,8 @@ def reference_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
 
     out = {"train_steps_per_s": _rate(step, steps)}
     for b in batches:
-        first, c = torch.randn(b, OBS), torch.eye(TASKS)[torch.arange(b) % TASKS]
+        with torch.device(DEVICE):
+            first, c = torch.randn(b, OBS), torch.eye(TASKS)[torch.arange(b) % TASKS]
         with torch.no_grad():
             # two stacked passes at every denoising step (guidance != 1), as a plain implementation does
             rate = _rate(lambda f=first, cc=c: diff.sample(f, cc, cfg.horizon, g, guidance=1.2, sampler="ddim",
@@ -89,7 +101,7 @@ def reference_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
 
 
 def agent_rates(cfg: CoDConfig, steps: int, batches: list[int]) -> dict:
-    agent = CoD(stream_info(), cfg, seed=0)
+    agent = CoD(stream_info(), cfg, device=str(DEVICE), seed=0)
     agent.begin_task(0, None, synthetic_dataset())
     out = {"autocast": agent.autocast, "train_steps_per_s": _rate(agent.update, steps)}
     rng = np.random.default_rng(0)
@@ -107,14 +119,21 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--paper-steps", type=int, default=3, help="timed training steps of the paper config")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
     ap.add_argument("--plan-batches", default="1,64,200", help="planning batch sizes (cpu config)")
+    ap.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
+    global DEVICE
+    DEVICE = torch.device(args.device)
+    if DEVICE.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"bench_cod: --device {args.device}: this torch ({torch.__version__}) sees no CUDA GPU")
     if args.threads:
         torch.set_num_threads(args.threads)
     presets = CoD.presets()
     result: dict = {"machine": {"cpu": precision.cpu_model(), "bf16_instructions": precision.cpu_bf16_instructions(),
                                 "cores": os.cpu_count(), "torch": torch.__version__,
                                 "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
+                                "device": str(DEVICE), "gpu": torch.cuda.get_device_name(DEVICE)
+                                if DEVICE.type == "cuda" else None,
                                 "load_average_start": [round(x, 2) for x in os.getloadavg()]}}
     for name in args.configs.split(","):
         base = presets[name]

@@ -55,3 +55,24 @@ def test_every_tensor_is_made_on_the_run_device(algo, stream):
     finally:
         torch.set_default_device(before)
     assert np.asarray(act).shape == (3, stream.info().act_dim) and np.isfinite(act).all()
+
+
+def test_the_gpu_check_runs_its_code_path_on_the_cpu(tmp_path):
+    """benchmarks/gpu_check.py (CoD's paper preset on a GPU) runs here at a tiny size with
+    --device cpu --quick, so it is ready for a machine that has a GPU; without one, --device cuda
+    is one line."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
+    out = tmp_path / "gpu.json"
+    p = subprocess.run([sys.executable, str(script), "--device", "cpu", "--quick", "--steps", "1", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    row = json.loads(out.read_text())["cod_paper_preset"]
+    assert set(row) == {"fp32", "bf16"} and all(r["train_steps_per_s"] > 0 for r in row.values())
+    if not torch.cuda.is_available():
+        p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+        assert p.returncode != 0 and "sees no CUDA GPU" in p.stderr and "Traceback" not in p.stderr
