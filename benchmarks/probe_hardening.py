@@ -41,183 +41,214 @@ def classify(p: subprocess.CompletedProcess) -> str:
     return "refused cleanly" if len(lines) <= 1 else "refused with a report"  # verify/list: a line per file
 
 
+class Probe:
+    """The trials of one probe: each runs a command in a fresh process in `work` and is classified."""
+
+    def __init__(self, work: Path) -> None:
+        self.work = work
+        self.env = {**os.environ, "CORL_BENCH_HOME": str(work / "home"), "CORL_BENCH_THREADS": "1",
+                    "MINARI_DATASETS_PATH": str(work / "minari")}
+        self.data = work / "data"
+        self.trials: list[dict] = []
+        self.smoke = ["--algo", "finetune", "--stream", "push-v3,window-close-v3", "--preset", "smoke",
+                      "--steps-per-task", "40", "--eval-episodes", "1", "--checkpoint-every", "10", "--data-root",
+                      str(self.data), "--no-progress"]
+
+    def cli(self, command: str, *args: str) -> subprocess.CompletedProcess:
+        return cli(command, *args, cwd=self.work, env=self.env)
+
+    def record(self, name: str, p: subprocess.CompletedProcess, expect: str, extra_ok: bool = True,
+               seconds: float = 0.0) -> None:
+        got = classify(p)
+        self.trials.append({"trial": name, "outcome": got, "expected": expect,
+                            "as_expected": bool(got == expect and extra_ok), "seconds": round(seconds, 1),
+                            "line": (p.stderr.strip().splitlines() or [""])[-1][:220]})
+
+    def trial(self, name: str, command: str, *a: str, expect: str = "refused cleanly", after=None) -> None:
+        t = time.perf_counter()
+        p = self.cli(command, *a)
+        self.record(name, p, expect, after is None or after(), time.perf_counter() - t)
+
+    def setup(self) -> None:
+        assert self.cli("corl-collect", "--env", "push-v3,window-close-v3", "--episodes", "3", "--out",
+                        str(self.data), "--no-progress").returncode == 0
+
+    def run_directories(self) -> None:
+        """Two runs into one directory; damaged checkpoints and the way back."""
+        work = self.work
+        first = subprocess.Popen([str(BIN / "corl-run"), *self.smoke, "--out", "busy", "--steps-per-task", "400",
+                                  "--set", "lr=0.5"], cwd=work, env=self.env, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True)
+        time.sleep(0.3)
+        second = self.cli("corl-run", *self.smoke, "--out", "busy", "--steps-per-task", "400")
+        first.communicate(timeout=600)
+        self.record("two corl-runs into one --out, 0.3 s apart", second, "refused cleanly")
+        d = work / "ck" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+        for damage in ("one flipped bit", "truncated", "a pickle payload"):
+            shutil.rmtree(work / "ck", ignore_errors=True)
+            assert self.cli("corl-run", *self.smoke, "--out", "ck").returncode == 0
+            (d / "summary.json").unlink()
+            ck = d / "checkpoints" / "latest.pt"
+            b = bytearray(ck.read_bytes())
+            if damage == "one flipped bit":
+                b[len(b) // 2] ^= 1
+                ck.write_bytes(bytes(b))
+            elif damage == "truncated":
+                ck.write_bytes(bytes(b[:1000]))
+            else:
+                ck.write_bytes(pickle.dumps({"harness": {}}))
+            self.trial(f"--resume of a checkpoint with {damage}", "corl-run", "--resume", str(d), "--no-progress")
+        self.trial("--resume --previous-checkpoint after the damage", "corl-run", "--resume", str(d),
+                   "--previous-checkpoint", "--no-progress", expect="accepted")
+
+    def hdf5_files(self) -> None:
+        """Hostile HDF5 files through corl-data verify and list."""
+        work = self.work
+        def hdf5_variant(name: str, change) -> Path:
+            p = work / "hostile" / name / "push-v3" / "expert.hdf5"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(self.data / "push-v3" / "expert.hdf5", p)
+            with h5py.File(p, "a") as f:
+                change(f)
+            return p
+
+        def replace(key, make):
+            def go(f):
+                a = make(f[key])
+                del f[key]
+                f[key] = a if isinstance(a, np.ndarray) else a
+            return go
+
+        variants = {
+            "a non-UTF-8 array name": lambda f: f["infos"].create_dataset(b"bad\xff\xfe",
+                                                                          data=np.zeros(len(f["rewards"]))),
+            "observations declared (2^40, 39)": lambda f: (
+                f.__delitem__("observations"), f.create_dataset("observations", shape=(2**40, 39), dtype="f4")),
+            "complex rewards": replace("rewards", lambda a: a[()].astype(np.complex64)),
+            "string actions": replace("actions", lambda a: np.array([b"x"] * len(a))),
+            "a 5-D observation array": replace("observations", lambda a: a[()].reshape(len(a), -1, 1, 1, 1)),
+            "a missing array": lambda f: f.__delitem__("terminals"),
+        }
+        for name, change in variants.items():
+            p = hdf5_variant(name.replace(" ", "_"), change)
+            self.trial(f"corl-data verify: {name}", "corl-data", "verify", str(p), expect="refused with a report")
+            self.trial(f"corl-data list: {name}", "corl-data", "list", "--root", str(p.parent.parent),
+                       expect="refused with a report")
+
+    def minari_datasets(self) -> None:
+        """Hostile Minari datasets through corl-data import and export."""
+        work = self.work
+        if self.cli("corl-data", "export", str(self.data / "push-v3" / "expert.hdf5"), "--format",
+                    "minari").returncode == 0:
+            src = work / "minari" / "corl-bench" / "push-v3" / "expert-v0"
+
+            def minari_variant(name: str, change) -> Path:
+                v = work / "minari-hostile" / name
+                shutil.rmtree(v, ignore_errors=True)
+                shutil.copytree(src, v)
+                change(v)
+                return v
+
+            def h5(fn):
+                def go(v):
+                    with h5py.File(v / "data" / "main_data.hdf5", "a") as h:
+                        fn(h)
+                return go
+
+            def meta(fn):
+                def go(v):
+                    p = v / "data" / "metadata.json"
+                    m = json.loads(p.read_text())
+                    fn(m)
+                    p.write_text(json.dumps(m))
+                return go
+
+            def nan_obs(h):
+                o = h["episode_0/observations"][()].astype(np.float64)
+                o[3, 2] = np.nan
+                del h["episode_0/observations"]
+                h["episode_0/observations"] = o
+
+            mv = {"NaN observations": h5(nan_obs),
+                  "an infinite reward": h5(lambda h: (lambda r: (h.__delitem__("episode_0/rewards"),
+                                                                 h.__setitem__("episode_0/rewards", np.where(
+                                                                     np.arange(r.size) == 2, np.inf, r))))(
+                      h["episode_0/rewards"][()])),
+                  "a NaN return": h5(lambda h: h["episode_0"].attrs.__setitem__("return", np.nan)),
+                  "complex observations": h5(lambda h: (lambda o: (h.__delitem__("episode_0/observations"),
+                                                                   h.__setitem__("episode_0/observations",
+                                                                                 o.astype(np.complex64) + 1j)))(
+                      h["episode_0/observations"][()])),
+                  "a seed of 2^63": h5(lambda h: h["episode_0"].attrs.__setitem__("seed", np.uint64(2**63))),
+                  "metadata that is a JSON list": meta(lambda m: m.__setitem__("corl_bench_metadata", "[1]")),
+                  "10^12 episodes claimed": meta(lambda m: m.__setitem__("total_episodes", 10**12)),
+                  "metadata nested 100k deep": meta(lambda m: m.__setitem__("corl_bench_metadata",
+                                                                            "[" * 100_000 + "]" * 100_000))}
+            for name, change in mv.items():
+                v = minari_variant(name.replace(" ", "_").replace("^", ""), change)
+                out = work / "imported" / f"{v.name}.hdf5"
+                self.trial(f"Minari import: {name}", "corl-data", "import", str(v), "--format", "minari", "--out",
+                           str(out), after=lambda o=out: not o.exists())
+            outside = work / "escape-v0"
+            self.trial("Minari export --dataset-id ../../escape-v0", "corl-data", "export",
+                       str(self.data / "push-v3" / "expert.hdf5"), "--format", "minari", "--dataset-id",
+                       "../../escape-v0", after=lambda: not outside.exists())
+
+    def results_tree(self) -> None:
+        """A hostile results tree through corl-report."""
+        work = self.work
+        assert self.cli("corl-run", *self.smoke, "--out", "rep").returncode == 0
+        rd = work / "rep" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+        cfg0 = json.loads((rd / "config.json").read_text())
+        for name, algo in (("a name with | and a newline", "a|b\n## injected"), ("a 1 MB name", "a" * 1_000_000)):
+            (rd / "config.json").write_text(json.dumps({**cfg0, "algo": algo}))
+            outdir = work / f"report-{len(self.trials)}"
+            self.trial(f"corl-report: {name}", "corl-report", str(rd), "--out", str(outdir),
+                       after=lambda o=outdir: not o.exists())
+        (rd / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+        self.trial("corl-report: config.json nested 100k deep", "corl-report", str(rd), "--no-plots",
+                   expect="refused with a report")  # the skipped run, then "no complete runs"
+        (rd / "config.json").write_text(json.dumps(cfg0))
+
+    def options(self) -> None:
+        """Bad options and unwritable places."""
+        work = self.work
+        blocker = work / "a-file"
+        blocker.write_text("not a directory")
+        bad = {"--seeds 0-1000000": ["--seeds", "0-1000000"], "--seeds -1": ["--seeds", "-1"],
+               "--set batch_size=100000000": ["--set", "batch_size=100000000"], "--device cuda (CPU torch)":
+               ["--device", "cuda"], "--out under a file": ["--out", str(blocker / "x")],
+               "--publish under a file": ["--publish", str(blocker / "x")], "--obs-noise 0.1": ["--obs-noise", "0.1"],
+               "--tag ../x": ["--tag", "../x"]}
+        for name, extra in bad.items():
+            self.trial(f"corl-run {name}", "corl-run", *self.smoke, "--out", "bad", *extra,
+                       after=lambda: not (work / "bad").exists())
+        self.trial("corl-run --collect with a data root under a file", "corl-run", "--algo", "finetune", "--stream",
+                   "reach-v3", "--preset", "smoke", "--data-root", str(blocker / "d"), "--collect", "2",
+                   "--no-progress")
+        self.trial("corl-report --out under a file", "corl-report", str(work / "rep"), "--out", str(blocker / "r"))
+        self.trial("corl-collect --qualty expert (a typo)", "corl-collect", "--qualty", "expert")
+        self.trial("corl-collect --data-version paper --episodes 30", "corl-collect", "--stream", "cw4",
+                   "--data-version", "paper", "--episodes", "30")
+        self.trial("corl-run --algo codd", "corl-run", "--algo", "codd")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--keep", help="work in this directory and keep it (default: a temporary one)")
     args = ap.parse_args()
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="corl-probe-"))
     work.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "CORL_BENCH_HOME": str(work / "home"), "CORL_BENCH_THREADS": "1",
-           "MINARI_DATASETS_PATH": str(work / "minari")}
-    data = work / "data"
-    trials: list[dict] = []
-
-    def trial(name: str, module: str, *a: str, expect: str = "refused cleanly", after=None) -> None:
-        t = time.perf_counter()
-        p = cli(module, *a, cwd=work, env=env)
-        got = classify(p)
-        ok = got == expect and (after is None or after())
-        trials.append({"trial": name, "outcome": got, "expected": expect, "as_expected": bool(ok),
-                       "seconds": round(time.perf_counter() - t, 1),
-                       "line": (p.stderr.strip().splitlines() or [""])[-1][:220]})
-
-    collect, run, data_cli, report = "corl-collect", "corl-run", "corl-data", "corl-report"
-    assert cli(collect, "--env", "push-v3,window-close-v3", "--episodes", "3", "--out", str(data), "--no-progress",
-               cwd=work, env=env).returncode == 0
-    smoke = ["--algo", "finetune", "--stream", "push-v3,window-close-v3", "--preset", "smoke", "--steps-per-task",
-             "40", "--eval-episodes", "1", "--checkpoint-every", "10", "--data-root", str(data), "--no-progress"]
-
-    # -- run directories and checkpoints
-    first = subprocess.Popen([str(BIN / run), *smoke, "--out", "busy", "--steps-per-task", "400", "--set", "lr=0.5"],
-                             cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.3)
-    second = cli(run, *smoke, "--out", "busy", "--steps-per-task", "400", cwd=work, env=env)
-    first.communicate(timeout=600)
-    trials.append({"trial": "two corl-runs into one --out, 0.3 s apart", "outcome": classify(second),
-                   "expected": "refused cleanly", "as_expected": classify(second) == "refused cleanly",
-                   "line": second.stderr.strip().splitlines()[-1][:220] if second.stderr.strip() else ""})
-    d = work / "ck" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
-    for damage in ("one flipped bit", "truncated", "a pickle payload"):
-        shutil.rmtree(work / "ck", ignore_errors=True)
-        assert cli(run, *smoke, "--out", "ck", cwd=work, env=env).returncode == 0
-        (d / "summary.json").unlink()
-        ck = d / "checkpoints" / "latest.pt"
-        b = bytearray(ck.read_bytes())
-        if damage == "one flipped bit":
-            b[len(b) // 2] ^= 1
-            ck.write_bytes(bytes(b))
-        elif damage == "truncated":
-            ck.write_bytes(bytes(b[:1000]))
-        else:
-            ck.write_bytes(pickle.dumps({"harness": {}}))
-        trial(f"--resume of a checkpoint with {damage}", run, "--resume", str(d), "--no-progress")
-    trial("--resume --previous-checkpoint after the damage", run, "--resume", str(d), "--previous-checkpoint",
-          "--no-progress", expect="accepted")
-
-    # -- hostile HDF5 files
-    def hdf5_variant(name: str, change) -> Path:
-        p = work / "hostile" / name / "push-v3" / "expert.hdf5"
-        p.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(data / "push-v3" / "expert.hdf5", p)
-        with h5py.File(p, "a") as f:
-            change(f)
-        return p
-
-    def replace(key, make):
-        def go(f):
-            a = make(f[key])
-            del f[key]
-            f[key] = a if isinstance(a, np.ndarray) else a
-        return go
-
-    variants = {
-        "a non-UTF-8 array name": lambda f: f["infos"].create_dataset(b"bad\xff\xfe", data=np.zeros(len(f["rewards"]))),
-        "observations declared (2^40, 39)": lambda f: (f.__delitem__("observations"),
-                                                       f.create_dataset("observations", shape=(2**40, 39), dtype="f4")),
-        "complex rewards": replace("rewards", lambda a: a[()].astype(np.complex64)),
-        "string actions": replace("actions", lambda a: np.array([b"x"] * len(a))),
-        "a 5-D observation array": replace("observations", lambda a: a[()].reshape(len(a), -1, 1, 1, 1)),
-        "a missing array": lambda f: f.__delitem__("terminals"),
-    }
-    for name, change in variants.items():
-        p = hdf5_variant(name.replace(" ", "_"), change)
-        trial(f"corl-data verify: {name}", data_cli, "verify", str(p), expect="refused with a report")
-        trial(f"corl-data list: {name}", data_cli, "list", "--root", str(p.parent.parent),
-              expect="refused with a report")
-
-    # -- hostile Minari datasets
-    if cli(data_cli, "export", str(data / "push-v3" / "expert.hdf5"), "--format", "minari",
-           cwd=work, env=env).returncode == 0:
-        src = work / "minari" / "corl-bench" / "push-v3" / "expert-v0"
-
-        def minari_variant(name: str, change) -> Path:
-            v = work / "minari-hostile" / name
-            shutil.rmtree(v, ignore_errors=True)
-            shutil.copytree(src, v)
-            change(v)
-            return v
-
-        def h5(fn):
-            def go(v):
-                with h5py.File(v / "data" / "main_data.hdf5", "a") as h:
-                    fn(h)
-            return go
-
-        def meta(fn):
-            def go(v):
-                p = v / "data" / "metadata.json"
-                m = json.loads(p.read_text())
-                fn(m)
-                p.write_text(json.dumps(m))
-            return go
-
-        def nan_obs(h):
-            o = h["episode_0/observations"][()].astype(np.float64)
-            o[3, 2] = np.nan
-            del h["episode_0/observations"]
-            h["episode_0/observations"] = o
-
-        mv = {"NaN observations": h5(nan_obs),
-              "an infinite reward": h5(lambda h: (lambda r: (h.__delitem__("episode_0/rewards"),
-                                                             h.__setitem__("episode_0/rewards", np.where(
-                                                                 np.arange(r.size) == 2, np.inf, r))))(
-                  h["episode_0/rewards"][()])),
-              "a NaN return": h5(lambda h: h["episode_0"].attrs.__setitem__("return", np.nan)),
-              "complex observations": h5(lambda h: (lambda o: (h.__delitem__("episode_0/observations"),
-                                                               h.__setitem__("episode_0/observations",
-                                                                             o.astype(np.complex64) + 1j)))(
-                  h["episode_0/observations"][()])),
-              "a seed of 2^63": h5(lambda h: h["episode_0"].attrs.__setitem__("seed", np.uint64(2**63))),
-              "metadata that is a JSON list": meta(lambda m: m.__setitem__("corl_bench_metadata", "[1]")),
-              "10^12 episodes claimed": meta(lambda m: m.__setitem__("total_episodes", 10**12)),
-              "metadata nested 100k deep": meta(lambda m: m.__setitem__("corl_bench_metadata",
-                                                                        "[" * 100_000 + "]" * 100_000))}
-        for name, change in mv.items():
-            v = minari_variant(name.replace(" ", "_").replace("^", ""), change)
-            out = work / "imported" / f"{v.name}.hdf5"
-            trial(f"Minari import: {name}", data_cli, "import", str(v), "--format", "minari", "--out", str(out),
-                  after=lambda o=out: not o.exists())
-        outside = work / "escape-v0"
-        trial("Minari export --dataset-id ../../escape-v0", data_cli, "export", str(data / "push-v3" / "expert.hdf5"),
-              "--format", "minari", "--dataset-id", "../../escape-v0", after=lambda: not outside.exists())
-
-    # -- a hostile results tree
-    assert cli(run, *smoke, "--out", "rep", cwd=work, env=env).returncode == 0
-    rd = work / "rep" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
-    cfg0 = json.loads((rd / "config.json").read_text())
-    for name, algo in (("a name with | and a newline", "a|b\n## injected"), ("a 1 MB name", "a" * 1_000_000)):
-        (rd / "config.json").write_text(json.dumps({**cfg0, "algo": algo}))
-        outdir = work / f"report-{len(trials)}"
-        trial(f"corl-report: {name}", report, str(rd), "--out", str(outdir), after=lambda o=outdir: not o.exists())
-    (rd / "config.json").write_text("[" * 100_000 + "]" * 100_000)
-    trial("corl-report: config.json nested 100k deep", report, str(rd), "--no-plots",
-          expect="refused with a report")  # the skipped run, then "no complete runs"
-    (rd / "config.json").write_text(json.dumps(cfg0))
-
-    # -- bad options and places
-    blocker = work / "a-file"
-    blocker.write_text("not a directory")
-    bad = {"--seeds 0-1000000": ["--seeds", "0-1000000"], "--seeds -1": ["--seeds", "-1"],
-           "--set batch_size=100000000": ["--set", "batch_size=100000000"], "--device cuda (CPU torch)":
-           ["--device", "cuda"], "--out under a file": ["--out", str(blocker / "x")],
-           "--publish under a file": ["--publish", str(blocker / "x")], "--obs-noise 0.1": ["--obs-noise", "0.1"],
-           "--tag ../x": ["--tag", "../x"]}
-    for name, extra in bad.items():
-        trial(f"corl-run {name}", run, *smoke, "--out", "bad", *extra, after=lambda: not (work / "bad").exists())
-    trial("corl-run --collect with a data root under a file", run, "--algo", "finetune", "--stream", "reach-v3",
-          "--preset", "smoke", "--data-root", str(blocker / "d"), "--collect", "2", "--no-progress")
-    trial("corl-report --out under a file", report, str(work / "rep"), "--out", str(blocker / "r"))
-    trial("corl-collect --qualty expert (a typo)", collect, "--qualty", "expert")
-    trial("corl-collect --data-version paper --episodes 30", collect, "--stream", "cw4", "--data-version", "paper",
-          "--episodes", "30")
-    trial("corl-run --algo codd", run, "--algo", "codd")
-
+    probe = Probe(work)
+    probe.setup()
+    for part in (probe.run_directories, probe.hdf5_files, probe.minari_datasets, probe.results_tree, probe.options):
+        part()
     counts: dict[str, int] = {}
-    for t in trials:
+    for t in probe.trials:
         counts[t["outcome"]] = counts.get(t["outcome"], 0) + 1
-    print(json.dumps({"trials": len(trials), "counts": counts,
-                      "as_expected": sum(t["as_expected"] for t in trials), "tracebacks": counts.get("traceback", 0),
-                      "details": trials}, indent=1))
+    print(json.dumps({"trials": len(probe.trials), "counts": counts,
+                      "as_expected": sum(t["as_expected"] for t in probe.trials),
+                      "tracebacks": counts.get("traceback", 0), "details": probe.trials}, indent=1))
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -375,6 +375,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _line(exc: BaseException) -> str:
+    """An error's message as one line."""
+    return " ".join(str(exc).split())
+
+
 @pipe_safe
 def main(argv: list[str] | None = None) -> int:
     from corl_bench.fsutil import describe_os_error
@@ -383,18 +388,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.fn(args))
     except KeyError as exc:  # unknown task names (with suggestions)
-        print(f"corl-data: {exc}", file=sys.stderr)
+        print(f"corl-data: {_line(exc)}", file=sys.stderr)
         return 2
     except DatasetError as exc:
-        print(f"corl-data: {exc}", file=sys.stderr)
+        print(f"corl-data: {_line(exc)}", file=sys.stderr)
         return 1
     except ValueError as exc:  # e.g. a source that is not hf://ORG/REPO
-        print(f"corl-data: {exc}", file=sys.stderr)
+        print(f"corl-data: {_line(exc)}", file=sys.stderr)
         return 2
     except ImportError as exc:  # an optional extra that is not installed
-        print(f"corl-data: {exc}", file=sys.stderr)
+        print(f"corl-data: {_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a read-only or full disk, a Hub that cannot be reached
+        if isinstance(exc, BrokenPipeError):
+            raise  # a reader that closed stdout: pipe_safe ends quietly
         print(f"corl-data: {describe_os_error(exc)}", file=sys.stderr)
         return 1
 

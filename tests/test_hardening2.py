@@ -167,6 +167,47 @@ def test_a_kill_between_the_two_renames_loads_the_checkpoint_the_marker_names(br
     assert store.load()["harness"]["global_step"] == before["global_step"]
 
 
+def test_a_save_after_that_kill_keeps_the_verified_checkpoint_as_the_previous(broken_run):
+    """After a kill between a save's renames, the next save must not rotate the unrecorded file onto
+    previous.pt: the verified checkpoint stays the way back, and a damaged newer latest is
+    recoverable with --previous-checkpoint."""
+    from corl_bench.harness.checkpoint import CheckpointStore
+
+    d, _ = broken_run
+    ck = d / "checkpoints"
+    before = json.loads((ck / "latest.json").read_text())
+    shutil.copyfile(ck / "latest.pt", ck / "previous.pt")
+    (ck / "latest.pt").write_bytes(b"a newer checkpoint whose marker was never written")
+    store = CheckpointStore(ck)
+    payload = store.load()
+    payload["harness"]["global_step"] = 21  # a newer state than the one previous.pt holds
+    store.save(payload, {"tag": "periodic", "task": 1, "step_in_task": 9, "global_step": 21, "phase": "train",
+                         "n_tasks": 2})
+    marker = json.loads((ck / "latest.json").read_text())
+    assert marker["previous"]["sha256"] == before["sha256"] and marker["previous"]["global_step"] == 18
+    _flip_bit(ck / "latest.pt")
+    with pytest.raises(Exception, match="previous checkpoint \\(global step 18\\) verifies"):
+        CheckpointStore(ck).load()
+    CheckpointStore(ck).restore_previous()
+    assert CheckpointStore(ck).load()["harness"]["global_step"] == 18
+
+
+def test_previous_checkpoint_is_refused_when_the_latest_verifies(broken_run, capsys):
+    d, _ = broken_run
+    assert run_main(["--resume", str(d), "--previous-checkpoint", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "nothing to go back from" in err
+    assert not (d / "checkpoints" / "latest.pt.damaged").exists()
+
+
+def test_a_damaged_marker_is_refused_not_read_around(broken_run, capsys):
+    d, _ = broken_run
+    (d / "checkpoints" / "latest.json").write_text("{not json")
+    assert run_main(["--resume", str(d), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "latest.json is damaged" in err
+
+
 # ------------------------------------------------------------------- 3-4: hostile HDF5 files
 def _copy(data: Path, tmp_path: Path) -> Path:
     p = tmp_path / "push-v3" / "expert.hdf5"
@@ -264,7 +305,10 @@ MINARI_CASES = {
                              "dtype complex64"),
     "seed 2^63": (_h5(lambda h: h["episode_0"].attrs.__setitem__("seed", np.uint64(2**63))), "is not a seed"),
     "metadata a JSON list": (_meta(lambda m: m.__setitem__("corl_bench_metadata", "[1, 2]")), "JSON list"),
-    "10^12 episodes": (_meta(lambda m: m.__setitem__("total_episodes", 10**12)), "its data file holds 3"),
+    "10^12 episodes": (_meta(lambda m: m.__setitem__("total_episodes", 10**12)), "its data holds 3"),
+    "observations declared (2^40, 3)": (_h5(lambda h: (h.__delitem__("episode_0/observations"),
+                                                       h.create_dataset("episode_0/observations", shape=(2**40, 3),
+                                                                        dtype="f4"))), "more than its data file"),
     "metadata 100k deep": (_meta(lambda m: m.__setitem__("corl_bench_metadata", "[" * 100_000 + "]" * 100_000)),
                            "nested too deeply"),
 }
@@ -292,6 +336,50 @@ def test_non_finite_data_imports_with_the_flag_and_says_so_on_its_card(minari_so
     from corl_bench.data.cards import _nonfinite_lines
 
     assert "1 in observations" in " ".join(_nonfinite_lines(ds.metadata))
+
+
+def test_an_arrow_minari_dataset_still_imports(tmp_path):
+    """Minari's other storage (data_format="arrow", one folder per episode) is counted as such, not
+    refused for lacking main_data.hdf5."""
+    minari = pytest.importorskip("minari")
+    from gymnasium.spaces import Box
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    from corl_bench.data.minari_io import import_minari
+
+    rng = np.random.default_rng(0)
+    buffers = [EpisodeBuffer(id=k, seed=k, observations=rng.normal(size=(6, 3)).astype(np.float32),
+                             actions=rng.uniform(-1, 1, (5, 2)).astype(np.float32), rewards=np.ones(5),
+                             terminations=np.zeros(5, bool), truncations=np.r_[np.zeros(4, bool), True], infos={})
+               for k in range(3)]
+    root = tmp_path / "m"
+    import os
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        minari.create_dataset_from_buffers("test/arrow-v0", buffers, observation_space=Box(-9, 9, (3,), np.float32),
+                                           action_space=Box(-1, 1, (2,), np.float32), data_format="arrow",
+                                           algorithm_name="x", author="x", author_email="x@x", code_permalink="x")
+    finally:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    ds = import_minari("test/arrow-v0", root=root, task="t", quality="expert")
+    assert ds.num_episodes == 3 and ds.num_transitions == 15
+
+
+def test_an_export_id_made_from_hostile_metadata_touches_nothing(data, tmp_path, capsys):
+    """With no --dataset-id the id comes from the file's own metadata: a task named ../../escaped
+    used to make directories outside the Minari root before Minari refused it."""
+    pytest.importorskip("minari")
+    from corl_bench.data.dataset import OfflineDataset
+    from corl_bench.data.minari_io import export_minari
+
+    ds = read_dataset(data / "push-v3" / "expert.hdf5")
+    meta = dict(ds.metadata, task="../../../escaped")
+    hostile = OfflineDataset(ds.get_dataset(), ds.episode_index, meta)
+    root = tmp_path / "a" / "b"
+    root.mkdir(parents=True)
+    with pytest.raises(ValueError, match="is not a Minari dataset id"):
+        export_minari(hostile, root=root)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b"]
 
 
 def test_a_path_traversal_dataset_id_touches_nothing(data, tmp_path, capsys):
@@ -471,31 +559,47 @@ def test_ctrl_c_prints_one_line_with_the_command_that_resumes(data, tmp_path):
 
 
 # ------------------------------------------------------------------- 9: atomic writes
-def test_plots_cards_and_the_log_rewrite_go_through_the_atomic_writer(one_run, tmp_path, monkeypatch):
-    from corl_bench import fsutil
-    from corl_bench.data import cards
-    from corl_bench.results import plots
+def test_plots_cards_policies_and_the_log_rewrite_never_write_onto_their_final_paths(one_run, data, tmp_path,
+                                                                                     monkeypatch):
+    """Every file the report, the cards, the policy copy and the log rewrite make is written under a
+    temporary name and renamed into place: none is opened for writing under its final name (before:
+    the PNGs, card histograms, card .md and README, policy files and the log rewrite were)."""
+    import builtins
 
-    seen = []
-    real = fsutil.atomic_write_bytes
+    from corl_bench.collect.sac import copy_provenance
+    from corl_bench.data.cards import write_cards
+    from corl_bench.harness.runner import Run, RunConfig, run
 
-    def spy(path, data):
-        seen.append(Path(path).name)
-        return real(path, data)
+    sac = tmp_path / "sac"
+    sac.mkdir()
+    (sac / "final.zip").write_bytes(b"policy")
+    (sac / "train.json").write_text("{}")
+    cfg = RunConfig(algo="finetune", stream=STREAM, preset="smoke", steps_per_task=12, eval_episodes=1,
+                    checkpoint_every=6, data_root=str(data), out=str(tmp_path / "logrun"), stop_after_steps=20)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, progress=False)
+    r = Run(cfg)
+    r.state = {"global_step": 12}  # a checkpoint without the log's length: the rewrite path
+    real = builtins.open
+    offenders: list[str] = []
 
-    monkeypatch.setattr(plots, "atomic_write_bytes", spy)
-    monkeypatch.setattr(cards, "atomic_write_bytes", spy)
-    assert report_main([str(one_run), "--out", str(tmp_path / "rep")]) == 0
-    assert any(n.startswith("curves_") for n in seen) and any(n.startswith("matrix_") for n in seen)
-    import inspect
+    def watched(file, mode="r", *a, **k):
+        if any(c in mode for c in "wax") and str(file).startswith(str(tmp_path)) and ".tmp" not in Path(file).name:
+            offenders.append(str(file))
+        return real(file, mode, *a, **k)
 
-    from corl_bench.collect import sac
-    from corl_bench.harness import runner
-
-    assert "atomic_copy" in inspect.getsource(sac.copy_provenance)
-    assert "atomic_write_text" in inspect.getsource(runner.Run._truncate_log)
-    src = inspect.getsource(cards)
-    assert ".save(" not in src and "shutil.copyfile" not in src and "fig.savefig(png" not in src
+    monkeypatch.setattr(builtins, "open", watched)
+    try:
+        assert report_main([str(one_run), "--out", str(tmp_path / "rep")]) == 0  # tables, page, PNGs
+        write_cards([data / "push-v3" / "expert.hdf5"], tmp_path / "cards")    # cards, histograms, README
+        copy_provenance(sac, tmp_path / "pol" / "expert.hdf5")                  # the policy files
+        r._truncate_log()
+    finally:
+        monkeypatch.setattr(builtins, "open", real)
+        r.close()
+    assert (tmp_path / "rep" / "index.html").exists() and (tmp_path / "cards" / "README.md").exists()
+    assert (tmp_path / "pol" / "expert.policy.zip").read_bytes() == b"policy"
+    assert not offenders, offenders
 
 
 # ------------------------------------------------------------------- 10-18: what users read
@@ -552,13 +656,11 @@ def test_the_smoke_preset_of_cod_does_not_warn_against_itself(data, tmp_path, ca
 
 
 def test_warnings_print_as_one_line_without_a_source_line():
-    import warnings
-
-    from corl_bench.cliutil import _one_line_warning
-
-    line = _one_line_warning(UserWarning("careful\nnow"), UserWarning, "f.py", 3, "x = 1")
-    assert line == "warning: careful now\n"
-    assert warnings.formatwarning is not None
+    """Before: a command's warning printed with the source line that raised it (a stray line of code)."""
+    code = ("import warnings\nfrom corl_bench.cliutil import pipe_safe\n"
+            "@pipe_safe\ndef main():\n    warnings.warn('careful\\nnow', UserWarning)\n    return 0\nmain()\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stderr == "warning: careful now\n", p.stderr
 
 
 def test_the_medium_announcement_says_how_many_episodes_it_calibrates_on(tmp_path, capsys):

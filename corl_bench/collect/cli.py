@@ -440,6 +440,36 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(RAY_MISSING)
 
 
+def _job_options(args: argparse.Namespace, opts: dict, kind: str, quality: str, jobs: list) -> dict:
+    """The collector's keyword options for one group of datasets (one policy kind and quality)."""
+    kw = dict(opts, policy=kind)
+    if args.successful_only:
+        kw["successful_only"] = True
+    if kind == "scripted" and args.scripted_expert != "metaworld":
+        kw["scripted_expert"] = args.scripted_expert
+    if kind == "scripted" and quality == "medium":
+        kw["calibration_episodes"] = args.calibration_episodes
+        if args.strength is not None:
+            kw["strength"] = args.strength
+    if kind == "sac":
+        kw.update(sac_steps=args.sac_steps, sac_checkpoint_every=args.sac_checkpoint_every,
+                  sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
+        if args.sac_hp:
+            kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
+        if args.sac_actors is not None:
+            kw["sac_actors"] = args.sac_actors
+        if args.sac_medium_pool is not None and quality == "medium":
+            kw["sac_medium_pool"] = args.sac_medium_pool_pair
+        if args.sac_medium_band is not None and quality == "medium":
+            kw["sac_medium_band"] = args.sac_medium_band_pair
+            kw["sac_band_episodes"] = args.sac_band_episodes
+        if args.sac_task_names:
+            kw["sac_tasks"] = args.sac_task_names
+        elif args.sac_shared and len(jobs) > 1:
+            kw["sac_tasks"] = [j.task for j in jobs]
+    return kw
+
+
 @pipe_safe
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -479,6 +509,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         chunks = _announce(_plan(tasks, qualities, args, before), args)
     except OSError as exc:
+        if isinstance(exc, BrokenPipeError):
+            raise  # a reader that closed stdout: pipe_safe ends quietly
         print(f"corl-collect: {describe_os_error(exc)}", file=sys.stderr)
         return 1
 
@@ -490,31 +522,7 @@ def main(argv: list[str] | None = None) -> int:
     paths: list[Path] = []
     try:
         for (kind, quality, _suite), jobs in jobs_by_kind.items():
-            kw = dict(opts, policy=kind)
-            if args.successful_only:
-                kw["successful_only"] = True
-            if kind == "scripted" and args.scripted_expert != "metaworld":
-                kw["scripted_expert"] = args.scripted_expert
-            if kind == "scripted" and quality == "medium":
-                kw["calibration_episodes"] = args.calibration_episodes
-                if args.strength is not None:
-                    kw["strength"] = args.strength
-            if kind == "sac":
-                kw.update(sac_steps=args.sac_steps, sac_checkpoint_every=args.sac_checkpoint_every,
-                          sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
-                if args.sac_hp:
-                    kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
-                if args.sac_actors is not None:
-                    kw["sac_actors"] = args.sac_actors
-                if args.sac_medium_pool is not None and quality == "medium":
-                    kw["sac_medium_pool"] = args.sac_medium_pool_pair
-                if args.sac_medium_band is not None and quality == "medium":
-                    kw["sac_medium_band"] = args.sac_medium_band_pair
-                    kw["sac_band_episodes"] = args.sac_band_episodes
-                if args.sac_task_names:
-                    kw["sac_tasks"] = args.sac_task_names
-                elif args.sac_shared and len(jobs) > 1:
-                    kw["sac_tasks"] = [j.task for j in jobs]
+            kw = _job_options(args, opts, kind, quality, jobs)
             by_chunk: dict[int, list[Job]] = {}
             for j in jobs:
                 target = _resolve_target(j.task, j.quality, None, args.out)[0]
@@ -523,9 +531,11 @@ def main(argv: list[str] | None = None) -> int:
                 paths += collect_many(group, launcher=args.launcher, ray_address=args.ray_address,
                                       **dict(kw, chunk_size=chunk))
     except (RuntimeError, ValueError) as exc:
-        print(f"corl-collect: {exc}", file=sys.stderr)
+        print(f"corl-collect: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
     except OSError as exc:
+        if isinstance(exc, BrokenPipeError):
+            raise  # a reader that closed stdout: pipe_safe ends quietly
         print(f"corl-collect: {describe_os_error(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

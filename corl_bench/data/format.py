@@ -37,7 +37,7 @@ METADATA_CHECKSUM_ATTR = "metadata_sha256"
 
 # what h5py and numpy raise on a damaged file (h5py raises RuntimeError for some header damage)
 _READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, AttributeError, IndexError,
-                UnicodeError, MemoryError, OverflowError)
+                UnicodeError, OverflowError)
 
 
 def _known_task(name: Any) -> bool:
@@ -192,6 +192,7 @@ def _check_layout(f: h5py.File, path: Path) -> None:
     under a valid name, a bool/int/float dtype, at most 3 dimensions, and a declared size that
     fits in the file (the format is uncompressed, so a (2^40, 39) header in a small file is a lie)."""
     size = path.stat().st_size
+    declared = [0]  # bytes of every array together: many small lies add up as well as one big one
 
     def check(node: Any, name: str) -> None:
         if not isinstance(node, h5py.Dataset):
@@ -204,6 +205,13 @@ def _check_layout(f: h5py.File, path: Path) -> None:
         nbytes = int(np.prod(node.shape, dtype=object)) * dt.itemsize
         if nbytes > size:
             raise ValueError(f"{name} declares shape {node.shape} ({nbytes:,} bytes), more than the whole file "
+                             f"({size:,} bytes)")
+        if node.id.get_storage_size() < nbytes:  # contiguous and uncompressed: every declared byte is stored
+            raise ValueError(f"{name} declares {nbytes:,} bytes but the file stores {node.id.get_storage_size():,} "
+                             "of them")
+        declared[0] += nbytes
+        if declared[0] > size:
+            raise ValueError(f"the arrays up to {name} declare {declared[0]:,} bytes in all, more than the whole file "
                              f"({size:,} bytes)")
 
     def names(group: Any, prefix: str) -> list[str]:
@@ -332,6 +340,9 @@ def read_dataset(path: str | os.PathLike, verify: bool = True, *, task: str | No
             episodes = {k: f["episodes"][k][()] for k in f["episodes"]}
     except DatasetError:
         raise
+    except MemoryError:  # a good file larger than this machine's memory is not a damaged one
+        raise DatasetError(f"{path}: not enough memory to load its {path.stat().st_size:,} bytes (the file itself "
+                           "is not known to be damaged); free memory or use a machine with more") from None
     except _READ_ERRORS as exc:
         raise DatasetError(f"{path} is corrupted or truncated ({exc}); rebuild it with: "
                            f"{rebuild_hint(meta, path)}") from exc

@@ -109,7 +109,7 @@ def export_minari(source: str | os.PathLike | OfflineDataset, dataset_id: str | 
     if dataset_id is None:
         if not task or not quality:
             raise ValueError("the dataset's metadata names no task/quality: give a Minari dataset id")
-        dataset_id = default_dataset_id(task, quality)
+        dataset_id = check_dataset_id(default_dataset_id(str(task), str(quality)))  # the names come from the file
     ep = ds.episode_index
     if "final_observations" not in ep:
         raise ValueError("the dataset has no final observations per episode, which Minari's T+1 observations need")
@@ -204,26 +204,49 @@ def _precheck(data_dir: Path, source: Any) -> int:
     """Before Minari reads a dataset folder: its metadata.json is a JSON object of sane depth, and
     the episode count it claims is the number of episode groups its data file really holds (a claim
     of 10^12 episodes is refused, not allocated). Returns that count."""
-    import h5py
-
     try:
         meta = loads((data_dir / "metadata.json").read_text(encoding="utf-8"), f"{source}: its metadata.json")
     except OSError as exc:
         raise ValueError(f"{source}: its metadata.json cannot be read ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{source}: its metadata.json is not JSON ({' '.join(str(exc).split())[:80]})") from None
     except UnicodeDecodeError:
         raise ValueError(f"{source}: its metadata.json is not UTF-8 text") from None
     if not isinstance(meta, dict):
         raise ValueError(f"{source}: its metadata.json holds a JSON {type(meta).__name__}, not an object")
     claimed = meta.get("total_episodes")
-    path = data_dir / "main_data.hdf5"
+    if meta.get("data_format", "hdf5") == "arrow":  # one folder per episode, named by its id
+        held = sum(1 for p in data_dir.iterdir() if p.is_dir() and p.name.isdigit())
+    else:
+        held = _hdf5_episodes(data_dir / "main_data.hdf5", source)
+    if not isinstance(claimed, int) or isinstance(claimed, bool) or claimed != held:
+        raise ValueError(f"{source}: its metadata says {str(claimed)[:40]} episodes, its data holds {held}")
+    return held
+
+
+def _hdf5_episodes(path: Path, source: Any) -> int:
+    """The episode groups of a Minari HDF5 file, every array in them checked against the file before
+    anything is read: declared sizes within what the file stores (a (2^40, 3) observation array
+    in a small file is refused, not allocated)."""
+    import h5py
+
+    size = path.stat().st_size if path.exists() else 0
+    total = [0]
+
+    def visit(name: str, node: Any) -> None:
+        if isinstance(node, h5py.Dataset):
+            nbytes = int(np.prod(node.shape, dtype=object)) * node.dtype.itemsize
+            total[0] += nbytes if node.compression is None else 0
+            if node.compression is None and (nbytes > size or total[0] > size):
+                raise ValueError(f"{source}: {name} declares shape {node.shape} ({nbytes:,} bytes), more than its "
+                                 f"data file holds ({size:,} bytes)")
+
     try:
         with h5py.File(path, "r") as f:
-            held = sum(1 for k in f if str(k).startswith("episode_"))
+            f.visititems(visit)
+            return sum(1 for k in f if str(k).startswith("episode_"))
     except OSError as exc:
         raise ValueError(f"{source}: its data file {path} cannot be read ({exc})") from None
-    if not isinstance(claimed, int) or isinstance(claimed, bool) or claimed != held:
-        raise ValueError(f"{source}: its metadata says {str(claimed)[:40]} episodes, its data file holds {held}")
-    return held
 
 
 def _episode_count(mds: Any, source: Any) -> int:

@@ -14,7 +14,7 @@ import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-from corl_bench.harness.runner import RunConfig
+from corl_bench.harness.runner import RunConfig, check_device
 
 __all__ = ["MissingDatasetsError", "leaderboard", "plan", "run_experiment"]
 
@@ -55,6 +55,7 @@ def plan(algo: str | Sequence[str], stream: str = "cw10", *, seeds: Iterable[int
         raise TypeError(f"unknown RunConfig field(s) {unknown}; see corl_bench.RunConfig")
     algos = [algo] if isinstance(algo, str) else list(algo)
     base = RunConfig(preset=preset, overrides=_overrides(overrides), **run_fields)
+    check_device(base.device)
     configs = unique_configs(expand(base, algos, [stream], parse_seeds(",".join(str(s) for s in seeds)),
                                     _sweep(sweep), tag=tag))
     missing = check_configs(configs)
@@ -86,12 +87,8 @@ def run_experiment(algo: str | Sequence[str], stream: str = "cw10", *, seeds: It
 
 def leaderboard(runs: Sequence[Any], confidence: float = 0.9, decimals: int = 2) -> str:
     """The markdown leaderboard of `runs` (what `corl-report` prints for their directories)."""
-    from corl_bench import results as res
+    from corl_bench.results import leaderboard_markdown
+    from corl_bench.results.cli import report_of_runs
 
-    groups = res.group_runs(list(runs))
-    for g in groups:
-        g.per_run = [res.run_metrics(r) for r in g.runs]
-        for d, r in zip(g.per_run, g.runs):
-            d["wall_time_s"] = r.summary.get("wall_time_s")
-    aggs = {i: res.aggregate_group(g, confidence, 10_000, 0) for i, g in enumerate(groups)}
-    return res.leaderboard_markdown(groups, aggs, decimals, confidence=confidence)
+    rep = report_of_runs(list(runs), confidence=confidence)
+    return leaderboard_markdown(rep.groups, rep.aggs, decimals, confidence=confidence, method=rep.ci_method)

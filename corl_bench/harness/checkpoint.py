@@ -68,7 +68,7 @@ def deserialize(data: bytes, name: str | os.PathLike) -> dict[str, Any]:
     except pickle.UnpicklingError:
         raise CheckpointError(f"{name} holds objects other than tensors and plain containers (a pickle); corl-bench "
                               "never writes those and will not load it") from None
-    except (RuntimeError, EOFError, ValueError, OSError, KeyError, TypeError) as exc:
+    except (RuntimeError, EOFError, ValueError, OSError, KeyError, TypeError, AttributeError, IndexError) as exc:
         raise CheckpointError(f"{name} is not a readable checkpoint ({' '.join(str(exc).split())[:120]})") from None
 
 
@@ -110,6 +110,9 @@ class CheckpointStore:
 
     def __init__(self, directory: str | os.PathLike) -> None:
         self.dir = Path(directory)
+        #: (sha256, file) of the checkpoint last verified here (saved or loaded): which file holds
+        #: the marker's checkpoint, without reading it again
+        self._good: tuple[str, str] | None = None
 
     @property
     def run_dir(self) -> Path:
@@ -122,6 +125,16 @@ class CheckpointStore:
         except (OSError, ValueError, RecursionError):
             return None
         return m if isinstance(m, dict) else None
+
+    def _holder(self, digest: str) -> str | None:
+        """The file (latest.pt, or previous.pt after a kill between a save's two renames) whose
+        bytes hash to `digest`, None when neither does."""
+        if self._good is not None and self._good[0] == digest and (self.dir / self._good[1]).exists():
+            return self._good[1]
+        for name in (self.LATEST, self.PREVIOUS):
+            if self._verified(name, digest) is not None:
+                return name
+        return None
 
     def exists(self) -> bool:
         return (self.dir / self.LATEST).exists() or (self.dir / self.PREVIOUS).exists()
@@ -157,9 +170,15 @@ class CheckpointStore:
         tmp, digest = self._write_verified(data, self.LATEST)
         latest, previous = self.dir / self.LATEST, None
         try:
-            if latest.exists() and old is not None and old.get("sha256"):
-                os.replace(latest, self.dir / self.PREVIOUS)
-                previous = {k: v for k, v in old.items() if k not in ("previous", "tasks", "file")}
+            if old is not None and isinstance(old.get("sha256"), str):
+                # the checkpoint the marker names becomes the previous one: it is latest.pt, or, after a
+                # kill between a save's renames, already previous.pt (then latest.pt is the unrecorded
+                # newer file, simply overwritten); a file that verifies is never replaced by one that does not
+                holder = self._holder(old["sha256"])
+                if holder == self.LATEST:
+                    os.replace(latest, self.dir / self.PREVIOUS)
+                if holder is not None:
+                    previous = {k: v for k, v in old.items() if k not in ("previous", "tasks", "file")}
             os.replace(tmp, latest)
         except OSError as exc:
             with contextlib.suppress(OSError):
@@ -167,6 +186,7 @@ class CheckpointStore:
             raise OSError(exc.errno, exc.strerror or str(exc), str(latest)) from exc
         record = {**info, "file": self.LATEST, "sha256": digest, "previous": previous, "tasks": tasks}
         atomic_write_text(self.dir / self.MARKER, json.dumps(record))
+        self._good = (digest, self.LATEST)
         return latest
 
     def _verified(self, name: str, digest: str) -> bytes | None:
@@ -183,6 +203,9 @@ class CheckpointStore:
         remove_stale_temporaries(self.dir)
         m = self.marker()
         latest = self.dir / self.LATEST
+        if m is None and (self.dir / self.MARKER).exists():
+            raise CheckpointError(f"{self.dir / self.MARKER} is damaged, so no checkpoint can be verified; start the "
+                                  f"run again (move {self.run_dir} away first)")
         if m is None or not isinstance(m.get("sha256"), str):
             if not latest.exists():
                 raise CheckpointError(f"{self.dir} holds no checkpoint to resume from (expected {self.LATEST})")
@@ -190,6 +213,7 @@ class CheckpointStore:
         for name in (self.LATEST, self.PREVIOUS):  # previous: a kill between its two renames
             data = self._verified(name, m["sha256"])
             if data is not None:
+                self._good = (m["sha256"], name)
                 return deserialize(data, self.dir / name)
         prev = m.get("previous") if isinstance(m.get("previous"), dict) else None
         what = "is missing" if not latest.exists() else "is damaged: its sha256 is not the one recorded when it was " \
@@ -205,6 +229,9 @@ class CheckpointStore:
         """Make the verified previous checkpoint the latest again (the damaged latest is kept as
         `latest.pt.damaged`); returns the marker now in force."""
         m = self.marker() or {}
+        if isinstance(m.get("sha256"), str) and self._verified(self.LATEST, m["sha256"]) is not None:
+            raise CheckpointError(f"{self.dir / self.LATEST} verifies: there is nothing to go back from (resume "
+                                  "without --previous-checkpoint)")
         prev = m.get("previous") if isinstance(m.get("previous"), dict) else None
         if not prev or not isinstance(prev.get("sha256"), str):
             raise CheckpointError(f"{self.dir} records no previous checkpoint to go back to")
@@ -219,4 +246,5 @@ class CheckpointStore:
         install_file(tmp, latest)
         atomic_write_text(self.dir / self.MARKER, json.dumps(
             {**prev, "file": self.LATEST, "sha256": digest, "previous": None, "tasks": m.get("tasks", {})}))
+        self._good = (digest, self.LATEST)
         return self.marker() or {}

@@ -323,8 +323,10 @@ def _check_options(args: argparse.Namespace) -> None:
         except ImportError:
             raise ImportError('--launcher ray needs Ray: pip install "corl-bench[ray]" '
                               "(or use --launcher local)") from None
-    check_device(args.device)
     from corl_bench.fsutil import check_writable_dir
+    from corl_bench.harness.runner import check_device
+
+    check_device(args.device)
 
     check_writable_dir(args.out, "--out")
     if args.publish:
@@ -440,24 +442,6 @@ def main(argv: list[str] | None = None) -> int:
     except RunProcessDied as exc:
         print(f"corl-run: {exc}", file=sys.stderr)
         return 1
-
-
-def check_device(device: str) -> None:
-    """ValueError (one line, before anything is written) for a device this torch cannot use."""
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise ValueError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, ...)") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA GPU; install a CUDA "
-                             "build of torch on a machine with one, or use --device cpu")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
-    elif dev.type != "cpu":
-        raise ValueError(f"--device {device}: corl-bench runs on cpu or cuda")
 
 
 def _again(argv: Sequence[str] | None) -> str:

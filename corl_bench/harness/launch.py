@@ -124,9 +124,13 @@ def stored_run_differs(cfg: RunConfig) -> list[str]:
         stored = read_run_config(d)
     except (OSError, ValueError, KeyError, TypeError):
         return []  # unreadable: the runner's own checks report it
-    diff = [f"{k} {getattr(stored, k)!r}, asked {getattr(cfg, k)!r}"
+    def value(c: RunConfig, k: str) -> object:
+        v = getattr(c, k)
+        return (v or "small") if k == "data_version" else v  # None is the default version, small
+
+    diff = [f"{k} {value(stored, k)!r}, asked {value(cfg, k)!r}"
             for k in ("algo", "stream", "seed", "preset", "quality", "ft_p0", "data_version", "obs_noise")
-            if getattr(stored, k) != getattr(cfg, k)]
+            if value(stored, k) != value(cfg, k)]
     if tuple(stored.overrides) != tuple(cfg.overrides):
         diff.append(f"overrides {list(stored.overrides)}, asked {list(cfg.overrides)}")
     ps, pc = stored.protocol(), cfg.protocol()

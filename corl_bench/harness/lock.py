@@ -36,6 +36,26 @@ def _owner_text(run_dir: Path) -> str:
         return "a process that has not said who it is yet"
 
 
+def check_free(run_dir: str | os.PathLike) -> None:
+    """RunDirectoryBusy now if another process holds `run_dir`'s lock (nothing is created: a
+    directory that does not exist yet is free). A run calls this before it loads its data, so a
+    second run into a busy directory stops at once, not after minutes of loading."""
+    from filelock import FileLock, Timeout
+
+    run_dir = Path(run_dir)
+    if not (run_dir / LOCK_FILE).exists():
+        return
+    lock = FileLock(str(run_dir / LOCK_FILE), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunDirectoryBusy(
+            f"{run_dir} is in use by another corl-run ({_owner_text(run_dir)}); wait for it to stop, or give this "
+            f"run another --out/--name. Once it has stopped, the same run continues with: corl-run --resume "
+            f"{run_dir}") from None
+    lock.release()
+
+
 @contextlib.contextmanager
 def run_lock(run_dir: str | os.PathLike, doing: str = "run") -> Iterator[None]:
     """Hold `run_dir`'s lock (creating the directory); RunDirectoryBusy at once if another process has it."""

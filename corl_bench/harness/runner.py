@@ -36,7 +36,7 @@ from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import CheckpointStore
 from corl_bench.harness.evaluation import BatchedEvaluator
-from corl_bench.harness.lock import run_lock
+from corl_bench.harness.lock import check_free, run_lock
 from corl_bench.jsonutil import loads
 from corl_bench.machine import cpu_model, cpu_vector_isa
 from corl_bench.metrics import FT_P0
@@ -180,6 +180,22 @@ def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str],
     if "steps_per_task" in types:
         config = dataclasses.replace(config, steps_per_task=steps_per_task)
     return config
+
+
+def check_device(device: str) -> None:
+    """ValueError (one line, before anything is written) for a device this torch cannot use."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, ...)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA GPU; install a CUDA "
+                             "build of torch on a machine with one, or use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+    elif dev.type != "cpu":
+        raise ValueError(f"--device {device}: corl-bench runs on cpu or cuda")
 
 
 def tracker_names(cfg: RunConfig) -> tuple[str, ...]:
@@ -410,6 +426,7 @@ class Run:
                                   "(or pick another --out/--name)")
 
     def start(self) -> None:
+        check_free(self.dir)  # a directory in use stops this run before it loads its data
         self._refuse_existing()
         check_trackers(self.cfg)
         self.algo = self._build_algo()
@@ -599,6 +616,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: 
         return run_dir
     _set_threads()
     cfg = dataclasses.replace(read_run_config(run_dir), stop_after_steps=stop_after_steps)
+    check_device(cfg.device)  # a run recorded on a GPU, resumed where there is none: one line, nothing touched
     r = Run(cfg)
     try:
         r.load(previous=previous_checkpoint)

@@ -1,8 +1,8 @@
 """Experiment trackers beside `log.jsonl`: TensorBoard and Weights & Biases (offline), both optional.
 
 A run always writes `log.jsonl`; a tracker receives the same records under the same names: the
-record's event and key joined by `/` (`update/loss`, `update/bc_loss`, `eval/value/3` with the
-task name in the W&B summary, `eval_start/value`, `done/performance`), at the record's global
+record's event and key joined by `/` (`update/loss`, `update/bc_loss`, `eval/values/3` (stream position
+3; the task names are in the W&B summary), `eval_start/value`, `done/performance`), at the record's global
 step. So a curve in TensorBoard or W&B is a column of `log.jsonl`, nothing more and nothing less.
 
 - `tensorboard` (`pip install "corl-bench[tensorboard]"`): `torch.utils.tensorboard.SummaryWriter`

@@ -114,11 +114,12 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]))]
 
 
-RefKey = tuple[str, str | None, int, str]
+#: (task, quality, steps per task, algorithm, data version) of single-task reference runs.
+RefKey = tuple[str, str | None, int, str, str]
 
 
 def reference_aucs(ref_runs: Sequence[RunResult]) -> dict[RefKey, float]:
-    """AUC^b of every (task, quality, steps per task, algorithm) with single-task reference runs:
+    """AUC^b of every (task, quality, steps per task, algorithm, data version) with single-task reference runs:
     the mean over the reference seeds of the curve AUC (Continual World averages over seeds
     before normalizing). The quality is None where a run does not record it."""
     per_key: dict[RefKey, list[float]] = {}
@@ -131,7 +132,8 @@ def reference_aucs(ref_runs: Sequence[RunResult]) -> dict[RefKey, float]:
             continue
         auc = float(M.curve_aucs(r.curves, 1)[0])
         if math.isfinite(auc):
-            per_key.setdefault((r.tasks[0], _qualities_of(r)[0], r.steps_per_task, r.algo), []).append(auc)
+            key = (r.tasks[0], _qualities_of(r)[0], r.steps_per_task, r.algo, r.data_version)
+            per_key.setdefault(key, []).append(auc)
     return {k: float(np.mean(v)) for k, v in per_key.items()}
 
 
@@ -145,13 +147,15 @@ def reference_aucs_by_task(ref_runs: Sequence[RunResult]) -> dict[str, float]:
 
 def group_reference(g: Group, refs: Mapping[RefKey, float]) -> tuple[list[float], set[str]]:
     """AUC^b per position of `g` and the algorithms it came from: reference runs of the same task,
-    quality (where both record one) and steps per task (Continual World compares curves on the
-    same steps), of `g`'s own algorithm when there are such, else of every algorithm (averaged).
-    NaN where none."""
+    quality (where both record one), steps per task (Continual World compares curves on the
+    same steps) and data version, of `g`'s own algorithm when there are such, else of every
+    algorithm (averaged). NaN where none."""
     out, used = [], set()
+    version = g.runs[0].data_version if g.runs else "small"
     for task, q in zip(g.tasks, g.qualities or [None] * len(g.tasks)):
         cands = {k: v for k, v in refs.items()
-                 if k[0] == task and k[2] == g.steps_per_task and (k[1] == q or k[1] is None or q is None)}
+                 if k[0] == task and k[2] == g.steps_per_task and (k[1] == q or k[1] is None or q is None)
+                 and k[4] == version}
         own = {k: v for k, v in cands.items() if k[3] == g.algo}
         pick = own or cands
         out.append(float(np.mean(list(pick.values()))) if pick else math.nan)

@@ -135,6 +135,8 @@ def grid_report(args: argparse.Namespace, root: Path | None = None) -> str:
     run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
                                         for p in args.runs])
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    for r in runs:
+        check_names(r)
     return grid_markdown(grid_cells(runs, algo, row, col), algo, row, col)
 
 
@@ -144,6 +146,8 @@ def factors_report(args: argparse.Namespace, root: Path | None = None) -> str:
     run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
                                         for p in args.runs])
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    for r in runs:
+        check_names(r)
     return factor_markdown(factor_rows(runs, stream, algo, args.confidence), stream, algo, args.confidence)
 
 
@@ -155,6 +159,8 @@ def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
     run_dirs, _ = split_reference_runs([Path(p) if root is None or Path(p).is_absolute() else root / p
                                         for p in args.runs])
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
+    for r in runs:
+        check_names(r)
     return paired_markdown(pair_runs(runs, names[0], names[1]), args.confidence)
 
 
@@ -197,7 +203,7 @@ MAX_NAME = 200
 def check_names(r: RunResult) -> None:
     """RunFormatError when a run's algorithm or stream name is not a name: over `MAX_NAME`
     characters, or holding line breaks or other control characters (a hostile config.json)."""
-    for what, value in (("algorithm", r.config.get("algo")), ("stream", r.config.get("stream"))):
+    for what, value in (("algorithm", r.config.get("algo")), ("stream", r.stream), ("data version", r.data_version)):
         text = str(value)
         if len(text) > MAX_NAME or any(ord(c) < 32 or ord(c) == 127 for c in text):
             shown = text[:40].encode("unicode_escape").decode("ascii")
@@ -229,9 +235,6 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
     if not runs:
         raise RunFormatError(f"no complete runs in {', '.join(args.runs)} (every run was incomplete or unreadable)")
-    for r in runs:
-        check_names(r)
-    groups = group_runs(runs)
     refs: dict[RefKey, float] = {}
     if args.reference:
         refs = reference_aucs(_load([at(p) for p in args.reference], "reference run"))
@@ -239,6 +242,20 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
             raise RunFormatError(f"no usable single-task reference runs in {', '.join(args.reference)}")
     elif auto_refs:
         refs = reference_aucs([r for d in auto_refs for r in _read_or_warn(d, "reference run")])
+    return report_of_runs(runs, refs, confidence=args.confidence, ci=args.ci, n_resamples=args.n_resamples,
+                          bootstrap_seed=args.bootstrap_seed, ft_p0=args.ft_p0,
+                          normalize_returns=args.normalize_returns, data_root=args.data_root)
+
+
+def report_of_runs(runs: Sequence[RunResult], refs: dict[RefKey, float] | None = None, *, confidence: float = 0.9,
+                   ci: str = "t", n_resamples: int = 10_000, bootstrap_seed: int = 0, ft_p0: str | None = None,
+                   normalize_returns: bool = False, data_root: str | None = None) -> Report:
+    """Group `runs`, compute each run's metrics (CW FT against `refs` where given) and aggregate every
+    group over its seeds: what `corl-report` shows, for runs already read (the Python API's too)."""
+    for r in runs:
+        check_names(r)
+    refs = refs or {}
+    groups = group_runs(runs)
     for g in groups:
         ref = None
         if refs and g.metric_kind == "success":
@@ -249,15 +266,14 @@ def build_report(args: argparse.Namespace, root: Path | None = None) -> Report:
             if missing:
                 warn(f"no reference run with {g.steps_per_task} steps per task for {missing}: CW FT of {g.label} "
                       f"on {g.stream} is undefined")
-        norm = args.normalize_returns and g.metric_kind == "return"
-        g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=args.ft_p0,
-                                 return_range=data_return_range(r, args.data_root) if norm else None)
+        norm = normalize_returns and g.metric_kind == "return"
+        g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=ft_p0,
+                                 return_range=data_return_range(r, data_root) if norm else None)
                      for r in g.runs]
         for d, r in zip(g.per_run, g.runs):  # the run's wall time, for the table (not in metrics.json)
             d["wall_time_s"] = _wall_time(r)
-    aggs = {i: aggregate_group(g, args.confidence, args.n_resamples, args.bootstrap_seed, args.ci)
-            for i, g in enumerate(groups)}
-    return Report(groups, aggs, bool(refs), args.ci)
+    aggs = {i: aggregate_group(g, confidence, n_resamples, bootstrap_seed, ci) for i, g in enumerate(groups)}
+    return Report(groups, aggs, bool(refs), ci)
 
 
 MARKER = re.compile(r"^(<!-- corl-report: (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /corl-report -->)", re.S | re.M)

@@ -23,7 +23,7 @@ import numpy as np
 
 from corl_bench import metrics as M
 from corl_bench.results.aggregate import group_runs
-from corl_bench.results.paired import is_default_arm
+from corl_bench.results.paired import Pair, is_default_arm, precision_mismatches
 from corl_bench.results.read import RunResult
 from corl_bench.results.store import RunFormatError
 from corl_bench.results.tables import md_text
@@ -46,6 +46,7 @@ class FactorRow:
     paired_seeds: tuple[int, ...]
     diffs: dict[str, tuple[float, tuple[float, float]]]  # key -> (mean difference, CI)
     is_base: bool = False
+    mixed_precision: tuple[str, ...] = ()  # one line per paired seed whose runs' numerics differ
 
 
 def parse_factor_spec(text: str) -> tuple[str, str]:
@@ -68,16 +69,26 @@ def _eval_seeds(r: RunResult, k: int) -> list:
 
 def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: float = 0.9) -> list[FactorRow]:
     """The base row (ALGO's default arm on STREAM) first, then every comparable group."""
-    base_runs = {r.seed: r for r in runs if r.stream == stream and r.algo == algo and is_default_arm(r)}
-    if not base_runs:
+    base_list = [r for r in runs if r.stream == stream and r.algo == algo and is_default_arm(r)]
+    if not base_list:
         have = sorted({f"{r.stream}:{r.algo}" for r in runs})
         raise RunFormatError(f"--factors {stream}:{algo}: no default-arm run of {algo} on {stream} "
                              f"(found: {', '.join(have[:12]) or 'none'})")
-    tasks = next(iter(base_runs.values())).tasks
+    presets = sorted({r.preset for r in base_list})
+    if len(presets) > 1:
+        raise RunFormatError(f"--factors {stream}:{algo}: its default runs have several presets ({presets}); give "
+                             "corl-report the runs of one")
+    base_runs: dict[int, RunResult] = {}
+    for r in base_list:
+        if r.seed in base_runs:
+            raise RunFormatError(f"{stream} seed {r.seed}: two default runs of {algo} ({base_runs[r.seed].path}, "
+                                 f"{r.path}); give corl-report one of them")
+        base_runs[r.seed] = r
+    tasks = base_list[0].tasks
     rows = []
     for g in group_runs(list(runs)):
         k = len(g.tasks)
-        if g.tasks != tasks[:k]:
+        if g.tasks != tasks[:k] or g.preset != presets[0]:
             continue
         is_base = g.stream == stream and g.algo == algo and all(is_default_arm(r) for r in g.runs)
         means = {key: float(np.mean([fn(r.matrix) for r in g.runs])) for key, _, fn in QUANTITIES}
@@ -96,10 +107,12 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                 d = [fn(r.matrix) - fn(_cut(b.matrix, k)) for r, b in paired]
                 if d:
                     diffs[key] = (float(np.mean(d)), M.t_interval(d, confidence))
+        mixed = tuple(line for r, b in paired
+                      for line in precision_mismatches([Pair(g.stream, g.preset, r.seed, r, b)]))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
         rows.append(FactorRow(label, g.stream, eps, tuple(g.seeds), means, tuple(r.seed for r, _ in paired),
-                              diffs, is_base))
+                              diffs, is_base, mixed))
     rows.sort(key=lambda r: (not r.is_base, r.stream != stream, r.stream, r.label))
     return rows
 
@@ -127,4 +140,11 @@ def factor_markdown(rows: Sequence[FactorRow], stream: str, algo: str, confidenc
         diffs = ["—" if r.is_base else _diff_cell(r.diffs.get(k)) for k, _, _ in QUANTITIES]
         head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {seeds} | "
         out.append(head + " | ".join(cells + diffs) + " |")
+    mixed = [line for r in rows for line in r.mixed_precision]
+    if mixed:
+        from corl_bench.results.aggregate import warn
+
+        for line in mixed:
+            warn(line)
+        out += ["", "*Precision*: " + "; ".join(md_text(line, 400) for line in mixed) + "."]
     return "\n".join(out) + "\n"

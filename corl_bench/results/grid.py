@@ -57,15 +57,18 @@ def grid_markdown(cells: dict[tuple[Any, Any], list[RunResult]], algo: str, row:
     """One table per quantity: rows the values of `row`, columns those of `col`; each cell the
     mean over its seeds with the number of seeds in parentheses; '-' where nothing ran; the cell
     of the algorithm's defaults (runs without overrides) marked with *."""
+    from corl_bench.results.tables import md_text
+
     rows = sorted({k[0] for k in cells})
     cols = sorted({k[1] for k in cells})
-    stream = next(iter(cells.values()))[0].stream
+    stream = md_text(next(iter(cells.values()))[0].stream)
+    algo, row, col = md_text(algo), md_text(row), md_text(col)
     defaults = {k for k, rs in cells.items() if any(not r.overrides for r in rs)}
     out = [f"**{algo}: sensitivity to {row} (rows) and {col} (columns)** ({stream}; mean over seeds, "
            "seeds in parentheses; * the defaults)", ""]
     for q in GRID_QUANTITIES:
         fn, meaning = QUANTITIES[q]
-        out += [f"*{q}*: {meaning}", "", f"| {row} \\ {col} | " + " | ".join(str(c) for c in cols) + " |",
+        out += [f"*{q}*: {meaning}", "", f"| {row} \\ {col} | " + " | ".join(md_text(c) for c in cols) + " |",
                 "|---|" + "---|" * len(cols)]
         for rv in rows:
             line = []
@@ -73,6 +76,6 @@ def grid_markdown(cells: dict[tuple[Any, Any], list[RunResult]], algo: str, row:
                 rs = cells.get((rv, cv), [])
                 mark = "*" if (rv, cv) in defaults else ""
                 line.append(f"{np.mean([fn(r.matrix) for r in rs]):.2f} ({len(rs)}){mark}" if rs else "-")
-            out.append(f"| {rv} | " + " | ".join(line) + " |")
+            out.append(f"| {md_text(rv)} | " + " | ".join(line) + " |")
         out.append("")
     return "\n".join(out)

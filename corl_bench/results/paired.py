@@ -135,9 +135,11 @@ def _f(x: float) -> str:
 def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
     """Markdown: one table per quantity (a row per seed, then the mean and its t interval), then
     each task's success (or return) right after its own training and its forgetting, for both algorithms."""
-    a_name, b_name = pairs[0].a.algo, pairs[0].b.algo
+    from corl_bench.results.tables import md_text
+
+    a_name, b_name = md_text(pairs[0].a.algo), md_text(pairs[0].b.algo)
     value = "return" if pairs[0].a.metric_kind == "return" else "success"  # what the cells hold
-    streams = sorted({p.stream for p in pairs})
+    streams = sorted({md_text(p.stream) for p in pairs})
     out = [f"**{a_name} against {b_name}, paired by seed** ({', '.join(streams)}; {len(pairs)} seed(s); "
            f"difference = {a_name} - {b_name}; {int(confidence * 100)}% Student-t interval over seeds)", ""]
     for q, (_, meaning) in QUANTITIES.items():
@@ -154,7 +156,7 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         for line in mixed:
             warn(line)
         out += ["*Precision*: " + "; ".join(mixed) + ".", ""]
-    tasks = pairs[0].a.tasks
+    tasks = [md_text(t) for t in pairs[0].a.tasks]
     per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
                 ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",
                  M.forgetting_per_task))
