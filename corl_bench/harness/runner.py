@@ -341,14 +341,18 @@ class Run:
         atomic_write_text(path, "".join(keep))
 
     def close(self) -> None:
-        if self._log_file is not None:
-            self._log_file.close()
-            self._log_file = None
-        for t in self._trackers:
-            t.close()
-        self._trackers = []
-        self.evaluator.close()
-        self._held.close()
+        """Close the log, the trackers and the evaluation workers; the directory's lock is released
+        whatever else fails (a notebook that keeps the process must not keep the lock)."""
+        try:
+            if self._log_file is not None:
+                self._log_file.close()
+                self._log_file = None
+            trackers, self._trackers = self._trackers, []
+            for t in trackers:
+                t.close()
+            self.evaluator.close()
+        finally:
+            self._held.close()
 
     def lock(self) -> None:
         """Own the run directory until `close` (RunDirectoryBusy if another process does)."""
