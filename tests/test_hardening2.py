@@ -715,3 +715,27 @@ def test_plot_titles_wrap_and_the_std_band_stays_on_the_success_axis(tmp_path):
     for b in bands:
         ys = np.concatenate([p.vertices[:, 1] for p in b.get_paths()])
         assert ys.min() >= 0.0 and ys.max() <= 1.0
+
+
+# ------------------------------------------------------------------- 10: --resume with --publish
+def test_resume_publishes_a_killed_run_under_the_name_it_was_launched_with(data, tmp_path, capsys):
+    """Before: `--resume DIR --publish results/` finished the run and silently published nothing."""
+    from corl_bench.harness.runner import RunConfig, run
+
+    cfg = RunConfig(algo="finetune", stream=STREAM, preset="smoke", steps_per_task=12, eval_episodes=1,
+                    checkpoint_every=6, data_root=str(data), out=str(tmp_path / "runs"), stop_after_steps=18)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, progress=False)
+    moved = tmp_path / "elsewhere" / "kept"
+    moved.parent.mkdir()
+    shutil.move(str(cfg.run_dir()), moved)  # a run continues wherever its directory now lives
+    pub = tmp_path / "results"
+    assert run_main(["--resume", str(moved), "--publish", str(pub), "--no-progress"]) == 0
+    dest = pub / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    assert (dest / "metrics.json").exists() and (dest / "config.json").exists()
+    assert not (dest / "checkpoints").exists()
+    assert f"published {dest}" in capsys.readouterr().out
+    # a finished run asked again publishes again, and trains nothing
+    shutil.rmtree(pub)
+    assert run_main(["--resume", str(moved), "--publish", str(pub), "--no-progress"]) == 0
+    assert "already finished" in capsys.readouterr().out and (dest / "metrics.json").exists()

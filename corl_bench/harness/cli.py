@@ -96,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--collect", type=int, default=0, metavar="EPISODES",
                    help="collect the missing datasets first, this many episodes each (the default policy); "
                    "without it a missing dataset stops the command before anything is written")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run (with --publish: publish it when it finishes)")
     p.add_argument("--previous-checkpoint", action="store_true",
                    help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
                         "it is kept as latest.pt.damaged) and continue from there")
@@ -276,14 +276,24 @@ def _show_config(args: argparse.Namespace) -> int:
 
 
 def _resume(args: argparse.Namespace) -> int:
-    """`--resume RUN_DIR [--previous-checkpoint]`."""
-    from corl_bench.harness.runner import is_finished, resume
+    """`--resume RUN_DIR [--previous-checkpoint] [--publish DIR]`: a resumed run is published like a
+    fresh one, under its own `<stream>/<algo>/<preset>-seed<seed>` name."""
+    from corl_bench.harness.runner import is_finished, launch_name, resume
 
+    if args.publish:
+        from corl_bench.fsutil import check_writable_dir
+
+        check_writable_dir(args.publish, "--publish")
     if is_finished(args.resume) and not args.previous_checkpoint:
         print(f"already finished, nothing to do: {args.resume}")
-        return 0
-    d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
-    print(f"run finished: {d}")
+        d = Path(args.resume)
+    else:
+        d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
+        print(f"run finished: {d}")
+    if args.publish:
+        from corl_bench.results import publish_run
+
+        print(f"  published {publish_run(d, Path(args.publish) / launch_name(d))}")
     return 0
 
 

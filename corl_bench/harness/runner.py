@@ -593,6 +593,14 @@ def read_run_config(run_dir: str | os.PathLike) -> RunConfig:
                                stop_after_steps=None)
 
 
+def launch_name(run_dir: str | os.PathLike) -> Path:
+    """The run's path relative to the `--out` it was launched under (`<stream>/<algo>/<preset>-seed<seed>`
+    or its `name`), wherever the directory now lives: where `--publish` puts it."""
+    record = loads((Path(run_dir) / "config.json").read_text(), f"{run_dir}/config.json")
+    cfg = from_dict(RunConfig, record["run_config"])
+    return cfg.run_dir().relative_to(Path(cfg.out))
+
+
 def is_finished(run_dir: str | os.PathLike) -> bool:
     """True when the run trained every task and wrote its metrics and summary."""
     run_dir = Path(run_dir)
