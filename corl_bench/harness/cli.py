@@ -96,7 +96,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--collect", type=int, default=0, metavar="EPISODES",
                    help="collect the missing datasets first, this many episodes each (the default policy); "
                    "without it a missing dataset stops the command before anything is written")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a killed run (with --publish: publish it when it finishes)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue a killed run (with --publish: publish it when it finishes)")
     p.add_argument("--previous-checkpoint", action="store_true",
                    help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
                         "it is kept as latest.pt.damaged) and continue from there")
