@@ -75,6 +75,47 @@ def test_a_failing_environment_in_the_worker_is_reported():
         ev.close()
 
 
+def test_ctrl_c_while_the_workers_build_stops_them_without_a_traceback(monkeypatch, capfd):
+    """Before: a Ctrl-C while a worker built its environments left it running; it then wrote two
+    BrokenPipe tracebacks under corl-run's one-line message."""
+    from corl_bench.harness import evaluation as ev
+
+    made: list = []
+    init = ev._Worker.__init__
+
+    def spy(self, specs):
+        init(self, specs)
+        made.append(self)
+
+    def interrupted(self, conn):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev._Worker, "__init__", spy)
+    monkeypatch.setattr(ev._Workers, "_answer", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ev._Workers([(corl_bench.get_task("reach-v3"), 0)], 1)
+    assert made and all(w.proc.poll() is not None for w in made)  # stopped, not left behind
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_pipe_cut_mid_message_kills_the_worker_at_once():
+    """A Ctrl-C inside a send leaves half a message in the pipe: closing must not wait on it."""
+    import threading
+
+    from corl_bench.harness import evaluation as ev
+
+    w = ev._Worker([(corl_bench.get_task("reach-v3"), 0)])
+    assert w.recv() == ("ready", None)
+    w._mid = True  # as after an exception inside send: a header announcing 4 KiB, no body
+    os.write(w.send_conn.fileno(), (4096).to_bytes(4, "big"))
+    t = threading.Thread(target=w.close, daemon=True)
+    t.start()
+    t.join(20)
+    if t.is_alive():  # the old close waited for an answer the worker could never send
+        w.proc.kill()
+    assert not t.is_alive() and w.proc.poll() is not None
+
+
 def test_default_env_workers(monkeypatch):
     monkeypatch.setenv("CORL_BENCH_ENV_WORKERS", "0")
     assert default_env_workers(100) == 0

@@ -18,6 +18,7 @@ same with and without workers (tested); only the wall time changes.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import subprocess
@@ -95,8 +96,11 @@ def _env_worker(conn_in: Any, conn_out: Any) -> None:
         specs = conn_in.recv()
         envs = [task.make_env(seed=seed) for task, seed in specs]
         conn_out.send(("ready", None))
+    except (EOFError, OSError):  # the parent is gone (Ctrl-C while the environments were built)
+        return
     except Exception:  # noqa: BLE001 - the parent re-raises it with the worker's traceback
-        conn_out.send(("error", traceback.format_exc()))
+        with contextlib.suppress(OSError):
+            conn_out.send(("error", traceback.format_exc()))
         return
     while True:
         try:
@@ -141,24 +145,32 @@ class _Worker:
         os.close(from_child_w)
         self.send_conn = Connection(to_child_w, readable=False)
         self.recv_conn = Connection(from_child_r, writable=False)
-        self.send_conn.send(specs)
+        self.send(specs)
 
     def send(self, msg: Any) -> None:
+        self._mid = True  # until the message is whole in the pipe: an exception here leaves it cut
         self.send_conn.send(msg)
+        self._mid = False
 
     def recv(self) -> Any:
-        return self.recv_conn.recv()
+        self._mid = True
+        out = self.recv_conn.recv()
+        self._mid = False
+        return out
 
     def close(self) -> None:
-        try:
-            self.send_conn.send(("close", None))
-            self.recv_conn.recv()
-        except (OSError, EOFError):
-            pass
+        """Ask the worker to close its environments and wait (10 s at most); a worker whose pipe was
+        cut mid-message (Ctrl-C inside a send or receive) is killed instead, since the two ends no
+        longer agree where a message starts."""
+        if not getattr(self, "_mid", False):
+            with contextlib.suppress(OSError, EOFError):
+                self.send_conn.send(("close", None))
+                if self.recv_conn.poll(10):
+                    self.recv_conn.recv()
         self.send_conn.close()
         self.recv_conn.close()
         try:
-            self.proc.wait(timeout=10)
+            self.proc.wait(timeout=0 if getattr(self, "_mid", False) else 10)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
@@ -169,9 +181,15 @@ class _Workers:
 
     def __init__(self, specs: list[tuple[TaskSpec, int]], n: int) -> None:
         self.n = n
-        self.conns = [_Worker(specs[w::n]) for w in range(n)]
-        for c in self.conns:
-            self._answer(c)
+        self.conns: list[_Worker] = []
+        try:
+            for w in range(n):
+                self.conns.append(_Worker(specs[w::n]))
+            for c in self.conns:
+                self._answer(c)
+        except BaseException:  # Ctrl-C or a failed build: no worker outlives its evaluator
+            self.close()
+            raise
 
     def _answer(self, conn: Any) -> Any:
         try:
