@@ -544,9 +544,12 @@ def test_deeply_nested_config_json_is_one_line(one_run, capsys):
 def test_ctrl_c_prints_one_line_with_the_command_that_resumes(data, tmp_path):
     """Before: two tracebacks (an evaluation worker's and the optimizer's) and no resume hint."""
     argv = _run_args(data, tmp_path, "--steps-per-task", "100000", "--checkpoint-every", "50")
+    # Ctrl-C as a terminal delivers it: a suite started in the background (`cmd &` in a script)
+    # inherits SIGINT ignored, and Python keeps an inherited SIG_IGN, so the child restores the default
     p = subprocess.Popen([sys.executable, "-m", "corl_bench.harness.cli", *argv], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env={**__import__("os").environ,
-                                                                 "CORL_BENCH_ENV_WORKERS": "1"})
+                                                                 "CORL_BENCH_ENV_WORKERS": "1"},
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     d = tmp_path / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
     deadline = time.time() + 120
     while not (d / "checkpoints" / "latest.json").exists() and time.time() < deadline:
