@@ -81,8 +81,13 @@ class Probe:
                                  stderr=subprocess.PIPE, text=True)
         time.sleep(0.3)
         second = self.cli("corl-run", *self.smoke, "--out", "busy", "--steps-per-task", "400")
-        first.communicate(timeout=600)
-        self.record("two corl-runs into one --out, 0.3 s apart", second, "refused cleanly")
+        _, err = first.communicate(timeout=600)
+        first_done = subprocess.CompletedProcess(first.args, first.returncode, "", err)
+        # on a busy machine the later command may reach the lock first: one of the two must run and
+        # the other be refused in one line, whichever it is
+        runs = sorted((first_done, second), key=lambda q: classify(q) != "accepted")
+        self.record("two corl-runs into one --out, 0.3 s apart (the one refused)", runs[1], "refused cleanly",
+                    extra_ok=classify(runs[0]) == "accepted")
         d = work / "ck" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
         for damage in ("one flipped bit", "truncated", "a pickle payload"):
             shutil.rmtree(work / "ck", ignore_errors=True)
