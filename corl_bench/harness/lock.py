@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from corl_bench.fsutil import atomic_write_text
 
@@ -36,15 +37,10 @@ def _owner_text(run_dir: Path) -> str:
         return "a process that has not said who it is yet"
 
 
-def check_free(run_dir: str | os.PathLike) -> None:
-    """RunDirectoryBusy now if another process holds `run_dir`'s lock (nothing is created: a
-    directory that does not exist yet is free). A run calls this before it loads its data, so a
-    second run into a busy directory stops at once, not after minutes of loading."""
+def _acquire(run_dir: Path) -> Any:
+    """`run_dir`'s lock, held now; RunDirectoryBusy (naming the owner) if another process has it."""
     from filelock import FileLock, Timeout
 
-    run_dir = Path(run_dir)
-    if not (run_dir / LOCK_FILE).exists():
-        return
     lock = FileLock(str(run_dir / LOCK_FILE), timeout=0)
     try:
         lock.acquire()
@@ -53,24 +49,26 @@ def check_free(run_dir: str | os.PathLike) -> None:
             f"{run_dir} is in use by another corl-run ({_owner_text(run_dir)}); wait for it to stop, or give this "
             f"run another --out/--name. Once it has stopped, the same run continues with: corl-run --resume "
             f"{run_dir}") from None
+    return lock
+
+
+def check_free(run_dir: str | os.PathLike) -> None:
+    """RunDirectoryBusy now if another process holds `run_dir`'s lock (nothing is created: a
+    directory that does not exist yet is free). A run calls this before it loads its data, so a
+    second run into a busy directory stops at once, not after minutes of loading."""
+    run_dir = Path(run_dir)
+    if not (run_dir / LOCK_FILE).exists():
+        return
+    lock = _acquire(run_dir)
     lock.release()
 
 
 @contextlib.contextmanager
 def run_lock(run_dir: str | os.PathLike, doing: str = "run") -> Iterator[None]:
     """Hold `run_dir`'s lock (creating the directory); RunDirectoryBusy at once if another process has it."""
-    from filelock import FileLock, Timeout
-
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(str(run_dir / LOCK_FILE), timeout=0)
-    try:
-        lock.acquire()
-    except Timeout:
-        raise RunDirectoryBusy(
-            f"{run_dir} is in use by another corl-run ({_owner_text(run_dir)}); wait for it to stop, or give this "
-            f"run another --out/--name. Once it has stopped, the same run continues with: corl-run --resume "
-            f"{run_dir}") from None
+    lock = _acquire(run_dir)
     try:
         atomic_write_text(run_dir / OWNER_FILE, json.dumps(
             {"pid": os.getpid(), "host": socket.gethostname(), "doing": doing,
