@@ -17,12 +17,12 @@ TASKS = ["hammer-v3", "push-v3", "reach-v3"]
 
 
 def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", overrides=(), episodes=5000,
-         eval_base=7):
+         eval_base=7, steps=100):
     k = len(tasks)
     stream = "s3" if k == 3 else "s3-prefix"
     d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{seed}"
     cfg = {"algo": algo, "stream": stream, "seed": seed, "preset": "cpu", "tasks": tasks, "metric": "success",
-           "steps_per_task": 100, "data_version": version,
+           "steps_per_task": steps, "data_version": version,
            "eval_seeds": {"base": eval_base + seed, "per_position": [[eval_base + seed, j] for j in range(k)]},
            "train_data": [{"task": t, "episodes": episodes, "sha256": version} for t in tasks],
            "run_config": {"overrides": list(overrides), "steps_per_task": None, "obs_noise": None}}
@@ -42,8 +42,9 @@ def test_factor_rows_pair_cells_versions_and_prefixes_with_the_base(tmp_path):
         _run(tmp_path, "cod", seed, R)
         _run(tmp_path, "cod", seed, np.asarray(R) * 0.5, overrides=("rehearsal_fraction=0.01",))
         _run(tmp_path, "cod", seed, np.asarray(R) - 0.1, version="small", episodes=50, eval_base=7)
-    # a two-task prefix run, seed 0 only: P 0.9 against the base's (0.8 + 1) / 2 after its task 1
-    _run(tmp_path, "cod", 0, [[0, 0], [1, 0], [0.8, 1.0]], tasks=TASKS[:2])
+    # a two-task prefix run with 3x the steps, seed 0 only: P 0.9 against the base's (0.8 + 1) / 2
+    # after its task 1
+    _run(tmp_path, "cod", 0, [[0, 0], [1, 0], [0.8, 1.0]], tasks=TASKS[:2], steps=300)
     runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
     rows = res.factor_rows(runs, "s3@paper", "cod")
     base = rows[0]
@@ -62,7 +63,9 @@ def test_factor_rows_pair_cells_versions_and_prefixes_with_the_base(tmp_path):
     assert prefix.paired_seeds == (0,)
     assert prefix.diffs["performance"][0] == pytest.approx(0.0)  # 0.9 against the base's 0.9 after task 1
     md = res.factor_markdown(rows, "s3@paper", "cod")
-    assert "| **cod (defaults)** (base) | s3@paper | 5000 | 0,1 |" in md and "(1 paired)" in md
+    assert "| **cod (defaults)** (base) | s3@paper | 5000 | 100 | 0,1 |" in md and "(1 paired)" in md
+    # the budget is a column: a cell alone in its stream has no sibling to name its steps in the label
+    assert prefix.steps_per_task == 300 and "| cod | s3-prefix@paper | 5000 | 300 | 0 (1 paired) |" in md
 
 
 def test_factor_rows_refuse_different_goals_and_a_missing_base(tmp_path):
@@ -80,7 +83,7 @@ def test_factors_through_the_command_line_and_marked_docs(tmp_path, capsys, monk
         _run(tmp_path / "r", "cod", seed, R)
         _run(tmp_path / "r", "finetune", seed, np.asarray(R) * 0.2)
     assert res.main(["--factors", "s3@paper:cod", str(tmp_path / "r")]) == 0
-    assert "| finetune | s3@paper | 5000 | 0,1 (2 paired) |" in capsys.readouterr().out
+    assert "| finetune | s3@paper | 5000 | 100 | 0,1 (2 paired) |" in capsys.readouterr().out
     assert res.main(["--factors", "nocolon", str(tmp_path / "r")]) == 2
     assert "STREAM:ALGO" in capsys.readouterr().err
     doc = tmp_path / "doc.md"

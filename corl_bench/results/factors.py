@@ -36,11 +36,12 @@ QUANTITIES = (("performance", "P", M.final_performance),
 
 @dataclass(frozen=True)
 class FactorRow:
-    """One arm or cell: its label, stream, data size, seeds, means and paired differences."""
+    """One arm or cell: its label, stream, data size, budget, seeds, means and paired differences."""
 
     label: str
     stream: str
     data_episodes: str
+    steps_per_task: int
     seeds: tuple[int, ...]
     means: dict[str, float]
     paired_seeds: tuple[int, ...]
@@ -111,8 +112,8 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                       for line in precision_mismatches([Pair(g.stream, g.preset, r.seed, r, b)]))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
-        rows.append(FactorRow(label, g.stream, eps, tuple(g.seeds), means, tuple(r.seed for r, _ in paired),
-                              diffs, is_base, mixed))
+        rows.append(FactorRow(label, g.stream, eps, g.steps_per_task, tuple(g.seeds), means,
+                              tuple(r.seed for r, _ in paired), diffs, is_base, mixed))
     rows.sort(key=lambda r: (not r.is_base, r.stream != stream, r.stream, r.label))
     return rows
 
@@ -130,15 +131,15 @@ def factor_markdown(rows: Sequence[FactorRow], stream: str, algo: str, confidenc
     out = [f"**Factors against {algo} on {stream}, paired by seed** (each row's own means over its seeds; "
            f"Δ = row − base over the seeds both have, {pct}% Student-t interval, the value alone for one seed; "
            "a row on the stream's first k tasks is compared with the base after its task k − 1, on those tasks)",
-           "", "| arm / cell | stream | data (ep/task) | seeds | " + " | ".join(t for _, t, _ in QUANTITIES)
-           + " | " + " | ".join(f"Δ {t}" for _, t, _ in QUANTITIES) + " |",
-           "|---|---|---|---|" + "---|" * (2 * len(QUANTITIES))]
+           "", "| arm / cell | stream | data (ep/task) | steps/task | seeds | "
+           + " | ".join(t for _, t, _ in QUANTITIES) + " | " + " | ".join(f"Δ {t}" for _, t, _ in QUANTITIES) + " |",
+           "|---|---|---|---|---|" + "---|" * (2 * len(QUANTITIES))]
     for r in rows:
         label = f"**{r.label}** (base)" if r.is_base else r.label
         seeds = ",".join(map(str, r.seeds)) + ("" if r.is_base else f" ({len(r.paired_seeds)} paired)")
         cells = [f"{r.means[k]:.2f}" for k, _, _ in QUANTITIES]
         diffs = ["—" if r.is_base else _diff_cell(r.diffs.get(k)) for k, _, _ in QUANTITIES]
-        head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {seeds} | "
+        head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {r.steps_per_task} | {seeds} | "
         out.append(head + " | ".join(cells + diffs) + " |")
     mixed = [line for r in rows for line in r.mixed_precision]
     if mixed:
