@@ -145,6 +145,7 @@ class _Worker:
         os.close(from_child_w)
         self.send_conn = Connection(to_child_w, readable=False)
         self.recv_conn = Connection(from_child_r, writable=False)
+        self._mid = False  # True while a message is half in the pipe (see close)
         self.send(specs)
 
     def send(self, msg: Any) -> None:
@@ -162,7 +163,7 @@ class _Worker:
         """Ask the worker to close its environments and wait (10 s at most); a worker whose pipe was
         cut mid-message (Ctrl-C inside a send or receive) is killed instead, since the two ends no
         longer agree where a message starts."""
-        if not getattr(self, "_mid", False):
+        if not self._mid:
             with contextlib.suppress(OSError, EOFError):
                 self.send_conn.send(("close", None))
                 if self.recv_conn.poll(10):
@@ -170,7 +171,7 @@ class _Worker:
         self.send_conn.close()
         self.recv_conn.close()
         try:
-            self.proc.wait(timeout=0 if getattr(self, "_mid", False) else 10)
+            self.proc.wait(timeout=0 if self._mid else 10)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
