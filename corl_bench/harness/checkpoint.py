@@ -197,19 +197,26 @@ class CheckpointStore:
             return None
         return data if sha256_hex(data) == digest else None
 
-    def load(self) -> dict[str, Any]:
+    def load(self, trust: bool = False) -> dict[str, Any]:
         """The payload latest.json describes, verified; CheckpointError (one line, with the way
-        back to the previous checkpoint where one verifies) otherwise."""
+        back to the previous checkpoint where one verifies) otherwise. A latest.pt that no marker
+        describes (removed, emptied, or written before markers existed) cannot be verified and is
+        loaded only with `trust`: the user's word for it, given by name."""
         remove_stale_temporaries(self.dir)
         m = self.marker()
         latest = self.dir / self.LATEST
-        if m is None and (self.dir / self.MARKER).exists():
+        if m is None and (self.dir / self.MARKER).exists() and not trust:
             raise CheckpointError(f"{self.dir / self.MARKER} is damaged, so no checkpoint can be verified; start the "
                                   f"run again (move {self.run_dir} away first)")
         if m is None or not isinstance(m.get("sha256"), str):
             if not latest.exists():
                 raise CheckpointError(f"{self.dir} holds no checkpoint to resume from (expected {self.LATEST})")
-            return load_checkpoint(latest)  # written before checkpoints carried a checksum
+            if not trust:
+                what = "is missing" if not (self.dir / self.MARKER).exists() else "records no sha256"
+                raise CheckpointError(f"{self.dir / self.MARKER} {what}, so {latest} cannot be verified and was not "
+                                      f"loaded; if you know it is this run's, resume with corl-run --resume "
+                                      f"{self.run_dir} --trust-checkpoint")
+            return load_checkpoint(latest)
         for name in (self.LATEST, self.PREVIOUS):  # previous: a kill between its two renames
             data = self._verified(name, m["sha256"])
             if data is not None:

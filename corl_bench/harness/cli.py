@@ -101,6 +101,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--previous-checkpoint", action="store_true",
                    help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
                         "it is kept as latest.pt.damaged) and continue from there")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="with --resume: load a checkpoint that cannot be checked (no latest.json sha256 record, or "
+                        "written before checkpoints carried the run's identity); one that names another run is "
+                        "still refused")
     p.add_argument("--tensorboard", action="store_true",
                    help='also write TensorBoard scalars, the log.jsonl records (pip install "corl-bench[tensorboard]")')
     p.add_argument("--wandb", action="store_true",
@@ -276,6 +280,20 @@ def _show_config(args: argparse.Namespace) -> int:
     return 0
 
 
+#: What may go with --resume: options that change neither the run nor where it lives.
+RESUME_OPTIONS = frozenset({"resume", "previous_checkpoint", "trust_checkpoint", "publish", "no_progress"})
+
+
+def resume_conflicts(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
+    """The options given beside --resume that would change the run (--set, --algo, --seeds,
+    --steps-per-task, ...): refused rather than silently ignored, since a resume continues the run
+    as its config.json records it."""
+    if not args.resume:
+        return []
+    given = [k for k, v in vars(args).items() if k not in RESUME_OPTIONS and v != parser.get_default(k)]
+    return ["--" + ("set" if k == "overrides" else k.replace("_", "-")) for k in sorted(given)]
+
+
 def _resume(args: argparse.Namespace) -> int:
     """`--resume RUN_DIR [--previous-checkpoint] [--publish DIR]`: a resumed run is published like a
     fresh one, under its own `<stream>/<algo>/<preset>-seed<seed>` name."""
@@ -289,7 +307,8 @@ def _resume(args: argparse.Namespace) -> int:
         print(f"already finished, nothing to do: {args.resume}")
         d = Path(args.resume)
     else:
-        d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint)
+        d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint,
+                   trust_checkpoint=args.trust_checkpoint)
         print(f"run finished: {d}")
     if args.publish:
         from corl_bench.results import publish_run
@@ -406,10 +425,13 @@ def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
 
 @pipe_safe
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    with_resume = resume_conflicts(args, parser)  # before the defaults below fill in what was not given
     from corl_bench.collect.collector import CollectionError
     from corl_bench.data.format import DatasetError
     from corl_bench.harness.checkpoint import CheckpointError
+    from corl_bench.harness.identity import IdentityMismatch
     from corl_bench.harness.launch import RunProcessDied
     from corl_bench.harness.lock import RunDirectoryBusy
     from corl_bench.harness.runner import TrainingDiverged
@@ -427,13 +449,19 @@ def main(argv: list[str] | None = None) -> int:
             return _show_config(args)
         if args.previous_checkpoint and not args.resume:
             raise ValueError("--previous-checkpoint goes with --resume RUN_DIR")
+        if args.trust_checkpoint and not args.resume:
+            raise ValueError("--trust-checkpoint goes with --resume RUN_DIR")
         if args.resume:
+            if with_resume:
+                raise ValueError(f"--resume continues the run exactly as its config.json records it, so "
+                                 f"{', '.join(with_resume)} cannot go with it; for other settings start a new run "
+                                 "(another --out or --tag)")
             return _resume(args)
         return _run_all(args, defaulted)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError, DatasetError, ImportError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    except (CheckpointError, RunDirectoryBusy, CollectionError) as exc:
+    except (CheckpointError, IdentityMismatch, RunDirectoryBusy, CollectionError) as exc:
         print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
     except OSError as exc:  # a read-only, full or missing --out / data root, a checkpoint on a full disk

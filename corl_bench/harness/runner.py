@@ -36,6 +36,7 @@ from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import CheckpointStore
 from corl_bench.harness.evaluation import BatchedEvaluator
+from corl_bench.harness.identity import NOT_IDENTITY, IdentityMismatch, check_identity, run_identity
 from corl_bench.harness.lock import check_free, run_lock
 from corl_bench.jsonutil import loads
 from corl_bench.machine import cpu_model, cpu_vector_isa
@@ -267,6 +268,7 @@ class Run:
         self._trackers: list[Any] = []
         self.store = CheckpointStore(self.dir / "checkpoints")
         self._held = contextlib.ExitStack()
+        self._identity: dict[str, Any] | None = None
 
     # ----------------------------------------------------------------- setup
     def numerics(self) -> dict[str, Any]:
@@ -306,6 +308,40 @@ class Run:
                                          "path": d.path, "sha256": d.metadata.get("sha256"),
                                          "episodes": d.num_episodes, "collection_seed": d.metadata.get("seed")})
 
+    def identity_of(self, record: dict[str, Any]) -> dict[str, Any]:
+        """This run's identity (corl_bench.harness.identity): its config as resolved, the data's sha256s
+        (from `record`'s train_data), the code's results version."""
+        return run_identity(to_dict(self.cfg), to_dict(self.algo_config), to_dict(self.protocol),
+                            [d["sha256"] for d in record["train_data"]])
+
+    def _check_config_json(self, record: dict[str, Any]) -> None:
+        """config.json must still say what its own run_config resolves to: an edited label, config or
+        data record would be published under this run's name."""
+        stored = results.read_json(self.dir / results.CONFIG_FILE)
+
+        def norm(rec: dict[str, Any], key: str) -> Any:
+            v = rec.get(key)
+            if key == "run_config" and isinstance(v, dict):
+                v = {k: x for k, x in v.items() if k not in NOT_IDENTITY}
+            if key == "train_data" and isinstance(v, list):
+                v = [{k: x for k, x in d.items() if k != "path"} for d in v if isinstance(d, dict)]
+            return json.loads(json.dumps(v, default=str))
+
+        for key in ("algo", "stream", "seed", "preset", "tasks", "qualities", "steps_per_task", "eval_episodes",
+                    "ft_p0", "algo_config", "protocol", "run_config", "data_version", "obs_noise", "train_data"):
+            if norm(stored, key) != norm(record, key):
+                if key == "train_data":
+                    raise IdentityMismatch(f"{self.dir / results.CONFIG_FILE} records other training data than is on "
+                                           "disk now (the datasets changed since the run started): it was not "
+                                           "resumed and nothing was changed; restore the data, or start the run again")
+                raise IdentityMismatch(f"{self.dir / results.CONFIG_FILE} was edited: its {key!r} is not what its "
+                                       f"run_config resolves to; it was not resumed and nothing was changed; "
+                                       f"restore config.json or start the run again")
+        if isinstance(stored.get("identity"), dict) and stored["identity"].get("hash") != self._identity["hash"]:
+            raise IdentityMismatch(f"{self.dir / results.CONFIG_FILE} records identity "
+                                   f"{str(stored['identity'].get('hash'))[:12]}..., this run resolves to "
+                                   f"{self._identity['hash'][:12]}...: it was not resumed and nothing was changed")
+
     def _build_algo(self) -> Algorithm:
         torch.manual_seed(self.cfg.seed)  # only for libraries that ignore per-object generators
         return self.spec.build(self.stream.info(), self.algo_config, device=self.cfg.device, seed=self.cfg.seed)
@@ -331,9 +367,15 @@ class Run:
             return
         size = self.state.get("log_bytes")
         if size is not None:
-            if path.stat().st_size > size:
-                with open(path, "r+b") as fh:
+            with open(path, "r+b") as fh:
+                if path.stat().st_size > size:
                     fh.truncate(size)
+                size = min(size, path.stat().st_size)
+                if size:  # never leave a broken last line: cut back to the last whole record
+                    fh.seek(max(0, size - 65536))
+                    tail = fh.read(size - max(0, size - 65536))
+                    if not tail.endswith(b"\n"):
+                        fh.truncate(max(0, size - 65536) + tail.rfind(b"\n") + 1)
             return
         g = self.state["global_step"]
         keep = [ln for ln in path.read_text().splitlines(keepends=True)
@@ -418,9 +460,12 @@ class Run:
         """latest.pt (and taskNN.pt at a task's end), verified, with latest.json describing it."""
         assert self.algo is not None
         self.state["log_bytes"] = self.log_path.stat().st_size if self.log_path.exists() else 0
-        payload = {"harness": self.state, "algo": self.algo.state_dict(), "run_config": to_dict(self.cfg)}
+        assert self._identity is not None
+        payload = {"harness": self.state, "algo": self.algo.state_dict(), "run_config": to_dict(self.cfg),
+                   "identity": self._identity}
         info = {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
-                "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n}
+                "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n,
+                "identity": self._identity["hash"]}
         return self.store.save(payload, info, task_file=f"{tag}.pt" if tag.startswith("task") else None)
 
     # ------------------------------------------------------------------ main
@@ -436,6 +481,7 @@ class Run:
         self.algo = self._build_algo()
         record = self.config_record()
         self._check_seeds_disjoint(record)  # loads every dataset: nothing is written before they are good
+        record["identity"] = self._identity = self.identity_of(record)
         self.lock()  # from here on this process owns the directory
         self._refuse_existing()  # another run may have checkpointed here while this one loaded its data
         self._clear_unstarted()
@@ -449,18 +495,28 @@ class Run:
 
             self._trackers = open_trackers(names, self.dir, results.read_json(self.dir / results.CONFIG_FILE))
 
-    def load(self, previous: bool = False) -> None:
+    def load(self, previous: bool = False, trust: bool = False) -> None:
         """Restore from the latest checkpoint, verified (with `previous`, first make the previous
-        one the latest again); the caller then calls `train`. The log is cut back to the checkpoint."""
+        one the latest again); the caller then calls `train`. The checkpoint must be this run's: its
+        identity is checked against config.json and the datasets on disk before anything is changed
+        (`trust` admits one that carries no identity or no sha256 record, written before they
+        existed). The log is cut back to the checkpoint."""
         check_trackers(self.cfg)
         self.lock()
         if previous:
             self.store.restore_previous()
-        ckpt = self.store.load()
+        ckpt = self.store.load(trust=trust)
+        self.algo = self._build_algo()
+        record = self.config_record()
+        self._check_seeds_disjoint(record)  # the datasets on disk now, checksummed on load
+        self._identity = self.identity_of(record)
+        saved = ckpt.get("identity") if isinstance(ckpt.get("identity"), dict) else None
+        if saved is not None or not trust:
+            check_identity(saved, self._identity, str(self.store.dir / self.store.LATEST))
+        self._check_config_json(record)
         self.state = ckpt["harness"]
         self.state.setdefault("start", [])
         self._truncate_log()
-        self.algo = self._build_algo()
         # the algorithm's data references are re-established by begin_task, then its state is loaded
         for i in self.state["began"]:
             self.algo.begin_task(i, self.stream[i].task, self.stream[i].dataset())
@@ -617,7 +673,7 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: int | None = None,
-           previous_checkpoint: bool = False) -> Path:
+           previous_checkpoint: bool = False, trust_checkpoint: bool = False) -> Path:
     """Continue a killed run from its latest checkpoint (verified; with `previous_checkpoint`, from
     the one before it); ends with the results of an unbroken run. A finished run is left as it is
     (nothing is rewritten or logged)."""
@@ -631,7 +687,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: 
     check_device(cfg.device)  # a run recorded on a GPU, resumed where there is none: one line, nothing touched
     r = Run(cfg)
     try:
-        r.load(previous=previous_checkpoint)
+        r.load(previous=previous_checkpoint, trust=trust_checkpoint)
         return r.train(progress=progress)
     finally:
         r.close()
