@@ -242,7 +242,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     else:
         from corl_bench.data.importers import import_d4rl_hdf5
 
-        ds = import_d4rl_hdf5(args.source, task=args.task, quality=args.quality)
+        ds = import_d4rl_hdf5(args.source, task=args.task, quality=args.quality, allow_nonfinite=args.allow_nonfinite)
     task, quality = ds.metadata.get("task"), ds.metadata.get("quality")
     if args.out:
         target = Path(args.out)

@@ -171,3 +171,146 @@ def test_config_json_and_every_checkpoint_carry_the_same_identity(paused):
     moved = d.parent.parent / "moved"
     shutil.move(str(d), str(moved))
     assert run_main(["--resume", str(moved), "--no-progress"]) == 0
+
+
+# ------------------------------------------------------------------- 7-12: every reader checks what it reads
+def _rewrite(src: Path, dst: Path, change) -> Path:
+    """A copy of a corl-bench file whose arrays `change(arrays, episodes)` edits, with checksums
+    that match (a file that lies consistently, as a foreign writer could make)."""
+    import h5py
+
+    from corl_bench.data.format import FORMAT_NAME, FORMAT_VERSION, data_checksum, metadata_checksum
+
+    with h5py.File(src, "r") as f:
+        arrays = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+        arrays.update({f"infos/{k}": f["infos"][k][()] for k in f["infos"]})
+        episodes = {k: f["episodes"][k][()] for k in f["episodes"]}
+        meta = json.loads(f.attrs["metadata"])
+    change(arrays, episodes)
+    meta.update(sha256=data_checksum(arrays, episodes), transitions=len(arrays["observations"]),
+                episodes=len(episodes["start"]), obs_dim=int(arrays["observations"].shape[-1]))
+    text = json.dumps(meta)
+    with h5py.File(dst, "w") as f:
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v)
+        for k, v in episodes.items():
+            f.create_dataset(f"episodes/{k}", data=v)
+        f.attrs.update(format=FORMAT_NAME, format_version=FORMAT_VERSION, sha256=meta["sha256"], metadata=text,
+                       metadata_sha256=metadata_checksum(text))
+    return dst
+
+
+def _empty(arrays, episodes):
+    for k in list(arrays):
+        arrays[k] = arrays[k][:0]
+    for k in list(episodes):
+        episodes[k] = episodes[k][:0]
+
+
+def _short_success(arrays, episodes):
+    episodes["success"] = episodes["success"][:1]
+
+
+def _negative_length(arrays, episodes):
+    episodes["length"] = episodes["length"].copy()
+    episodes["start"] = episodes["start"].copy()
+    episodes["length"][0] += episodes["length"][1] + 5
+    episodes["length"][1] = -5
+    episodes["start"][1] = episodes["length"][0]
+    episodes["start"][2] = episodes["start"][1] - 5
+
+
+@pytest.mark.parametrize("change, words", [(_empty, "0 rows"), (_short_success, "episodes/success has 1 entries"),
+                                           (_negative_length, "has length -5")])
+def test_a_dataset_whose_index_lies_is_refused_by_every_reader(data, tmp_path, change, words, capsys):
+    """Before: an empty dataset crashed list/verify/export/corl-run with a memoryview TypeError;
+    a short episodes/success passed verify and crashed il-rehearsal with an IndexError; a negative
+    episode length that still tiles passed verify."""
+    from corl_bench.data.format import read_dataset
+    from corl_bench.data_cli import main as data_main
+
+    p = _rewrite(data / "push-v3" / "expert.hdf5", tmp_path / "bad.hdf5", change)
+    with pytest.raises(Exception, match=words):
+        read_dataset(p)
+    for cmd in (["verify", str(p)], ["card", str(p)]):
+        assert data_main(cmd) == 1, cmd
+        out = capsys.readouterr()
+        assert words in out.out + out.err and "Traceback" not in out.err, (cmd, out)
+
+
+def _d4rl(path: Path, **arrays) -> Path:
+    import h5py
+
+    n = 6
+    base = {"observations": np.zeros((n, 39), np.float32), "actions": np.zeros((n, 4), np.float32),
+            "rewards": np.zeros(n, np.float32), "terminals": np.zeros(n, bool),
+            "timeouts": np.array([0, 0, 1, 0, 0, 1], bool)}
+    base.update(arrays)
+    with h5py.File(path, "w") as f:
+        for k, v in base.items():
+            if isinstance(v, tuple):  # (shape, dtype, compression): a declared array with nothing stored
+                f.create_dataset(k, shape=v[0], dtype=v[1], compression=v[2], chunks=True)
+            else:
+                f.create_dataset(k, data=v)
+    return path
+
+
+@pytest.mark.parametrize("arrays, words", [
+    ({"observations": ((2**31, 39), "f4", "gzip")}, "compressed in a file of"),
+    ({"observations": np.full((6, 39), np.nan, np.float32)}, "non-finite"),
+    ({"actions": np.zeros((6, 4), np.complex64)}, "real numbers only"),
+    ({"observations": np.zeros((0, 39), np.float32), "actions": np.zeros((0, 4), np.float32),
+      "rewards": np.zeros(0, np.float32), "terminals": np.zeros(0, bool), "timeouts": np.zeros(0, bool)}, "0 rows"),
+    ({"observations": np.zeros((6, 39, 2), np.float32)}, "flat vectors"),
+])
+def test_the_d4rl_importer_runs_the_checks_of_every_reader(tmp_path, arrays, words, capsys):
+    """Before: a declared (2^31, 39) array gave an ArrayMemoryError, NaN was imported without
+    --allow-nonfinite, complex actions lost their imaginary part, an empty file crashed."""
+    from corl_bench.data_cli import main as data_main
+
+    src = _d4rl(tmp_path / "x.hdf5", **arrays)
+    out = tmp_path / "out.hdf5"
+    assert data_main(["import", str(src), "--format", "d4rl", "--out", str(out)]) in (1, 2)
+    got = capsys.readouterr()
+    assert words in got.out + got.err and "Traceback" not in got.err, got
+    assert not out.exists()
+
+
+def test_a_refused_import_leaves_the_existing_dataset_as_it_was(tmp_path, capsys):
+    """Before: a non-UTF-8 infos key was written first and refused after; with --force the refused
+    file replaced a good dataset (data lost)."""
+    import h5py
+
+    from corl_bench.data_cli import main as data_main
+
+    good = _d4rl(tmp_path / "good.hdf5")
+    out = tmp_path / "out.hdf5"
+    assert data_main(["import", str(good), "--format", "d4rl", "--out", str(out)]) == 0
+    before = out.read_bytes()
+    bad = _d4rl(tmp_path / "bad.hdf5")
+    with h5py.File(bad, "a") as f:
+        f.create_dataset("infos/" + b"\xff\xfe".decode("latin-1"), data=np.zeros(6, bool))
+    capsys.readouterr()
+    assert data_main(["import", str(bad), "--format", "d4rl", "--out", str(out), "--force"]) in (1, 2)
+    got = capsys.readouterr()
+    assert "not a valid array name" in got.out + got.err and "Traceback" not in got.err
+    assert out.read_bytes() == before
+
+
+def test_a_dataset_of_other_dimensions_than_its_task_is_refused_before_a_run_writes(data, tmp_path, capsys):
+    """Before: 3-D or wider observations loaded as ok and corl-run failed later with a broadcast error."""
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+
+    def widen(arrays, episodes):
+        arrays["observations"] = np.concatenate([arrays["observations"]] * 2, axis=1)
+        episodes["final_observations"] = np.concatenate([episodes["final_observations"]] * 2, axis=1)
+
+    p = root / "push-v3" / "expert.hdf5"
+    _rewrite(data / "push-v3" / "expert.hdf5", p, widen)
+    out = tmp_path / "runs"
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--data-root", str(root),
+                     "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "the task declares 39 and 4" in err, err
+    assert not any(out.rglob("config.json"))

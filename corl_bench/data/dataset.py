@@ -105,6 +105,9 @@ class OfflineDataset:
 
     # ----------------------------------------------------------------- index
     def _complete_episode_index(self, ep: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        from corl_bench.data.checks import check_structure
+
+        check_structure(len(self.observations), self.observations, self.actions, ep)
         starts = np.asarray(ep["start"], np.int64)
         lengths = np.asarray(ep["length"], np.int64)
         if len(starts) and (starts[0] != 0 or np.any(starts[1:] != starts[:-1] + lengths[:-1])

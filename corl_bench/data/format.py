@@ -77,7 +77,7 @@ def rebuild_hint(metadata: dict[str, Any] | None, path: str | os.PathLike | None
 def _digest_update(h: Any, name: str, arr: np.ndarray) -> None:
     arr = np.ascontiguousarray(arr)
     h.update(f"{name}|{arr.dtype.str}|{arr.shape}".encode())
-    h.update(memoryview(arr).cast("B"))
+    h.update(memoryview(arr).cast("B") if arr.size else b"")  # a zero in the shape: no bytes, not a cast error
 
 
 def data_checksum(arrays: dict[str, np.ndarray], episodes: dict[str, np.ndarray]) -> str:
@@ -156,6 +156,10 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
 
     path = Path(path)
     arrays, episodes = _canonical_arrays(ds)
+    for name in [*arrays, *(f"episodes/{k}" for k in episodes)]:  # what the reader would refuse is never written
+        if not NAME_OK.fullmatch(name.split("/", 1)[-1]):
+            raise DatasetError(f"{ascii(name)[:80]} is not a valid array name (letters, digits, '_', '.', '-'): "
+                               f"nothing was written to {path}")
     digest = data_checksum(arrays, episodes)
     meta = dict(ds.metadata)
     meta.update(metadata or {})
@@ -181,7 +185,7 @@ def write_dataset(ds: OfflineDataset, path: str | os.PathLike, metadata: dict[st
 
 _REQUIRED = ("observations", "actions", "rewards", "terminals", "timeouts")
 #: Array names a file may use (infos/<key> and episodes/<key> included): printable ASCII words.
-_NAME_OK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+NAME_OK = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 #: numpy dtype kinds the format holds: bool, signed and unsigned integers, floats (never complex,
 #: strings or objects, which a foreign writer could plant).
 _KINDS = "biuf"
@@ -218,7 +222,7 @@ def _check_layout(f: h5py.File, path: Path) -> None:
         out = []
         for raw in group:
             key = raw.decode("utf-8", "surrogateescape") if isinstance(raw, bytes) else str(raw)
-            if not _NAME_OK.fullmatch(key):
+            if not NAME_OK.fullmatch(key):
                 shown = repr(key.encode("utf-8", "surrogateescape"))[2:-1][:80]  # the raw bytes, escaped
                 raise ValueError(f"{prefix}{shown} is not a valid array name (letters, digits, '_', '.', '-')")
             out.append(key)

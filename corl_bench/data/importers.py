@@ -15,8 +15,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from corl_bench.data.checks import check_declared_sizes, nonfinite_counts, real_array, refuse_nonfinite
 from corl_bench.data.dataset import OfflineDataset
-from corl_bench.data.format import write_dataset
+from corl_bench.data.format import NAME_OK, write_dataset
 
 
 def _finish(ds: OfflineDataset, out: str | os.PathLike | None) -> OfflineDataset:
@@ -26,31 +27,56 @@ def _finish(ds: OfflineDataset, out: str | os.PathLike | None) -> OfflineDataset
 
 
 def import_d4rl_hdf5(path: str | os.PathLike, *, task: str | None = None, quality: str | None = None,
-                     out: str | os.PathLike | None = None) -> OfflineDataset:
+                     out: str | os.PathLike | None = None, allow_nonfinite: bool = False) -> OfflineDataset:
     """Read a D4RL-style HDF5 (`observations, actions, rewards, terminals|dones, timeouts`,
     optional `next_observations`, `infos/*`). Episodes end at terminals or timeouts; when
-    `next_observations` exist, each episode's last one becomes its final observation."""
+    `next_observations` exist, each episode's last one becomes its final observation. The checks
+    of every reader (corl_bench.data.checks) run first: declared sizes before any array is read,
+    real numbers only, array names the format can hold, non-finite values refused unless
+    `allow_nonfinite` (their counts then go in the metadata)."""
     path = Path(path)
-    with h5py.File(path, "r") as f:
-        def get(k: str) -> np.ndarray | None:
-            return f[k][()] if k in f else None
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise ValueError(f"{path} is not a readable HDF5 file ({' '.join(str(exc).split())[:100]})") from None
+    with f:
+        check_declared_sizes(f, path, path.stat().st_size)
+
+        def get(k: str, dtype: Any = np.float32) -> np.ndarray | None:
+            if k not in f:
+                return None
+            if not isinstance(f[k], h5py.Dataset):
+                raise ValueError(f"{path}: {k} is not an array")
+            return real_array(f[k][()], f"{path}: {k}", dtype)
 
         obs, act, rew = get("observations"), get("actions"), get("rewards")
         if obs is None or act is None or rew is None:
             raise ValueError(f"{path} lacks observations/actions/rewards; found {sorted(f.keys())}")
         n = len(obs)
-        terminals = get("terminals")
+        terminals = get("terminals", bool)
         if terminals is None:
-            terminals = get("dones")
-        terminals = np.zeros(n, bool) if terminals is None else terminals.astype(bool).reshape(n)
-        timeouts = get("timeouts")
-        timeouts = np.zeros(n, bool) if timeouts is None else timeouts.astype(bool).reshape(n)
+            terminals = get("dones", bool)
+        terminals = np.zeros(n, bool) if terminals is None else terminals.reshape(n)
+        timeouts = get("timeouts", bool)
+        timeouts = np.zeros(n, bool) if timeouts is None else timeouts.reshape(n)
         nxt = get("next_observations")
-        infos = {f"infos/{k}": f["infos"][k][()] for k in f["infos"]} if "infos" in f else {}
+        infos = {}
+        if "infos" in f:
+            for k in f["infos"]:
+                if not NAME_OK.fullmatch(str(k)):
+                    raise ValueError(f"{path}: infos/{ascii(str(k))[:60]} is not a valid array name (letters, digits, "
+                                     "'_', '.', '-'); nothing was written")
+                infos[f"infos/{k}"] = real_array(f["infos"][k][()], f"{path}: infos/{k}", f["infos"][k].dtype
+                                                 if f["infos"][k].dtype.kind in "biuf" else np.float32)
+    bad = nonfinite_counts({"observations": obs, "actions": act, "rewards": rew,
+                            **({"next_observations": nxt} if nxt is not None else {})})
+    refuse_nonfinite(bad, path, allow_nonfinite)
     arrays = {"observations": obs, "actions": act, "rewards": rew, "terminals": terminals, "timeouts": timeouts,
               **infos}
-    ds = OfflineDataset(arrays, metadata={"task": task, "quality": quality, "imported_from": str(path),
-                                          "importer": "d4rl-hdf5"})
+    meta: dict[str, Any] = {"task": task, "quality": quality, "imported_from": str(path), "importer": "d4rl-hdf5"}
+    if bad:
+        meta["nonfinite"] = bad
+    ds = OfflineDataset(arrays, metadata=meta)
     if nxt is not None:
         ep = dict(ds.episode_index)
         ep["final_observations"] = nxt[ep["start"] + ep["length"] - 1]

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from corl_bench.data.checks import check_declared_sizes, real_array, refuse_nonfinite
 from corl_bench.data.dataset import OfflineDataset
 from corl_bench.data.format import read_dataset, write_dataset
 from corl_bench.jsonutil import json_default, loads
@@ -231,19 +232,9 @@ def _hdf5_episodes(path: Path, source: Any) -> int:
     import h5py
 
     size = path.stat().st_size if path.exists() else 0
-    total = [0]
-
-    def visit(name: str, node: Any) -> None:
-        if isinstance(node, h5py.Dataset):
-            nbytes = int(np.prod(node.shape, dtype=object)) * node.dtype.itemsize
-            total[0] += nbytes if node.compression is None else 0
-            if node.compression is None and (nbytes > size or total[0] > size):
-                raise ValueError(f"{source}: {name} declares shape {node.shape} ({nbytes:,} bytes), more than its "
-                                 f"data file holds ({size:,} bytes)")
-
     try:
         with h5py.File(path, "r") as f:
-            f.visititems(visit)
+            check_declared_sizes(f, source, size)
             return sum(1 for k in f if str(k).startswith("episode_"))
     except OSError as exc:
         raise ValueError(f"{source}: its data file {path} cannot be read ({exc})") from None
@@ -252,15 +243,6 @@ def _hdf5_episodes(path: Path, source: Any) -> int:
 def _episode_count(mds: Any, source: Any) -> int:
     """The episode count of an opened dataset, checked again against its data file."""
     return _precheck(Path(mds.storage.data_path), source)
-
-
-def _real_array(x: Any, what: str, dtype: Any) -> np.ndarray:
-    """`x` as a real array of `dtype`; complex, string or object data is refused (a cast would drop
-    the imaginary part silently)."""
-    a = np.asarray(x)
-    if a.dtype.kind not in "biuf":
-        raise ValueError(f"{what} has dtype {a.dtype}; corl-bench imports real numbers only")
-    return a.astype(dtype)
 
 
 def import_minari(source: str | os.PathLike, *, task: str | None = None, quality: str | None = None,
@@ -302,7 +284,7 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
     for episode, em in zip(mds.iterate_episodes(indices), ep_meta):
         t = len(episode.rewards)
         where = f"{source}: episode {episode.id}"
-        obs = _real_array(episode.observations, f"{where}: its observations", np.float32)
+        obs = real_array(episode.observations, f"{where}: its observations", np.float32)
         if len(obs) != t + 1:
             raise ValueError(f"{source}: episode {episode.id} has {len(obs)} observations for {t} steps (expected "
                              f"{t + 1})")
@@ -311,8 +293,8 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
         succ = succ[1:] if len(succ) == t + 1 else succ
         obs_l.append(obs[:-1])
         finals.append(obs[-1])
-        act_l.append(_real_array(episode.actions, f"{where}: its actions", np.float32).reshape(t, -1))
-        rew_l.append(_real_array(episode.rewards, f"{where}: its rewards", np.float32).reshape(t))
+        act_l.append(real_array(episode.actions, f"{where}: its actions", np.float32).reshape(t, -1))
+        rew_l.append(real_array(episode.rewards, f"{where}: its rewards", np.float32).reshape(t))
         term_l.append(np.asarray(episode.terminations, bool).reshape(t))
         tout = np.asarray(episode.truncations, bool).reshape(t).copy()
         if t and not term_l[-1][-1] and not tout[-1]:
@@ -337,9 +319,7 @@ def import_minari(source: str | os.PathLike, *, task: str | None = None, quality
     if not lengths:
         raise ValueError(f"{source} holds no episodes")
     bad = {k: v for k, v in nonfinite.items() if v}
-    if bad and not allow_nonfinite:
-        raise ValueError(f"{source} holds non-finite values ({', '.join(f'{v:,} in {k}' for k, v in bad.items())}); "
-                         "nothing was written. Import it anyway with --allow-nonfinite (the counts go on its card)")
+    refuse_nonfinite(bad, source, allow_nonfinite)
     if bad:
         meta["nonfinite"] = bad
     arrays = {"observations": np.concatenate(obs_l), "actions": np.concatenate(act_l),

@@ -33,6 +33,8 @@ import torch
 from corl_bench import results
 from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
+from corl_bench.data.checks import check_structure
+from corl_bench.data.errors import DatasetError
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import CheckpointStore
 from corl_bench.harness.evaluation import BatchedEvaluator
@@ -299,6 +301,11 @@ class Run:
         eval_seeds = self.evaluator.all_seeds()
         for e in self.stream:
             d = e.dataset()
+            try:
+                check_structure(d.num_transitions, d.observations, d.actions, d.episode_index,
+                                task_dims=(e.task.obs_dim, e.task.act_dim))
+            except ValueError as exc:
+                raise DatasetError(f"{d.path}: {exc}: not {e.name}'s data; nothing was written") from None
             seeds = set(d.episode_index["seed"].tolist()) - {-1}
             overlap = eval_seeds & seeds
             if overlap:
