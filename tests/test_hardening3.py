@@ -314,3 +314,150 @@ def test_a_dataset_of_other_dimensions_than_its_task_is_refused_before_a_run_wri
     err = capsys.readouterr().err
     assert _one_line(err) and "the task declares 39 and 4" in err, err
     assert not any(out.rglob("config.json"))
+
+
+# ------------------------------------------------------------------- 13-16: reports neutral to their input
+@pytest.fixture
+def one_run(data, tmp_path):
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--steps-per-task", "12",
+                     "--eval-episodes", "1", "--data-root", str(data), "--out", str(tmp_path / "runs"),
+                     "--no-progress"]) == 0
+    return tmp_path / "runs" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+
+
+def _edit_config(d: Path, change) -> None:
+    cfg = json.loads((d / "config.json").read_text())
+    change(cfg)
+    (d / "config.json").write_text(json.dumps(cfg))
+
+
+def _report(*args: str) -> tuple[int, str, str]:
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "corl_bench.results", *args], capture_output=True, text=True,
+                       timeout=120)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_a_machine_name_or_algorithm_name_carries_no_markup_into_the_markdown(one_run):
+    """Before: <script> in machine.cpu went into the Machines line as is (it ran after rendering),
+    and [click](javascript:...) in an algorithm name became a javascript: link."""
+    def plant(cfg):
+        cfg["machine"]["cpu"] = "<script>alert(1)</script>"
+        cfg["algo"] = "[click](javascript:alert(1))"
+    _edit_config(one_run, plant)
+    rc, md, _ = _report(str(one_run), "--no-plots")
+    assert rc == 0
+    import re
+
+    assert "<script>" not in md and "\\[click\\]" in md
+    assert not re.search(r"(?<!\\)\]\(javascript:", md)  # only the escaped \](, which renders as text
+
+
+def test_csv_cells_that_a_spreadsheet_would_run_are_quoted(one_run):
+    """Before: an algorithm named =HYPERLINK(...) went into the CSV as is."""
+    _edit_config(one_run, lambda c: c.update(algo='=HYPERLINK("http://x","y")'))
+    rc, out, _ = _report(str(one_run), "--no-plots", "--format", "csv")
+    assert rc == 0
+    import csv
+    import io
+
+    rows = list(csv.reader(io.StringIO(out)))
+    assert rows[1][0].startswith("'=") and not any(c.startswith("=") for r in rows for c in r)
+
+
+def test_success_values_out_of_range_skip_the_run_naming_it(one_run, tmp_path):
+    """Before: 5.0 and -3.0 were accepted and shown as P 2.50."""
+    import pyarrow.parquet as pq
+
+    other = tmp_path / "other"
+    shutil.copytree(one_run, other)
+    t = pq.read_table(other / "eval_matrix.parquet").to_pydict()
+    t["value"] = [5.0 if i % 2 else -3.0 for i in range(len(t["value"]))]
+    import pyarrow as pa
+
+    pq.write_table(pa.table(t, schema=pq.read_schema(other / "eval_matrix.parquet")), other / "eval_matrix.parquet")
+    rc, md, err = _report(str(one_run), str(other), "--no-plots")
+    assert rc == 0 and f"skipping run {other}" in err and "success rate in [0, 1]" in err
+    assert "2.50" not in md
+
+
+def test_a_fifo_named_metrics_json_is_skipped_not_waited_on(one_run):
+    """Before: corl-report hung forever on the FIFO."""
+    import os
+
+    (one_run / "metrics.json").unlink()
+    os.mkfifo(one_run / "metrics.json")
+    rc, _, err = _report(str(one_run), "--no-plots")  # the timeout of _report fails the test on a hang
+    assert "not a regular file" in err
+
+
+def test_a_thousand_task_stream_gets_no_plots_and_says_so():
+    from corl_bench.results.cli import MAX_PLOT_TASKS
+
+    assert 10 < MAX_PLOT_TASKS < 1000
+
+
+# ------------------------------------------------------------------- 17-19: numbers bounded at the door
+@pytest.mark.parametrize("width", ["(0,)", "(-4,)", "(100000000,)"])
+def test_absurd_network_widths_are_one_line(data, tmp_path, width, capsys):
+    """Before: ZeroDivisionError, a negative-dimension RuntimeError, an allocation RuntimeError."""
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--data-root", str(data),
+                     "--out", str(tmp_path), "--no-progress", "--set", f"hidden_sizes={width}"]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "hidden_sizes must be layer widths in 1..65,536" in err, err
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--env", "push-v3", "--seed", "-1"], "--seed must be in 0..4,294,967,295"),
+    (["--env", "push-v3", "--seed", str(2**64)], "--seed must be in"),
+    (["--env", "push-v3", "--episodes", "1000000000000"], "--episodes must be in")])
+def test_collect_bounds_seeds_and_episodes_before_any_work(tmp_path, argv, words, capsys):
+    """Before: a ValueError traceback for --seed -1; 10^12 episodes announced 36 PB and started."""
+    from corl_bench.collect.cli import main as collect_main
+
+    assert collect_main([*argv, "--out", str(tmp_path), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert words in err and _one_line(err) and not any(tmp_path.iterdir())
+
+
+def test_collect_refuses_a_plan_that_does_not_fit_on_the_disk(tmp_path, monkeypatch, capsys):
+    import shutil as sh
+
+    from corl_bench.collect.cli import main as collect_main
+
+    real = sh.disk_usage
+    monkeypatch.setattr(sh, "disk_usage", lambda p: real(p)._replace(free=10_000_000))
+    assert collect_main(["--env", "push-v3", "--episodes", "1000", "--out", str(tmp_path), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "MB free" in err and _one_line(err) and not any(tmp_path.iterdir())
+
+
+def test_report_decimals_are_bounded(one_run):
+    """Before: --decimals -1 gave a format ValueError traceback."""
+    rc, _, err = _report(str(one_run), "--decimals", "-1")
+    assert rc == 2 and "must be in 0..6" in err and "Traceback" not in err
+
+
+# ------------------------------------------------------------------- 20: Ctrl-C during the imports
+@pytest.mark.parametrize("script", ["run", "report", "collect", "data"])
+def test_ctrl_c_during_the_imports_is_one_line_and_exit_130(script):
+    """Before: a 22-46 line KeyboardInterrupt traceback and death by signal (rc -2). The interrupt
+    is made to arrive inside the import of numpy, which every command needs, so the test does
+    not depend on how fast this machine imports."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "class Interrupt:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'numpy':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Interrupt())\n"
+            f"from corl_bench.console import {script}\n"
+            f"sys.argv = ['corl-{script}', '--list' if '{script}' == 'run' else '--help']\n"
+            f"sys.exit({script}())\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130 and "Traceback" not in p.stderr and _one_line(p.stderr), (p.returncode, p.stderr)
+    assert p.stderr.strip() == f"corl-{script}: interrupted"

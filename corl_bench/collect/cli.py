@@ -303,6 +303,7 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
 
     if not plans:
         return {}
+    check_room(plans)
     rates: dict[tuple[str, str], float] = {}
     for pl in plans:
         key = (get_task(pl.task).suite, pl.policy)
@@ -347,6 +348,36 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
     return chunks
 
 
+#: Seeds are what Gymnasium accepts: [0, 2^32 - 1]. Episodes per dataset: at most ten million.
+MAX_SEED = 2**32 - 1
+MAX_EPISODES = 10_000_000
+
+
+def check_room(plans: list[_Plan]) -> None:
+    """SystemExit (one line, before any work) when the planned datasets cannot fit: all of them
+    on the free disk of their folders, the largest in this machine's memory (a dataset is held
+    whole when it is written)."""
+    import shutil
+
+    from corl_bench.data.checks import available_memory
+
+    need: dict[str, float] = {}
+    for pl in plans:
+        folder = Path(pl.target).parent
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        need[str(folder)] = need.get(str(folder), 0.0) + pl.mb
+        if pl.mb * 1e6 > available_memory():
+            raise SystemExit(f"corl-collect: {pl.task}/{pl.quality} at {pl.episodes:,} episodes would be about "
+                             f"{pl.mb:,.0f} MB, more than this machine's memory ({available_memory() / 1e6:,.0f} "
+                             "MB): collect fewer --episodes")
+    for folder, mb in need.items():
+        free = shutil.disk_usage(folder).free / 1e6
+        if mb > free:
+            raise SystemExit(f"corl-collect: the datasets would take about {mb:,.0f} MB, {folder} has {free:,.0f} MB "
+                             "free: free disk space or collect fewer --episodes")
+
+
 def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]) -> None:
     """Every argument checked before any work (SystemExit with one line naming the option)."""
     from corl_bench.collect.collector import default_policy
@@ -356,6 +387,10 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
     def bad(msg: str) -> None:
         raise SystemExit(f"corl-collect: {msg}")
 
+    for flag, value, lo, hi in (("--seed", args.seed, 0, MAX_SEED), ("--episodes", args.episodes, 1, MAX_EPISODES),
+                                ("--workers", args.workers, 1, 1024), ("--chunk-size", args.chunk_size, 1, 100_000)):
+        if value is not None and not lo <= value <= hi:
+            bad(f"{flag} must be in {lo:,}..{hi:,}; got {value:,}")
     explicit_expert = args.scripted_expert is not None
     if args.data_version is not None:
         if args.out is not None:
@@ -508,6 +543,9 @@ def main(argv: list[str] | None = None) -> int:
         before[target] = _identity(target)
     try:
         chunks = _announce(_plan(tasks, qualities, args, before), args)
+    except SystemExit as exc:  # the plan does not fit the disk or memory: one line, nothing collected
+        print(exc, file=sys.stderr)
+        return 1
     except OSError as exc:
         if isinstance(exc, BrokenPipeError):
             raise  # a reader that closed stdout: pipe_safe ends quietly

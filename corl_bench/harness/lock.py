@@ -47,7 +47,7 @@ def _acquire(run_dir: Path) -> Any:
     except Timeout:
         raise RunDirectoryBusy(
             f"{run_dir} is in use by another corl-run ({_owner_text(run_dir)}); wait for it to stop, or give this "
-            f"run another --out/--name. Once it has stopped, the same run continues with: corl-run --resume "
+            f"run another --out or --tag. Once it has stopped, the same run continues with: corl-run --resume "
             f"{run_dir}") from None
     return lock
 

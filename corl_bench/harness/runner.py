@@ -479,7 +479,7 @@ class Run:
     def _refuse_existing(self) -> None:
         if self.store.exists():
             raise FileExistsError(f"{self.dir} already holds a run; continue it with: corl-run --resume {self.dir} "
-                                  "(or pick another --out/--name)")
+                                  "(or pick another --out or --tag)")
 
     def start(self) -> None:
         check_free(self.dir)  # a directory in use stops this run before it loads its data

@@ -32,6 +32,10 @@ def make_linear(in_dim: int, out_dim: int, generator: torch.Generator) -> nn.Lin
     return layer
 
 
+#: The widest hidden layer a config may ask for (a 10^8-wide layer is an allocation error, not a network).
+MAX_WIDTH = 65_536
+
+
 class MLP(nn.Module):
     """in -> hidden... -> out; optional LayerNorm + tanh after the first layer.
 
@@ -43,6 +47,8 @@ class MLP(nn.Module):
                  layer_norm: bool, generator: torch.Generator,
                  layer_factory: Callable[[int, int, torch.Generator], nn.Module] = make_linear) -> None:
         super().__init__()
+        if not all(isinstance(h, int) and 1 <= h <= MAX_WIDTH for h in hidden_sizes):
+            raise ValueError(f"hidden_sizes must be layer widths in 1..{MAX_WIDTH:,}; got {tuple(hidden_sizes)}")
         sizes = (in_dim, *hidden_sizes, out_dim)
         self.linears = nn.ModuleList(layer_factory(a, b, generator) for a, b in zip(sizes[:-1], sizes[1:]))
         self.norm = nn.LayerNorm(sizes[1]) if layer_norm else None

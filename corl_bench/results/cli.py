@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ft-p0", choices=M.FT_P0, default=None,
                    help="p_0(start) in the paper's FT: measured, or zero (t-DGR's convention); default: each "
                         "run's recorded choice (measured when none)")
-    p.add_argument("--decimals", type=int, default=2, help="decimals in the markdown table")
+    p.add_argument("--decimals", type=_decimals, default=2, help="decimals in the markdown table (0-6)")
     p.add_argument("--confidence", type=float, default=0.9, help="confidence level of the intervals")
     p.add_argument("--ci", choices=M.CI_METHODS, default="t",
                    help="interval over seeds: t (Student t of the mean) or bootstrap (percentile bootstrap)")
@@ -178,6 +178,9 @@ def _read_or_warn(d: Path, what: str) -> list[RunResult]:
     except RunFormatError as exc:
         warn(f"skipping {what} {d}: " + " ".join(str(exc).split()))
         return []
+    except OSError as exc:  # a file that fails on read (EIO): this run is skipped, the report goes on
+        warn(f"skipping {what} {d}: {exc.filename or d}: {exc.strerror or exc}")
+        return []
     if not r.complete:
         warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
               f"{' ...' if len(r.missing_cells) > 6 else ''}")
@@ -196,6 +199,16 @@ def _wall_time(r: RunResult) -> float | None:
     return float(w)
 
 
+def _decimals(text: str) -> int:
+    """--decimals: an integer in 0..6 (argparse turns the ValueError into a one-line usage error)."""
+    v = int(text)
+    if not 0 <= v <= 6:
+        raise argparse.ArgumentTypeError(f"must be in 0..6; got {v}")
+    return v
+
+
+#: Streams longer than this get no plots (a matrix of 1,000 tasks is a million annotated cells).
+MAX_PLOT_TASKS = 60
 #: The longest algorithm or stream name a report shows (a longer one is refused before any file is written).
 MAX_NAME = 200
 
@@ -399,6 +412,10 @@ def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex:
     if plots:
         for g in groups:
             stem = slug(g.label, g.stream)
+            if len(g.tasks) > MAX_PLOT_TASKS:  # a 1,000-task matrix plot: minutes and gigabytes for no reader
+                warn(f"{g.label} on {g.stream}: {len(g.tasks):,} tasks, more than the {MAX_PLOT_TASKS} a plot can "
+                     "show; its plots were skipped (the tables and CSVs hold every task)")
+                continue
             if plot_curves(g, out / f"curves_{stem}.png") is None:
                 warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
             plot_matrix(g, out / f"matrix_{stem}.png")

@@ -245,7 +245,23 @@ def read_run(run_dir: str | os.PathLike[str]) -> RunResult:
             np.asarray(stable.column("value").to_numpy(), dtype=np.float64)
     summary = read_json(run_dir / SUMMARY_FILE) if (run_dir / SUMMARY_FILE).exists() else {}
     metrics = read_json(run_dir / METRICS_FILE) if (run_dir / METRICS_FILE).exists() else None
+    success = str(config.get("metric")) == "success"
+    for what, values in ((mpath, cols["value"]), (cpath, None if curves is None else curves.value),
+                         (spath, None if start is None else start[np.isfinite(start)])):
+        check_values(values, success, what)
     return RunResult(run_dir, config, matrix_from_table(cols, I), cols, curves, summary, metrics, start)
+
+
+def check_values(values: np.ndarray | None, success: bool, where: Any) -> None:
+    """RunFormatError unless every value is finite and, for a success metric, within [0, 1]: a
+    results tree with a success of 5.0 would show P 2.50."""
+    if values is None or not len(values):
+        return
+    v = np.asarray(values, np.float64)
+    bad = ~np.isfinite(v) | ((v < 0) | (v > 1) if success else False)
+    if bad.any():
+        rng = "a success rate in [0, 1]" if success else "a finite number"
+        raise RunFormatError(f"{where}: {int(bad.sum())} value(s) are not {rng} (e.g. {v[bad][0]!r})")
 
 
 def run_metrics(

@@ -76,11 +76,27 @@ def write_json(path: Path, data: Mapping[str, Any]) -> Path:
     return path
 
 
+def check_regular(path: Path) -> None:
+    """RunFormatError unless `path` is a regular file: a FIFO would block the report forever, a
+    device or socket is no result."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise RunFormatError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        raise RunFormatError(f"{path} is not a regular file (a FIFO, device or socket), so it was not read")
+
+
 def read_json(path: Path) -> dict[str, Any]:
+    check_regular(path)
     try:
         data = loads(path.read_text(encoding="utf-8"), str(path))
     except ValueError as exc:
         raise RunFormatError(f"{path} is not valid JSON: {exc}") from None
+    except OSError as exc:
+        raise RunFormatError(f"{path} cannot be read ({exc.strerror or exc})") from None
     if not isinstance(data, dict):
         raise RunFormatError(f"{path} must hold a JSON object")
     return data
@@ -200,6 +216,7 @@ def _write_table(run_dir: Path, name: str, table: pa.Table) -> Path:
 
 
 def read_table(path: Path, schema: pa.Schema) -> pa.Table:
+    check_regular(path)
     try:
         table = pq.read_table(path)
     except (pa.ArrowInvalid, OSError) as exc:

@@ -37,13 +37,28 @@ def _fmt(x: float, decimals: int) -> str:
 
 
 def md_text(text: str, limit: int = 120) -> str:
-    """`text` safe inside a markdown table cell or caption: one line, `|`, backticks and angle
-    brackets escaped, at most `limit` characters (a name cannot break the table, add a heading or
-    run on for a megabyte)."""
+    """`text` safe inside a markdown table cell or caption: one line, `|`, backticks, angle and square
+    brackets escaped (no raw HTML, no link such as `[x](javascript:...)`), at most `limit`
+    characters (a name cannot break the table, add a heading or run on for a megabyte)."""
     one = " ".join(str(text).split())
     if len(one) > limit:
         one = one[:limit - 1] + "…"
-    return re.sub(r"([\\|`<>])", r"\\\1", one)
+    return re.sub(r"([\\|`<>\[\]])", r"\\\1", one)
+
+
+def plain_text(text: Any, limit: int = 80) -> str:
+    """A recorded string (a CPU model, a GPU name) reduced to letters, digits, spaces and plain
+    punctuation: it goes into markdown, LaTeX and HTML alike, so it carries no markup of any."""
+    return re.sub(r"[^\w .,:;+\-@/=#%()]", "", " ".join(str(text).split()))[:limit]
+
+
+#: A CSV cell that starts with one of these is a formula to a spreadsheet (CSV injection).
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_text(text: Any) -> Any:
+    """A text cell for the CSV files, with a leading quote where a spreadsheet would read a formula."""
+    return "'" + text if isinstance(text, str) and text.startswith(_FORMULA_START) else text
 
 
 def csv_number(x: float) -> str:
@@ -148,9 +163,10 @@ def _machine_note(members: Sequence[Group]) -> str:
         for r in g.runs:
             m = r.config.get("machine")
             if isinstance(m, Mapping) and m.get("cpu"):
-                isa = f" [{m['cpu_isa']}]" if m.get("cpu_isa") else ""
-                desc = (f"{m['cpu']}{isa} ({m.get('cpus', '?')} CPUs" + (f", {m['gpu']}" if m.get("gpu") else "")
-                        + ")")
+                isa = f" [{plain_text(m['cpu_isa'], 200)}]" if m.get("cpu_isa") else ""
+                cpus = m.get("cpus") if isinstance(m.get("cpus"), int) else "?"
+                desc = (f"{plain_text(m['cpu'])}{isa} ({cpus} CPUs"
+                        + (f", {plain_text(m['gpu'])}" if m.get("gpu") else "") + ")")
                 seen[desc] = None
     if not seen:
         return ""
@@ -319,9 +335,10 @@ def leaderboard_csv(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggr
     for i, g in enumerate(groups):
         kept = ";".join("" if v is None else repr(v) for v in g.kept_data_fractions)
         conv = ";".join(sorted({str(d.get("ft_p0")) for d in g.per_run}))
-        row: list[Any] = [g.algo, g.label, g.stream, g.preset, g.metric_kind, len(g.tasks), len(g.runs),
-                          ";".join(map(str, g.seeds)), g.steps_per_task, ";".join(map(str, g.eval_episodes)),
-                          kept, conv, " ".join(g.overrides), ";".join(map(str, g.data_episodes))]
+        row: list[Any] = [csv_text(g.algo), csv_text(g.label), csv_text(g.stream), csv_text(g.preset),
+                          g.metric_kind, len(g.tasks), len(g.runs), ";".join(map(str, g.seeds)), g.steps_per_task,
+                          ";".join(map(str, g.eval_episodes)), kept, conv, csv_text(" ".join(g.overrides)),
+                          ";".join(map(str, g.data_episodes))]
         for k in CSV_METRICS:
             a = aggs[i].get(k)
             row += ["", "", "", ""] if a is None else [csv_number(a.mean), csv_number(a.std), csv_number(a.ci[0]),
@@ -339,7 +356,8 @@ def per_task_csv(groups: Sequence[Group]) -> str:
                + [f"{k}_{s}" for k in keys for s in ("mean", "std")])
     for g in groups:
         for j, name in enumerate(g.tasks):
-            row: list[Any] = [g.algo, g.label, g.stream, g.preset, j, name, len(g.runs)]
+            row: list[Any] = [csv_text(g.algo), csv_text(g.label), csv_text(g.stream), csv_text(g.preset), j,
+                              csv_text(name), len(g.runs)]
             for k in keys:
                 vals = [d["per_task"].get(k) for d in g.per_run]
                 vals = [v[j] for v in vals if v is not None and v[j] is not None and math.isfinite(v[j])]
