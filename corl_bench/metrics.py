@@ -167,6 +167,20 @@ def forward_transfer_paper(R: Any) -> float:
     return float(forward_transfer_paper_per_task(R).mean())
 
 
+def forward_transfer_end_per_task(R: Any) -> np.ndarray:
+    """FT_i with the success after the task's own training in both AUC points: 2 p_i(i) - 1. Not a
+    transfer measure (it never looks before training); it is the reading under which numbers near
+    the CoD paper's 0.89 come out, reported as `ft_end` so that it never passes for `ft`."""
+    M = check_matrix(R)
+    idx = np.arange(M.shape[1])
+    return 2.0 * M[idx + 1, idx] - 1.0
+
+
+def forward_transfer_end(R: Any) -> float:
+    """`ft_end`: the mean of `forward_transfer_end_per_task`."""
+    return float(forward_transfer_end_per_task(R).mean())
+
+
 def total_score(R: Any, start: Any = None, ft_p0: str = "measured") -> float:
     """The paper's total score P + FT - F."""
     return final_performance(R) + forward_transfer(R, start, ft_p0) - forgetting(R)
@@ -409,7 +423,8 @@ def compute_all(
 
     Scalars: `performance` (P), `forgetting` (F), `ft` (the paper's FT formula with p_i(start)
     measured after `begin_task`), `ft_paper` (the same formula with the paper's and t-DGR's start,
-    R[i-1][i] and 0 for the first task), `total_score` (P + FT - F), `total_score_paper`
+    R[i-1][i] and 0 for the first task), `ft_end` (2 p_i(i) - 1: the success after the task's own
+    training in both AUC points), `total_score` (P + FT - F), `total_score_paper`
     (P + FT_paper - F), `bwt`, and `ft_p0`, the p_0(start) convention of `ft`. Per position in
     `per_task`: `performance`, `forgetting`, `ft`, `ft_paper`, `bwt`, `start` (p_i(start)). `matrix`: R as
     nested lists. `start` and `ft_p0` as in `start_values`; where p_i(start) is unknown, `ft`
@@ -454,6 +469,7 @@ def compute_all(
     out["ft"] = forward_transfer(M, st_used) if has_ft else None
     out["total_score"] = total_score(M, st_used) if has_ft else None
     out["ft_paper"] = forward_transfer_paper(M) if scores_01 else None
+    out["ft_end"] = forward_transfer_end(M) if scores_01 else None
     out["total_score_paper"] = out["performance"] + out["ft_paper"] - out["forgetting"] if scores_01 else None
     out["bwt"] = backward_transfer(M)
     per: dict[str, Any] = {
@@ -461,6 +477,7 @@ def compute_all(
         "forgetting": forgetting_per_task(M).tolist(),
         "ft": forward_transfer_per_task(M, st_used).tolist() if has_ft else None,
         "ft_paper": forward_transfer_paper_per_task(M).tolist() if scores_01 else None,
+        "ft_end": forward_transfer_end_per_task(M).tolist() if scores_01 else None,
         "bwt": backward_transfer_per_task(M).tolist(),
         "start": None if st_used is None else st_used.tolist(),
     }

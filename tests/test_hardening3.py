@@ -461,3 +461,32 @@ def test_ctrl_c_during_the_imports_is_one_line_and_exit_130(script):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 130 and "Traceback" not in p.stderr and _one_line(p.stderr), (p.returncode, p.stderr)
     assert p.stderr.strip() == f"corl-{script}: interrupted"
+
+
+# ------------------------------------------------------------------- a failure inside training
+def test_an_exception_inside_training_is_a_failure_with_its_traceback_kept(data, tmp_path, monkeypatch, capsys):
+    """Before: a ValueError raised mid-training was shown as a usage error (exit 2, no traceback)."""
+    from corl_bench.algorithms import get_algorithm
+
+    cls = get_algorithm("finetune").load()
+    calls = {"n": 0}
+    real = cls.update
+
+    def update(self):
+        calls["n"] += 1
+        if calls["n"] == 15:
+            raise ValueError("a bug in the method")
+        return real(self)
+
+    monkeypatch.setattr(cls, "update", update)
+    out = tmp_path / "runs"
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--steps-per-task", "12",
+                     "--checkpoint-every", "6", "--eval-episodes", "1", "--data-root", str(data), "--out", str(out),
+                     "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "failed at task 1" in err and "error.log" in err, err
+    log = next(out.rglob("error.log")).read_text()
+    assert "Traceback" in log and "a bug in the method" in log
+    monkeypatch.setattr(cls, "update", real)
+    d = next(out.rglob("error.log")).parent
+    assert run_main(["--resume", str(d), "--no-progress"]) == 0  # the last good checkpoint was kept

@@ -232,6 +232,14 @@ def test_bootstrap_deterministic_and_contains_mean():
 
 # ----------------------------------------------------------------------------- compute_all
 
+def test_ft_end_uses_the_success_after_each_tasks_training_twice():
+    # R3's diagonal after training: p_0(0) = 0.8, p_1(1) = 0.9, p_2(2) = 1.0 -> 2 p - 1 = 0.6, 0.8, 1.0
+    np.testing.assert_allclose(m.forward_transfer_end_per_task(R3), [0.6, 0.8, 1.0], atol=1e-12)
+    out = m.compute_all(R3, "success")
+    assert out["ft_end"] == pytest.approx(0.8) and out["ft_end"] != out["ft"] != out["ft_paper"]
+    assert m.compute_all(R3, "return")["ft_end"] is None  # raw returns: no 0.5 reference
+
+
 def test_compute_all_success_names():
     out = m.compute_all(R3, "success")
     assert out["performance"] == pytest.approx(2.2 / 3)

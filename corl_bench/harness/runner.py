@@ -54,6 +54,14 @@ class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
+class RunFailed(RuntimeError):
+    """An exception inside training or evaluation (a bug, not a usage error): its traceback is in
+    the run's `error.log`, the last good checkpoint is kept, the message is one line pointing there."""
+
+
+ERROR_FILE = "error.log"
+
+
 #: Gradient steps per task of the `cpu` protocol, the same for every algorithm: what CoD's `cpu`
 #: preset trains in about 2.5 minutes per task on one core (docs/cod.md, "Calibration").
 CPU_STEPS_PER_TASK = 3000
@@ -533,6 +541,23 @@ class Run:
                    "step_in_task": self.state["step_in_task"]})
 
     def train(self, progress: bool = True) -> Path:
+        """Train and evaluate to the end of the stream (from wherever the state is); an exception
+        that is not an interrupt or a divergence becomes RunFailed, its traceback kept in error.log."""
+        try:
+            return self._train(progress)
+        except (KeyboardInterrupt, TrainingDiverged, OSError):
+            raise
+        except Exception as exc:
+            import traceback
+
+            path = self.dir / ERROR_FILE
+            atomic_write_text(path, "".join(traceback.format_exception(exc)))
+            where = f"task {self.state['task']}, step {self.state['step_in_task']}"
+            raise RunFailed(f"{self.cfg.algo} failed at {where} ({type(exc).__name__}: "
+                            f"{' '.join(str(exc).split())[:200]}); the traceback is in {path}; the last good "
+                            f"checkpoint is kept (corl-run --resume {self.dir} once it is fixed)") from exc
+
+    def _train(self, progress: bool = True) -> Path:
         assert self.algo is not None
         from corl_bench.cliutil import progress_bar
 
