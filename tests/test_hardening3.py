@@ -490,3 +490,21 @@ def test_an_exception_inside_training_is_a_failure_with_its_traceback_kept(data,
     monkeypatch.setattr(cls, "update", real)
     d = next(out.rglob("error.log")).parent
     assert run_main(["--resume", str(d), "--no-progress"]) == 0  # the last good checkpoint was kept
+
+
+def test_a_run_on_non_finite_data_is_refused_naming_the_data_not_the_learning_rate(data, tmp_path, capsys):
+    """Before: NaN data that passed load stopped training with 'lower the learning rate'."""
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+
+    def poison(arrays, episodes):
+        arrays["observations"] = arrays["observations"].copy()
+        arrays["observations"][3, 2] = np.nan
+
+    p = root / "push-v3" / "expert.hdf5"
+    _rewrite(data / "push-v3" / "expert.hdf5", p, poison)
+    out = tmp_path / "runs"
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--data-root", str(root),
+                     "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "1 in observations" in err and "learning rate" not in err, err

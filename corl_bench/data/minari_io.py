@@ -153,17 +153,23 @@ def export_minari(source: str | os.PathLike | OfflineDataset, dataset_id: str | 
             nxt = f"{dataset_id}-v1"
         raise ValueError(f"Minari dataset {dataset_id} already exists at {where} (Minari never overwrites one): "
                          f"pick another id, e.g. --dataset-id {nxt}")
-    with _datasets_root(root), warnings.catch_warnings():
-        # Minari recommends a code permalink, an author e-mail and an evaluation env: none is required
-        warnings.filterwarnings("ignore", category=UserWarning, module=r"minari\.")
-        mds = minari.create_dataset_from_buffers(
-            dataset_id, buffers, algorithm_name=f"corl-bench {policy}" if policy else "corl-bench",
-            author=author or "corl-bench", description=desc, requirements=["corl-bench"], **kwargs)
-        mds.storage.update_episode_metadata(
-            [{"return": float(r), "success": bool(s)} for r, s in zip(ep["return"], ep["success"])],
-            range(ds.num_episodes))
-        mds.storage.update_metadata({METADATA_KEY: json.dumps(meta, default=json_default)})
-        return Path(mds.storage.data_path).parent
+    try:
+        with _datasets_root(root), warnings.catch_warnings():
+            # Minari recommends a code permalink, an author e-mail and an evaluation env: none is required
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"minari\.")
+            mds = minari.create_dataset_from_buffers(
+                dataset_id, buffers, algorithm_name=f"corl-bench {policy}" if policy else "corl-bench",
+                author=author or "corl-bench", description=desc, requirements=["corl-bench"], **kwargs)
+            mds.storage.update_episode_metadata(
+                [{"return": float(r), "success": bool(s)} for r, s in zip(ep["return"], ep["success"])],
+                range(ds.num_episodes))
+            mds.storage.update_metadata({METADATA_KEY: json.dumps(meta, default=json_default)})
+            return Path(mds.storage.data_path).parent
+    except BaseException:  # a failed or interrupted export leaves nothing that would block the retry
+        import shutil
+
+        shutil.rmtree(where, ignore_errors=True)
+        raise
 
 
 def _open(source: str | os.PathLike, root: str | os.PathLike | None) -> Any:

@@ -33,7 +33,7 @@ import torch
 from corl_bench import results
 from corl_bench.algorithms import Algorithm, AlgorithmSpec, get_algorithm
 from corl_bench.config import apply_overrides, doc_field, from_dict, to_dict
-from corl_bench.data.checks import check_structure
+from corl_bench.data.checks import check_structure, nonfinite_counts
 from corl_bench.data.errors import DatasetError
 from corl_bench.fsutil import atomic_write_text
 from corl_bench.harness.checkpoint import CheckpointStore
@@ -314,6 +314,11 @@ class Run:
                                 task_dims=(e.task.obs_dim, e.task.act_dim))
             except ValueError as exc:
                 raise DatasetError(f"{d.path}: {exc}: not {e.name}'s data; nothing was written") from None
+            bad = nonfinite_counts({"observations": d.observations, "actions": d.actions, "rewards": d.rewards})
+            if bad:  # imported with --allow-nonfinite: training would diverge and blame the learning rate
+                counts = ", ".join(f"{v:,} in {k}" for k, v in bad.items())
+                raise DatasetError(f"{d.path} holds non-finite values ({counts}), which no method trains on; "
+                                   "nothing was written")
             seeds = set(d.episode_index["seed"].tolist()) - {-1}
             overlap = eval_seeds & seeds
             if overlap:
