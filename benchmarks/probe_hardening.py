@@ -50,6 +50,7 @@ class Probe:
                     "MINARI_DATASETS_PATH": str(work / "minari")}
         self.data = work / "data"
         self.trials: list[dict] = []
+        self.family = ""
         self.smoke = ["--algo", "finetune", "--stream", "push-v3,window-close-v3", "--preset", "smoke",
                       "--steps-per-task", "40", "--eval-episodes", "1", "--checkpoint-every", "10", "--data-root",
                       str(self.data), "--no-progress"]
@@ -60,7 +61,7 @@ class Probe:
     def record(self, name: str, p: subprocess.CompletedProcess, expect: str, extra_ok: bool = True,
                seconds: float = 0.0) -> None:
         got = classify(p)
-        self.trials.append({"trial": name, "outcome": got, "expected": expect,
+        self.trials.append({"family": self.family, "trial": name, "outcome": got, "expected": expect,
                             "as_expected": bool(got == expect and extra_ok), "seconds": round(seconds, 1),
                             "line": (p.stderr.strip().splitlines() or [""])[-1][:220]})
 
@@ -215,6 +216,170 @@ class Probe:
                    expect="refused with a report")  # the skipped run, then "no complete runs"
         (rd / "config.json").write_text(json.dumps(cfg0))
 
+    def resume_identity(self) -> None:
+        """Hardening III, 1-6: checkpoints from another run, markers removed, config.json edited,
+        data changed under a paused run, options given with --resume."""
+        work = self.work
+
+        def paused(out: str, *extra: str) -> Path:
+            shutil.rmtree(work / out, ignore_errors=True)
+            p = self.cli("corl-run", *self.smoke, "--out", out, "--steps-per-task", "400", "--checkpoint-every", "50",
+                         *extra)
+            assert p.returncode == 0, p.stderr
+            d = next((work / out).rglob("summary.json")).parent
+            (d / "summary.json").unlink()  # as if killed: the checkpoints stay
+            return d
+
+        def log_whole(d: Path) -> bool:
+            try:
+                [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines()]
+            except ValueError:
+                return False
+            return True
+
+        d = paused("id-a")
+        for name, change in (("latest.json removed", lambda m: m.unlink()), ("latest.json emptied",
+                                                                              lambda m: m.write_text("{}"))):
+            shutil.copyfile(d / "checkpoints" / "latest.json", work / "marker.bak")
+            change(d / "checkpoints" / "latest.json")
+            self.trial(f"--resume with {name}", "corl-run", "--resume", str(d), "--no-progress")
+            shutil.copyfile(work / "marker.bak", d / "checkpoints" / "latest.json")
+        for name, extra in (("lr=0.5", ("--set", "lr=0.5")), ("seed 1", ("--seeds", "1"))):
+            src = paused("id-b", *extra)
+            d = paused("id-a")
+            for f in ("latest.pt", "latest.json"):
+                shutil.copyfile(src / "checkpoints" / f, d / "checkpoints" / f)
+            self.trial(f"--resume of a checkpoint copied from a run with {name}", "corl-run", "--resume", str(d),
+                       "--no-progress", after=lambda d=d: log_whole(d))
+        d = paused("id-a")
+        cfg = json.loads((d / "config.json").read_text())
+        cfg["run_config"]["overrides"] = ["lr=0.01"]
+        (d / "config.json").write_text(json.dumps(cfg))
+        self.trial("--resume after config.json's overrides were edited", "corl-run", "--resume", str(d),
+                   "--no-progress")
+        for flag in (("--set", "lr=0.5"), ("--algo", "ewc"), ("--seeds", "1"), ("--steps-per-task", "9")):
+            self.trial(f"--resume with {flag[0]}", "corl-run", "--resume", str(d), *flag, "--no-progress")
+        data2 = work / "data2"
+        shutil.rmtree(data2, ignore_errors=True)
+        shutil.copytree(self.data, data2)
+        smoke2 = [a if a != str(self.data) else str(data2) for a in self.smoke]
+        shutil.rmtree(work / "id-c", ignore_errors=True)
+        assert self.cli("corl-run", *smoke2, "--out", "id-c", "--steps-per-task", "400").returncode == 0
+        d = work / "id-c" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+        (d / "summary.json").unlink()
+        self.cli("corl-collect", "--env", "push-v3", "--episodes", "3", "--seed", "1", "--force", "--out", str(data2),
+                 "--no-progress")
+        self.trial("--resume after the data was re-collected", "corl-run", "--resume", str(d), "--no-progress")
+
+    def datasets_iii(self) -> None:
+        """Hardening III, 7-12: empty datasets, indexes that lie, D4RL files with the Minari checks."""
+        work = self.work
+        from corl_bench.data.format import FORMAT_NAME, FORMAT_VERSION, data_checksum, metadata_checksum
+
+        def lying(name: str, change) -> Path:
+            with h5py.File(self.data / "push-v3" / "expert.hdf5", "r") as f:
+                arrays = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+                arrays.update({f"infos/{k}": f["infos"][k][()] for k in f["infos"]})
+                eps = {k: f["episodes"][k][()] for k in f["episodes"]}
+                meta = json.loads(f.attrs["metadata"])
+            change(arrays, eps)
+            meta.update(sha256=data_checksum(arrays, eps), transitions=len(arrays["observations"]),
+                        episodes=len(eps["start"]))
+            text = json.dumps(meta)
+            p = work / "lying" / name / "push-v3" / "expert.hdf5"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            with h5py.File(p, "w") as f:
+                for k, v in arrays.items():
+                    f.create_dataset(k, data=v)
+                for k, v in eps.items():
+                    f.create_dataset(f"episodes/{k}", data=v)
+                f.attrs.update(format=FORMAT_NAME, format_version=FORMAT_VERSION, sha256=meta["sha256"],
+                               metadata=text, metadata_sha256=metadata_checksum(text))
+            return p
+
+        def empty(a, e):
+            for d in (a, e):
+                for k in list(d):
+                    d[k] = d[k][:0]
+
+        for name, change in (("an empty dataset", empty),
+                             ("episodes/success of length 1", lambda a, e: e.__setitem__("success", e["success"][:1])),
+                             ("episodes/return of length 2", lambda a, e: e.__setitem__("return", e["return"][:2]))):
+            p = lying(name.replace(" ", "_").replace("/", "-"), change)
+            self.trial(f"corl-data verify: {name}", "corl-data", "verify", str(p), expect="refused with a report")
+            self.trial(f"corl-data card: {name}", "corl-data", "card", str(p))
+        n = 6
+
+        def d4rl(name: str, **arrays) -> Path:
+            p = work / "d4rl" / f"{name.replace(' ', '_')}.hdf5"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            base = {"observations": np.zeros((n, 39), np.float32), "actions": np.zeros((n, 4), np.float32),
+                    "rewards": np.zeros(n, np.float32), "timeouts": np.array([0, 0, 1, 0, 0, 1], bool)}
+            base.update(arrays)
+            with h5py.File(p, "w") as f:
+                for k, v in base.items():
+                    if isinstance(v, tuple):
+                        f.create_dataset(k, shape=v, dtype="f4", compression="gzip", chunks=True)
+                    else:
+                        f.create_dataset(k, data=v)
+            return p
+
+        for name, arrays in (("observations declared (2^31, 39), gzip", {"observations": (2**31, 39)}),
+                             ("NaN observations", {"observations": np.full((n, 39), np.nan, np.float32)}),
+                             ("complex actions", {"actions": np.zeros((n, 4), np.complex64) + 1j}),
+                             ("3-D observations", {"observations": np.zeros((n, 39, 2), np.float32)}),
+                             ("an empty file", {k: v[:0] for k, v in {
+                                 "observations": np.zeros((n, 39), np.float32), "actions": np.zeros((n, 4), np.float32),
+                                 "rewards": np.zeros(n, np.float32), "timeouts": np.zeros(n, bool)}.items()})):
+            src = d4rl(name, **arrays)
+            out = work / "d4rl-out" / f"{src.stem}.hdf5"
+            self.trial(f"D4RL import: {name}", "corl-data", "import", str(src), "--format", "d4rl", "--out", str(out),
+                       after=lambda o=out: not o.exists())
+
+    def reports_iii(self) -> None:
+        """Hardening III, 13-16: markup through recorded names, CSV formulas, values out of range, a FIFO."""
+        work = self.work
+        rd = work / "rep" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+        if not rd.exists():
+            assert self.cli("corl-run", *self.smoke, "--out", "rep").returncode == 0
+        cfg0 = json.loads((rd / "config.json").read_text())
+        cfg = json.loads(json.dumps(cfg0))
+        cfg["machine"]["cpu"] = "<script>alert(1)</script>"
+        cfg["algo"] = "[click](javascript:alert(1))"
+        (rd / "config.json").write_text(json.dumps(cfg))
+        t = time.perf_counter()
+        p = self.cli("corl-report", str(rd), "--no-plots")
+        import re
+
+        self.record("corl-report: <script> in machine.cpu, a javascript: link in the algorithm name", p, "accepted",
+                    "<script>" not in p.stdout and not re.search(r"(?<!\\)\]\(javascript:", p.stdout),
+                    time.perf_counter() - t)
+        (rd / "config.json").write_text(json.dumps({**cfg0, "algo": '=HYPERLINK("http://x","y")'}))
+        p = self.cli("corl-report", str(rd), "--no-plots", "--format", "csv")
+        self.record("corl-report --format csv: an algorithm named =HYPERLINK(...)", p, "accepted",
+                    "\n=HYPERLINK" not in p.stdout)
+        (rd / "config.json").write_text(json.dumps(cfg0))
+        (rd / "metrics.json").unlink(missing_ok=True)
+        os.mkfifo(rd / "metrics.json")
+        try:
+            p = self.cli("corl-report", str(rd), "--no-plots")
+            self.record("corl-report: a FIFO named metrics.json (no hang)", p, "refused with a report")
+        except subprocess.TimeoutExpired:
+            self.trials.append({"family": self.family, "trial": "corl-report: a FIFO named metrics.json (no hang)",
+                                "outcome": "hang", "expected": "refused with a report", "as_expected": False})
+        (rd / "metrics.json").unlink()
+        self.trial("corl-report --decimals -1", "corl-report", str(rd), "--decimals", "-1")
+
+    def numbers_iii(self) -> None:
+        """Hardening III, 17-19: network widths, seeds, episode counts."""
+        for width in ("(0,)", "(-4,)", "(100000000,)"):
+            self.trial(f"corl-run --set hidden_sizes={width}", "corl-run", *self.smoke, "--out", "bad", "--set",
+                       f"hidden_sizes={width}")
+        for name, extra in (("--seed -1", ["--seed", "-1"]), ("--seed 2^64", ["--seed", str(2**64)]),
+                            ("--episodes 10^12", ["--episodes", "1000000000000"])):
+            self.trial(f"corl-collect {name}", "corl-collect", "--env", "push-v3", *extra, "--out",
+                       str(self.work / "never"), "--no-progress", after=lambda: not (self.work / "never").exists())
+
     def options(self) -> None:
         """Bad options and unwritable places."""
         work = self.work
@@ -241,17 +406,27 @@ class Probe:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--keep", help="work in this directory and keep it (default: a temporary one)")
+    ap.add_argument("--only", help="comma-separated families to run (default: all), e.g. resume_identity")
     args = ap.parse_args()
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="corl-probe-"))
     work.mkdir(parents=True, exist_ok=True)
     probe = Probe(work)
     probe.setup()
-    for part in (probe.run_directories, probe.hdf5_files, probe.minari_datasets, probe.results_tree, probe.options):
+    parts = (probe.run_directories, probe.hdf5_files, probe.minari_datasets, probe.results_tree, probe.options,
+             probe.resume_identity, probe.datasets_iii, probe.reports_iii, probe.numbers_iii)
+    if args.only:
+        parts = tuple(p for p in parts if p.__name__ in args.only.split(","))
+    for part in parts:
+        probe.family = part.__name__
         part()
     counts: dict[str, int] = {}
+    families: dict[str, dict[str, int]] = {}
     for t in probe.trials:
         counts[t["outcome"]] = counts.get(t["outcome"], 0) + 1
-    print(json.dumps({"trials": len(probe.trials), "counts": counts,
+        fam = families.setdefault(t["family"], {"trials": 0, "as_expected": 0})
+        fam["trials"] += 1
+        fam["as_expected"] += int(t["as_expected"])
+    print(json.dumps({"trials": len(probe.trials), "counts": counts, "families": families,
                       "as_expected": sum(t["as_expected"] for t in probe.trials),
                       "tracebacks": counts.get("traceback", 0), "details": probe.trials}, indent=1))
     if not args.keep:
