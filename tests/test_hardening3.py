@@ -508,3 +508,26 @@ def test_a_run_on_non_finite_data_is_refused_naming_the_data_not_the_learning_ra
                      "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert _one_line(err) and "1 in observations" in err and "learning rate" not in err, err
+
+
+# ------------------------------------------------------------------- one size per stream
+def test_a_stream_of_mixed_dataset_sizes_is_refused_unless_asked_and_then_labelled(data, tmp_path, capsys):
+    """Before: corl-run --stream cw10 trained on mixed 5- and 20-episode data without a word, and the
+    report called it plain cw10."""
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+    collect_dataset("window-close-v3", "expert", episodes=4, root=root, progress=False, force=True)
+    out = tmp_path / "runs"
+    argv = ["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--eval-episodes", "1", "--data-root",
+            str(root), "--out", str(out), "--no-progress"]
+    assert run_main(argv) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "differ in size: window-close-v3 (4)" in err and "--mixed-data" in err, err
+    assert "corl-collect --env window-close-v3 --quality expert --episodes 3" in err
+    assert not out.exists() or not any(out.rglob("config.json"))
+    assert run_main([*argv, "--mixed-data"]) == 0
+    from corl_bench.results.cli import main as report_main
+
+    capsys.readouterr()
+    assert report_main([str(out), "--no-plots"]) == 0
+    assert "finetune (mixed data 3/4 ep/task)" in capsys.readouterr().out

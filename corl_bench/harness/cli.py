@@ -77,6 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--obs-noise", default=None, metavar="ETA:RHO",
                    help="train on observations perturbed as o + clip(eta N(0, I), -rho, rho), the paper's noisy-data "
                         "test (e.g. 0.1:0.5 or 0.5:1.0; evaluation stays clean); give the runs a --tag")
+    p.add_argument("--mixed-data", action="store_true",
+                   help="train on a stream whose datasets differ in size from one another or from the data "
+                        "version's (refused otherwise, naming them; the report labels such runs)")
     p.add_argument("--steps-per-task", type=int, default=None,
                    help="gradient steps per task for every algorithm (default: the protocol preset's)")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per task")
@@ -386,7 +389,7 @@ def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
                      steps_per_task=args.steps_per_task, eval_episodes=args.eval_episodes,
                      evals_per_task=args.evals_per_task,
                      checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
-                     data_version=args.data_version, obs_noise=args.obs_noise,
+                     data_version=args.data_version, obs_noise=args.obs_noise, mixed_data=args.mixed_data,
                      out=args.out, tensorboard=args.tensorboard, wandb=args.wandb, ft_p0=args.ft_p0)
     configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
     if args.reference:

@@ -112,6 +112,8 @@ class RunConfig:
                                                "its datasets directory, recorded with the run")
     obs_noise: str | None = doc_field(None, "ETA:RHO: train on observations perturbed as o + clip(eta N(0, I), "
                                             "-rho, rho) (the paper's noisy-data test; evaluation stays clean)")
+    mixed_data: bool = doc_field(False, "train on a stream whose datasets differ in size, or from the data "
+                                        "version's size (refused otherwise; the report labels such runs)")
     out: str = doc_field("runs", "directory under which the run directory is created")
     name: str | None = doc_field(None, "run directory name (default: <stream>/<algo>/<preset>-seed<seed>)")
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
@@ -164,6 +166,41 @@ def build_stream(cfg: RunConfig) -> Stream:
         for e in stream:
             e.noise = (eta, rho, int(np.random.SeedSequence([cfg.seed, e.index]).generate_state(1)[0]))
     return stream
+
+
+def check_data_sizes(train_data: Sequence[dict[str, Any]], data_version: str | None) -> None:
+    """DatasetError (one line, before anything is written) when a stream's datasets differ in
+    episodes from one another, or from the size its data version collects: a cw10 of 5- and
+    20-episode tasks is no cw10 of either, and would be reported as plain cw10."""
+    from corl_bench.collect.collector import default_episodes
+    from corl_bench.data.versions import get_data_version
+    from corl_bench.tasks import get_task
+
+    def fix(d: dict[str, Any], n: int) -> str:
+        v = f" --data-version {data_version}" if data_version else ""
+        return f"corl-collect --env {d['task']} --quality {d['quality']} --episodes {n}{v} --force"
+
+    if data_version is not None:
+        ver = get_data_version(data_version)
+        off = []
+        for d in train_data:
+            want = ver.episodes if ver.episodes is not None else default_episodes(get_task(d["task"]), d["quality"])
+            if d["episodes"] != want:
+                off.append((d, want))
+        if off:
+            d, want = off[0]
+            names = ", ".join(f"{x['task']}/{x['quality']} ({x['episodes']:,})" for x, _ in off[:4])
+            raise DatasetError(f"the {data_version} data version has {want:,} episodes per {d['quality']} dataset; "
+                               f"{names}{' ...' if len(off) > 4 else ''} differ: re-collect with {fix(d, want)} "
+                               "(each), or pass --mixed-data to train on them as they are")
+    sizes = {d["episodes"] for d in train_data}
+    if len(sizes) > 1:
+        common = max(sizes, key=lambda n: sum(d["episodes"] == n for d in train_data))
+        off = [d for d in train_data if d["episodes"] != common]
+        names = ", ".join(f"{x['task']} ({x['episodes']:,})" for x in off[:4])
+        raise DatasetError(f"the stream's datasets differ in size: {names}{' ...' if len(off) > 4 else ''} against "
+                           f"{common:,} episodes for the others; re-collect them at one size ({fix(off[0], common)}) "
+                           "or pass --mixed-data to train on them as they are (the report labels such runs)")
 
 
 def algorithm_config(spec: AlgorithmSpec, preset: str, overrides: Sequence[str], steps_per_task: int) -> Any:
@@ -327,6 +364,8 @@ class Run:
             record["train_data"].append({"position": e.index, "task": e.name, "quality": e.quality,
                                          "path": d.path, "sha256": d.metadata.get("sha256"),
                                          "episodes": d.num_episodes, "collection_seed": d.metadata.get("seed")})
+        if not self.cfg.mixed_data:
+            check_data_sizes(record["train_data"], self.cfg.data_version)
 
     def identity_of(self, record: dict[str, Any]) -> dict[str, Any]:
         """This run's identity (corl_bench.harness.identity): its config as resolved, the data's sha256s

@@ -102,7 +102,9 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
             parts.append(f"{'/'.join(map(str, g.eval_episodes))} episodes")
         if len({o[5] for o in others}) > 1:
             parts.append(" ".join(g.overrides) or "defaults")
-        if len({o[6] for o in others}) > 1:
+        if len(set(g.data_episodes)) > 1:  # trained with --mixed-data: the label always says so
+            parts.append(f"mixed data {'/'.join(map(str, sorted(set(g.data_episodes))))} ep/task")
+        elif len({o[6] for o in others}) > 1:
             eps = sorted(set(g.data_episodes))
             parts.append(f"data {'/'.join(map(str, eps))} ep/task" if eps else "data not recorded")
         if len({o[7] for o in others}) > 1:
