@@ -41,7 +41,7 @@ def test_factor_rows_pair_cells_versions_and_prefixes_with_the_base(tmp_path):
     for seed, R in BASE.items():
         _run(tmp_path, "cod", seed, R)
         _run(tmp_path, "cod", seed, np.asarray(R) * 0.5, overrides=("rehearsal_fraction=0.01",))
-        _run(tmp_path, "cod", seed, np.asarray(R) - 0.1, version="small", episodes=50, eval_base=7)
+        _run(tmp_path, "cod", seed, np.clip(np.asarray(R) - 0.1, 0.0, 1.0), version="small", episodes=50, eval_base=7)
     # a two-task prefix run with 3x the steps, seed 0 only: P 0.9 against the base's (0.8 + 1) / 2
     # after its task 1
     _run(tmp_path, "cod", 0, [[0, 0], [1, 0], [0.8, 1.0]], tasks=TASKS[:2], steps=300)
