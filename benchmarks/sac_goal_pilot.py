@@ -12,7 +12,8 @@ back into the shared file of actors):
 
 Evaluation is `sac_goals.py`'s: deterministic actions, the same seeds as the cards' goal table.
 Everything needed to go on is saved in `--save-dir` after each evaluation (model, replay buffer,
-records; written then renamed), and the same command resumes from it. One JSON line per evaluation
+records; written then renamed), and the same command resumes from it; `best.zip` holds the model
+of the best evaluation so far. One JSON line per evaluation
 goes to stderr (and `--out`), a summary with the first step at >= 0.8 of the paper to stdout.
 """
 
@@ -139,6 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.out:
             with open(args.out, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
+        if rec["ratio"] > (state.get("best") or {}).get("ratio", float("-inf")):
+            model.save(save / "best.tmp.zip")  # the policy of the best evaluation: what an expert card would roll out
+            _replace(save / "best.tmp.zip", save / "best.zip")
+            state["best"] = rec
         model.save(save / "model.tmp.zip")
         model.save_replay_buffer(save / "buffer.tmp.pkl")
         (save / "records.tmp.json").write_text(json.dumps(state))
