@@ -531,3 +531,12 @@ def test_a_stream_of_mixed_dataset_sizes_is_refused_unless_asked_and_then_labell
     capsys.readouterr()
     assert report_main([str(out), "--no-plots"]) == 0
     assert "finetune (mixed data 3/4 ep/task)" in capsys.readouterr().out
+
+
+def test_every_finished_run_prints_one_line_of_its_scores(one_run, data, tmp_path, capsys):
+    """Before: no run printed its final P and F."""
+    from corl_bench.harness.cli import result_line
+
+    line = result_line(one_run)
+    assert line.startswith("finished finetune on push-v3,window-close-v3 seed 0: P ") and ", F " in line
+    assert "FT " in line and str(one_run) in line

@@ -287,6 +287,31 @@ def _show_config(args: argparse.Namespace) -> int:
 RESUME_OPTIONS = frozenset({"resume", "previous_checkpoint", "trust_checkpoint", "publish", "no_progress"})
 
 
+def result_line(run_dir: Path) -> str:
+    """One line with what a finished run scored: `finished cod on cw10 seed 0: P 0.96, F 0.00,
+    FT 0.15 (FT paper -0.01), 57.7 min: DIR` (success streams; a return stream gives its mean return)."""
+    import json
+
+    try:
+        m = json.loads((run_dir / "metrics.json").read_text())
+        cfg = json.loads((run_dir / "config.json").read_text())
+        wall = json.loads((run_dir / "summary.json").read_text()).get("wall_time_s")
+    except (OSError, ValueError):
+        return f"finished: {run_dir}"
+
+    def num(key: str) -> str:
+        v = m.get(key)
+        return f"{v:.2f}" if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+    head = f"finished {cfg.get('algo')} on {cfg.get('stream')} seed {cfg.get('seed')}: "
+    if m.get("metric_kind") == "return" and not m.get("normalized"):
+        body = f"mean return {num('mean_return')}, F {num('forgetting')}"
+    else:
+        body = f"P {num('performance')}, F {num('forgetting')}, FT {num('ft')} (FT paper {num('ft_paper')})"
+    took = f", {wall / 60:.1f} min" if isinstance(wall, (int, float)) else ""
+    return f"{head}{body}{took}: {run_dir}"
+
+
 def resume_conflicts(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
     """The options given beside --resume that would change the run (--set, --algo, --seeds,
     --steps-per-task, ...): refused rather than silently ignored, since a resume continues the run
@@ -312,7 +337,7 @@ def _resume(args: argparse.Namespace) -> int:
     else:
         d = resume(args.resume, progress=not args.no_progress, previous_checkpoint=args.previous_checkpoint,
                    trust_checkpoint=args.trust_checkpoint)
-        print(f"run finished: {d}")
+        print(result_line(d))
     if args.publish:
         from corl_bench.results import publish_run
 
@@ -413,6 +438,7 @@ def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
     published: list[Path] = []
 
     def publish_one(d: Path) -> None:  # as each run finishes: a later failure loses nothing
+        print(result_line(d), flush=True)
         if args.publish:
             published.extend(publish([d], args.out, args.publish))
 
