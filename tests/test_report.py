@@ -123,7 +123,7 @@ def test_legend_explains_only_the_seed_counts_the_report_has(tmp_path, capsys):
     make_run(tmp_path / "one", "delta", "toy2", 0, TOY, R)
     assert res.main([str(tmp_path / "three"), "--no-plots"]) == 0
     md = capsys.readouterr().out
-    assert "CI of the mean]. At 3 seeds it is the mean ± 1.69 sample standard deviations. episodes:" in md
+    assert "CI of the mean]. At 3 seeds it is the mean ± 1.69 sample standard deviations. train ep/task:" in md
     assert res.main([str(tmp_path / "three"), str(tmp_path / "one"), "--no-plots"]) == 0
     md = capsys.readouterr().out
     assert "CI of the mean]; one seed: the mean. At 3 seeds" in md
@@ -142,8 +142,8 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     assert "reference runs of ['base']" in captured.err  # no reference of alpha's own algorithm
 
     rows, header = _table_rows(md, "toy2")
-    assert header.replace(" ", "") == ("|algorithm|seeds|episodes|steps/task|keptdata|P|FT|FTpaper|F|P+FT-F|CWP"
-                                       "|CWF|CWFT|wall(min)|")
+    assert header.replace(" ", "") == ("|algorithm|seeds|trainep/task|evalep|steps/task|keptdata|P|FT|FTpaper|F"
+                                       "|P+FT-F|CWP|CWF|CWFT|wall(min)|")
     assert "**toy2** (success, 2 tasks). FT with p_0(start) measured." in md
     assert rows[0][-1] == "0.2"  # every toy run's summary says 12.5 s
     # cells: mean [90% bootstrap CI]; with two seeds a and b the resampled means are a, (a + b) / 2
@@ -159,10 +159,11 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     # FT paper (start R[i-1][i], 0 for the first): these runs have no start_eval.parquet, so FT's
     # start is R[i, i] too and the two agree: alpha 0.05, beta 0
     # sorted by total score: alpha first
-    assert rows[0][:10] == ["alpha", "2", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
+    # (train ep/task is "—": these toy runs record no training data)
+    assert rows[0][:11] == ["alpha", "2", "—", "10", "100", "10%", "0.850 [0.800, 0.900]", "0.050 [0.000, 0.100]",
                             "0.050 [0.000, 0.100]", "0.150 [0.100, 0.200]", "0.750 [0.700, 0.800]"]
-    assert rows[0][10:13] == ["0.800 [0.800, 0.800]", "-0.050 [-0.050, -0.050]", "0.125 [0.050, 0.200]"]
-    assert rows[1][:10] == ["beta", "2", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
+    assert rows[0][11:14] == ["0.800 [0.800, 0.800]", "-0.050 [-0.050, -0.050]", "0.125 [0.050, 0.200]"]
+    assert rows[1][:11] == ["beta", "2", "—", "10", "100", "0%", "0.600 [0.550, 0.650]", "0.000 [0.000, 0.000]",
                             "0.000 [0.000, 0.000]", "0.150 [0.100, 0.200]", "0.450 [0.350, 0.550]"]
     assert len(rows) == 2
 
@@ -170,7 +171,7 @@ def test_report_markdown_csv_and_plots(runs, tmp_path, capsys):
     rows, header = _table_rows(md, "toy-dir-2")
     assert "mean return" in header and "**toy-dir-2** (return, 2 tasks)" in md
     # mean return: seed 0 (100 + 300) / 2 = 200, seed 1 300 -> 250 [200, 300]
-    assert rows == [["alpha", "2", "10", "100", "—", "250.000 [200.000, 300.000]", "0.2"]]
+    assert rows == [["alpha", "2", "—", "10", "100", "—", "250.000 [200.000, 300.000]", "0.2"]]
 
     rows, header = _table_rows(md, "Overview (P+FT-F; mean return for return-metric streams)")
     assert header.replace(" ", "") == "|algorithm|toy-dir-2|toy2|"
@@ -596,7 +597,7 @@ def test_marked_tables_are_regenerated_and_checked(runs, tmp_path, capsys, monke
     assert text.startswith("# Results\n\nText.\n\n<!-- corl-report: runs/alpha runs/beta --reference ref -->\n")
     assert text.endswith("<!-- /corl-report -->\n\nMore text.\n" + example) and "old table" not in text
     assert res.marked_args(text) == ["runs/alpha runs/beta --reference ref"]  # fenced examples are skipped
-    assert "| alpha | 2 | 10 | 100 | 10% | 0.85 [0.53, 1.17] |" in text and "CW FT" in text
+    assert "| alpha | 2 | — | 10 | 100 | 10% | 0.85 [0.53, 1.17] |" in text and "CW FT" in text
     assert res.main(["--check-docs", str(doc)]) == 0
     doc.write_text(text.replace("0.85 [0.53, 1.17]", "0.86 [0.53, 1.17]"))  # a hand-edited number
     assert res.main(["--check-docs", str(doc)]) == 1
@@ -680,8 +681,8 @@ def test_latex_tables_hold_the_markdown_numbers(runs, tmp_path, capsys):
     labels = [r[0] for r in _latex_rows(tex, "toy2")]
     assert "my\\_algo" in labels and "alpha" in labels  # underscores escaped
     alpha = next(r for r in _latex_rows(tex, "toy2") if r[0] == "alpha")
-    assert alpha[1] == "2" and "{\\scriptsize [" in alpha[5]  # two seeds: the CI in small type
-    assert "10\\%" in next(r for r in _latex_rows(tex, "toy2") if r[0] == "my\\_algo")[4]
+    assert alpha[1] == "2" and "{\\scriptsize [" in alpha[6]  # two seeds: the CI in small type
+    assert "10\\%" in next(r for r in _latex_rows(tex, "toy2") if r[0] == "my\\_algo")[5]
     # --format csv prints the CSV table
     assert res.main([str(root), "--format", "csv", "--no-plots"]) == 0
     assert capsys.readouterr().out == (out / "leaderboard.csv").read_text()

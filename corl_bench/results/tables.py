@@ -116,8 +116,8 @@ def legend(groups: Sequence[Group], confidence: float, show_cw: bool, method: st
                  if method == "bootstrap" and confidence > 0.5 and 2 in seed_counts else "")
     return (
         f"Cells: mean over seeds [{ci_phrase(confidence, method)}]"
-        f"{one_seed}{two_seeds}.{ci_width_note(confidence, method)} episodes: evaluation episodes per task per "
-        "evaluation; steps/task: gradient steps per "
+        f"{one_seed}{two_seeds}.{ci_width_note(confidence, method)} train ep/task: the training data's episodes "
+        "per task; eval ep: evaluation episodes per task per evaluation; steps/task: gradient steps per "
         "task (the budget); kept data: fraction of each finished task's episodes the method keeps (100% for "
         "joint learners). P: final average performance; FT: forward transfer (paper formula, "
         "FT_i = p_i(start) + p_i(end) - 1 with p_i(start) measured after begin_task, before the first "
@@ -227,7 +227,10 @@ def stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
 
 
 def protocol_cells(g: Group) -> list[str]:
-    return [str(len(g.runs)), "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
+    """seeds, training episodes per task (from config.json's train_data), evaluation episodes,
+    steps per task, kept data."""
+    train = "/".join(f"{n:,}" for n in sorted(set(g.data_episodes))) or "—"
+    return [str(len(g.runs)), train, "/".join(map(str, g.eval_episodes)) or "—", str(g.steps_per_task),
             _fraction_cell(g.kept_data_fractions)]
 
 
@@ -236,7 +239,7 @@ def wall_cell(aggs: Mapping[str, M.Aggregate]) -> str:
     return "—" if wall is None else _fmt(wall.mean / 60, 1)
 
 
-TABLE_HEAD = ["algorithm", "seeds", "episodes", "steps/task", "kept data"]
+TABLE_HEAD = ["algorithm", "seeds", "train ep/task", "eval ep", "steps/task", "kept data"]
 
 
 def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
@@ -247,7 +250,7 @@ def stream_tables(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggreg
         lines = [f"**{md_text(t.stream)}** ({t.what}, {t.n_tasks} tasks). {t.notes}", ""]
         lines.append("| " + " | ".join(TABLE_HEAD) + " | " + " | ".join(title for _, title in t.columns)
                      + " | wall (min) |")
-        lines.append("|---|---|---|---|---|" + "---|" * (len(t.columns) + 1))
+        lines.append("|" + "---|" * (len(TABLE_HEAD) + len(t.columns) + 1))
         for i in t.members:
             g = groups[i]
             cells = protocol_cells(g) + [format_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
