@@ -410,9 +410,9 @@ def test_absurd_network_widths_are_one_line(data, tmp_path, width, capsys):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--env", "push-v3", "--seed", "-1"], "--seed must be in 0..4,294,967,295"),
-    (["--env", "push-v3", "--seed", str(2**64)], "--seed must be in"),
-    (["--env", "push-v3", "--episodes", "1000000000000"], "--episodes must be in")])
+    (["--env", "push-v3", "--seed", "-1"], "--seed must be >= 0, got -1 (allowed: 0..4,294,967,295)"),
+    (["--env", "push-v3", "--seed", str(2**64)], "--seed must be <= 4,294,967,295"),
+    (["--env", "push-v3", "--episodes", "1000000000000"], "--episodes must be <= 10,000,000")])
 def test_collect_bounds_seeds_and_episodes_before_any_work(tmp_path, argv, words, capsys):
     """Before: a ValueError traceback for --seed -1; 10^12 episodes announced 36 PB and started."""
     from corl_bench.collect.cli import main as collect_main

@@ -389,8 +389,10 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
 
     for flag, value, lo, hi in (("--seed", args.seed, 0, MAX_SEED), ("--episodes", args.episodes, 1, MAX_EPISODES),
                                 ("--workers", args.workers, 1, 1024), ("--chunk-size", args.chunk_size, 1, 100_000)):
-        if value is not None and not lo <= value <= hi:
-            bad(f"{flag} must be in {lo:,}..{hi:,}; got {value:,}")
+        if value is not None and value < lo:
+            bad(f"{flag} must be >= {lo}, got {value} (allowed: {lo:,}..{hi:,})")
+        if value is not None and value > hi:
+            bad(f"{flag} must be <= {hi:,}, got {value:,} (allowed: {lo:,}..{hi:,})")
     explicit_expert = args.scripted_expert is not None
     if args.data_version is not None:
         if args.out is not None:
