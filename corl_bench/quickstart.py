@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"[1/3] datasets for {stream.name}: {', '.join(stream.task_names)} -> {datasets_dir()}")
         for e in stream:
-            path = collect_dataset(e.name, e.quality, episodes=args.episodes, progress=not args.no_progress)
+            path = collect_dataset(e.name, e.quality, episodes=args.episodes, progress=not args.no_progress,
+                                  mismatch="warn")
             print(f"      {e.name} ({e.quality}): {path}")
         print("[2/3] " + describe_plan(configs, [], "local").removeprefix("corl-run: "))
         launch(configs, "local", progress=not args.no_progress, jobs=jobs)

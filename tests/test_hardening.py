@@ -304,9 +304,12 @@ def test_an_existing_dataset_of_other_settings_is_named_not_returned(tmp_path, c
     assert target.read_bytes() == data
     assert collect_main(base + ["--episodes", "1"]) == 0
     assert f"kept {target}" in capsys.readouterr().out
-    # the API keeps it with a warning by default, raises on request
+    # the API refuses it by default, as the CLI does (Hardening III), and keeps it with a warning on request
+    with pytest.raises(SettingsMismatchError, match="seed 0"):
+        collect_dataset("reach-v3", "expert", episodes=1, seed=2, root=root, progress=False)
     with caplog.at_level(logging.WARNING):
-        assert collect_dataset("reach-v3", "expert", episodes=1, seed=2, root=root, progress=False) == target
+        assert collect_dataset("reach-v3", "expert", episodes=1, seed=2, root=root, progress=False,
+                               mismatch="warn") == target
     assert "seed 0 (asked 2)" in caplog.text
     with pytest.raises(SettingsMismatchError, match="policy"):  # refused before any SAC training
         collect_dataset("reach-v3", "expert", episodes=1, policy="sac", sac_steps=10, root=root, progress=False,

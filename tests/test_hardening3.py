@@ -540,3 +540,22 @@ def test_every_finished_run_prints_one_line_of_its_scores(one_run, data, tmp_pat
     line = result_line(one_run)
     assert line.startswith("finished finetune on push-v3,window-close-v3 seed 0: P ") and ", F " in line
     assert "FT " in line and str(one_run) in line
+
+
+# ------------------------------------------------------------------- collection plans before it starts
+def test_collection_names_every_conflict_before_any_work(tmp_path, capsys):
+    """Before: a stream collection left a 20-episode dataset out of its plan and stopped when it
+    reached it (exit 1), after the tasks before it had been collected; the Python call kept the
+    other-size file silently."""
+    from corl_bench.collect.cli import main as collect_main
+    from corl_bench.collect.collector import SettingsMismatchError
+
+    root = tmp_path / "d"
+    collect_dataset("window-close-v3", "expert", episodes=4, root=root, progress=False)
+    assert collect_main(["--env", "push-v3,window-close-v3", "--episodes", "3", "--out", str(root),
+                         "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "window-close-v3/expert (episodes 4 (asked 3))" in err and "Nothing was collected" in err, err
+    assert "--force" in err and not (root / "push-v3").exists()  # push-v3 (before it) was not collected either
+    with pytest.raises(SettingsMismatchError, match="episodes 4"):
+        collect_dataset("window-close-v3", "expert", episodes=3, root=root, progress=False)

@@ -280,17 +280,28 @@ class _Plan:
 
 def _plan(tasks: list[str], qualities: list[str], args: argparse.Namespace, before: dict) -> list[_Plan]:
     """What will be collected: every dataset that is absent (or replaced with --force)."""
-    from corl_bench.collect.collector import _resolve_target, default_policy
+    from corl_bench.collect.collector import _resolve_target, default_policy, existing_conflict
+    from corl_bench.collect.launchers import Job
 
-    plans = []
-    for t, q in zip(tasks, qualities):
+    plans, conflicts = [], []
+    kinds = [args.policy or default_policy(t, q) for t, q in zip(tasks, qualities)]
+    for t, q, kind in zip(tasks, qualities, kinds):
         target = _resolve_target(t, q, None, args.out)[0]
         if before.get(target) is not None and not args.force:
-            continue  # kept as it is, or refused for other settings: the collector says which
+            # kept as it is when it matches; every one that would be refused is named now, before any work
+            same = [Job(t2, q2) for t2, q2, k2 in zip(tasks, qualities, kinds) if (k2, q2) == (kind, q)]
+            kw = {k: v for k, v in _job_options(args, {}, kind, q, same).items() if k != "policy"}
+            what = existing_conflict(t, q, episodes=args.episodes, policy=kind, seed=args.seed, out=args.out, **kw)
+            if what:
+                conflicts.append(f"{t}/{q} ({what}) at {target}")
+            continue
         n, transitions, mb = dataset_size(t, q, args.episodes)
         chunk, saved = _partial_state(target)
-        plans.append(_Plan(t, q, args.policy or default_policy(t, q), target, n, transitions, mb, min(saved, n),
-                           chunk))
+        plans.append(_Plan(t, q, kind, target, n, transitions, mb, min(saved, n), chunk))
+    if conflicts:
+        raise SystemExit(f"corl-collect: {len(conflicts)} dataset(s) of this request already exist with other "
+                         f"settings: {'; '.join(conflicts[:6])}{' ...' if len(conflicts) > 6 else ''}. Nothing was "
+                         "collected. Add --force to replace them (or --out DIR to collect the new ones elsewhere)")
     return plans
 
 

@@ -305,42 +305,14 @@ def _os_error_message(exc: OSError, name: str, quality: str, target: Path, parti
 
 
 # --------------------------------------------------------------------------- main entry
-def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None = None, policy: str | None = None,
-                    seed: int = 0, workers: int = 1, root: str | os.PathLike | None = None,
-                    out: str | os.PathLike | None = None, force: bool = False, progress: bool = True,
-                    mismatch: str = "warn", **policy_options: Any) -> Path:
-    """Collect the `quality` dataset of `task` into the cache and return the file path.
-
-    quality: expert | medium | random. policy: scripted | sac | random (default: random for
-    random data, Meta-World's scripted expert where one exists, else SAC). episodes: default
-    `default_episodes(task, quality)`. Episode k is seeded `episode_seed(seed, k)`.
-    workers: processes (spawn) rolling out chunks. root: the datasets root (default the cache,
-    `$CORL_BENCH_HOME/datasets`); out: a file (*.hdf5) or a root directory instead. An existing
-    valid file is kept unless `force` (which also drops partial work of other settings; partial
-    work of the same settings is resumed, being the same data); if it was collected with other settings (seed, episodes,
-    policy, ...) `mismatch="warn"` keeps it with a warning naming them, `"error"` raises
-    `SettingsMismatchError`. One process at a time writes a dataset (a per-dataset lock; a second
-    one gets `DatasetLockedError`). OS errors (full or read-only disk) raise `CollectionError` in
-    one line, keeping the saved chunks.
-
-    policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
-    episodes that succeeded, rolled out in order); scripted_expert ("metaworld", the default, or
-    "corrected": corl-bench's fixed experts for push-back, box-close, peg-insert-side and
-    stick-pull);
-    calibration_episodes (30), band ((0.3, 0.8)) and strength
-    (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
-    sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose
-    checkpoints make medium data; default (0.5, 1.0)), sac_medium_band ((lo, hi) fractions of the paper's
-    expert return: the pool is the checkpoints whose own return lies there, over all of training unless
-    sac_medium_pool) with sac_band_episodes (5), sac_tasks (train one goal-conditioned SAC over
-    these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
-    """
+def _request(task: str, quality: str, episodes: int | None, policy: str | None, seed: int,
+             root: str | os.PathLike | None, out: str | os.PathLike | None, policy_options: dict[str, Any]) -> tuple:
+    """A collection request checked and resolved: (task spec, policy, episodes, policy options,
+    chunk size, the settings recorded with the data, target file, datasets root)."""
     spec_task = get_task(task)
     name = spec_task.name
     if quality not in QUALITIES:
         raise unknown_name_error("quality", quality, QUALITIES)
-    if mismatch not in ("warn", "error"):
-        raise ValueError(f"mismatch is 'warn' or 'error', got {mismatch!r}")
     policy = policy or default_policy(spec_task, quality)
     if policy not in POLICY_KINDS:
         raise unknown_name_error("policy", policy, POLICY_KINDS)
@@ -359,6 +331,62 @@ def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None 
                          f"a task with a success signal (Meta-World), got {name} {quality}")
     settings = _requested_settings(spec_task, quality, episodes, policy, seed, opts)
     target, base_root = _resolve_target(name, quality, root, out)
+    return spec_task, policy, episodes, opts, chunk_size, settings, target, base_root
+
+
+def existing_conflict(task: str, quality: str = "expert", *, episodes: int | None = None, policy: str | None = None,
+                      seed: int = 0, root: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
+                      **policy_options: Any) -> str | None:
+    """What an existing valid dataset at the request's target differs in from the request (e.g.
+    `episodes 20 (asked 5)`), None when there is none or it matches: what `collect_dataset` would
+    refuse, known before any work (corl-collect plans every dataset of a request with it)."""
+    spec_task, _policy, _n, _opts, _chunk, settings, target, _root = _request(
+        task, quality, episodes, policy, seed, root, out, policy_options)
+    if _identity(target) is None:
+        return None
+    try:
+        meta = read_dataset(target, verify=True, task=spec_task.name, quality=quality).metadata
+    except DatasetError:
+        return None  # unusable: collected again
+    diffs = _settings_diff(meta, settings)
+    return "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs) or None
+
+
+def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None = None, policy: str | None = None,
+                    seed: int = 0, workers: int = 1, root: str | os.PathLike | None = None,
+                    out: str | os.PathLike | None = None, force: bool = False, progress: bool = True,
+                    mismatch: str = "error", **policy_options: Any) -> Path:
+    """Collect the `quality` dataset of `task` into the cache and return the file path.
+
+    quality: expert | medium | random. policy: scripted | sac | random (default: random for
+    random data, Meta-World's scripted expert where one exists, else SAC). episodes: default
+    `default_episodes(task, quality)`. Episode k is seeded `episode_seed(seed, k)`.
+    workers: processes (spawn) rolling out chunks. root: the datasets root (default the cache,
+    `$CORL_BENCH_HOME/datasets`); out: a file (*.hdf5) or a root directory instead. An existing
+    valid file is kept unless `force` (which also drops partial work of other settings; partial
+    work of the same settings is resumed, being the same data); if it was collected with other settings (seed, episodes,
+    policy, ...) `mismatch="error"` (the default, as corl-collect) raises `SettingsMismatchError`
+    naming them and `"warn"` keeps it with a warning. One process at a time writes a dataset (a
+    per-dataset lock; a second one gets `DatasetLockedError`). OS errors (full or read-only disk)
+    raise `CollectionError` in one line, keeping the saved chunks.
+
+    policy_options: chunk_size (25); successful_only (expert Meta-World data of the first `episodes`
+    episodes that succeeded, rolled out in order); scripted_expert ("metaworld", the default, or
+    "corrected": corl-bench's fixed experts for push-back, box-close, peg-insert-side and
+    stick-pull);
+    calibration_episodes (30), band ((0.3, 0.8)) and strength
+    (skip calibration) for scripted medium data; sac_steps (1M), sac_checkpoint_every,
+    sac_save_buffer (True), sac_learning_starts, sac_medium_pool ((start, end) fractions of training whose
+    checkpoints make medium data; default (0.5, 1.0)), sac_medium_band ((lo, hi) fractions of the paper's
+    expert return: the pool is the checkpoints whose own return lies there, over all of training unless
+    sac_medium_pool) with sac_band_episodes (5), sac_tasks (train one goal-conditioned SAC over
+    these tasks), sac_deterministic (True for expert), sac_hyperparameters (dict) for SAC.
+    """
+    if mismatch not in ("warn", "error"):
+        raise ValueError(f"mismatch is 'warn' or 'error', got {mismatch!r}")
+    spec_task, policy, episodes, opts, chunk_size, settings, target, base_root = _request(
+        task, quality, episodes, policy, seed, root, out, policy_options)
+    name = spec_task.name
     partial = target.parent / f".partial-{target.stem}"
 
     before = _identity(target)
