@@ -559,3 +559,78 @@ def test_collection_names_every_conflict_before_any_work(tmp_path, capsys):
     assert "--force" in err and not (root / "push-v3").exists()  # push-v3 (before it) was not collected either
     with pytest.raises(SettingsMismatchError, match="episodes 4"):
         collect_dataset("window-close-v3", "expert", episodes=3, root=root, progress=False)
+
+
+# ------------------------------------------------------------------- 21: orphans and moved directories
+def _patched_update(monkeypatch, at: int, action):
+    from corl_bench.algorithms import get_algorithm
+
+    cls = get_algorithm("finetune").load()
+    real, calls = cls.update, {"n": 0}
+
+    def update(self):
+        calls["n"] += 1
+        if calls["n"] == at:
+            action()
+        return real(self)
+
+    monkeypatch.setattr(cls, "update", update)
+    return lambda: monkeypatch.setattr(cls, "update", real)
+
+
+def _argv(data, out):
+    return ["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--steps-per-task", "12",
+            "--checkpoint-every", "6", "--eval-episodes", "1", "--data-root", str(data), "--out", str(out),
+            "--no-progress"]
+
+
+def test_a_run_whose_directory_moves_stops_in_one_line(data, tmp_path, monkeypatch, capsys):
+    """Before: moving a live run directory stopped the run with a raw [Errno 2]."""
+    out = tmp_path / "runs"
+    d = out / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    _patched_update(monkeypatch, 3, lambda: shutil.move(str(d), str(tmp_path / "moved")))
+    assert run_main(_argv(data, out)) == 1
+    err = capsys.readouterr().err
+    assert _one_line(err) and "was moved or removed while this run was live" in err and "Errno" not in err, err
+
+
+def test_a_run_asked_to_stop_stops_at_its_next_checkpoint_and_resumes_to_the_same_result(data, tmp_path,
+                                                                                        monkeypatch, capsys):
+    """What a --jobs worker does when its corl-run is gone (kill -9): stop at the next checkpoint."""
+    from corl_bench.harness import runner
+
+    restore = _patched_update(monkeypatch, 14, runner.STOP_AT_CHECKPOINT.set)
+    try:
+        assert run_main(_argv(data, tmp_path / "a")) == 1
+    finally:
+        runner.STOP_AT_CHECKPOINT.clear()
+        restore()
+    err = capsys.readouterr().err
+    assert _one_line(err) and "stopped at its checkpoint (global step 18)" in err, err
+    d = tmp_path / "a" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    assert run_main(["--resume", str(d), "--no-progress"]) == 0
+    assert run_main(_argv(data, tmp_path / "b")) == 0
+    full = tmp_path / "b" / "push-v3+window-close-v3" / "finetune" / "smoke-seed0"
+    np.testing.assert_array_equal(res.read_run(d).matrix, res.read_run(full).matrix)
+
+
+def test_the_parent_watchdog_asks_for_the_stop_when_the_launcher_is_gone(monkeypatch, capsys):
+    import os
+    import time
+
+    from corl_bench.harness import launch, runner
+
+    ppid = os.getppid()
+    monkeypatch.setattr(os, "getppid", lambda: ppid)
+    launch._watch_parent(every_s=0.05)
+    time.sleep(0.2)
+    assert not runner.STOP_AT_CHECKPOINT.is_set()
+    monkeypatch.setattr(os, "getppid", lambda: 1)  # re-parented: the launcher died
+    try:
+        deadline = time.time() + 5
+        while not runner.STOP_AT_CHECKPOINT.is_set() and time.time() < deadline:
+            time.sleep(0.05)
+        assert runner.STOP_AT_CHECKPOINT.is_set()
+        assert "is gone; stopping at the next checkpoint" in capsys.readouterr().err
+    finally:
+        runner.STOP_AT_CHECKPOINT.clear()

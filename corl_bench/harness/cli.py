@@ -463,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     from corl_bench.harness.identity import IdentityMismatch
     from corl_bench.harness.launch import RunProcessDied
     from corl_bench.harness.lock import RunDirectoryBusy
-    from corl_bench.harness.runner import RunFailed, TrainingDiverged
+    from corl_bench.harness.runner import RunDirectoryMoved, RunFailed, RunStopped, TrainingDiverged
     from corl_bench.naming import UnknownNameError
 
     defaulted = [f"{k} {v}" for k, v, given in (("stream", "cw10", args.stream), ("preset", "cpu", args.preset),
@@ -507,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
     except TrainingDiverged as exc:
         print(f"corl-run: training diverged: {exc}", file=sys.stderr)
         return 1
-    except RunFailed as exc:
+    except (RunFailed, RunStopped, RunDirectoryMoved) as exc:
         print(f"corl-run: error: {exc}", file=sys.stderr)
         return 1
     except RunProcessDied as exc:

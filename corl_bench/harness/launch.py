@@ -239,12 +239,33 @@ def _run_in(cfg: RunConfig, skip_done: bool, cwd: str, env: dict[str, str | None
     starts elsewhere and with the environment Ray itself was started with)."""
     if os.path.isdir(cwd):
         os.chdir(cwd)
+    _watch_parent()
     for k, v in env.items():
         if v is None:
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
     return str(_run_or_resume(cfg, False, skip_done))
+
+
+def _watch_parent(every_s: float = 5.0) -> None:
+    """In a `--jobs` worker: a daemon thread that notices when the corl-run that started this
+    process is gone (killed with -9, say: the worker is re-parented) and asks the run to stop at
+    its next checkpoint, saying so in one line. Nothing is lost: the run resumes from there."""
+    import threading
+
+    from corl_bench.harness.runner import STOP_AT_CHECKPOINT
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not STOP_AT_CHECKPOINT.wait(every_s):
+            if os.getppid() != parent:
+                print(f"corl-run worker {os.getpid()}: the corl-run that launched it (pid {parent}) is gone; "
+                      "stopping at the next checkpoint", file=sys.stderr, flush=True)
+                STOP_AT_CHECKPOINT.set()
+
+    threading.Thread(target=watch, name="corl-parent-watch", daemon=True).start()
 
 
 def _run_or_resume(cfg: RunConfig, progress: bool, skip_done: bool) -> Path:

@@ -21,6 +21,7 @@ import os
 import platform
 import resource
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -60,6 +61,18 @@ class RunFailed(RuntimeError):
 
 
 ERROR_FILE = "error.log"
+
+#: Set (by a `--jobs` worker's watchdog, when the process that launched it is gone) to stop the run
+#: in this process at its next checkpoint: an orphan does not train on unseen for hours.
+STOP_AT_CHECKPOINT = threading.Event()
+
+
+class RunStopped(RuntimeError):
+    """The run stopped at a checkpoint on request (its launcher is gone); it resumes as any other."""
+
+
+class RunDirectoryMoved(RuntimeError):
+    """The run's directory was moved or removed while the run was live: it stops, in one line."""
 
 
 #: Gradient steps per task of the `cpu` protocol, the same for every algorithm: what CoD's `cpu`
@@ -518,6 +531,9 @@ class Run:
     def _checkpoint(self, tag: str) -> Path:
         """latest.pt (and taskNN.pt at a task's end), verified, with latest.json describing it."""
         assert self.algo is not None
+        if not self.dir.exists():
+            raise RunDirectoryMoved(f"{self.dir} was moved or removed while this run was live, so it stopped before "
+                                    "its next checkpoint; continue it where it now is with corl-run --resume NEW_DIR")
         self.state["log_bytes"] = self.log_path.stat().st_size if self.log_path.exists() else 0
         assert self._identity is not None
         payload = {"harness": self.state, "algo": self.algo.state_dict(), "run_config": to_dict(self.cfg),
@@ -525,7 +541,11 @@ class Run:
         info = {"tag": tag, "task": self.state["task"], "step_in_task": self.state["step_in_task"],
                 "global_step": self.state["global_step"], "phase": self.state["phase"], "n_tasks": self.n,
                 "identity": self._identity["hash"]}
-        return self.store.save(payload, info, task_file=f"{tag}.pt" if tag.startswith("task") else None)
+        saved = self.store.save(payload, info, task_file=f"{tag}.pt" if tag.startswith("task") else None)
+        if STOP_AT_CHECKPOINT.is_set() and self.state["task"] < self.n:
+            raise RunStopped(f"{self.dir}: stopped at its checkpoint (global step {self.state['global_step']}) because "
+                             f"the corl-run that launched it is gone; continue with corl-run --resume {self.dir}")
+        return saved
 
     # ------------------------------------------------------------------ main
     def _refuse_existing(self) -> None:
@@ -589,7 +609,13 @@ class Run:
         that is not an interrupt or a divergence becomes RunFailed, its traceback kept in error.log."""
         try:
             return self._train(progress)
-        except (KeyboardInterrupt, TrainingDiverged, OSError):
+        except OSError as exc:
+            if not self.dir.exists():
+                raise RunDirectoryMoved(f"{self.dir} was moved or removed while this run was live, so it stopped "
+                                        "(its files go where the directory went); continue it there with "
+                                        "corl-run --resume NEW_DIR") from exc
+            raise
+        except (KeyboardInterrupt, TrainingDiverged, RunStopped, RunDirectoryMoved):
             raise
         except Exception as exc:
             import traceback
