@@ -33,7 +33,9 @@ def test_corl_run_alone_says_what_it_will_do_lists_every_missing_dataset_and_wri
     out = tmp_path / "runs"
     assert cli.main(["--algo", "finetune", "--out", str(out)]) == 2
     captured = capsys.readouterr()
-    assert "cw10 (10 tasks, expert data)" in captured.out and "defaults: stream cw10, preset cpu" in captured.out
+    # the paper data version by default (Hardening III / Table 1 issue), made by the plain corl-collect
+    assert "cw10 (10 tasks, expert data, data version paper)" in captured.out
+    assert "defaults: stream cw10, preset cpu" in captured.out
     budget = f"preset cpu: {CPU_STEPS_PER_TASK:,} gradient steps per task, 20 evaluation episodes per task"
     assert budget in captured.out
     cw10 = NAMED_STREAMS["cw10"][0]

@@ -634,3 +634,37 @@ def test_the_parent_watchdog_asks_for_the_stop_when_the_launcher_is_gone(monkeyp
         assert "is gone; stopping at the next checkpoint" in capsys.readouterr().err
     finally:
         runner.STOP_AT_CHECKPOINT.clear()
+
+
+# ------------------------------------------------------------------- the paper's data is the default
+def test_plain_corl_collect_of_meta_world_makes_the_paper_data_version(tmp_path, isolated_cache, monkeypatch,
+                                                                        capsys):
+    """Before: plain corl-collect made 5,000 episodes with Meta-World's experts into the small version's folder."""
+    from corl_bench.collect import launchers
+    from corl_bench.collect.cli import main as collect_main
+    from corl_bench.data.versions import get_data_version
+
+    seen = {}
+    monkeypatch.setattr(launchers, "collect_many", lambda jobs, **kw: seen.update(kw) or [])
+    assert collect_main(["--env", "hammer-v3", "--quality", "expert", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "the paper data version" in out and str(get_data_version("paper").root()) in out
+    assert seen["out"] == str(get_data_version("paper").root()) and seen["scripted_expert"] == "corrected"
+    assert seen["episodes"] is None  # the paper's count for the task (5,000 expert episodes)
+    seen.clear()
+    assert collect_main(["--env", "hammer-v3", "--episodes", "3", "--no-progress"]) == 0  # an explicit size
+    assert seen["out"] is None and seen["episodes"] == 3 and "scripted_expert" not in seen
+
+
+def test_corl_run_trains_on_the_paper_version_and_refuses_it_at_another_size(data, isolated_cache, tmp_path,
+                                                                             capsys):
+    """A stream in the paper version's folder at other sizes than the paper's is refused, naming the datasets."""
+    from corl_bench.data.versions import get_data_version
+
+    paper = get_data_version("paper").root()
+    shutil.copytree(data, paper)
+    assert run_main(["--algo", "finetune", "--stream", STREAM, "--preset", "smoke", "--out", str(tmp_path / "r"),
+                     "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "the paper data version has 5,000 episodes per expert dataset" in err, err
+    assert "push-v3/expert (3)" in err and "--data-version paper --force" in err

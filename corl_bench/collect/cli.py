@@ -26,7 +26,7 @@ CHUNK_SECONDS = 10.0
 
 EPILOG = """\
 examples:
-  corl-collect --env push-wall-v1 --quality expert          # v1 name -> push-wall-v3, 5000 episodes
+  corl-collect --env push-wall-v1 --quality expert          # v1 name -> push-wall-v3, the paper data version
   corl-collect --env hammer-v3 --quality medium --episodes 200 --workers 2
   corl-collect --stream cw4                                  # the stream's quality (medium)
   corl-collect --suite metaworld --quality expert --episodes 50
@@ -39,8 +39,12 @@ defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir, Cheetah-dir), mediu
 starts, corl-collect says each dataset's size and the estimated time (from one episode rolled out
 here first). Policy: Meta-World's scripted expert (metaworld.policies) where one exists, SAC
 (stable-baselines3) otherwise; medium Meta-World data perturbs the scripted expert with a strength
-calibrated so the dataset's mean success lies in 0.3-0.8. Files go to
-$CORL_BENCH_HOME/datasets/<task>/<quality>.hdf5 (default ~/.cache/corl-bench). A killed run resumes
+calibrated so the dataset's mean success lies in 0.3-0.8. Meta-World data at the default sizes is
+the paper data version, with the corrected experts, and goes to
+$CORL_BENCH_HOME/versions/paper/datasets/<task>/<quality>.hdf5, the same data as its cards in
+data_cards/paper/ (--data-version small: the 50-episode cards). With --episodes N (or for Ant-dir
+and Cheetah-dir) files go to $CORL_BENCH_HOME/datasets/<task>/<quality>.hdf5 (default
+~/.cache/corl-bench). A killed run resumes
 from its saved chunks when started again with the same options; a chunk holds about 10 s of
 rollouts (at most 25 episodes), so an interrupt loses about that much per worker. An existing dataset collected
 with other settings (--seed, --episodes, ...) is an error that names them; --force replaces it.
@@ -404,6 +408,12 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(f"{flag} must be >= {lo}, got {value} (allowed: {lo:,}..{hi:,})")
         if value is not None and value > hi:
             bad(f"{flag} must be <= {hi:,}, got {value:,} (allowed: {lo:,}..{hi:,})")
+    args.version_defaulted = False
+    if (args.data_version is None and args.episodes is None and args.out is None and args.scripted_expert is None
+            and all(get_task(t).suite == "metaworld" for t in tasks)):
+        # Meta-World at the default sizes is the paper data version: the same episodes, corrected experts and
+        # sha256 as its committed cards (data_cards/paper/); other sizes stay explicit (--episodes N, --data-version)
+        args.data_version, args.version_defaulted = "paper", True
     explicit_expert = args.scripted_expert is not None
     if args.data_version is not None:
         if args.out is not None:
@@ -537,6 +547,10 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # exit status 1, as when the collector refused them (unknown names: 2)
         print(exc, file=sys.stderr)
         return 1
+    if getattr(args, "version_defaulted", False):
+        print(f"corl-collect: the paper data version (the paper's episode counts, corl-bench's corrected experts; "
+              f"{args.out}); --data-version small for the 50-episode cards, --episodes N for another size",
+              flush=True)
     from corl_bench.collect.collector import DEFAULT_CHUNK_SIZE, _identity, _resolve_target, default_policy
     from corl_bench.collect.launchers import Job, collect_many
     from corl_bench.data.cache import datasets_dir

@@ -187,7 +187,7 @@ def describe_plan(configs: Sequence[RunConfig], defaulted: Sequence[str], launch
 
 
 def _missing_message(missing: Sequence[MissingData], root: str | None, needed: dict[Path, tuple[str, str]],
-                     data_version: str | None = None) -> str:
+                     data_version: str | None = None, quick: bool | None = None) -> str:
     """Every missing or unreadable dataset (and the sizes of those present), and the commands that
     make them all."""
     from corl_bench.collect.cli import dataset_size
@@ -214,13 +214,14 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
         lines.append(f"  present ({len(present)}): " + ", ".join(present))
     n, _t, mb = dataset_size(missing[0].task, missing[0].quality)
     total = sum(dataset_size(m.task, m.quality)[2] for m in missing)
-    cmds = collect_commands(missing, root, data_version)
+    defaulted = data_version == "paper" and quick  # the paper version by default: the plain command makes it
+    cmds = collect_commands(missing, None, None) if defaulted else collect_commands(missing, root, data_version)
     lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with (the paper's size: {n:,} episodes per "
                  f"dataset, about {mb:,.0f} MB each, {total:,.0f} MB in all; it prints its time estimate first):")
     lines += [f"    {c}" for c in cmds]
-    if data_version is None:
-        lines.append("For a quick try, small datasets: add --episodes 50 to that, or run this corl-run again with "
-                     "--collect 50.")
+    if data_version is None if quick is None else quick:
+        lines.append("For a quick try, small datasets: corl-collect --episodes 50 with the same --env/--stream (into "
+                     "the default cache, which corl-run then finds), or run this corl-run again with --collect 50.")
     from corl_bench.collect import default_policy
 
     if any(default_policy(m.task, m.quality) == "sac" for m in missing):
@@ -285,6 +286,41 @@ def _show_config(args: argparse.Namespace) -> int:
 
 #: What may go with --resume: options that change neither the run nor where it lives.
 RESUME_OPTIONS = frozenset({"resume", "previous_checkpoint", "trust_checkpoint", "publish", "no_progress"})
+
+
+def default_data_versions(configs: Sequence[RunConfig]) -> list[RunConfig]:
+    """Without --data-version or --data-root, a Meta-World stream trains on the paper data version
+    (what plain `corl-collect` makes), unless the default cache alone holds the stream's data (made
+    with `--episodes N`, or the 50-episode cards): then that, said in one line with the flag that
+    picks the other. Locomotion streams keep the default cache until their paper-size data exists."""
+    from corl_bench.data.cache import dataset_path, datasets_dir
+    from corl_bench.harness.runner import build_stream
+
+    out: list[RunConfig] = []
+    notes: dict[str, str] = {}
+    for c in configs:
+        if c.data_version is not None or c.data_root is not None:
+            out.append(c)
+            continue
+        stream = build_stream(c)
+        if any(e.task.suite != "metaworld" for e in stream):
+            out.append(c)
+            continue
+        paper = dataclasses.replace(c, data_version="paper")
+        have_paper = all(dataset_path(e.name, e.quality, paper.datasets_root()).exists() for e in stream)
+        have_cache = all(dataset_path(e.name, e.quality, None).exists() for e in stream)
+        if have_paper or not have_cache:
+            out.append(paper)
+            if have_cache:
+                notes[c.stream] = (f"{c.stream}: the paper data version; the data in {datasets_dir()} is picked with "
+                                   "--data-version small")
+        else:
+            out.append(c)
+            notes[c.stream] = (f"{c.stream}: the data in {datasets_dir()} (the only data there for it; "
+                               f"the paper data version is made with corl-collect --env/--stream at the default size)")
+    for line in notes.values():
+        print(f"corl-run: {line}", flush=True)
+    return out
 
 
 def result_line(run_dir: Path) -> str:
@@ -417,6 +453,8 @@ def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
                      data_version=args.data_version, obs_noise=args.obs_noise, mixed_data=args.mixed_data,
                      out=args.out, tensorboard=args.tensorboard, wandb=args.wandb, ft_p0=args.ft_p0)
     configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
+    if not args.collect:  # --collect N asks for N episodes: the default cache's data, not the paper version
+        configs = default_data_versions(configs)
     if args.reference:
         configs += reference_configs(base, algos, streams, seeds)
     return base, unique_configs(configs)
@@ -431,7 +469,10 @@ def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
     print(describe_plan(configs, defaulted, args.launcher), flush=True)
     if missing:
         if not args.collect:
-            print(_missing_message(missing, base.datasets_root(), needed_datasets(configs), args.data_version),
+            versions = {c.data_version for c in configs}
+            version = versions.pop() if len(versions) == 1 else args.data_version
+            root = dataclasses.replace(base, data_version=version).datasets_root()
+            print(_missing_message(missing, root, needed_datasets(configs), version, quick=args.data_version is None),
                   file=sys.stderr)
             return 2
         _collect(missing, args.collect, args.data_root, not args.no_progress)
