@@ -40,7 +40,8 @@ def _same_data(a, b) -> None:
 def test_defaults_follow_the_paper():
     assert default_episodes("push-wall-v3", "expert") == 5000
     assert default_episodes("ant-dir-10", "expert") == 1000
-    assert default_episodes("cheetah-dir-forward", "expert") == 1000
+    assert default_episodes("cheetah-dir-forward", "expert") == 999  # the paper's own count per direction
+    assert default_episodes("ant-dir-19", "expert") == 999  # and for Ant-dir goal 19
     assert default_episodes("hammer-v3", "medium") == 2000
     assert default_policy("push-wall-v3", "expert") == "scripted"
     assert default_policy("ant-dir-10", "expert") == "sac"

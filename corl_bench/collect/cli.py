@@ -34,7 +34,8 @@ examples:
   corl-collect --env ant-dir-10 --quality medium             # SAC checkpoints from mid to end of training
   corl-collect --env ant-dir-10 --quality medium --sac-medium-band 0.3:0.7   # returns 0.3-0.7 of the paper
 
-defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir, Cheetah-dir), medium 2000, random 1000,
+defaults: expert 5000 episodes (Meta-World) / 1000 (Ant-dir; 999 for goal 19 and Cheetah-dir, the paper's
+own counts), medium 2000, random 1000,
 200 steps each (an expert Meta-World dataset: 1,000,000 transitions, about 180 MB). Before it
 starts, corl-collect says each dataset's size and the estimated time (from one episode rolled out
 here first). Policy: Meta-World's scripted expert (metaworld.policies) where one exists, SAC

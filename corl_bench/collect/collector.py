@@ -60,11 +60,18 @@ COLLECTOR_VERSION = 1
 
 
 def default_episodes(task: str | TaskSpec, quality: str) -> int:
-    """The paper's episode counts, from the task's suite: expert 5000 (Meta-World) or 1000 (Ant-dir,
-    Cheetah-dir); medium 2000; random 1000 (not in the paper)."""
+    """The paper's episode counts: a locomotion task's own where the paper's datasets give it
+    (Ant-dir goal 19 and Cheetah-dir: 999), else the suite's: expert 5000 (Meta-World) or 1000
+    (Ant-dir, Cheetah-dir); medium 2000; random 1000 (not in the paper)."""
+    from corl_bench.data.cards import paper_reference
+
     spec = task if isinstance(task, TaskSpec) else get_task(task)
     if quality not in QUALITIES:
         raise unknown_name_error("quality", quality, QUALITIES)
+    if spec.suite != "metaworld":
+        own = paper_reference(spec.name, quality).get("locomotion", {}).get("episodes")
+        if isinstance(own, int) and own > 0:
+            return own
     return get_suite(spec.suite).default_episodes(quality)
 
 
