@@ -840,3 +840,33 @@ def test_sensitivity_grid_cells_from_each_runs_recorded_config(tmp_path, capsys)
     assert "ALGO:ROW_FIELD,COLUMN_FIELD" in capsys.readouterr().err
     assert res.main(["--grid", "cod:rehearsal_every,no_such_field", str(tmp_path)]) == 2
     assert "no config field 'no_such_field'" in capsys.readouterr().err
+
+
+def test_vs_paper_sets_each_row_beside_the_papers_and_says_what_the_seeds_carry(tmp_path, capsys):
+    """`--vs-paper`: the paper's number beside ours and a verdict per row (the Table 1 issue)."""
+    from corl_bench.results.vspaper import verdict
+
+    root = tmp_path / "runs"
+    # cod on "cw10": P 0.98 / 0.96 / 0.97, F -0.01 on average: at the paper's 0.98 / -0.01
+    for seed, last in ((0, [0.98, 0.98]), (1, [0.96, 0.96]), (2, [0.97, 0.97])):
+        make_run(root, "cod", "cw10", seed, TOY, [[0, 0], [last[0] - 0.01, 0], last])
+    # ewc: P 0.60 with a tight interval, against the paper's 0.20
+    for seed, p in ((0, 0.60), (1, 0.61), (2, 0.59)):
+        make_run(root, "ewc", "cw10", seed, TOY, [[0, 0], [p, 0], [p, p]])
+    make_run(root, "dgr", "cw10", 0, TOY, [[0, 0], [0.3, 0], [0.3, 0.3]])  # one seed: P 0.3 as the paper, F not
+    make_run(root, "cod-norehearsal", "cw10", 0, TOY, [[0, 0], [0.9, 0], [0.1, 0.3]])  # P 0.20: the paper's
+    make_run(root, "mine", "cw10", 0, TOY, [[0, 0], [0.5, 0], [0.5, 0.5]])  # no paper row
+    assert res.main([str(root), "--vs-paper", "cw10"]) == 0
+    out = capsys.readouterr().out
+    rows = {r.split(" | ")[0].lstrip("| "): r for r in out.splitlines()[2:]}
+    assert rows["cod"].endswith("| reproduced |") and "| 0.98 |" in rows["cod"]
+    assert rows["ewc"].endswith("| not reproduced: P, F |")  # F 0.00 against the paper's 0.80 too
+    assert rows["dgr"].endswith("| one seed: off in F (-0.70) |")
+    assert rows["cod-norehearsal"].endswith("| one seed: at the paper's (P only) |")  # the paper's ablation: P
+    assert rows["mine"].endswith("| no paper number |")
+    # the paper value inside a wide interval but beyond the tolerance: no contradiction, no confirmation
+    wide = {"performance": M.aggregate([0.5, 0.9, 0.7]), "forgetting": M.aggregate([0.8, 0.8, 0.8])}
+    assert verdict(wide, 3, {"performance": 0.6, "forgetting": 0.8}, "success") == "within the interval"
+    two = {"performance": M.aggregate([0.98, 0.97]), "forgetting": M.aggregate([0.0, 0.0])}
+    assert verdict(two, 2, {"performance": 0.98, "forgetting": -0.01}, "success") == "within the tolerance (n = 2)"
+    assert verdict(two, 2, {"performance": 0.98}, "success") == "within the tolerance (n = 2) (P only)"

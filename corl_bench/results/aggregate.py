@@ -171,7 +171,8 @@ SUCCESS_COLUMNS = [("performance", "P"), ("ft", "FT"), ("ft_paper", "FT paper"),
 CW_COLUMNS = [("cw_performance", "CW P"), ("cw_forgetting", "CW F")]
 RETURN_COLUMNS = [("mean_return", "mean return")]
 NORMALIZED_RETURN_COLUMNS = SUCCESS_COLUMNS + [("mean_return", "mean return")]
-CSV_METRICS = ["performance", "ft", "ft_paper", "forgetting", "total_score", "total_score_paper", "bwt", "mean_return",
+CSV_METRICS = ["performance", "ft", "ft_paper", "ft_end", "forgetting", "total_score", "total_score_paper", "bwt",
+               "mean_return",
                "cw_performance", "cw_forgetting", "cw_ft", "cw_ft_tasks", "wall_time_s"]
 
 

@@ -116,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "data within a seed): forgetting before the last task, P and success right after each "
                         "task's own training, with each seed's difference A - B and a Student-t interval at "
                         "--confidence, e.g. --paired cod,cod-norehearsal results/cw4")
+    p.add_argument("--vs-paper", metavar="STREAM", default=None,
+                   help="print one table of the runs on STREAM (e.g. cw10@paper) beside the CoD paper's numbers, "
+                        "with a verdict per row (reproduced / within the interval / not reproduced / no paper "
+                        "number; the seed count where under 3)")
     p.add_argument("--factors", metavar="STREAM:ALGO", default=None,
                    help="instead of the leaderboard, every arm and cell among the runs against ALGO's default runs on "
                         "STREAM, paired by seed: P, F and forgetting before the last task, each row's means and its "
@@ -138,6 +142,14 @@ def grid_report(args: argparse.Namespace, root: Path | None = None) -> str:
     for r in runs:
         check_names(r)
     return grid_markdown(grid_cells(runs, algo, row, col), algo, row, col)
+
+
+def vs_paper_report(args: argparse.Namespace, root: Path | None = None) -> str:
+    """The markdown of `--vs-paper STREAM` over the runs named by `args`."""
+    from corl_bench.results.vspaper import vs_paper_markdown
+
+    rep = build_report(args, root)
+    return vs_paper_markdown(rep.groups, rep.aggs, args.vs_paper, args.decimals)
 
 
 def factors_report(args: argparse.Namespace, root: Path | None = None) -> str:
@@ -309,6 +321,8 @@ def marked_table(marker_args: str, root: Path | None = None) -> str:
         return grid_report(args, root)
     if args.factors:
         return factors_report(args, root)
+    if args.vs_paper:
+        return vs_paper_report(args, root)
     rep = build_report(args, root)
     tables = stream_tables(rep.groups, rep.aggs, args.decimals, rep.show_cw)
     return "\n".join(tables.values())
@@ -369,6 +383,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.factors:
             sys.stdout.write(factors_report(args))
+            return 0
+        if args.vs_paper:
+            sys.stdout.write(vs_paper_report(args))
             return 0
         rep = build_report(args)
     except (RunFormatError, FileNotFoundError, ValueError) as exc:
