@@ -858,7 +858,8 @@ def test_vs_paper_sets_each_row_beside_the_papers_and_says_what_the_seeds_carry(
     make_run(root, "mine", "cw10", 0, TOY, [[0, 0], [0.5, 0], [0.5, 0.5]])  # no paper row
     assert res.main([str(root), "--vs-paper", "cw10"]) == 0
     out = capsys.readouterr().out
-    rows = {r.split(" | ")[0].lstrip("| "): r for r in out.splitlines()[2:]}
+    rows = {r.split(" | ")[0].lstrip("| "): r for r in out.splitlines()[4:]}
+    assert out.startswith("**cw10** beside the CoD paper (success, 2 tasks)")
     assert rows["cod"].endswith("| reproduced |") and "| 0.98 |" in rows["cod"]
     assert rows["ewc"].endswith("| not reproduced: P, F |")  # F 0.00 against the paper's 0.80 too
     assert rows["dgr"].endswith("| one seed: off in F (-0.70) |")

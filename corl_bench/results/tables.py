@@ -155,7 +155,7 @@ def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
             " (undefined where the reference is already perfect).")
 
 
-def _machine_note(members: Sequence[Group]) -> str:
+def machine_note(members: Sequence[Group]) -> str:
     """'Machine: <CPU> [<vector instruction sets>] (<n> CPUs[, GPU])' from the runs' config.json
     (several: joined by '; '); runs recorded before the instruction sets were name the model only."""
     seen: dict[str, None] = {}
@@ -221,7 +221,7 @@ def stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Ag
         what = "return normalized by the training data's mean return" if normalized else kind
         mem = [groups[i] for i in members]
         cw_note = _cw_ft_note(mem, len(mem[0].tasks)) if ("cw_ft", "CW FT") in cols else ""
-        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{cw_same}{_machine_note(mem)}",
+        out.append(StreamTable(s, what, len(mem[0].tasks), f"{_ft_note(mem)}{cw_note}{cw_same}{machine_note(mem)}",
                                cols, members))
     return out
 

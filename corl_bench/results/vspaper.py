@@ -27,7 +27,7 @@ from typing import Any
 
 from corl_bench import metrics as M
 from corl_bench.results.aggregate import Group
-from corl_bench.results.tables import format_cell, md_text
+from corl_bench.results.tables import format_cell, machine_note, md_text
 
 #: Tolerance of "reproduced": absolute on success rates, relative (to the paper's value) on returns.
 SUCCESS_TOL = 0.05
@@ -106,7 +106,11 @@ def vs_paper_markdown(groups: Sequence[Group], aggs: Mapping[int, Mapping[str, M
         a = aggs[i].get(sort_key)
         return a.mean if a is not None and math.isfinite(a.mean) else -math.inf
 
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    caption = (f"**{md_text(stream)}** beside the CoD paper ({'success' if kind == 'success' else 'return'}, "
+               f"{len(groups[members[0]].tasks)} tasks): ours is the mean over seeds [90% Student-t CI]; the verdict "
+               f"compares {'P and F' if kind == 'success' else 'the mean return'} with the paper's (docs/metrics.md, "
+               f"\"Our rows beside the paper's\").{machine_note([groups[i] for i in members])}")
+    lines = [caption, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i in sorted(members, key=lambda i: (-mean(i), groups[i].label)):
         g, a = groups[i], aggs[i]
         paper = paper_row(stream, g)
