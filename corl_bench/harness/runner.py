@@ -391,10 +391,12 @@ class Run:
         data record would be published under this run's name."""
         stored = results.read_json(self.dir / results.CONFIG_FILE)
 
+        known = set(stored.get("run_config") or {})  # a field added since the run started is not an edit
+
         def norm(rec: dict[str, Any], key: str) -> Any:
             v = rec.get(key)
             if key == "run_config" and isinstance(v, dict):
-                v = {k: x for k, x in v.items() if k not in NOT_IDENTITY}
+                v = {k: x for k, x in v.items() if k not in NOT_IDENTITY and k in known}
             if key == "train_data" and isinstance(v, list):
                 v = [{k: x for k, x in d.items() if k != "path"} for d in v if isinstance(d, dict)]
             return json.loads(json.dumps(v, default=str))
