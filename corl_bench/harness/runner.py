@@ -681,7 +681,7 @@ class Run:
                     if s in self.eval_steps and s != self.steps_per_task:
                         with _untimed(bar):
                             vals = self._evaluate(after_task=None, train_task=i)
-                        last_eval = f" eval {np.mean(vals):.3g}"
+                        last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"  # over the tasks trained so far, not the rest
                     if s == self.steps_per_task:
                         break
                     st["wall_time_s"] = time.perf_counter() - t_start
@@ -697,7 +697,7 @@ class Run:
                         algo.end_task(e.index, e.task, e.dataset())
                 with _untimed(bar):
                     vals = self._evaluate(after_task=i, train_task=i)
-                last_eval = f" eval {np.mean(vals):.3g}"
+                last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"
                 st["task"] += 1
                 st["step_in_task"] = 0
                 st["wall_time_s"] = time.perf_counter() - t_start
