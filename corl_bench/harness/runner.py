@@ -681,7 +681,7 @@ class Run:
                     if s in self.eval_steps and s != self.steps_per_task:
                         with _untimed(bar):
                             vals = self._evaluate(after_task=None, train_task=i)
-                        last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"  # over the tasks trained so far, not the rest
+                        last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"
                     if s == self.steps_per_task:
                         break
                     st["wall_time_s"] = time.perf_counter() - t_start
