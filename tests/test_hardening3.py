@@ -668,3 +668,25 @@ def test_corl_run_trains_on_the_paper_version_and_refuses_it_at_another_size(dat
     err = capsys.readouterr().err
     assert _one_line(err) and "the paper data version has 5,000 episodes per expert dataset" in err, err
     assert "push-v3/expert (3)" in err and "--data-version paper --force" in err
+
+
+def test_a_failed_minari_export_leaves_nothing_that_blocks_the_retry(data, tmp_path, monkeypatch):
+    """Before: a failed export left a half-written Minari dataset, and the retry was refused as existing."""
+    pytest.importorskip("minari")
+    import minari
+
+    from corl_bench.data.minari_io import export_minari, minari_dataset_dir
+
+    real = minari.create_dataset_from_buffers
+
+    def half_then_fail(dataset_id, *a, **kw):
+        real(dataset_id, *a, **kw)  # the dataset is on disk: now fail as a full disk would
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", half_then_fail)
+    root = tmp_path / "minari"
+    with pytest.raises(OSError):
+        export_minari(data / "push-v3" / "expert.hdf5", "corl-bench/push-v3/expert-v0", root=root)
+    assert not minari_dataset_dir("corl-bench/push-v3/expert-v0", root).exists()
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", real)
+    assert export_minari(data / "push-v3" / "expert.hdf5", "corl-bench/push-v3/expert-v0", root=root).exists()
