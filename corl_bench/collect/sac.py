@@ -310,7 +310,7 @@ def behaviour_checkpoints(sac_dir: Path, pool: tuple[float, float] = DEFAULT_MED
 
 ACTORS_FORMAT = "corl-bench-sac-actors/1"
 TRAIN_RECORD_KEYS = ("tasks", "goal_conditioned", "steps_done", "seed", "checkpoint_every", "wall_seconds",
-                     "hyperparameters", "resumed_from", "refilled_from", "refills", "curve")
+                     "hyperparameters", "resumed_from", "refilled_from", "refills", "curve", "finetune")
 
 
 def train_record(train_info: dict[str, Any]) -> dict[str, Any]:

@@ -317,7 +317,8 @@ def _sac_lines(meta: dict[str, Any], summary: dict[str, Any], actors: str | None
              f"Hyperparameters: `{json.dumps(sac.get('hyperparameters'))}`."
              + (f" The final policy is stored beside the dataset as `{meta['policy_file']}`."
                 if meta.get("policy_file") else "")
-             + _actors_sentence(meta, summary, actors) + _budget_sentence(sac, summary), ""]
+             + _finetune_sentence(sac) + _actors_sentence(meta, summary, actors) + _budget_sentence(sac, summary),
+             ""]
     pool = meta.get("behaviour_pool")
     if pool and pool.get("band"):  # chosen by return: each checkpoint's own return, and which ones were kept
         band = pool["band"]
@@ -501,6 +502,18 @@ def _actors_sentence(meta: dict[str, Any], summary: dict[str, Any], actors: str 
             "from them without training.")
 
 
+def _finetune_sentence(sac: dict[str, Any]) -> str:
+    """How a per-goal expert was fine-tuned from the shared SAC, where its actors file records it."""
+    ft = sac.get("finetune")
+    if not isinstance(ft, dict):
+        return ""
+    return (f" This dataset's actor is not that policy's: it was fine-tuned from it on {ft.get('goal')} alone "
+            f"({ft.get('method')}; {ft.get('refill', 0):,} steps of the policy's own actions into the buffer, then "
+            f"{ft.get('updates_steps', 0):,} env steps of training at {ft.get('gradient_steps', 8)} updates per "
+            f"{ft.get('train_freq', 8)} steps, {ft.get('wall_seconds', 0) / 60:.0f} min on one core; its best "
+            f"evaluation, {ft.get('best_ratio')} of the paper's return, is this actor; `{ft.get('command')}`).")
+
+
 def _budget_sentence(sac: dict[str, Any], summary: dict[str, Any]) -> str:
     """The SAC's budget against the paper's, and, where the paper has one, the data's return against its expert's."""
     steps, tasks = int(sac.get("steps_done") or 0), sac.get("tasks") or []
@@ -547,10 +560,14 @@ def _size_sentence(rows: list[dict[str, Any]]) -> str:
     from corl_bench.suites import get_suite
     from corl_bench.tasks import get_task
 
-    paper = all(e["episodes"] >= get_suite(get_task(e["task"]).suite).default_episodes(e["quality"]) for e in rows)
-    if paper:
+    def paper_count(e: dict[str, Any]) -> int:
+        own = paper_reference(e["task"], e["quality"]).get("locomotion", {}).get("episodes")
+        return own if isinstance(own, int) else get_suite(get_task(e["task"]).suite).default_episodes(e["quality"])
+
+    if all(e["episodes"] >= paper_count(e) for e in rows):
         return ("Episode counts are the paper's (`corl-collect`'s defaults: 5,000 expert and 2,000 medium episodes "
-                "per Meta-World task).")
+                "per Meta-World task; the paper's own count per Ant-dir goal and Cheetah-dir direction, 1,000 or "
+                "999).")
     return ("Episode counts here are small (what a 2-core CPU could collect); the commands reproduce the "
             "paper-sized datasets with the default `--episodes`.")
 
