@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from corl_bench.collect import collect_dataset
     from corl_bench.data.cache import datasets_dir
     from corl_bench.data.format import DatasetError
-    from corl_bench.harness.cli import describe_plan, parse_seeds
+    from corl_bench.harness.cli import describe_plan, parse_seeds, result_line
     from corl_bench.harness.launch import check_configs, expand, launch, unique_configs
     from corl_bench.harness.runner import RunConfig, TrainingDiverged, build_stream
     from corl_bench.naming import UnknownNameError
@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
                                   mismatch="warn")
             print(f"      {e.name} ({e.quality}): {path}")
         print("[2/3] " + describe_plan(configs, [], "local").removeprefix("corl-run: "))
-        launch(configs, "local", progress=not args.no_progress, jobs=jobs)
+        launch(configs, "local", progress=not args.no_progress, jobs=jobs,
+               on_done=lambda d: print(f"      {result_line(d)}", flush=True))
     except (DatasetError, RuntimeError, OSError) as exc:
         what = "training diverged" if isinstance(exc, TrainingDiverged) else "error"
         print(f"corl-quickstart: {what}: {' '.join(str(exc).split())}", file=sys.stderr)
