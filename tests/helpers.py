@@ -32,3 +32,9 @@ def benchmark(name: str) -> ModuleType:
 def golden() -> ModuleType:
     """`benchmarks/golden.py` as a module."""
     return benchmark("golden")
+
+
+def one_line(err: str) -> bool:
+    """A command's stderr is one line (log and warning lines aside) and holds no traceback."""
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("INFO ", "WARNING ", "warning: "))]
+    return len(lines) == 1 and "Traceback" not in err

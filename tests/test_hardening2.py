@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from helpers import one_line
 
 from corl_bench import results as res
 from corl_bench.collect import collect_dataset
@@ -33,9 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STREAM = "push-v3,window-close-v3"
 
 
-def _one_line(err: str) -> bool:
-    lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("INFO ", "WARNING ", "warning: "))]
-    return len(lines) == 1 and "Traceback" not in err
+_one_line = one_line
 
 
 @pytest.fixture(scope="module")

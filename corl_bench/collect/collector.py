@@ -238,6 +238,11 @@ def _settings_diff(meta: dict[str, Any], settings: dict[str, Any]) -> list[tuple
     return [(k, v, settings[k]) for k, v in legacy.items() if v != settings[k]]
 
 
+def describe_diffs(diffs: list[tuple[str, Any, Any]]) -> str:
+    """`episodes 20 (asked 5); seed 0 (asked 1)`: how an existing dataset's settings differ from a request's."""
+    return "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs)
+
+
 def _keep_existing(target: Path, name: str, quality: str, settings: dict[str, Any], mismatch: str) -> bool:
     """True if `target` holds a valid dataset to return as it is; with other settings than asked,
     `mismatch="error"` raises `SettingsMismatchError` and `"warn"` keeps it with a warning."""
@@ -250,7 +255,7 @@ def _keep_existing(target: Path, name: str, quality: str, settings: dict[str, An
     if not diffs:
         log.debug("%s exists with these settings and verifies: kept (--force rebuilds it)", target)  # the CLI says so
         return True
-    what = "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs)
+    what = describe_diffs(diffs)
     msg = (f"{target} already holds {name}/{quality} collected with other settings: {what}. "
            f"{'It was left as it is' if mismatch == 'error' else 'Keeping it'}: pass --force (force=True) to "
            "replace it, or --out DIR (out=) to collect the new one elsewhere")
@@ -356,7 +361,7 @@ def existing_conflict(task: str, quality: str = "expert", *, episodes: int | Non
     except DatasetError:
         return None  # unusable: collected again
     diffs = _settings_diff(meta, settings)
-    return "; ".join(f"{k} {json.dumps(old)} (asked {json.dumps(new)})" for k, old, new in diffs) or None
+    return describe_diffs(diffs) or None
 
 
 def collect_dataset(task: str, quality: str = "expert", *, episodes: int | None = None, policy: str | None = None,
