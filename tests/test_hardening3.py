@@ -689,3 +689,18 @@ def test_a_failed_minari_export_leaves_nothing_that_blocks_the_retry(data, tmp_p
     assert not minari_dataset_dir("corl-bench/push-v3/expert-v0", root).exists()
     monkeypatch.setattr(minari, "create_dataset_from_buffers", real)
     assert export_minari(data / "push-v3" / "expert.hdf5", "corl-bench/push-v3/expert-v0", root=root).exists()
+
+
+def test_a_data_versions_own_per_task_sizes_are_no_mix():
+    """Before: ant-dir-4 at the paper's size was refused because the paper's goal-19 dataset holds
+    999 episodes and the others 1,000."""
+    from corl_bench.data.errors import DatasetError
+    from corl_bench.harness.runner import check_data_sizes
+
+    own = [{"task": t, "quality": "expert", "episodes": n}
+           for t, n in [("ant-dir-10", 1000), ("ant-dir-15", 1000), ("ant-dir-19", 999), ("ant-dir-25", 1000)]]
+    check_data_sizes(own, "paper")
+    with pytest.raises(DatasetError, match=r"differ in size: ant-dir-19 \(999\)"):
+        check_data_sizes(own, None)
+    with pytest.raises(DatasetError, match="ant-dir-19/expert"):
+        check_data_sizes([*own[:2], {**own[2], "episodes": 1000}, own[3]], "paper")

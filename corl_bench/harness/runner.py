@@ -184,7 +184,8 @@ def build_stream(cfg: RunConfig) -> Stream:
 def check_data_sizes(train_data: Sequence[dict[str, Any]], data_version: str | None) -> None:
     """DatasetError (one line, before anything is written) when a stream's datasets differ in
     episodes from one another, or from the size its data version collects: a cw10 of 5- and
-    20-episode tasks is no cw10 of either, and would be reported as plain cw10."""
+    20-episode tasks is no cw10 of either, and would be reported as plain cw10. A data version's
+    own per-task sizes (the paper's 999 episodes for Ant-dir goal 19 beside 1,000) are no mix."""
     from corl_bench.collect.collector import default_episodes
     from corl_bench.data.versions import get_data_version
     from corl_bench.tasks import get_task
@@ -206,6 +207,7 @@ def check_data_sizes(train_data: Sequence[dict[str, Any]], data_version: str | N
             raise DatasetError(f"the {data_version} data version has {want:,} episodes per {d['quality']} dataset; "
                                f"{names}{' ...' if len(off) > 4 else ''} differ: re-collect with {fix(d, want)} "
                                "(each), or pass --mixed-data to train on them as they are")
+        return
     sizes = {d["episodes"] for d in train_data}
     if len(sizes) > 1:
         common = max(sizes, key=lambda n: sum(d["episodes"] == n for d in train_data))
