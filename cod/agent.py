@@ -67,7 +67,9 @@ from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
-from corl_bench.rehearsal import RehearsalBuffer, RehearsalConfig, RehearsalPlugin
+from corl_bench.rehearsal import RehearsalBuffer
+
+from .rehearsal import RehearsalConfig, RehearsalPlugin
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset

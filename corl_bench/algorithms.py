@@ -86,6 +86,12 @@ class Algorithm(ABC):
         """True for multitask learners: the harness hands them every task's data before step 0."""
         return False
 
+    @property
+    def kept_data_fraction(self) -> float:
+        """Fraction of each finished task's episodes kept for later tasks (the memory budget,
+        recorded in config.json): 1.0 for a joint learner, which holds all data; else none."""
+        return 1.0 if self.trains_jointly else 0.0
+
     @abstractmethod
     def begin_task(self, i: int, task: TaskSpec, data: OfflineDataset) -> None:
         """Start training on task `i` of the stream with its offline dataset."""

@@ -1,59 +1,28 @@
-"""Experience rehearsal shared by CoD, IL-rehearsal and A-GEM: one buffer, one schedule, one budget,
-and one plugin (`RehearsalPlugin`) that both models of the learner core run.
+"""The one episodic memory of every method that keeps old data (CoD's rehearsal, IL-rehearsal,
+A-GEM, DER++): a buffer of per-task episode subsets and the rehearsal schedule. The methods
+themselves live with their packages (CoD's rehearsal plugin: `cod.rehearsal.RehearsalPlugin`).
 
 After task i, a fraction xi of task i's episodes is kept (memory really bounded: only those
-rows are copied). While training task j > 0, every upsilon-th gradient step draws its batch
-from the buffer of one previous task, chosen uniformly, carrying that task's condition.
-`cod` is the diffusion planner with this plugin, `il-rehearsal` the BC policy with it (the registry
-entry `corl_bench_baselines.registry.IL_REHEARSAL` names it on that learner).
+rows are copied). The schedule: while training task j > 0, every upsilon-th gradient step draws
+its batch from the buffer of one previous task, chosen uniformly.
 
 `MEMORY_FRACTION` (the paper's xi = 10% of each task's episodes) is the one default memory
-budget of every method that keeps old data, so that methods are compared at equal memory;
-`kept_data_fraction` says what a built algorithm keeps (recorded in every run's config.json).
+budget of every method that keeps old data, so that methods are compared at equal memory; each
+method declares the config field that holds its fraction (`Plugin.memory_field`), and the
+learner's `kept_data_fraction` is recorded in every run's config.json.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from corl_bench.config import doc_field
 from corl_bench.data.dataset import EPISODE_KEYS, OfflineDataset
-from corl_bench.learner import Plugin
-
-if TYPE_CHECKING:
-    from corl_bench.algorithms import Algorithm
 
 #: The shared memory budget: the fraction of each finished task's episodes a method may keep (xi).
 MEMORY_FRACTION = 0.1
-
-#: Config fields that set the fraction of each finished task's episodes an algorithm keeps.
-MEMORY_FIELDS = ("rehearsal_fraction", "memory_fraction")
-
-
-def kept_data_fraction(algo: Algorithm) -> float:
-    """The fraction of each task's episodes `algo` keeps once the task is over.
-
-    1.0 for joint learners (they hold every task's data throughout); else the algorithm's own
-    `kept_data_fraction` attribute when it has one; else its config's `rehearsal_fraction` or
-    `memory_fraction` (0 when rehearsal is switched off); 0.0 for methods that keep no data
-    (regularizers, generative replay: a generator is not data).
-    """
-    if algo.trains_jointly:
-        return 1.0
-    declared = getattr(algo, "kept_data_fraction", None)
-    if declared is not None:
-        return float(declared)
-    config = getattr(algo, "config", None)
-    if getattr(config, "rehearsal", True) is False or getattr(algo, "uses_rehearsal", True) is False:
-        return 0.0
-    for name in MEMORY_FIELDS:
-        if hasattr(config, name):
-            return float(getattr(config, name))
-    return 0.0
-
 
 class RehearsalBuffer:
     """Per-task subsets of past datasets, each holding a fraction `fraction` of its episodes."""
@@ -149,72 +118,8 @@ class RehearsalSchedule:
         return int(prev[rng.integers(len(prev))])
 
 
-def check_rehearsal_settings(every: int, fraction: float, where: str) -> None:
-    """Refuse rehearsal settings no buffer or schedule could use (every config that has them calls this)."""
-    if every < 1:
-        raise ValueError(f"rehearsal_every (upsilon) must be >= 1, got {every}")
-    if not 0 < fraction <= 1:
-        raise ValueError(f"rehearsal_fraction (xi) must be in (0, 1], got {fraction}")
-    if where not in ("random", "head", "tail"):
-        raise ValueError(f"rehearsal_where must be random, head or tail, got {where!r}")
-
-
 def check_memory_settings(fraction: float, batch: int, fraction_field: str, batch_field: str) -> None:
     """Refuse an episodic memory's settings no buffer could use (A-GEM's, DER++'s): a kept fraction
     outside (0, 1] or a memory batch below one row, naming the config's fields."""
     if not 0 < fraction <= 1 or batch < 1:
         raise ValueError(f"{fraction_field} must be in (0, 1] and {batch_field} >= 1, got {fraction} and {batch}")
-
-
-@dataclass(frozen=True)
-class RehearsalConfig:
-    """The rehearsal plugin's settings (the paper's defaults: upsilon 2, xi 10%, random episodes)."""
-
-    rehearsal_every: int = doc_field(2, "upsilon: every upsilon-th step of a task after the first rehearses.")
-    rehearsal_fraction: float = doc_field(MEMORY_FRACTION, "xi: fraction of each finished task's episodes kept "
-                                                           "(the shared memory budget).")
-    rehearsal_where: str = doc_field("random", "Which episodes are kept: random, head or tail of the list.")
-
-    def __post_init__(self) -> None:
-        check_rehearsal_settings(self.rehearsal_every, self.rehearsal_fraction, self.rehearsal_where)
-
-
-class RehearsalPlugin(Plugin):
-    """The Continual Diffuser's experience rehearsal, on any learner of the core: after each task
-    the buffer keeps a fraction xi of its episodes; every upsilon-th step of a later task draws
-    its whole batch from the kept episodes of one earlier task, chosen uniformly
-    (`batch_source`), with that task's condition and normalizer."""
-
-    name = "rehearsal"
-    former_names = ("il-rehearsal",)   # the key of its state in checkpoints written before it was shared
-    Config = RehearsalConfig
-    replays = True
-    log_keys = ("rehearsal_task", "rehearsal")   # the BC learner's and the planner's (as before it was shared)
-
-    def __init__(self, learner: Any) -> None:
-        super().__init__(learner)
-        c = self.config
-        self.buffer = RehearsalBuffer(c.rehearsal_fraction, c.rehearsal_where, seed=learner.seed)
-        self.schedule = RehearsalSchedule(c.rehearsal_every)
-        self.last_task = -1   # the task this step rehearses, -1 when it does not
-
-    @property
-    def kept_data_fraction(self) -> float:
-        return float(self.config.rehearsal_fraction)
-
-    def batch_source(self) -> tuple[int, OfflineDataset] | None:
-        learner = self.learner
-        self.last_task = -1
-        if not self.schedule.is_rehearsal_step(learner.step_in_task, learner.task, self.buffer):
-            return None
-        self.last_task = self.schedule.choose_task(learner.task, self.buffer, learner.np_rng)
-        return self.last_task, self.buffer[self.last_task]
-
-    def on_end_task(self, i: int, data: OfflineDataset) -> None:
-        self.buffer.add(i, data)
-
-    def extra_state(self) -> dict[str, Any]:
-        return {"buffer": self.buffer.state_dict()}
-
-    def load_extra_state(self, state: dict[str, Any]) -> None:
-        self.buffer.load_state_dict(state["buffer"])

@@ -61,15 +61,12 @@ class AGEMPlugin(Plugin):
     Config = AGEMConfig
     learner = BC_LEARNER
     log_keys = ("agem_dot",)
+    memory_field = "memory_fraction"
 
     def __init__(self, learner: Any) -> None:
         super().__init__(learner)
         self.memory = RehearsalBuffer(self.config.memory_fraction, "random", seed=learner.seed)
         self.last_memory_batch: Any = None   # the rows of the last reference gradient (tests read it)
-
-    @property
-    def kept_data_fraction(self) -> float:
-        return float(self.config.memory_fraction)
 
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:

@@ -22,10 +22,11 @@ this learner's own hooks) registered in the `corl_bench.plugins` entry-point gro
 runs on this learner (`BC_LEARNER`), so the registry's `ewc` is BC with the EWC plugin and no class
 of its own. Only VCL, whose network is another one, and Multitask, which trains on every task at
 once, are subclasses. IL-rehearsal is this model with the core's rehearsal plugin
-(`corl_bench.rehearsal.RehearsalPlugin`, CoD's own), which names the step's batch source.
-Generative replays (DGR, t-DGR and CRIL in `generative.py`) override `replay_rows()` (how many rows
-of this step's batch are replayed) and `replay_batches(n)` (those rows, as `Batch`es in normalized
-units, each row carrying its own task index so it gets its own condition); `predict_normalized`
+(`cod.rehearsal.RehearsalPlugin`, CoD's own, a `ReplayPlugin` of the core), which names the step's
+batch source. Generative replays (DGR, t-DGR and CRIL in `generative.py`) are `ReplayPlugin`s that
+mix rows into the batch: `replay_rows()` (how many rows of this step's batch are replayed) and
+`replay_batches(n)` (those rows, as the core's `Batch`es in normalized units, each row carrying
+its own task index so it gets its own condition); `predict_normalized`
 and `frozen_copy` let a replay method label generated states with the previous learner.
 
 Units: observations are normalized with the per-task Gaussian normalizer of the row's task
@@ -60,15 +61,23 @@ from torch import nn
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
-from corl_bench.learner import JOINT_REFUSAL, STATE_FORMAT, LearnerCore, Plugin, derive_seeds
+from corl_bench.learner import (
+    JOINT_REFUSAL,
+    STATE_FORMAT,
+    Batch,
+    LearnerCore,
+    Plugin,
+    ReplayPlugin,
+    derive_seeds,
+    overrides,
+)
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
-from corl_bench.rehearsal import RehearsalPlugin
 
 from .registry import FINETUNE
 
 __all__ = ["ACTIVATIONS", "MLP", "init_linear_", "make_linear", "BC_LEARNER", "BCConfig", "BCLearner", "BCPlugin",
-           "Batch", "Finetune", "Multitask"]
+           "Batch", "Multitask"]
 
 #: The registry name of this learner: the plugins of this package run on it when named alone.
 BC_LEARNER = FINETUNE.name
@@ -96,40 +105,14 @@ class BCConfig:
             raise ValueError("hidden_sizes needs at least one layer")
 
 
-# ------------------------------------------------------------------------------------------ batch
-@dataclass
-class Batch:
-    """A training batch in normalized units; each row carries its own task index."""
-
-    obs: torch.Tensor   # [B, obs_dim], normalized with the row's task normalizer
-    act: torch.Tensor   # [B, act_dim], target in normalized action units
-    task: torch.Tensor  # [B] long, index into the stream's tasks
-
-    def __len__(self) -> int:
-        return int(self.obs.shape[0])
-
-    @staticmethod
-    def cat(batches: list[Batch]) -> Batch:
-        if len(batches) == 1:
-            return batches[0]
-        return Batch(torch.cat([b.obs for b in batches]), torch.cat([b.act for b in batches]),
-                     torch.cat([b.task for b in batches]))
-
-
 # ---------------------------------------------------------------------------------------- plugins
 class BCPlugin(Plugin):
     """A plugin of the BC learner alone: besides the core's hooks (`Plugin`) it may implement this
-    learner's own, `replay_rows` / `replay_batches` (the generative replays) and `forward_eval`
-    (PackNet), and use its batches (`make_batch`, `policy_input`, `predict_normalized`)."""
+    learner's own `forward_eval` (PackNet), and use its batches (`make_batch`, `policy_input`,
+    `predict_normalized`, `frozen_copy`). A replay derives from the core's `ReplayPlugin` too."""
 
     learner = BC_LEARNER
     models = ("bc",)
-
-    def replay_rows(self) -> int:
-        return 0
-
-    def replay_batches(self, n: int) -> list[Batch]:
-        raise NotImplementedError(f"{type(self).__name__} replays nothing")
 
     def forward_eval(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor | None:
         """The policy's output for acting, when this method changes it (PackNet's per-task weight
@@ -145,6 +128,7 @@ class BCLearner(LearnerCore):
     Config = BCConfig
     model = "bc"
     refusal_reason = None   # it takes plugins
+    mixes_replay_rows = True
 
     def __init__(self, info: StreamInfo, config: BCConfig, *, device: str = "cpu", seed: int = 0) -> None:
         super().__init__(info, config, device=device, seed=seed)
@@ -158,11 +142,11 @@ class BCLearner(LearnerCore):
         self.optimizer = self.build_optimizer()
         self.last_batch: Batch | None = None
         self.init_plugins()
-        #: the one plugin that mixes replayed rows into the batch (a generative replay), if any
-        #: (`compose` allows at most one replay method)
-        self.replayer = next((p for p in self.plugin_objects if p.replays and isinstance(p, BCPlugin)), None)
-        #: the plugin that names whole batches of kept data (rehearsal), if any
-        self.rehearser = next((p for p in self.plugin_objects if isinstance(p, RehearsalPlugin)), None)
+        replays = [p for p in self.plugin_objects if isinstance(p, ReplayPlugin)]   # at most one (`compose`)
+        #: the replay that mixes rows into the batch (a generative replay), if any
+        self.replayer = next((p for p in replays if p.mixes_rows()), None)
+        #: the replay that names whole batches of kept data (rehearsal), if any
+        self.rehearser = next((p for p in replays if overrides(type(p), Plugin, "batch_source")), None)
         #: the plugins that may change the policy's output at `act` (PackNet), found once, not per call
         self.eval_views = [p for p in self.plugin_objects
                            if isinstance(p, BCPlugin) and type(p).forward_eval is not BCPlugin.forward_eval]
@@ -336,10 +320,6 @@ class BCLearner(LearnerCore):
         rest = {k: v for k, v in state.items() if k not in ("policy", "torch_gen", "extra")}
         return {**rest, "format": STATE_FORMAT, "network": state["policy"],
                 "generators": {"train_gen": state["torch_gen"]}, "plugins": plugins, "own": own}
-
-
-#: The name the registry's `finetune` had as a class of its own (entry points of other packages name it).
-Finetune = BCLearner
 
 
 class Multitask(BCLearner):

@@ -38,9 +38,10 @@ import torch.nn.functional as F
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.learner import Batch
 from corl_bench.rehearsal import MEMORY_FRACTION, RehearsalBuffer, check_memory_settings
 
-from .bc import Batch, BCPlugin
+from .bc import BCPlugin
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,7 @@ class DERPlugin(BCPlugin):
     name = "der"
     Config = DERConfig
     log_keys = ("der_distill",)
+    memory_field = "der_memory_fraction"
     models_why = "it distills the BC policy's stored actions; the planner's output depends on the noise drawn"
 
     def __init__(self, learner: Any) -> None:
@@ -78,10 +80,6 @@ class DERPlugin(BCPlugin):
     @classmethod
     def preset_overrides(cls) -> dict[str, dict[str, Any]]:
         return {"smoke": {"der_batch_size": 16}}
-
-    @property
-    def kept_data_fraction(self) -> float:
-        return float(self.config.der_memory_fraction)
 
     def on_end_task(self, i: int, data: OfflineDataset) -> None:
         """Keep a fraction of task i's episodes and what the policy that finished task i outputs on them."""

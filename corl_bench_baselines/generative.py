@@ -85,11 +85,12 @@ import torch.nn.functional as F
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.learner import Batch, ReplayPlugin
 from corl_bench.nn.diffusion import GaussianDiffusion
 from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.unet import SinusoidalPosEmb, TemporalUnet
 
-from .bc import MLP, Batch, BCLearner, BCPlugin
+from .bc import MLP, BCLearner, BCPlugin
 
 GENERATION_CHUNK = 512  # windows per sampling call when a pool is generated
 
@@ -254,7 +255,7 @@ class CRILConfig(GenerativeReplayConfig):
 
 
 # -------------------------------------------------------------------------------------- learner
-class GenerativeReplayPlugin(BCPlugin):
+class GenerativeReplayPlugin(ReplayPlugin, BCPlugin):
     """What DGR, t-DGR and CRIL share, as a plugin of the BC learner: a state generator trained
     beside the learner (one step after each learner step), a replay pool of labelled generated
     states (previous tasks only) mixed into the BC batches, and the generator's own replay pool.
@@ -262,7 +263,6 @@ class GenerativeReplayPlugin(BCPlugin):
     (`build_pools`)."""
 
     Config = GenerativeReplayConfig
-    replays = True
     models_why = "it labels its generated states with the BC policy's actions"
     log_keys = ("gen_loss",)
     gen_horizon: int = 1

@@ -2,10 +2,10 @@
 
 Learners are `corl_bench.algorithms` entry points naming the specs below; continual-learning
 methods are `corl_bench.plugins` entry points naming their plugin classes directly (each runs on
-`finetune`, the BC learner, when named alone), except IL-rehearsal, which is the core's rehearsal
-plugin (`corl_bench.rehearsal.RehearsalPlugin`, the one `cod` runs) on the BC learner and so is
-named by the spec below. Targets are import paths, so that listing the registry does not import
-torch.
+`finetune`, the BC learner, when named alone), except IL-rehearsal, which is CoD's rehearsal plugin
+(`cod.rehearsal.RehearsalPlugin`) on the BC learner and so is named by the spec below, by its
+import path only (the two packages do not import each other). Targets are import paths, so that
+listing the registry does not import torch.
 """
 
 from __future__ import annotations
@@ -18,5 +18,5 @@ FINETUNE = AlgorithmSpec("finetune", f"{_P}.bc:BCLearner", {},
                          "BC trained on each task in turn, nothing against forgetting")
 MULTITASK = AlgorithmSpec("multitask", f"{_P}.bc:Multitask", {}, "BC trained on all tasks at once (upper bound)")
 VCL = AlgorithmSpec("vcl", f"{_P}.vcl:VCL", {}, "Variational continual learning (mean-field Gaussian BC)")
-IL_REHEARSAL = PluginSpec("il-rehearsal", "corl_bench.rehearsal:RehearsalPlugin", FINETUNE.name,
+IL_REHEARSAL = PluginSpec("il-rehearsal", "cod.rehearsal:RehearsalPlugin", FINETUNE.name,
                           "BC with CoD's rehearsal buffer and schedule (Hu et al. 2024's IL-rehearsal)")

@@ -48,7 +48,7 @@ import torch
 
 from corl_bench.config import doc_field
 from corl_bench.data.dataset import OfflineDataset
-from corl_bench.learner import Plugin
+from corl_bench.learner import RegularizerPlugin
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 
 from .bc import BC_LEARNER
@@ -107,7 +107,7 @@ class MASConfig(ImportanceConfig):
 
 
 # ---------------------------------------------------------------------------------------- plugins
-class ParameterRegularizerPlugin(Plugin):
+class ParameterRegularizerPlugin(RegularizerPlugin):
     """lambda * sum_j w_j (theta_j - theta*_j)^2 from the second task on; subclasses say what w is
     (`compute_importance`, at the end of each task; summed over tasks) and set a `Config` with a
     `reg_lambda` field.

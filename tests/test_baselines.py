@@ -343,16 +343,16 @@ def test_agem_learner_gradient_never_conflicts_with_memory():
 def test_every_method_that_keeps_old_data_shares_one_memory_budget():
     """A-GEM and IL-rehearsal keep the same default fraction of each task's episodes (the paper's
     xi = 10%); methods that keep no data say 0, joint learners 1."""
-    from corl_bench.rehearsal import MEMORY_FRACTION, kept_data_fraction
+    from corl_bench.rehearsal import MEMORY_FRACTION
 
     assert MEMORY_FRACTION == 0.1
     expected = {"agem": 0.1, "il-rehearsal": 0.1, "multitask": 1.0}
     info = make_info(num_tasks=2)
     for name in sorted(EXPECTED):
         algo = get_algorithm(name).build(info, get_algorithm(name).make_config("cpu"), seed=0)
-        assert kept_data_fraction(algo) == expected.get(name, 0.0), name
+        assert algo.kept_data_fraction == expected.get(name, 0.0), name
     agem = tiny(AGEM, info, memory_fraction=0.25)
-    assert kept_data_fraction(agem) == 0.25
+    assert agem.kept_data_fraction == 0.25
     d = make_task_data(0, episodes=20)
     agem.begin_task(0, None, d)
     agem.end_task(0, None, d)

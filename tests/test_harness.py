@@ -235,7 +235,7 @@ def test_entry_point_plugin_registers(tmp_path, monkeypatch):
     pkg.mkdir(parents=True)
     (pkg / "__init__.py").write_text(textwrap.dedent('''
         from corl_bench.algorithms import AlgorithmSpec
-        SPEC = AlgorithmSpec("ignored", "corl_bench_baselines.bc:Finetune", {"steps_per_task": 3}, "a plugin")
+        SPEC = AlgorithmSpec("ignored", "corl_bench_baselines.bc:BCLearner", {"steps_per_task": 3}, "a plugin")
     '''))
     dist = site / "tiny_corl_plugin-0.1.dist-info"
     dist.mkdir()

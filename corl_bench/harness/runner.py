@@ -45,7 +45,6 @@ from corl_bench.jsonutil import loads
 from corl_bench.machine import cpu_model, cpu_vector_isa
 from corl_bench.metrics import FT_P0
 from corl_bench.naming import UnknownNameError
-from corl_bench.rehearsal import kept_data_fraction
 from corl_bench.streams import Stream, make_stream
 
 LOG_FILE = "log.jsonl"
@@ -347,7 +346,7 @@ class Run:
         return {"algo": self.cfg.algo, "stream": self.cfg.stream, "seed": self.cfg.seed, "preset": self.cfg.preset,
                 "tasks": self.stream.task_names, "qualities": self.stream.qualities, "setting": self.stream.setting,
                 "metric": self.stream.metric, "steps_per_task": self.steps_per_task,
-                "eval_episodes": self.protocol.eval_episodes, "kept_data_fraction": kept_data_fraction(self.algo),
+                "eval_episodes": self.protocol.eval_episodes, "kept_data_fraction": self.algo.kept_data_fraction,
                 "ft_p0": self.cfg.ft_p0, "algo_config": to_dict(self.algo_config), "protocol": to_dict(self.protocol),
                 "run_config": to_dict(self.cfg), "eval_steps_in_task": self.eval_steps,
                 "eval_seeds": {"base": int(self.evaluator.run_seed), "per_position": self.evaluator.seeds},

@@ -1,8 +1,10 @@
 """The learner core: what every trainable model of the project shares, and its plugin hooks.
 
 A package split by role, each file a reader's unit: `plugin` (the `Learner` protocol and the
-`Plugin` base: what a method author reads), `compose` (composition, configs, presets,
-refusals), `taskio` (per-task I/O, task bookkeeping, seeds) and `core` (`LearnerCore`).
+`Plugin` base: what a method author reads), `kinds` (the bases of the kinds of method:
+`RegularizerPlugin`, `ReplayPlugin` and the `Batch` a replay returns), `compose` (composition,
+configs, presets, refusals), `taskio` (per-task I/O, task bookkeeping, seeds) and `core`
+(`LearnerCore`). docs/writing-a-method.md is the page a method author reads.
 
 Two models stand on it: the behaviour-cloning policy (`corl_bench_baselines.bc.BCLearner`) and
 the diffusion planner (`cod.agent.CoD`). Both take from here
@@ -26,10 +28,11 @@ the diffusion planner (`cod.agent.CoD`). Both take from here
 
 A plugin reaches the learner only through the names of the `Learner` protocol below, so one
 plugin (rehearsal, EWC, L2, MAS, SI, A-GEM) runs on either model: `cod` is the planner with the
-rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`), `il-rehearsal` the BC policy with the
-same plugin. A plugin that needs one model's batches or policy (the generative replays' labelled
-BC rows) says so in `Plugin.models`. This module names no algorithm, variant or field of a
-downstream package: what it shows users (what composes) is read from the registry.
+rehearsal plugin (`cod.rehearsal.RehearsalPlugin`, CoD's method), `il-rehearsal` the BC policy
+with the same plugin, named by the registry. A plugin that needs one model's batches or policy
+(the generative replays' labelled BC rows) says so in `Plugin.models`. The core's code names no
+algorithm, variant, model or field of a downstream package: what it shows users (what composes)
+is read from the registry.
 """
 
 from corl_bench.learner.compose import (
@@ -42,8 +45,10 @@ from corl_bench.learner.compose import (
     what_composes,
 )
 from corl_bench.learner.core import STATE_FORMAT, LearnerCore
-from corl_bench.learner.plugin import Learner, Plugin
+from corl_bench.learner.kinds import Batch, RegularizerPlugin, ReplayPlugin
+from corl_bench.learner.plugin import Learner, Plugin, overrides
 from corl_bench.learner.taskio import TaskBook, TaskIO, derive_seeds
 
-__all__ = ["JOINT_REFUSAL", "OWN_WAY_REFUSAL", "STATE_FORMAT", "Learner", "LearnerCore", "Plugin", "PluginHost",
-           "TaskBook", "TaskIO", "compose_config", "derive_seeds", "merge_presets", "refusal", "what_composes"]
+__all__ = ["JOINT_REFUSAL", "OWN_WAY_REFUSAL", "STATE_FORMAT", "Batch", "Learner", "LearnerCore", "Plugin",
+           "PluginHost", "RegularizerPlugin", "ReplayPlugin", "TaskBook", "TaskIO", "compose_config", "derive_seeds",
+           "merge_presets", "overrides", "refusal", "what_composes"]

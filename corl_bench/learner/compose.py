@@ -19,6 +19,7 @@ from corl_bench.algorithms import (
     list_algorithms,
     list_plugins,
 )
+from corl_bench.learner.kinds import ReplayPlugin
 from corl_bench.learner.plugin import Plugin
 
 if TYPE_CHECKING:
@@ -126,7 +127,7 @@ def what_composes() -> str:
             models = get_plugin(n).load().models
         except (ImportError, AttributeError):
             continue
-        described.append(n if set(models) >= {"bc", "diffusion"} else f"{n} ({', '.join(models)} only)")
+        described.append(n if models is None else f"{n} ({', '.join(models)} only)")
     return f"one learner of {', '.join(learners)} plus any plugins of {', '.join(described)}"
 
 
@@ -141,8 +142,11 @@ class PluginHost:
     plugins: ClassVar[tuple[type[Plugin], ...]] = ()
     #: Why this learner takes no plugins (None: it takes them), shown when a composition is refused.
     refusal_reason: ClassVar[str | None] = OWN_WAY_REFUSAL
-    #: The model plugins see ("bc" or "diffusion"); `Plugin.models` must name it.
+    #: The model plugins see, declared by each learner (its tag); `Plugin.models` must name it.
     model: ClassVar[str] = ""
+    #: True for a learner that mixes a replay's rows into its batch (`ReplayPlugin.replay_rows`);
+    #: a learner that takes whole batches only refuses such a replay.
+    mixes_replay_rows: ClassVar[bool] = False
     #: A class that trains on every task at once (there is nothing earlier to protect).
     joint: ClassVar[bool] = False
     #: Plugins the learner attaches itself, as its own config says (CoD's rehearsal), and why a
@@ -237,12 +241,15 @@ class PluginHost:
                 raise CompositionError(f"{name}: {part.name} does not fit the {base.model} learner: {base.builtin_why}")
             if p in plugins:
                 raise CompositionError(f"{name}: {part.name} is named twice")
-            if base.model not in p.models:
+            if p.models is not None and base.model not in p.models:
                 raise CompositionError(f"{name}: {part.name} does not fit the {base.model} learner"
                                        f"{': ' + p.models_why if p.models_why else ''}")
+            if issubclass(p, ReplayPlugin) and p.mixes_rows() and not base.mixes_replay_rows:
+                raise CompositionError(f"{name}: {part.name} mixes replayed rows into the batch, and the "
+                                       f"{base.model} learner takes whole batches only (a batch_source replay)")
             plugins.append(p)
             part_of[p] = part.name
-        replayers = [part_of[p] for p in plugins if p.replays]
+        replayers = [part_of[p] for p in plugins if issubclass(p, ReplayPlugin)]
         if len(replayers) > 1:
             raise CompositionError(f"{name}: {' and '.join(replayers)} both choose the replayed rows of a step; "
                                    "combine at most one replay method with others")

@@ -59,13 +59,14 @@ class Plugin:
     #: The registry name of the learner this plugin runs on when named alone (`ewc` = this learner
     #: with the plugin); a registration (`PluginSpec.learner`) may say it instead.
     learner: ClassVar[str] = ""
-    #: The models (`PluginHost.model`) this plugin can ride on.
-    models: ClassVar[tuple[str, ...]] = ("bc", "diffusion")
+    #: The models (`PluginHost.model`, each learner declares its own) this plugin can ride on;
+    #: None: every model.
+    models: ClassVar[tuple[str, ...] | None] = None
     #: Why not on the other models (shown when a composition is refused).
     models_why: ClassVar[str] = ""
-    #: True for a method that decides which rows of a step are replayed (at most one per learner):
-    #: through `batch_source` (rehearsal) or the BC learner's `replay_rows` (generative replays).
-    replays: ClassVar[bool] = False
+    #: The field of `Config` holding the fraction of each finished task's episodes this method
+    #: keeps (its memory, recorded in every run's config.json); None: it keeps no data.
+    memory_field: ClassVar[str | None] = None
     #: Log keys that show this method at work: from the second task on, every update's logs hold
     #: at least one of them (which one may depend on the model).
     log_keys: ClassVar[tuple[str, ...]] = ()
@@ -85,8 +86,23 @@ class Plugin:
 
     @property
     def kept_data_fraction(self) -> float:
-        """Fraction of each finished task's episodes this method keeps."""
-        return 0.0
+        """Fraction of each finished task's episodes this method keeps: its config's
+        `memory_field` (known before training, so the run's config.json records it)."""
+        return 0.0 if self.memory_field is None else float(getattr(self.config, self.memory_field))
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "replays" in cls.__dict__:
+            raise TypeError(f"{cls.__name__} sets `replays`: no flag makes a method replay; derive from "
+                            "corl_bench.learner.ReplayPlugin instead")
+        replay = any(k.__name__ == "ReplayPlugin" and k.__module__ == "corl_bench.learner.kinds" for k in cls.__mro__)
+        if not replay and (overrides(cls, Plugin, "batch_source") or hasattr(cls, "replay_rows")):
+            raise TypeError(f"{cls.__name__} chooses the rows of a step (batch_source or replay_rows) but is no "
+                            "ReplayPlugin: derive from corl_bench.learner.ReplayPlugin, which makes the learner "
+                            "use them")
+        if cls.memory_field is not None and (cls.Config is None or cls.memory_field not in
+                                             getattr(cls.Config, "__dataclass_fields__", {})):
+            raise TypeError(f"{cls.__name__}.memory_field {cls.memory_field!r} is not a field of its Config")
 
     def num_parameters(self) -> int:
         """Parameters of the networks this method adds (a generator, a dynamics model)."""
@@ -95,7 +111,9 @@ class Plugin:
     # hooks, in the order one task and one update call them (the learner's own hooks of the same
     # names, in `LearnerCore`, have the same signatures and call these)
     def on_begin_task(self, i: int, data: OfflineDataset) -> None:
-        """Task i starts (not when its data is handed back after a resume)."""
+        """Task i starts (not when its data is handed back after a resume). `data` is the task's
+        `OfflineDataset`: D4RL-style arrays (`observations`, `actions`, `rewards`, ... in raw
+        units), `sample_transitions(n, rng)`, `select_episodes(...)`, `normalizer()`."""
 
     def on_resume_task(self, i: int, data: OfflineDataset) -> None:
         """Task i's data is handed back after `load_state_dict`."""
@@ -130,3 +148,6 @@ class Plugin:
         pass
 
 
+def overrides(cls: type, base: type, hook: str) -> bool:
+    """True when `cls` implements `hook` itself rather than inheriting `base`'s."""
+    return getattr(cls, hook, None) is not getattr(base, hook, None)
