@@ -329,7 +329,7 @@ def get_algorithm(name: str) -> AlgorithmSpec:
     Compositions are made once and kept while their parts stay registered."""
     parts = [p.strip() for p in name.split("+")]
     if any(not p for p in parts):
-        raise CompositionError(f"{name!r}: an empty part; compose registered names like ewc+agem")
+        raise CompositionError(f"{name!r}: an empty part; compose registered names as LEARNER+PLUGIN (corl-run --list)")
     entries = [_entry(p) for p in parts]
     if len(entries) == 1 and isinstance(entries[0], AlgorithmSpec):
         return entries[0]

@@ -47,8 +47,38 @@ def imports_of(rel: str) -> set[str]:
                 parts = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join([*parts, base]) if base else ".".join(parts)
             if base.split(".")[0] in PACKAGES:
-                out |= {_module_file(f"{base}.{a.name}") or _module_file(base) for a in node.names}
+                face = face_exports() if base == "corl_bench" else {}
+                out |= {_module_file(f"{base}.{a.name}") or _module_file(face.get(a.name, base)) for a in node.names}
+    if rel != FACE:   # the face's names resolve where they are used (`face_exports`)
+        out |= named_imports(rel)
     return {t for t in out if t is not None and t != rel}
+
+
+def face_exports() -> dict[str, str]:
+    """{public name: module} of the package face's lazy export table: `from corl_bench import X`
+    imports X's module (and nothing else) when X is used."""
+    tree = ast.parse((REPO / FACE).read_text(), filename=FACE)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.AnnAssign | ast.Assign) and isinstance(node.value, ast.Dict):
+            return {k.value: v.value for k, v in zip(node.value.keys, node.value.values)
+                    if isinstance(k, ast.Constant) and isinstance(v, ast.Constant)}
+    return {}
+
+
+def named_imports(rel: str) -> set[str | None]:
+    """The project modules a file imports by name at run time (`importlib.import_module` of a
+    computed name): those its string constants name as `a.b` or `a.b:attr` (the package face's
+    export table, the built-in suites' targets); a file that imports by name must name its modules
+    so, and the registry's entry points are the downstream packages' own declarations."""
+    tree = ast.parse((REPO / rel).read_text(), filename=rel)
+    if not any(isinstance(n, ast.Attribute) and n.attr == "import_module" for n in ast.walk(tree)):
+        return set()
+    out: set[str | None] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) \
+                and re.fullmatch(r"(corl_bench|cod|corl_bench_baselines)(\.\w+)+(:\w+)?", node.value):
+            out.add(_module_file(node.value.split(":")[0]))
+    return out
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -166,3 +196,84 @@ if __name__ == "__main__":
     for floor_ in sorted(set(floors_.values())):
         print(floor_, " ".join(e for e in entries_ if floors_[e] == floor_))
     print("circles:", circles(graph_) or "none")
+
+
+#: Front ends: they may name algorithms (a default, help examples); the core may not.
+FRONT_ENDS = ("corl_bench/harness/cli.py", "corl_bench/results/cli.py", "corl_bench/quickstart.py",
+              "corl_bench/data_cli.py", "corl_bench/console.py")
+#: Strings that are a registry name by coincidence: a SAC training record's fine-tune entry.
+NOT_AN_ALGORITHM = {("corl_bench/collect/sac.py", "finetune"), ("corl_bench/data/cards.py", "finetune")}
+
+
+def downstream_names() -> set[str]:
+    """Every name the core must not use: the registered algorithms and plugins, the models' tags,
+    the downstream packages, and the fields their configs add to the learner core's."""
+    from corl_bench.algorithms import get_algorithm, list_algorithms, list_plugins
+
+    names = set(list_algorithms()) | set(list_plugins()) | {"cod", "corl_bench_baselines"}
+    for n in list_algorithms():
+        names.add(get_algorithm(n).load().model)
+    return {n for n in names if n}
+
+
+def downstream_fields() -> set[str]:
+    """The fields downstream configs have that not every learner's config has (CoD's `rehearsal`,
+    a plugin's `memory_fraction`): the core reads none of them."""
+    from corl_bench.algorithms import get_algorithm, get_plugin, list_algorithms, list_plugins
+
+    learner = [set(getattr(get_algorithm(n).load().Config, "__dataclass_fields__", {})) for n in list_algorithms()
+               if n not in list_plugins()]
+    fields = set().union(*learner) - set.intersection(*learner)
+    for n in list_plugins():
+        fields |= set(getattr(get_plugin(n).load().Config, "__dataclass_fields__", {}))
+    return fields
+
+
+def _is_config(node: ast.expr) -> bool:
+    """True for an expression that names a config (`config`, `cfg`, `self.config`, ...)."""
+    name = node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else ""
+    return name in ("cfg", "c") or name.endswith("config")
+
+
+def names_in_code(rel: str, names: set[str], fields: set[str] = frozenset()) -> list[str]:
+    """(line, what) of each identifier, attribute or string constant of `rel` that is one of
+    `names` (docstrings excluded: prose may explain what sits above), and of each config attribute
+    (`config.x`) or `getattr` of one of `fields`."""
+    tree = ast.parse((REPO / rel).read_text(), filename=rel)
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and n.body
+            and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    hits = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+            found = set(re.split(r"[\s,+:()'\"`=]+", node.value)) & names
+            hits += [f"{node.lineno} {w!r}" for w in found if (rel, w) not in NOT_AN_ALGORITHM]
+        elif isinstance(node, ast.Name) and node.id in names:
+            hits.append(f"{node.lineno} {node.id}")
+        elif isinstance(node, ast.Attribute) and (node.attr in names or node.attr in fields and _is_config(node.value)):
+            hits.append(f"{node.lineno} .{node.attr}")
+        elif isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("getattr", "hasattr") \
+                and len(node.args) > 1 and getattr(node.args[1], "value", None) in fields:
+            hits.append(f"{node.lineno} getattr {node.args[1].value!r}")
+    return hits
+
+
+def test_the_core_names_nothing_above_it():
+    """No module of `corl_bench/` but the front ends names an algorithm, a plugin, a model's tag,
+    a downstream package or a field of a downstream config, in code or in strings: the defaults
+    live in the CLI, model kinds are declared by the models, memory by each method."""
+    names, fields = downstream_names(), downstream_fields()
+    core = [f for f in project_files() if f.startswith("corl_bench/") and f not in FRONT_ENDS]
+    offenders = {f: h for f in core if (h := names_in_code(f, names, fields))}
+    assert not offenders, f"core modules naming what sits above them: {offenders}"
+
+
+def test_the_names_check_catches_an_algorithm_named_in_the_core():
+    """The check itself fails on a core module that names one (so the test above can fail)."""
+    bad = REPO / "corl_bench" / "_names_probe.py"
+    bad.write_text('DEFAULT = "finetune"\n\n\ndef f(algo):\n    return algo.config.rehearsal\n')
+    try:
+        hits = names_in_code("corl_bench/_names_probe.py", downstream_names(), downstream_fields())
+    finally:
+        bad.unlink()
+    assert any("'finetune'" in h for h in hits) and any(".rehearsal" in h for h in hits), hits

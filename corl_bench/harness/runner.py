@@ -107,7 +107,7 @@ PROTOCOLS: dict[str, Protocol] = {
 class RunConfig:
     """Everything that defines one run (one algorithm, one stream, one seed)."""
 
-    algo: str = doc_field("finetune", "registered algorithm name (corl-run --list)")
+    algo: str = doc_field("", "registered algorithm name (corl-run --list); required: the core has no default")
     stream: str = doc_field("cw10", "named stream, one task name, or comma-separated task names")
     seed: int = doc_field(0, "run seed: model init, batches, evaluation episodes")
     preset: str = doc_field("cpu", "smoke | cpu | paper: the algorithm's and the protocol's preset")
@@ -307,6 +307,8 @@ class Run:
     def __init__(self, cfg: RunConfig) -> None:
         if cfg.ft_p0 not in FT_P0:
             raise ValueError(f"ft_p0 must be one of {', '.join(FT_P0)}; got {cfg.ft_p0!r}")
+        if not cfg.algo:
+            raise ValueError("RunConfig.algo is empty: name a registered algorithm (corl-run --list shows them)")
         self.cfg = cfg
         self.dir = cfg.run_dir()
         self.spec = get_algorithm(cfg.algo)

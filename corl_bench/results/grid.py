@@ -21,12 +21,12 @@ GRID_QUANTITIES = ("performance", "forgetting_before_last", "own_training")
 
 
 def parse_grid(spec: str) -> tuple[str, str, str]:
-    """`"cod:rehearsal_every,rehearsal_fraction"` -> (algorithm, row field, column field)."""
+    """`"ALGO:ROW_FIELD,COLUMN_FIELD"` -> (algorithm, row field, column field)."""
     algo, _, keys = spec.partition(":")
     fields = [k.strip() for k in keys.split(",") if k.strip()]
     if not algo.strip() or len(fields) != 2 or fields[0] == fields[1]:
         raise ValueError(f"--grid takes ALGO:ROW_FIELD,COLUMN_FIELD (two different config fields), got {spec!r}; "
-                         "e.g. --grid cod:rehearsal_every,rehearsal_fraction")
+                         "corl-report --help shows an example")
     return algo.strip(), fields[0], fields[1]
 
 
