@@ -8,8 +8,8 @@ Written for this project from the paper and the description of the authors' code
 
 What it does: a task-conditioned diffusion planner (`corl_bench.nn.unet.TemporalUnet`, `corl_bench.nn.diffusion`)
 over `[obs | act]` windows, trained on each task's offline data in turn, with experience
-rehearsal: the learner core's rehearsal plugin (`corl_bench.rehearsal.RehearsalPlugin`, the one
-IL-rehearsal runs too) keeps a fraction xi of each finished task's episodes, and while training
+rehearsal: CoD's rehearsal plugin (`cod.rehearsal.RehearsalPlugin`, the one IL-rehearsal
+runs too) keeps a fraction xi of each finished task's episodes, and while training
 task j > 0 every upsilon-th optimizer step draws its batch from one previous task chosen
 uniformly, with that task's condition and normalizer. The core's `update()` orders each step;
 this model supplies the denoising loss (`backward`). EMA weights (`corl_bench.nn.ema.WarmupEMA`)
@@ -50,180 +50,29 @@ Deliberate deviations from the authors' code:
 from __future__ import annotations
 
 import dataclasses
-import math
-import warnings
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 
 from corl_bench.algorithms import StreamInfo
-from corl_bench.config import doc_field, from_dict, to_dict
-from corl_bench.learner import STATE_FORMAT, LearnerCore, compose_config, derive_seeds
+from corl_bench.config import from_dict, to_dict
+from corl_bench.learner import LearnerCore, derive_seeds
 from corl_bench.nn import precision
-from corl_bench.nn.diffusion import GRIDS, PREDICTIONS, GaussianDiffusion
+from corl_bench.nn.diffusion import GaussianDiffusion
 from corl_bench.nn.ema import WarmupEMA
 from corl_bench.nn.importance import mean_squared_grads
-from corl_bench.nn.precision import CHOICES as PRECISIONS
 from corl_bench.nn.unet import TemporalUnet
 from corl_bench.rehearsal import RehearsalBuffer
 
-from .rehearsal import RehearsalConfig, RehearsalPlugin
+from .compat import upgrade_planner_state
+from .config import PROBE_SAMPLE_BATCH, CoDConfig, DiffuserConfig, NarrowNetworkWarning, check_width, lr_at, make_adam
+from .rehearsal import RehearsalPlugin
+
+__all__ = ["CoD", "CoDConfig", "DiffuserConfig", "NarrowNetworkWarning", "check_width", "lr_at", "make_adam"]
 
 if TYPE_CHECKING:
     from corl_bench.data.dataset import OfflineDataset
-
-#: The planner's own checkpoint layouts before the learner core's skeleton (`upgrade_state` reads
-#: them): 3 the rehearsal buffer in the plugins' state; 2 the task book's counters; 1 neither.
-OLD_FORMATS = (1, 2, 3)
-
-
-@dataclass(frozen=True)
-class DiffuserConfig:
-    """Configuration of Continual Diffuser and its variants: the planner's own fields (`CoDConfig`
-    adds its rehearsal plugin's)."""
-
-    steps_per_task: int = doc_field(500_000, "optimizer steps per task (update() calls)")
-    batch_size: int = doc_field(32, "windows per micro-batch")
-    grad_accum: int = doc_field(2, "micro-batches accumulated into one optimizer step")
-    lr: float = doc_field(3e-4, "Adam learning rate (one optimizer across tasks)")
-    lr_warmup: int = doc_field(0, "steps of linear learning-rate warm-up at the start of every task (0: none)")
-    lr_decay: str = doc_field("constant", "learning rate over each task's steps: 'constant' (the paper's) or "
-                              "'cosine' (from lr down to lr_final * lr at the task's last step)")
-    lr_final: float = doc_field(0.1, "with lr_decay 'cosine': the last step's learning rate, as a fraction of lr")
-    horizon: int = doc_field(48, "window length T_e; divisible by 2**(len(dim_mults)-1)")
-    dim: int = doc_field(128, "U-Net base width and embedding size")
-    dim_mults: tuple[int, ...] = doc_field((1, 4, 8), "U-Net width multipliers per level")
-    diffusion_steps: int = doc_field(200, "K, the number of diffusion steps (cosine schedule)")
-    prediction: str = doc_field("eps", "what the U-Net predicts: 'eps' (the noise, the paper's) or 'x0' (the "
-                                "clean window, Diffuser's predict_epsilon=False); loss and samplers follow it")
-    action_weight: float = doc_field(1.0, "loss weight of the first action's entries, relative to the rest of the "
-                                     "window (1: plain MSE, the paper's; Diffuser's action_weight)")
-    state_condition: bool = doc_field(False, "also feed the window's observed first state (normalized) to the "
-                                      "condition embedding, beside inpainting it (a deviation; off in the paper)")
-    cond_dropout: float = doc_field(0.25, "probability of dropping the condition in training")
-    guidance: float = doc_field(1.2, "classifier-free guidance weight w at sampling")
-    sampler: str = doc_field("ddim", "'ddim' (strided grid) or 'ddpm' (all K steps)")
-    sampling_steps: int = doc_field(10, "DDIM steps per plan (stride K // sampling_steps)")
-    sampling_grid: str = doc_field("leading", "DDIM timesteps: 'leading' ((n-1)*stride down to 0, the paper's) or "
-                                   "'trailing' (K-1 down by the stride: the first step at the trained noise level)")
-    eta: float = doc_field(1.0, "DDIM eta (0 deterministic, 1 as in the authors' code)")
-    temperature: float = doc_field(1.0, "scale of the sampling noise at evaluation (1: sample the model; "
-                                   "below 1: nearer its mode; 0: deterministic plans)")
-    actions_per_plan: int = doc_field(1, "actions of each plan executed before replanning in evaluation (1: the "
-                                      "paper's replanning at every step; more is a deviation, and faster)")
-    clip_denoised: bool = doc_field(True, "clip each channel of the x0 estimate to its own range in the "
-                                    "task's normalized data (never states to the action range)")
-    ema_decay: float = doc_field(0.995, "EMA decay of the evaluated weights")
-    ema_every: int = doc_field(10, "optimizer steps between EMA updates")
-    ema_start: int = doc_field(2000, "global step before which the EMA copies the live weights")
-    rehearsal: bool = doc_field(True, "run the rehearsal plugin (ignored by cod-multitask and cod-lora)")
-    condition: str = doc_field("task", "'task' (condition vector) or 'return' (CoD-RCR)")
-    return_target: float = doc_field(1.0, "CoD-RCR: evaluation target as a fraction of the best return")
-    precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
-                               "it faster, per phase; cached), 'fp32' or 'bf16' (training and sampling)")
-    narrow_ok: bool = doc_field(False, "allow a U-Net narrower than the window's channels without a "
-                                       "NarrowNetworkWarning (the smoke preset: seconds-long runs not meant to fit)")
-
-    def __post_init__(self) -> None:
-        """Refuse an inconsistent config when it is made (every config of the project checks here)."""
-        if self.condition not in ("task", "return"):
-            raise ValueError(f"condition must be 'task' or 'return', got {self.condition!r}")
-        if self.prediction not in PREDICTIONS:
-            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.sampling_grid not in GRIDS:
-            raise ValueError(f"sampling_grid must be one of {GRIDS}, got {self.sampling_grid!r}")
-        if self.lr_decay not in LR_DECAYS:
-            raise ValueError(f"lr_decay must be one of {LR_DECAYS}, got {self.lr_decay!r}")
-        if self.lr_warmup < 0 or not 0 <= self.lr_final <= 1:
-            raise ValueError("lr_warmup must be >= 0 and lr_final in [0, 1]")
-        if self.sampler not in ("ddim", "ddpm"):
-            raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
-        if self.horizon % (2 ** (len(self.dim_mults) - 1)):
-            raise ValueError(f"horizon {self.horizon} must be divisible by {2 ** (len(self.dim_mults) - 1)}")
-        if not 1 <= self.actions_per_plan <= self.horizon:
-            raise ValueError(f"actions_per_plan must be in [1, horizon={self.horizon}], got {self.actions_per_plan}")
-        if not 1 <= self.sampling_steps <= self.diffusion_steps:
-            raise ValueError("sampling_steps must be in [1, diffusion_steps]")
-        if self.batch_size < 1 or self.grad_accum < 1 or self.ema_every < 1:
-            raise ValueError("batch_size, grad_accum and ema_every must be >= 1")
-        if not 0 <= self.cond_dropout < 1:
-            raise ValueError("cond_dropout must be in [0, 1)")
-
-
-#: The planner's fields, then its rehearsal plugin's (`corl_bench.rehearsal.RehearsalConfig`:
-#: upsilon, xi, which episodes), merged by the core's one config composition.
-CoDConfig = compose_config("CoDConfig", DiffuserConfig, [RehearsalConfig], module=__name__,
-                           owners=["the rehearsal plugin"], base_owner="the planner")
-
-
-LR_DECAYS = ("constant", "cosine")
-
-
-def lr_at(cfg: DiffuserConfig, step: int) -> float:
-    """The learning rate of a task's `step`-th update (0-based): warm-up, then constant or cosine.
-
-    A pure function of the step within the task, so a resumed run continues the same schedule
-    without any scheduler state; every task restarts it (each task has its own budget)."""
-    scale = min(1.0, (step + 1) / cfg.lr_warmup) if cfg.lr_warmup else 1.0
-    if cfg.lr_decay == "cosine":
-        frac = min(step, cfg.steps_per_task - 1) / max(cfg.steps_per_task - 1, 1)
-        scale *= cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
-    return cfg.lr * scale
-
-
-PROBE_SAMPLE_BATCH = 100  # rows of the timed sampling forward: a typical batched evaluation
-
-
-def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel where this torch has it for the parameters' device (one kernel
-    for all tensors; on CPU the default is a Python loop over the ~100 tensors of a U-Net, measured
-    at a fifth of a small U-Net's training step), else the multi-tensor one."""
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
-
-
-class NarrowNetworkWarning(UserWarning):
-    """The U-Net's base width is below the window's channel count (a floor on the loss)."""
-
-
-def check_width(dim: int, transition_dim: int) -> None:
-    """Warn when the U-Net is narrower than the transition: its full-resolution path is `dim`
-    channels wide and the first level has no skip around it, so `transition_dim` channels of noise
-    must pass through `dim`, a hard floor on the loss (measured: dim 32 on Meta-World's 43)."""
-    if dim < transition_dim:
-        warnings.warn(f"CoD U-Net width dim={dim} is below the window's {transition_dim} channels "
-                      f"(observation + action): the network cannot fit the data; set dim >= {transition_dim} "
-                      "(e.g. --set dim=64)", NarrowNetworkWarning, stacklevel=3)
-
-
-#: What a legacy checkpoint (formats 1 to 3) held at its top level for the skeleton; the rest of
-#: its keys were the planner's own (`own_state`).
-_LEGACY_SKELETON = ("format", "model", "optimizer", "rng", "train_gen", "sample_gen", "normalizers", "data_low",
-                    "data_high", "task", "step_in_task", "total_steps", "active_tasks", "plugins", "buffer",
-                    "task_open", "global_step")
-
-
-def config_record_without_variant_flags(record: dict[str, Any], joint: bool, lora: bool,
-                                        fields: set[str]) -> dict[str, Any]:
-    """A config record of a checkpoint written while `multitask` and `lora` were flags of one
-    config (formats 1 to 3), as the variant classes' configs have it now: the flags dropped once
-    they agree with this planner (`joint`, `lora`), `lora_rank` kept only where the config has it.
-    A checkpoint of another variant is refused."""
-    record = dict(record)
-    saved_joint, saved_lora = bool(record.pop("multitask", joint)), bool(record.pop("lora", lora))
-    if (saved_joint, saved_lora) != (joint, lora):
-        raise ValueError(f"checkpoint of another variant (multitask={saved_joint}, lora={saved_lora}) than this "
-                         f"planner's (multitask={joint}, lora={lora})")
-    if "lora_rank" not in fields:
-        record.pop("lora_rank", None)
-    return record
-
 
 class CoD(LearnerCore):
     """Continual Diffuser: task-conditioned diffusion planning with experience rehearsal."""
@@ -236,8 +85,6 @@ class CoD(LearnerCore):
                    "cod-norehearsal without (set rehearsal_every, rehearsal_fraction, rehearsal_where on cod)")
     #: Whether this planner may run its built-in rehearsal plugin (the config's `rehearsal` says if it does).
     rehearses: ClassVar[bool] = True
-    #: Whether its U-Net carries per-task LoRA adapters (`CoDLoRA`).
-    uses_lora: ClassVar[bool] = False
     #: Config fields a checkpoint must share with this planner (the network's shape and inputs).
     arch_fields: ClassVar[tuple[str, ...]] = ("horizon", "dim", "dim_mults", "diffusion_steps", "condition",
                                               "state_condition", "prediction")
@@ -347,7 +194,7 @@ class CoD(LearnerCore):
     def _autocast_key(self, transition_dim: int) -> str:
         c = self.config
         return (f"{type(self).__name__} unet transition {transition_dim} cond {self.cond_in} dim {c.dim} "
-                f"mults {list(c.dim_mults)} horizon {c.horizon} batch {c.batch_size} lora {self.uses_lora} "
+                f"mults {list(c.dim_mults)} horizon {c.horizon} batch {c.batch_size} "
                 f"guided {c.guidance not in (0.0, 1.0)} sample-batch {PROBE_SAMPLE_BATCH}")
 
     def _probe_autocast(self, transition_dim: int) -> dict[str, float]:
@@ -605,24 +452,6 @@ class CoD(LearnerCore):
             raise ValueError(f"checkpoint config differs from this agent's in {diff}")
 
     def upgrade_state(self, state: dict[str, Any]) -> dict[str, Any]:
-        """A checkpoint of the planner's own layouts before the core's skeleton (formats 1 to 3) in
-        today's: format 1 had no task book (task, task_open, global_step), formats 1 and 2 kept the
-        rehearsal buffer at the top level, and all three kept `multitask` and `lora` in the config."""
-        fmt = state.get("format")
-        if fmt not in OLD_FORMATS:
-            return state
-        plugins = dict(state.get("plugins", {}))
-        book = {k: state[k] for k in ("task", "step_in_task", "total_steps", "active_tasks") if k in state}
-        if fmt == 1:  # before the task book: one open task, or every begun one (multitask)
-            task = int(state["task"])
-            open_tasks = list(range(task + 1)) if self.joint else [task]
-            book.update(total_steps=state["global_step"], active_tasks=open_tasks if state["task_open"] else [])
-        if fmt in (1, 2) and self.rehearsal is not None:  # the buffer was the planner's own
-            plugins[self.rehearsal.name] = {"buffer": state["buffer"]}
-        own = {k: v for k, v in state.items() if k not in _LEGACY_SKELETON}
-        own["config"] = config_record_without_variant_flags(
-            own["config"], self.joint, self.uses_lora, {f.name for f in dataclasses.fields(self.config)})
-        io = {k: state[k] for k in ("normalizers", "data_low", "data_high") if k in state}
-        generators = {"train_gen": state["train_gen"], "sample_gen": state["sample_gen"]}
-        return {"format": STATE_FORMAT, "network": state["model"], "optimizer": state["optimizer"],
-                "np_rng": state["rng"], "generators": generators, **io, **book, "plugins": plugins, "own": own}
+        """A checkpoint of the planner's layouts before the core's skeleton in today's (`cod.compat`)."""
+        return upgrade_planner_state(state, joint=self.joint, fields={f.name for f in dataclasses.fields(self.config)},
+                                     rehearsal_name=None if self.rehearsal is None else self.rehearsal.name)

@@ -72,7 +72,6 @@ class CoDLoRA(CoD):
 
     Config = CoDLoRAConfig
     rehearses = False
-    uses_lora = True
     refusal_reason = ("freezes the shared weights after task 0 and trains per-task adapters: nothing shared is "
                       "left to protect")
     arch_fields = (*CoD.arch_fields, "lora_rank")

@@ -63,7 +63,6 @@ from corl_bench.config import doc_field
 from corl_bench.data.dataset import GaussianNormalizer, OfflineDataset
 from corl_bench.learner import (
     JOINT_REFUSAL,
-    STATE_FORMAT,
     Batch,
     LearnerCore,
     Plugin,
@@ -74,6 +73,7 @@ from corl_bench.learner import (
 from corl_bench.nn.importance import fisher_diagonal, mas_importance
 from corl_bench.nn.mlp import ACTIVATIONS, MLP, init_linear_, make_linear
 
+from .compat import upgrade_bc_state
 from .registry import FINETUNE
 
 __all__ = ["ACTIVATIONS", "MLP", "init_linear_", "make_linear", "BC_LEARNER", "BCConfig", "BCLearner", "BCPlugin",
@@ -305,21 +305,8 @@ class BCLearner(LearnerCore):
 
     # ------------------------------------------------------------------ checkpoints
     def upgrade_state(self, state: dict[str, Any]) -> dict[str, Any]:
-        """A checkpoint written before the core's skeleton (no format; `policy`, `torch_gen`, and
-        `extra` holding the plugins' states, or the one plugin's flat before there were plugins,
-        or a subclass's own) in today's layout."""
-        if "format" in state:
-            return state
-        extra = state["extra"]
-        if not self.plugin_objects:
-            plugins, own = {}, extra
-        elif "plugins" in extra:
-            plugins, own = extra["plugins"], {}
-        else:
-            plugins, own = {self.plugin_objects[0].name: extra}, {}
-        rest = {k: v for k, v in state.items() if k not in ("policy", "torch_gen", "extra")}
-        return {**rest, "format": STATE_FORMAT, "network": state["policy"],
-                "generators": {"train_gen": state["torch_gen"]}, "plugins": plugins, "own": own}
+        """A checkpoint written before the core's skeleton in today's layout (`compat`)."""
+        return upgrade_bc_state(state, [p.name for p in self.plugin_objects])
 
 
 class Multitask(BCLearner):
