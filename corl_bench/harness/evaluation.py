@@ -27,7 +27,7 @@ import time
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from corl_bench.tasks import TaskSpec
 
 EVAL_SEED_BASE = 1_000_003  # env seeds of evaluation; data collection uses small seeds (0, 1, ...)
 MIN_ENVS_FOR_WORKERS = 8  # below this, a worker's messages cost more than the overlap gains
+OBSERVE_EVERY_S = 1.0  # seconds between an evaluation's progress reports to its observer
 
 
 def eval_episode_seeds(run_seed: int, position: int, episodes: int) -> list[int]:
@@ -62,6 +63,16 @@ def default_env_workers(num_envs: int) -> int:
         return 0
     cpus = os.cpu_count() or 1
     return min(cpus, num_envs // MIN_ENVS_FOR_WORKERS) if cpus >= 2 else 0
+
+
+class EvalObserver(Protocol):
+    """What an evaluator tells an observer (a progress display): begin, progress as a fraction, end."""
+
+    def eval_begun(self, positions: Sequence[int], episodes: int, every: bool) -> None: ...
+
+    def eval_progress(self, fraction: float) -> None: ...
+
+    def eval_ended(self, positions: Sequence[int], result: EvalResult) -> None: ...
 
 
 @dataclass
@@ -259,6 +270,9 @@ class BatchedEvaluator:
         self._envs: list | None = None
         self._workers: _Workers | None = None
         self.task_index = np.repeat(np.arange(len(self.tasks)), episodes)
+        #: Told when an evaluation begins, how far it is, and when it ends (`EvalObserver`), e.g. by
+        #: the run's progress display; it only reads, so results do not depend on it.
+        self.observer: EvalObserver | None = None
 
     def _env_specs(self) -> list[tuple[TaskSpec, int]]:
         return [(t, EVAL_SEED_BASE + self.run_seed) for t in self.tasks for _ in range(self.episodes)]
@@ -284,6 +298,7 @@ class BatchedEvaluator:
         """Evaluate `algo` on the given stream positions (default: all)."""
         t0 = time.perf_counter()
         n_tasks = len(self.tasks)
+        every = positions is None
         positions = list(range(n_tasks)) if positions is None else list(positions)
         rows = np.concatenate([np.arange(j * self.episodes, (j + 1) * self.episodes) for j in positions])
         self.start()
@@ -304,6 +319,11 @@ class BatchedEvaluator:
         act_dim = self.tasks[0].act_dim
         pending: dict[int, tuple[np.ndarray, Any]] = {}
         steps = 0
+        observer = self.observer
+        horizon = np.array([self.tasks[j].max_episode_steps for j in task_index], np.float64)
+        if observer is not None:
+            observer.eval_begun(positions, n, every)
+        told = time.perf_counter()
 
         def record(idx: np.ndarray, o: np.ndarray, r: np.ndarray, done: np.ndarray, s: np.ndarray) -> None:
             obs[idx] = o
@@ -329,6 +349,9 @@ class BatchedEvaluator:
                     record(idx, *_step_envs(self.envs, rows[idx], actions))
                 steps += idx.size
             g = (g + 1) % self.groups
+            if observer is not None and time.perf_counter() - told >= OBSERVE_EVERY_S:
+                told = time.perf_counter()
+                observer.eval_progress(float(np.where(active, np.minimum(length / horizon, 1.0), 1.0).mean()))
         values = np.zeros(n_tasks)
         shape = (len(positions), self.episodes)
         R, S, L = ret.reshape(shape), succ.reshape(shape), length.reshape(shape)
@@ -338,7 +361,10 @@ class BatchedEvaluator:
         full_s = np.zeros((n_tasks, self.episodes), bool)
         full_l = np.zeros((n_tasks, self.episodes), np.int64)
         full_r[positions], full_s[positions], full_l[positions] = R, S, L
-        return EvalResult(values, full_r, full_s, full_l, steps, time.perf_counter() - t0)
+        result = EvalResult(values, full_r, full_s, full_l, steps, time.perf_counter() - t0)
+        if observer is not None:
+            observer.eval_ended(positions, result)
+        return result
 
     def close(self) -> None:
         for e in self._envs or []:

@@ -162,6 +162,10 @@ def collect_commands(missing: Sequence[MissingData], root: str | None = None,
             for q, tasks in by_quality.items()]
 
 
+#: Seconds between two looks at the `--jobs` runs' progress files.
+JOBS_POLL_S = 2.0
+
+
 class RunProcessDied(RuntimeError):
     """A run's process ended without an answer (killed, e.g. by the out-of-memory killer)."""
 
@@ -189,27 +193,39 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
         return out
     if launcher == "local":
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        env = {**_worker_env(), "CORL_BENCH_ENV_WORKERS": "0"}
+        from corl_bench.harness.progress import STATUS_ENV, JobsProgress
+
+        # each worker keeps its run's progress.json current; this process shows them all
+        env = {**_worker_env(), "CORL_BENCH_ENV_WORKERS": "0", STATUS_ENV: "1" if progress else None}
         fresh = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}  # 3.10 reuses workers
         n = min(jobs, len(configs))
         with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), **fresh) as pool:
             futures = [pool.submit(_run_in, c, skip_done, os.getcwd(), env) for c in configs]
-            if progress:  # one line per finished run: bars of parallel runs would interleave
+            if progress:
                 print(f"{len(configs)} runs, {n} at once", flush=True)
+            watch = JobsProgress([c.run_dir() for c in configs], disable=not progress)
             try:
-                for k, f in enumerate(as_completed(futures), 1):
-                    d = Path(f.result())
-                    done(d)
-                    if progress:
-                        print(f"  [{k}/{len(configs)}] done: {d}", flush=True)
+                pending, k = set(futures), 0
+                while pending:
+                    finished, pending = wait(pending, timeout=JOBS_POLL_S, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        k += 1
+                        d = Path(f.result())
+                        watch.done(d)
+                        done(d)
+                        if progress:
+                            print(f"  [{k}/{len(configs)}] done: {d}", flush=True)
+                    watch.poll()
             except BrokenProcessPool as exc:
                 raise RunProcessDied(
                     "a run's process ended abruptly (killed; out of memory is the usual cause: each run "
                     "holds its evaluation environments, several GB for a 10-task stream, so run fewer "
                     "--jobs); finished runs are kept, and the same command resumes the others") from exc
+            finally:
+                watch.close()
             return [Path(f.result()) for f in futures]
     if launcher == "ray":
         try:
@@ -231,7 +247,10 @@ def launch(configs: Sequence[RunConfig], launcher: str = "local", progress: bool
 
 def _worker_env() -> dict[str, str | None]:
     """The settings a run in another process (local pool or Ray worker) takes from this one."""
-    return {k: os.environ.get(k) for k in ("CORL_BENCH_HOME", "CORL_BENCH_THREADS")}
+    # the W&B settings --wandb-* put in the environment (never a credential: a node has its own login)
+    keys = ("CORL_BENCH_HOME", "CORL_BENCH_THREADS", "WANDB_MODE", "WANDB_PROJECT", "WANDB_ENTITY",
+            "WANDB_RUN_GROUP", "WANDB_TAGS")
+    return {k: os.environ.get(k) for k in keys}
 
 
 def _run_in(cfg: RunConfig, skip_done: bool, cwd: str, env: dict[str, str | None]) -> str:

@@ -633,15 +633,14 @@ class Run:
 
     def _train(self, progress: bool = True) -> Path:
         assert self.algo is not None
-        from corl_bench.cliutil import progress_bar
+        from corl_bench.harness.progress import RunProgress
+        from corl_bench.harness.tracking import optimizer_stats
 
         algo = self.algo
         st = self.state
-        total = self.n * self.steps_per_task
         t_start = time.perf_counter() - st["wall_time_s"]
-        bar = progress_bar(total, initial=st["global_step"], disable=not progress, desc=f"{self.cfg.algo}",
-                           unit="step")
-        last_eval = ""
+        bar = RunProgress(self, disable=not progress)  # training and evaluations, one display
+        self._trackers.append(bar)  # it reads the loss and the evaluations from the log's records
         try:
             if st["phase"] == "start":
                 with _untimed(bar):
@@ -675,15 +674,11 @@ class Run:
                             f"(--set lr=...) or check the data, then corl-run --resume {self.dir}")
                     bar.update(1)
                     if g % self.protocol.log_every == 0 or s == self.steps_per_task:
-                        self._log({"event": "update", "step": g, "task": i,
+                        self._log({"event": "update", "step": g, "task": i, **optimizer_stats(algo),
                                    **{k: float(v) for k, v in logs.items()}})
-                        # no refresh: in a log file the bar prints at its own pace (every 30 s), not per record
-                        bar.set_postfix_str(f"task {i + 1}/{self.n} {entry.name} loss {loss:.4g}{last_eval}",
-                                            refresh=False)
                     if s in self.eval_steps and s != self.steps_per_task:
                         with _untimed(bar):
-                            vals = self._evaluate(after_task=None, train_task=i)
-                        last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"
+                            self._evaluate(after_task=None, train_task=i)
                     if s == self.steps_per_task:
                         break
                     st["wall_time_s"] = time.perf_counter() - t_start
@@ -698,8 +693,7 @@ class Run:
                     for e in self.stream:
                         algo.end_task(e.index, e.task, e.dataset())
                 with _untimed(bar):
-                    vals = self._evaluate(after_task=i, train_task=i)
-                last_eval = f" P so far {np.mean(vals[: i + 1]):.2f}"
+                    self._evaluate(after_task=i, train_task=i)
                 st["task"] += 1
                 st["step_in_task"] = 0
                 st["wall_time_s"] = time.perf_counter() - t_start
