@@ -111,8 +111,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tensorboard", action="store_true",
                    help='also write TensorBoard scalars, the log.jsonl records (pip install "corl-bench[tensorboard]")')
     p.add_argument("--wandb", action="store_true",
-                   help="also log to Weights & Biases in offline mode under <run>/wandb (no account or network; "
-                        'wandb sync later; pip install "corl-bench[wandb]")')
+                   help="also log to Weights & Biases under <run>/wandb: online when W&B is logged in here (or "
+                        "WANDB_MODE says so), else offline (wandb sync later); pip install \"corl-bench[wandb]\"")
+    p.add_argument("--wandb-project", default=None, help="with --wandb: the W&B project (default: $WANDB_PROJECT, "
+                                                         "else corl-bench)")
+    p.add_argument("--wandb-entity", default=None, help="with --wandb: the W&B entity (default: $WANDB_ENTITY)")
+    p.add_argument("--wandb-group", default=None,
+                   help="with --wandb: the W&B group (default: $WANDB_RUN_GROUP, else the run's folder without its "
+                        "seed, e.g. cw10/cod/cpu, so that seeds group)")
+    p.add_argument("--wandb-tags", default=None, help="with --wandb: extra W&B tags, comma-separated (default: "
+                                                      "$WANDB_TAGS); algorithm, stream, preset and data version "
+                                                      "are always tags")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="read options from an experiment file (YAML or TOML: algorithms, streams, seeds, preset, "
+                        "data version, set, sweep, ...); options given beside it override the file's")
+    p.add_argument("--print", dest="print_runs", action="store_true",
+                   help="print the runs this command would make (and which are finished) and exit; nothing runs")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--list", action="store_true", help="list algorithms, streams and presets, then exit")
     p.add_argument("--show-config", action="store_true", help="print the config fields of --algo, then exit")
@@ -438,6 +452,43 @@ def _check_options(args: argparse.Namespace) -> None:
         raise ValueError(f"--tag {args.tag!r}: use 1-64 letters, digits, '.', '_' or '-' (a folder name)")
 
 
+WANDB_OPTIONS = {"wandb_project": "WANDB_PROJECT", "wandb_entity": "WANDB_ENTITY", "wandb_group": "WANDB_RUN_GROUP",
+                 "wandb_tags": "WANDB_TAGS"}
+
+
+def _wandb_environment(args: argparse.Namespace) -> None:
+    """The --wandb-* options as W&B's own environment variables, which the runs (in this process,
+    in --jobs workers, on Ray) read when they open their tracker."""
+    import os
+
+    given = [k for k in WANDB_OPTIONS if getattr(args, k, None)]
+    if given and not args.wandb:
+        raise ValueError(f"--{given[0].replace('_', '-')} goes with --wandb (add --wandb, or drop it)")
+    for k in given:
+        os.environ[WANDB_OPTIONS[k]] = str(getattr(args, k))
+
+
+def _run_state(c: RunConfig) -> str:
+    """`new`, `finished` or `resumes` (a checkpoint is there) for a run directory."""
+    d = c.run_dir()
+    if (d / "summary.json").exists() and (d / "metrics.json").exists():
+        return "finished"
+    return "resumes" if (d / "checkpoints" / "latest.pt").exists() else "new"
+
+
+def print_runs(configs: Sequence[RunConfig], missing: Sequence[MissingData]) -> str:
+    """`--print`: one line per run (directory, algorithm, stream, seed, overrides, state)."""
+    lines = []
+    for c in configs:
+        extra = f"  --set {' '.join(c.overrides)}" if c.overrides else ""
+        lines.append(f"  {_run_state(c):8s} {c.run_dir()}  ({c.algo}, {c.stream}, seed {c.seed}{extra})")
+    states = [_run_state(c) for c in configs]
+    lines.append(f"corl-run: --print: {len(configs)} run(s), {states.count('new')} new, "
+                 f"{states.count('resumes')} to resume, {states.count('finished')} finished; "
+                 f"{len(missing)} dataset(s) missing; nothing was run")
+    return "\n".join(lines)
+
+
 def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
     """(the base RunConfig, every run's RunConfig) of the command line, options checked."""
     from corl_bench.harness.launch import expand, unique_configs
@@ -451,7 +502,8 @@ def _configs(args: argparse.Namespace) -> tuple[RunConfig, list[RunConfig]]:
                      evals_per_task=args.evals_per_task,
                      checkpoint_every=args.checkpoint_every, device=args.device, data_root=args.data_root,
                      data_version=args.data_version, obs_noise=args.obs_noise, mixed_data=args.mixed_data,
-                     out=args.out, tensorboard=args.tensorboard, wandb=args.wandb, ft_p0=args.ft_p0)
+                     out=args.out, tensorboard=args.tensorboard, wandb=args.wandb, ft_p0=args.ft_p0,
+                     experiment=getattr(args, "experiment", None))
     configs = expand(base, algos, streams, seeds, args.sweep, tag=args.tag)
     if not args.collect:  # --collect N asks for N episodes: the default cache's data, not the paper version
         configs = default_data_versions(configs)
@@ -465,8 +517,12 @@ def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
     from corl_bench.harness.launch import check_configs, launch, needed_datasets
 
     base, configs = _configs(args)
+    _wandb_environment(args)
     missing = check_configs(configs)  # every input checked; nothing is written before this passes
     print(describe_plan(configs, defaulted, args.launcher), flush=True)
+    if args.print_runs:
+        print(print_runs(configs, missing))
+        return 0
     if missing:
         if not args.collect:
             versions = {c.data_version for c in configs}
@@ -497,7 +553,20 @@ def _run_all(args: argparse.Namespace, defaulted: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    record = None
+    if args.config:  # the file's options first, then the command line's, which override them
+        from corl_bench.harness.experiment import file_argv, last_set_wins
+
+        given = list(sys.argv[1:] if argv is None else argv)
+        try:
+            from_file, record = file_argv(args.config, parser)
+        except (ValueError, ImportError) as exc:
+            print(f"corl-run: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 2
+        args = parser.parse_args(from_file + given)
+        args.overrides = last_set_wins(args.overrides)
     with_resume = resume_conflicts(args, parser)  # before the defaults below fill in what was not given
+    args.experiment = record
     from corl_bench.collect.collector import CollectionError
     from corl_bench.data.format import DatasetError
     from corl_bench.harness.checkpoint import CheckpointError

@@ -22,7 +22,7 @@ RESULTS_VERSION = 1
 
 #: RunConfig fields that say where a run lives or what it reports to, not what it computes.
 NOT_IDENTITY = frozenset({"out", "name", "data_root", "stop_after_steps", "tensorboard", "wandb",
-                          "checkpoint_every"})
+                          "checkpoint_every", "experiment"})
 #: Protocol fields that change the files a run writes, not its numbers.
 PROTOCOL_NOT_IDENTITY = frozenset({"checkpoint_every", "log_every"})
 

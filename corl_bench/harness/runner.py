@@ -132,6 +132,8 @@ class RunConfig:
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
     wandb: bool = doc_field(False, "also log to Weights & Biases in offline mode (needs wandb; `wandb sync` later)")
     stop_after_steps: int | None = doc_field(None, "testing aid: stop (as if killed) after this many global steps")
+    experiment: dict[str, str] | None = dataclasses.field(  # recorded, not part of the run's identity
+        default=None, compare=False, metadata={"doc": "the experiment file (path, sha256, text) of corl-run --config"})
 
     def datasets_root(self) -> str | None:
         """The datasets directory: the data version's, `data_root`, or None (the default cache)."""
