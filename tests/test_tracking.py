@@ -1,4 +1,4 @@
-"""Trackers beside log.jsonl: TensorBoard and W&B offline get the log's records under its names."""
+"""Trackers beside log.jsonl: TensorBoard and W&B offline get the log's records, named by task."""
 
 from __future__ import annotations
 
@@ -29,15 +29,16 @@ def _run(data: Path, out: Path, *flags: str) -> Path:
 
 def _log_names(d: Path) -> set[str]:
     names = set()
+    cfg = json.loads((d / "config.json").read_text())
     for line in (d / "log.jsonl").read_text().splitlines():
-        names |= {n for n, _ in scalars(json.loads(line))}
+        names |= {n for n, _ in scalars(json.loads(line), cfg["tasks"], cfg["metric"])}
     return names
 
 
-def test_scalars_are_the_records_keys_under_their_event():
-    rec = {"event": "eval", "step": 20, "task": 1, "after_task": 1, "values": [0.5, 1.0], "seconds": 2.0,
-           "flag": True, "note": "text", "bad": float("nan")}
-    assert dict(scalars(rec)) == {"eval/values/0": 0.5, "eval/values/1": 1.0, "eval/seconds": 2.0, "eval/flag": 1.0}
+def test_scalars_are_the_records_values_under_their_event():
+    rec = {"event": "update", "step": 20, "task": 1, "loss": 0.5, "flag": True, "note": "text", "bad": float("nan"),
+           "terms": [1.0, 2.0]}
+    assert dict(scalars(rec)) == {"update/loss": 0.5, "update/terms/0": 1.0, "update/terms/1": 2.0}
 
 
 def test_tensorboard_gets_every_log_record(data, tmp_path):
@@ -48,8 +49,9 @@ def test_tensorboard_gets_every_log_record(data, tmp_path):
     acc = EventAccumulator(str(d / "tensorboard"))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    assert {"update/loss", "eval/values/0", "eval/values/1", "eval_start/value", "done/performance"} <= tags
-    assert tags == _log_names(d)
+    assert {"update/loss", "eval/success/push-v3", "eval/success/window-close-v3", "eval_start/success/push-v3",
+            "done/performance"} <= tags
+    assert tags == _log_names(d) | {"update/step_time_s"}  # the step time is the tracker's own clock
     losses = [json.loads(x)["loss"] for x in (d / "log.jsonl").read_text().splitlines() if '"update"' in x]
     assert [e.value for e in acc.Scalars("update/loss")] == pytest.approx(losses)
 
@@ -63,7 +65,7 @@ def test_wandb_offline_needs_no_account_and_logs_the_same_names(data, tmp_path, 
     runs = list((d / "wandb").glob("offline-run-*/run-*.wandb"))
     assert len(runs) == 1
     blob = runs[0].read_bytes()
-    for name in ("update/loss", "eval/values/1", "done/performance", "global_step"):
+    for name in ("update/loss", "eval/success/window-close-v3", "performance", "global_step"):
         assert name.encode() in blob, name
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["run_config"]["wandb"] is True
