@@ -625,7 +625,7 @@ def test_a_progress_bar_in_a_log_file_prints_at_most_every_30_seconds(data, tmp_
     """Before: `corl-run > file` wrote a line every 100 steps (68 lines in 38 s)."""
     p = _cli(*[a for a in _run_args(data, tmp_path, "--steps-per-task", "3000") if a != "--no-progress"])
     assert p.returncode == 0, p.stderr
-    bars = [ln for ln in p.stderr.splitlines() if ln.startswith("finetune:")]
+    bars = [ln for ln in p.stderr.splitlines() if ln.startswith("finetune on ")]
     assert len(bars) <= 4, bars  # the first, the last (and at most one per 30 s between)
 
 
