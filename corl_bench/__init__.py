@@ -26,6 +26,7 @@ _EXPORTS = {
     # the harness, as corl-run uses it (docs/harness.md, "From Python")
     "run_experiment": "corl_bench.harness.api", "plan": "corl_bench.harness.api",
     "leaderboard": "corl_bench.harness.api", "MissingDatasetsError": "corl_bench.harness.api",
+    "markdown_leaderboard": "corl_bench.harness.api",
     "RunConfig": "corl_bench.harness.runner", "Protocol": "corl_bench.harness.runner",
     "PROTOCOLS": "corl_bench.harness.runner", "run": "corl_bench.harness.runner",
     "resume": "corl_bench.harness.runner",

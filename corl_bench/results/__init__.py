@@ -32,8 +32,9 @@ reference runs), `publish`, `aggregate` (grouping seeds, reference AUCs), `paire
 algorithms compared seed by seed), `tables` (markdown, LaTeX, CSV), `plots` and `cli`
 (`corl-report`). Everything public is importable from `corl_bench.results` itself.
 
-Dependencies: pyarrow and numpy; scipy for the Student-t quantile of `paired`. pandas is
-optional (only `Curves.to_pandas`).
+Dependencies: pyarrow and numpy; scipy for the Student-t quantile of `paired`; pandas for
+`Curves.to_pandas` and the Python API's `corl_bench.leaderboard` DataFrame; rliable (the
+`aggregate` extra) for `corl-report --aggregate`.
 """
 
 from __future__ import annotations

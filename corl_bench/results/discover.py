@@ -12,10 +12,12 @@ from corl_bench.results.store import CONFIG_FILE, MATRIX_FILE, RunFormatError
 REFERENCE_DIR = "reference"
 
 
-def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
-    """Run directories among `paths`: each path that holds config.json, or every directory below it
-    that does. Sorted, without duplicates. Raises FileNotFoundError / RunFormatError with what is
-    expected when a path does not exist or holds no run."""
+def find_runs(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Run directories among `paths` (one path, str or Path, or several): each path that holds
+    config.json, or every directory below it that does. Sorted, without duplicates. Raises
+    FileNotFoundError / RunFormatError with what is expected when a path does not exist or holds no run."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]  # one path, not the characters of its name
     found: dict[Path, None] = {}
     for p in paths:
         p = Path(p)
@@ -37,10 +39,13 @@ def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     return sorted(found)
 
 
-def split_reference_runs(paths: Sequence[str | os.PathLike[str]]) -> tuple[list[Path], list[Path]]:
+def split_reference_runs(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
+                         ) -> tuple[list[Path], list[Path]]:
     """(run directories, reference run directories) below `paths`: a run below a folder named
     `reference` directly inside a given path (where `corl-run --reference` puts them) is a
     single-task reference run, not a leaderboard entry."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
     runs: list[Path] = []
     refs: list[Path] = []
     for p in paths:

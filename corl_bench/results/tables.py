@@ -197,11 +197,26 @@ def _cw_equals_matrix(members: Sequence[Group]) -> bool:
                               for d in runs)
 
 
+#: The stream a shared page opens with: the paper's data for the paper's ten-task stream.
+HEADLINE_STREAM = "cw10@paper"
+
+
+def ordered_streams(groups: Sequence[Group]) -> list[str]:
+    """The streams of `groups` in reading order: the headline stream (`HEADLINE_STREAM`), then other
+    streams on the paper's data, then the other success streams, then return streams, by name within each."""
+    kinds: dict[str, str] = {}
+    for g in groups:
+        kinds.setdefault(g.stream, g.metric_kind)
+    return sorted(kinds, key=lambda s: (s != HEADLINE_STREAM, kinds[s] == "return", not s.endswith("@paper"), s))
+
+
 def stream_table_data(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]],
-                       show_cw: bool = False) -> list[StreamTable]:
-    """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric."""
+                       show_cw: bool = False, headline_first: bool = False) -> list[StreamTable]:
+    """The per-stream tables' content: columns by metric kind, groups sorted by their primary metric;
+    streams by name, or in `ordered_streams`' reading order with `headline_first`."""
     out = []
-    for s in sorted({g.stream for g in groups}):
+    streams = ordered_streams(groups) if headline_first else sorted({g.stream for g in groups})
+    for s in streams:
         members = [i for i, g in enumerate(groups) if g.stream == s]
         kind = groups[members[0]].metric_kind
         normalized = kind == "return" and all(_normalized(groups[i]) for i in members)

@@ -1,0 +1,112 @@
+"""A researcher's kit II: the shared page, aggregates across tasks and seeds, the notebook API, LaTeX to paste."""
+
+from __future__ import annotations
+
+import dataclasses
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import corl_bench
+from corl_bench import results as res
+
+
+def _write_runs(root: Path, streams: dict[str, tuple[str, int]] | None = None,
+                algos: tuple[tuple[str, float], ...] = (("alpha", 1.0), ("beta", 0.6), ("gamma", 0.3)),
+                seeds: tuple[int, ...] = (0, 1, 2)) -> Path:
+    """Small runs of a few algorithms on a few streams (success and return), with curves and machines."""
+    streams = streams or {"toy": ("success", 3), "cw10@paper": ("success", 3), "ant-dir-4": ("return", 2)}
+    for stream, (metric, n) in streams.items():
+        tasks = [f"task-{j}-v3" for j in range(n)]
+        for algo, scale in algos:
+            for seed in seeds:
+                d = root / stream / algo / f"cpu-seed{seed}"
+                unit = 1.0 if metric == "success" else 100.0
+                res.write_config(d, {
+                    "algo": algo, "stream": stream, "seed": seed, "preset": "cpu", "tasks": tasks, "metric": metric,
+                    "steps_per_task": 100, "command": f"cli.py --algo {algo} --stream {stream} --out DIR",
+                    "run_config": {"algo": algo, "stream": stream, "seed": seed, "preset": "cpu",
+                                   "overrides": [], "data_version": "paper" if "@paper" in stream else None,
+                                   "out": "runs"},
+                    "machine": {"cpu": f"CPU model {seed}", "cpus": 2},
+                    "train_data": [{"task": t, "quality": "expert", "episodes": 50, "sha256": f"{j:064x}"}
+                                   for j, t in enumerate(tasks)]})
+                rng = np.random.default_rng(seed)
+                R = np.clip(np.tril(np.ones((n + 1, n)), -1) * scale * (0.9 + 0.1 * rng.random((n + 1, n))), 0, 1)
+                res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j],
+                                      "value": float(R[a, j] * unit), "step": a * 100, "episodes": 10}
+                                     for a in range(n + 1) for j in range(n)])
+                res.write_curves(d, [{"step": (i + 1) * 100, "train_task": i, "eval_task": j, "task_name": tasks[j],
+                                      "value": float(R[i + 1, j] * unit)} for i in range(n) for j in range(n)])
+                res.write_summary(d, {"wall_time_s": 60.0})
+    return root
+
+
+# ----------------------------------------------------------------------------- C: the notebook API
+
+
+NOTEBOOK = """
+import corl_bench
+from corl_bench.collect import collect_dataset
+
+collect_dataset("push-v3", "expert", episodes=2, progress=False)
+# a cell: one seed as an int, the output folder as a str
+runs = corl_bench.run_experiment("finetune", "push-v3", seeds=0, preset="smoke", eval_episodes=1,
+                                 out=OUT, progress=False)
+# a cell: the runs found again from a str path, the leaderboard as a table
+dirs = corl_bench.find_runs(OUT)
+table = corl_bench.leaderboard(OUT)
+md = corl_bench.markdown_leaderboard(runs)
+"""
+
+
+def test_a_notebook_calls_the_api_with_str_paths_and_an_int_seed(tmp_path, isolated_cache, capsys):
+    ns: dict = {"OUT": str(tmp_path / "runs")}
+    exec(compile(textwrap.dedent(NOTEBOOK), "notebook", "exec"), ns)  # noqa: S102 - the cells above
+    assert [r.seed for r in ns["runs"]] == [0] and len(ns["dirs"]) == 1
+    table = ns["table"]
+    import pandas as pd
+
+    assert isinstance(table, pd.DataFrame) and list(table["algorithm"]) == ["finetune"]
+    assert {"performance", "performance_ci_low", "forgetting", "n_seeds"} <= set(table.columns)
+    assert table["performance"].iloc[0] == pytest.approx(ns["runs"][0].metrics["performance"])
+    assert "Cells:" in table.attrs["legend"] and "| finetune |" in ns["md"]
+
+
+def test_find_runs_and_leaderboard_take_one_str_or_path(tmp_path):
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 2)}, seeds=(0, 1))
+    assert res.find_runs(str(root)) == res.find_runs(root) == res.find_runs([root]) and len(res.find_runs(root)) == 6
+    df = corl_bench.leaderboard(root)
+    assert list(df["algorithm"]) == ["alpha", "beta", "gamma"] and list(df["rank"]) == [1, 2, 3]
+    assert (df["performance_ci_low"] <= df["performance"]).all()
+    with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
+        corl_bench.find_runs(str(tmp_path / "nowhere"))
+
+
+def test_seeds_take_an_int_or_a_list_and_bad_seeds_name_the_argument(isolated_cache):
+    from corl_bench.harness.api import _seeds
+
+    assert _seeds(0) == [0] and _seeds([0, 2]) == [0, 2] and _seeds(range(3)) == [0, 1, 2]
+    for bad, err in (("0", TypeError), (1.5, TypeError), (True, TypeError), ([0, "1"], TypeError),
+                     ([-1], ValueError), ([], ValueError), ([1, 1], ValueError)):
+        with pytest.raises(err, match="seeds"):
+            corl_bench.plan("finetune", "push-v3", seeds=bad, preset="smoke")
+
+
+def test_api_errors_name_arguments_not_flags(tmp_path, isolated_cache):
+    from corl_bench.collect import collect_dataset
+
+    collect_dataset("push-v3", "expert", episodes=2, progress=False)
+    with pytest.raises(ValueError, match=r"overrides \{'lr': 'abc'\}") as e:
+        corl_bench.plan("finetune", "push-v3", seeds=0, preset="smoke", overrides={"lr": "abc"})
+    assert "--set" not in str(e.value)
+    (cfg,) = corl_bench.plan("finetune", "push-v3", seeds=0, preset="smoke", out=tmp_path / "o",
+                             overrides={"lr": 1e-3})  # a Path for out=
+    other = dataclasses.replace(cfg, overrides=("lr=0.01",))
+    res.write_json(cfg.run_dir() / "config.json", {"run_config": dataclasses.asdict(other)})
+    with pytest.raises(ValueError, match="already holds a run with other settings") as e:
+        corl_bench.plan("finetune", "push-v3", seeds=0, preset="smoke", out=str(tmp_path / "o"),
+                        overrides={"lr": 1e-3})
+    assert "--out" not in str(e.value) and "out=" in str(e.value)
