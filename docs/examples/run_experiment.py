@@ -18,4 +18,4 @@ for r in runs:
     m = r.metrics
     print(f"{r.algo:13s} seed {r.seed}: P {m['performance']:.2f}  F {m['forgetting']:.2f}  "
           f"FT paper {m['ft_paper']:.2f}")
-print(corl_bench.leaderboard(runs))                     # what corl-report prints for these runs
+print(corl_bench.markdown_leaderboard(runs))            # what corl-report prints for these runs
