@@ -110,3 +110,41 @@ def test_api_errors_name_arguments_not_flags(tmp_path, isolated_cache):
         corl_bench.plan("finetune", "push-v3", seeds=0, preset="smoke", out=str(tmp_path / "o"),
                         overrides={"lr": 1e-3})
     assert "--out" not in str(e.value) and "out=" in str(e.value)
+
+
+# ----------------------------------------------------------------------------- D: LaTeX to paste
+
+
+def _tex_table(tex: str, stream: str) -> tuple[list[str], list[list[str]], str]:
+    """(header cells, body rows, caption) of the LaTeX table labelled tab:corl-bench-<stream>."""
+    block = tex.split(f"\\label{{tab:corl-bench-{res.slug(stream)}}}", 1)
+    caption = block[0].rsplit("\\caption{", 1)[1]
+    head, body = block[1].split("\\toprule\n", 1)[1].split("\\midrule\n", 1)
+    body = body.split("\\bottomrule", 1)[0]
+    cells = [[c.strip() for c in ln.removesuffix("\\\\").split(" & ")] for ln in body.strip().splitlines()]
+    return [c.strip() for c in head.strip().removesuffix("\\\\").split(" & ")], cells, caption
+
+
+def test_latex_defaults_to_a_narrow_table_with_the_best_in_bold(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 3)})
+    assert res.main([str(root), "--format", "latex", "--no-plots"]) == 0
+    head, rows, caption = _tex_table(capsys.readouterr().out, "toy")
+    assert head == ["algorithm", "seeds", "P$\\uparrow$", "FT$\\uparrow$", "F$\\downarrow$"]
+    assert all(len(r) == 5 and "[" not in " ".join(r) for r in rows)  # no intervals by default
+    assert rows[0][0] == "alpha" and rows[0][2].startswith("\\textbf{")  # the highest P in bold
+    f_bold = [r[0] for r in rows if r[4].startswith("\\textbf{")]
+    f_vals = {r[0]: float(r[4].removeprefix("\\textbf{").rstrip("}")) for r in rows}
+    assert f_bold == [min(f_vals, key=f_vals.get)]  # forgetting: the lowest is the best
+    assert "3 seeds, 100 gradient steps per task, 10 evaluation episodes per task, 50 training" in caption
+    assert caption.count("CPU model") == 1 and "Machines: 3 models" in caption  # one line for the machines
+
+
+def test_latex_columns_are_chosen_and_intervals_are_optional(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 3)})
+    assert res.main([str(root), "--format", "latex", "--no-plots", "--columns", "F,P", "--intervals"]) == 0
+    head, rows, _ = _tex_table(capsys.readouterr().out, "toy")
+    assert head == ["algorithm", "seeds", "F$\\downarrow$", "P$\\uparrow$"]
+    assert all("{\\scriptsize [" in r[2] for r in rows)
+    assert res.main([str(root), "--format", "latex", "--no-plots", "--columns", "P,bogus"]) == 2
+    err = capsys.readouterr().err
+    assert "'bogus'" in err and "P+FT-F" in err and err.count("\n") == 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -663,9 +664,10 @@ def test_latex_tables_hold_the_markdown_numbers(runs, tmp_path, capsys):
     root, _ref = runs
     make_run(root / "odd", "my_algo", "toy2", 0, TOY, ALPHA[0][0], ALPHA[0][1], kept=0.1)
     out = tmp_path / "report"
-    assert res.main([str(root), "--out", str(out), "--format", "latex", "--no-plots"]) == 0
+    assert res.main([str(root), "--out", str(out), "--format", "latex", "--no-plots", "--columns", "all"]) == 0
     tex = capsys.readouterr().out
     assert (out / "leaderboard.tex").read_text() == tex
+    tex = re.sub(r"\\textbf\{([^}]*)\}", r"\1", tex)  # the best values' bold, for the comparison
     assert tex.count("\\begin{table}") == tex.count("\\end{table}") == 2  # one table per stream
     assert tex.count("\\begin{tabular}") == 2 and "\\toprule" in tex and "booktabs" in tex
     md = (out / "leaderboard.md").read_text()

@@ -37,6 +37,7 @@ from corl_bench.results.tables import (
     leaderboard_csv,
     leaderboard_latex,
     leaderboard_markdown,
+    parse_columns,
     per_task_csv,
     slug,
     stream_tables,
@@ -85,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric), LaTeX "
                         "tables (booktabs) or one self-contained HTML page (sortable tables, curves, matrices, "
                         "each run's command, data sha256 and machine; --out writes it as index.html)")
+    p.add_argument("--columns", metavar="P,FT,F", default=None,
+                   help="the LaTeX tables' metric columns, by their titles (P, FT, FT paper, F, P+FT-F, CW P, CW F, "
+                        "CW FT, mean return), or all for every column and the protocol; default P,FT,F (a return "
+                        "stream: mean return), which fits one column of a two-column paper")
+    p.add_argument("--intervals", action="store_true",
+                   help="the LaTeX tables show each mean's interval over seeds (always with --columns all)")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
                         "transfer, matched by task, quality and steps per task; repeatable")
@@ -401,8 +408,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     groups, aggs = rep.groups, rep.aggs
     md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                               method=rep.ci_method)
-    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
-                            method=rep.ci_method)
+    try:
+        tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
+                                method=rep.ci_method, columns=parse_columns(args.columns), intervals=args.intervals)
+    except ValueError as exc:
+        print(f"corl-report: error: {exc}", file=sys.stderr)
+        return 2
     table = leaderboard_csv(groups, aggs)
     page = leaderboard_html(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                             method=rep.ci_method)

@@ -285,34 +285,131 @@ def latex_escape(text: str) -> str:
     return "".join(_LATEX_SPECIAL.get(c, c) for c in text)
 
 
-def _latex_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int) -> str:
-    """The mean and its CI in `\\scriptsize` (one seed: the mean alone)."""
+def _latex_cell(agg: M.Aggregate | None, n_seeds: int, decimals: int, intervals: bool = True,
+                bold: bool = False) -> str:
+    """The mean (bold where `bold`), with its CI in `\\scriptsize` where `intervals` (one seed: the mean alone)."""
     if agg is None:
         return "--"
-    if n_seeds < 2:
-        return _fmt(agg.mean, decimals)
-    return f"{_fmt(agg.mean, decimals)} {{\\scriptsize [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]}}"
+    mean = _fmt(agg.mean, decimals)
+    if bold:
+        mean = rf"\textbf{{{mean}}}"
+    if n_seeds < 2 or not intervals:
+        return mean
+    return f"{mean} {{\\scriptsize [{_fmt(agg.ci[0], decimals)}, {_fmt(agg.ci[1], decimals)}]}}"
+
+
+#: Metrics where lower is better (forgetting); every other leaderboard metric is better higher.
+LOWER_IS_BETTER = frozenset({"forgetting", "cw_forgetting"})
+#: The LaTeX table's default columns (titles): what fits one column of a two-column paper.
+LATEX_COLUMNS = ("P", "FT", "F")
+
+
+def parse_columns(text: str | None) -> list[str] | None:
+    """`--columns P,F,FT` as column titles (None: the default; `all`: every column and the protocol)."""
+    if text is None:
+        return None
+    cols = [c.strip() for c in text.split(",") if c.strip()]
+    if not cols:
+        raise ValueError(f"--columns {text!r} names no column; e.g. --columns P,FT,F (or all)")
+    return cols
+
+
+def _best_rows(t: StreamTable, key: str, aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int) -> set[int]:
+    """The rows of `t` whose `key` is best as printed (ties at `decimals` all count), by the metric's direction."""
+    vals = {i: round(aggs[i][key].mean, decimals) for i in t.members
+            if key in aggs[i] and math.isfinite(aggs[i][key].mean)}
+    if len(vals) < 2:
+        return set()
+    best = min(vals.values()) if key in LOWER_IS_BETTER else max(vals.values())
+    return {i for i, v in vals.items() if v == best}
+
+
+def _latex_columns(t: StreamTable, wanted: Sequence[str] | None) -> list[tuple[str, str]]:
+    """`t`'s metric columns named by `wanted` (titles, any case), in the order given; the default
+    `LATEX_COLUMNS` where `t` has them, else its first column (a return stream's mean return)."""
+    by_title = {title.lower(): (k, title) for k, title in t.columns}
+    names = list(LATEX_COLUMNS) if wanted is None else list(wanted)
+    if any(n.lower() == "all" for n in names):
+        return list(t.columns)
+    cols = [by_title[n.lower()] for n in names if n.lower() in by_title]
+    return cols or [t.columns[0]]
+
+
+def _latex_protocol(members: Sequence[Group]) -> str:
+    """The protocol of a table's rows in a clause: seeds, gradient steps, evaluation and training episodes per task."""
+    def values(xs: Sequence[Any]) -> str:
+        return "/".join(f"{x:,}" if isinstance(x, int) else str(x) for x in sorted(set(xs)))
+
+    seeds = values([len(g.runs) for g in members])
+    steps = values([g.steps_per_task for g in members])
+    ev = values([e for g in members for e in g.eval_episodes])
+    train = values([n for g in members for n in g.data_episodes])
+    parts = [f"{seeds} seed{'s' if seeds != '1' else ''}", f"{steps} gradient steps per task"]
+    if ev:
+        parts.append(f"{ev} evaluation episodes per task")
+    if train:
+        parts.append(f"{train} training episodes per task")
+    return ", ".join(parts)
+
+
+def machine_line(members: Sequence[Group]) -> str:
+    """The machines of a table's runs in one short clause: the one CPU model, or the count and the most used."""
+    seen: dict[str, int] = {}
+    for g in members:
+        for r in g.runs:
+            m = r.config.get("machine")
+            if isinstance(m, Mapping) and m.get("cpu"):
+                desc = plain_text(m["cpu"]) + (f" + {plain_text(m['gpu'])}" if m.get("gpu") else "")
+                seen[desc] = seen.get(desc, 0) + 1
+    if not seen:
+        return ""
+    if len(seen) == 1:
+        return f" Machine: {next(iter(seen))}."
+    top = max(seen, key=lambda k: (seen[k], k))
+    return f" Machines: {len(seen)} models, most runs on {top}."
 
 
 def leaderboard_latex(groups: Sequence[Group], aggs: Mapping[int, dict[str, M.Aggregate]], decimals: int = 2,
-                      show_cw: bool = False, confidence: float = 0.9, method: str = "t") -> str:
-    """The per-stream tables as LaTeX `table` environments (booktabs rules), the same numbers as the
-    markdown: mean [CI] over seeds; the caption says what the cells are."""
+                      show_cw: bool = False, confidence: float = 0.9, method: str = "t",
+                      columns: Sequence[str] | None = None, intervals: bool = False) -> str:
+    """The per-stream tables as LaTeX `table` environments (booktabs rules) to paste into a paper:
+    by default algorithm, seeds, P, FT and F (one column of a two-column paper), `columns` to choose
+    (titles; `all` for every column and the protocol), the best value per column in bold by the
+    metric's direction, the CIs with `intervals`; the caption names the protocol and the machines."""
+    if columns is not None:
+        known = {title.lower() for t in stream_table_data(groups, aggs, show_cw) for _, title in t.columns} | {"all"}
+        unknown = [c for c in columns if c.lower() not in known]
+        if unknown:
+            titles = sorted({title for t in stream_table_data(groups, aggs, show_cw) for _, title in t.columns})
+            raise ValueError(f"--columns: no column {', '.join(map(repr, unknown))} in these tables; they have "
+                             f"{', '.join(titles)} (or all)")
+    full = columns is not None and any(c.lower() == "all" for c in columns)
     parts = [f"% corl-bench leaderboard (needs \\usepackage{{booktabs}}). "
              f"{latex_escape(legend(groups, confidence, show_cw, method))}"]
     for t in stream_table_data(groups, aggs, show_cw):
-        head = TABLE_HEAD + [title for _, title in t.columns] + ["wall (min)"]
+        mem = [groups[i] for i in t.members]
+        cols = _latex_columns(t, columns)
+        arrows = {k: r"$\downarrow$" if k in LOWER_IS_BETTER else r"$\uparrow$" for k, _ in cols}
+        head = ([latex_escape(h) for h in (TABLE_HEAD if full else ["algorithm", "seeds"])]
+                + [latex_escape(title) + arrows[k] for k, title in cols] + (["wall (min)"] if full else []))
+        what = (f"mean over seeds [{ci_phrase(confidence, method)}]" if intervals or full
+                else "mean over seeds")
+        caption = (f"{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks; "
+                   f"{latex_escape(_latex_protocol(mem))}): {latex_escape(what)}; best per column in bold "
+                   r"($\uparrow$ higher is better, $\downarrow$ lower)." + latex_escape(machine_line(mem)))
         lines = ["", r"\begin{table}[t]", r"\centering", r"\small",
-                 rf"\caption{{{latex_escape(t.stream)} ({latex_escape(t.what)}, {t.n_tasks} tasks): mean over seeds "
-                 rf"[{latex_escape(ci_phrase(confidence, method))}]. {latex_escape(t.notes.strip())}}}",
+                 rf"\caption{{{caption}}}",
                  rf"\label{{tab:corl-bench-{slug(t.stream)}}}",
                  r"\begin{tabular}{l" + "r" * (len(head) - 1) + "}", r"\toprule",
-                 " & ".join(latex_escape(h) for h in head) + r" \\", r"\midrule"]
+                 " & ".join(head) + r" \\", r"\midrule"]
+        best = {k: _best_rows(t, k, aggs, decimals) for k, _ in cols}
         for i in t.members:
             g = groups[i]
-            cells = [latex_escape(c) for c in [g.label] + protocol_cells(g)]
-            cells += [_latex_cell(aggs[i].get(k), len(g.runs), decimals) for k, _ in t.columns]
-            cells.append(latex_escape(wall_cell(aggs[i])))
+            cells = [latex_escape(c) for c in ([g.label] + protocol_cells(g) if full else [g.label, str(len(g.runs))])]
+            cells += [_latex_cell(aggs[i].get(k), len(g.runs), decimals, intervals or full, i in best[k])
+                      for k, _ in cols]
+            if full:
+                cells.append(latex_escape(wall_cell(aggs[i])))
             lines.append(" & ".join(cells) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
         parts.append("\n".join(lines))
