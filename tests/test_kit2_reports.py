@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import textwrap
 from pathlib import Path
 
@@ -25,9 +26,10 @@ def _write_runs(root: Path, streams: dict[str, tuple[str, int]] | None = None,
                 d = root / stream / algo / f"cpu-seed{seed}"
                 unit = 1.0 if metric == "success" else 100.0
                 res.write_config(d, {
-                    "algo": algo, "stream": stream, "seed": seed, "preset": "cpu", "tasks": tasks, "metric": metric,
+                    "algo": algo, "stream": stream.split("@")[0], "seed": seed, "preset": "cpu", "tasks": tasks,
+                    "metric": metric,
                     "steps_per_task": 100, "command": f"cli.py --algo {algo} --stream {stream} --out DIR",
-                    "run_config": {"algo": algo, "stream": stream, "seed": seed, "preset": "cpu",
+                    "run_config": {"algo": algo, "stream": stream.split("@")[0], "seed": seed, "preset": "cpu",
                                    "overrides": [], "data_version": "paper" if "@paper" in stream else None,
                                    "out": "runs"},
                     "machine": {"cpu": f"CPU model {seed}", "cpus": 2},
@@ -148,3 +150,103 @@ def test_latex_columns_are_chosen_and_intervals_are_optional(tmp_path, capsys):
     assert res.main([str(root), "--format", "latex", "--no-plots", "--columns", "P,bogus"]) == 2
     err = capsys.readouterr().err
     assert "'bogus'" in err and "P+FT-F" in err and err.count("\n") == 1
+
+
+# ----------------------------------------------------------------------------- A: the page a researcher shares
+
+import re  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-sync",
+         "--disable-background-networking", "--disable-component-update", "--virtual-time-budget=10000"]
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium: apt-get install chromium (CI installs it)")
+
+
+def _page(root: Path, capsys, *extra: str) -> str:
+    assert res.main([str(root), "--format", "html", "--no-plots", *extra]) == 0
+    return capsys.readouterr().out
+
+
+def test_the_page_opens_with_the_headline_stream_and_collapses_the_sections(tmp_path, capsys):
+    page = _page(_write_runs(tmp_path / "runs"), capsys)
+    order = re.findall(r'<h2 id="[^"]*">([^<]+)</h2>', page)
+    assert order == ["cw10@paper", "toy", "ant-dir-4"]  # the paper's data first, the return stream last
+    assert page.count('<details class="group"') == 9 and "<details open" not in page
+    # the recorded command (a script and a placeholder folder) is replaced by one that pastes
+    assert "cli.py" not in page and "--out DIR" not in page
+    assert "corl-run --algo alpha --stream cw10 --data-version paper --preset cpu --seeds 1" in page
+    assert "hsl(" not in page and "#E69F00" in page  # no red-green shading; Okabe-Ito lines
+    first_svg = page.split("<svg", 1)[1].split("</svg>", 1)[0]
+    assert "<polygon" in first_svg  # the interval band over seeds
+    assert len(re.findall(r'text-anchor="end">[^<]+</text>', first_svg)) >= 5  # y ticks
+    assert "global training step" in first_svg and "success rate" in first_svg
+    primary = re.search(r'<th data-best="desc" class="sorted-desc" aria-sort="descending"[^>]*>([^<]+)</th>', page)
+    assert primary and primary.group(1) == "P+FT-F"  # the initial order is marked
+    assert re.search(r'<th data-best="asc"[^>]*>F</th>', page)  # forgetting: the lowest is the best
+
+
+def test_a_twenty_task_legend_holds_every_task(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"cw20": ("success", 20)}, algos=(("alpha", 1.0),), seeds=(0, 1))
+    svg = _page(root, capsys).split("<svg", 1)[1].split("</svg>", 1)[0]
+    height = float(re.search(r'height="(\d+)"', svg).group(1))
+    legend_y = [float(y) for y in re.findall(r'<text x="\d+" y="([\d.]+)" font-size="11">\d+: task-', svg)]
+    assert len(legend_y) == 20 and max(legend_y) < height
+    lines = re.findall(r"<polyline[^>]*>", svg)
+    assert len(lines) == 20 and 0 < sum("stroke-dasharray" in ln for ln in lines) < 20  # past 8 colours, styles
+
+
+def test_many_warnings_are_one_line(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 2)}, seeds=(0, 1, 2, 3))
+    for d in list(root.rglob("cpu-seed2")) + list(root.rglob("cpu-seed3")):
+        (d / res.MATRIX_FILE).unlink()  # a warning per incomplete run
+    assert res.main([str(root), "--out", str(tmp_path / "rep"), "--no-plots"]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("corl-report:")]
+    assert len(lines) == 1 and "6 warnings" in lines[0] and "--warnings all" in lines[0], err
+    assert "incomplete runs skipped" in lines[0]
+    assert res.main([str(root), "--no-plots", "--warnings", "all"]) == 0
+    assert capsys.readouterr().err.count("skipping incomplete run") == 6
+
+
+@needs_chromium
+def test_every_table_fits_1400_px_and_the_first_click_puts_the_best_first(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"cw10@paper": ("success", 10), "ant-dir-4": ("return", 4)},
+                       algos=tuple((f"algorithm-with-a-long-name-{k}+ewc", 1 - 0.1 * k) for k in range(6)))
+    page = _page(root, capsys)
+    probe = """<script>
+    var w=document.documentElement.clientWidth, over=[];
+    document.querySelectorAll("details").forEach(function(d){d.open=true});
+    document.querySelectorAll("table").forEach(function(t,i){
+      if(t.getBoundingClientRect().right>w+0.5||t.scrollWidth>t.clientWidth+1) over.push(i)});
+    var t=document.querySelector("table.leaderboard"), ths=t.tHead.rows[0].cells, fcol=-1;
+    for(var i=0;i<ths.length;i++) if(ths[i].textContent==="F") fcol=i;
+    ths[fcol].click();
+    var f=Array.prototype.map.call(t.tBodies[0].rows,function(r){return parseFloat(r.cells[fcol].dataset.sort)});
+    var fcls=ths[fcol].className; ths[fcol+1].click();  // P+FT-F after F: higher is better
+    var s=Array.prototype.map.call(t.tBodies[0].rows,function(r){return parseFloat(r.cells[fcol+1].dataset.sort)});
+    var p=document.createElement("pre"); p.id="probe";
+    p.textContent=JSON.stringify({width:w, over:over, tables:document.querySelectorAll("table").length, f:f,
+                                  arrow:fcls, s:s});
+    document.body.appendChild(p);</script></body>"""
+    html = tmp_path / "probe.html"
+    html.write_text(page.replace("</body>", probe))
+    p = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,1000",
+                        "--dump-dom", html.as_uri()], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = json.loads(re.search(r'<pre id="probe">(.*?)</pre>', p.stdout).group(1).replace("&quot;", '"'))
+    assert got["width"] <= 1400 and got["tables"] >= 14 and got["over"] == []
+    assert got["f"] == sorted(got["f"]) and "sorted-asc" in got["arrow"]  # forgetting: lowest first
+    assert got["s"] == sorted(got["s"], reverse=True)  # the total score: highest first
+
+
+@needs_chromium
+def test_the_screenshot_comes_from_the_same_command(tmp_path, capsys):
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 3)})
+    shot = tmp_path / "img" / "page.png"
+    assert res.main([str(root), "--out", str(tmp_path / "rep"), "--no-plots", "--screenshot", str(shot)]) == 0
+    from matplotlib.image import imread
+
+    img = imread(shot)
+    assert img.shape[1] == 1400 and img[..., :3].std() > 0.05

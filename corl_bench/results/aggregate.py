@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,8 +46,48 @@ class Group:
         return sorted({r.kept_data_fraction for r in self.runs}, key=lambda v: (v is None, v or 0.0))
 
 
-def warn(msg: str) -> None:
+#: Where `warn` collects while `collected_warnings` is active (None: it prints at once).
+_COLLECTED: list[tuple[str, str]] | None = None
+
+
+def warn(msg: str, kind: str | None = None) -> None:
+    """A one-line corl-report warning: printed now, or collected (with its `kind`, default its first
+    words) for `collected_warnings`' summary."""
+    if _COLLECTED is not None:
+        _COLLECTED.append((kind or " ".join(msg.split()[:3]), msg))
+        return
     print(f"corl-report: warning: {msg}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def collected_warnings() -> Iterator[list[tuple[str, str]]]:
+    """Collect `warn`'s (kind, message) pairs instead of printing them, for a report's summary line."""
+    global _COLLECTED
+    outer, _COLLECTED = _COLLECTED, []
+    try:
+        yield _COLLECTED
+    finally:
+        _COLLECTED = outer
+
+
+#: Up to this many warnings print one per line; more print as one summary line (`--warnings all`: every one).
+WARNINGS_SHOWN = 3
+
+
+def print_warnings(collected: Sequence[tuple[str, str]], show_all: bool = False) -> None:
+    """The collected warnings on stderr: each on its line when few (or `show_all`), else one line with
+    the count per kind and how to see them all."""
+    if not collected:
+        return
+    if show_all or len(collected) <= WARNINGS_SHOWN:
+        for _, msg in collected:
+            print(f"corl-report: warning: {msg}", file=sys.stderr)
+        return
+    kinds: dict[str, int] = {}
+    for kind, _ in collected:
+        kinds[kind] = kinds.get(kind, 0) + 1
+    parts = "; ".join(f"{n} {k}" for k, n in sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0])))
+    print(f"corl-report: {len(collected)} warnings ({parts}); see each with --warnings all", file=sys.stderr)
 
 
 def _qualities_of(r: RunResult) -> list[str | None]:

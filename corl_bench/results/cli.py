@@ -19,8 +19,10 @@ from corl_bench.results.aggregate import (
     Group,
     RefKey,
     aggregate_group,
+    collected_warnings,
     group_reference,
     group_runs,
+    print_warnings,
     reference_aucs,
     warn,
 )
@@ -92,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "stream: mean return), which fits one column of a two-column paper")
     p.add_argument("--intervals", action="store_true",
                    help="the LaTeX tables show each mean's interval over seeds (always with --columns all)")
+    p.add_argument("--warnings", choices=["summary", "all"], default="summary",
+                   help="all: print every warning; summary: up to 3 one per line, more as one line with their "
+                        "count per kind")
+    p.add_argument("--screenshot", metavar="PNG", type=Path, default=None,
+                   help="also save a picture of the HTML page's top (1,400 px wide) here, taken by headless "
+                        "Chromium (e.g. docs/images/leaderboard-page.png)")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
                         "transfer, matched by task, quality and steps per task; repeatable")
@@ -195,14 +203,14 @@ def _read_or_warn(d: Path, what: str) -> list[RunResult]:
     try:
         r = read_run(d)
     except RunFormatError as exc:
-        warn(f"skipping {what} {d}: " + " ".join(str(exc).split()))
+        warn(f"skipping {what} {d}: " + " ".join(str(exc).split()), f"unreadable {what}s skipped")
         return []
     except OSError as exc:  # a file that fails on read (EIO): this run is skipped, the report goes on
-        warn(f"skipping {what} {d}: {exc.filename or d}: {exc.strerror or exc}")
+        warn(f"skipping {what} {d}: {exc.filename or d}: {exc.strerror or exc}", f"unreadable {what}s skipped")
         return []
     if not r.complete:
         warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
-              f"{' ...' if len(r.missing_cells) > 6 else ''}")
+             f"{' ...' if len(r.missing_cells) > 6 else ''}", f"incomplete {what}s skipped")
         return []
     return [r]
 
@@ -293,11 +301,12 @@ def report_of_runs(runs: Sequence[RunResult], refs: dict[RefKey, float] | None =
         if refs and g.metric_kind == "success":
             ref, used = group_reference(g, refs)
             if used - {g.algo}:
-                warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)")
+                warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)",
+                     "CW FT against another algorithm's reference runs")
             missing = sorted({t for t, v in zip(g.tasks, ref) if not math.isfinite(v)})
             if missing:
                 warn(f"no reference run with {g.steps_per_task} steps per task for {missing}: CW FT of {g.label} "
-                      f"on {g.stream} is undefined")
+                     f"on {g.stream} is undefined", "CW FT undefined for lack of reference runs")
         norm = normalize_returns and g.metric_kind == "return"
         g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=ft_p0,
                                  return_range=data_return_range(r, data_root) if norm else None)
@@ -368,9 +377,19 @@ def _docs(paths: Sequence[str], update: bool) -> int:
 
 @pipe_safe
 def main(argv: Sequence[str] | None = None) -> int:
-    """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status."""
+    """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status. Warnings are
+    collected and printed at the end: a few one per line, more as one summary line."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    with collected_warnings() as collected:
+        try:
+            return _main(parser, args)
+        finally:
+            print_warnings(collected, show_all=args.warnings == "all")
+
+
+def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """`main` once the arguments are parsed."""
     if not 0.0 < args.confidence < 1.0:
         parser.error("--confidence must be in (0, 1)")
     try:
@@ -427,6 +446,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"corl-report: error: {describe_os_error(exc)}", file=sys.stderr)
             return 1
         print(f"\nwrote {args.out}", file=sys.stderr)
+    if args.screenshot is not None:
+        from corl_bench.results.screenshot import ScreenshotError, screenshot
+
+        try:
+            screenshot(page, args.screenshot)
+        except ScreenshotError as exc:
+            print(f"corl-report: error: --screenshot: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.screenshot}", file=sys.stderr)
     return 0
 
 
@@ -445,5 +473,5 @@ def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex:
                      "show; its plots were skipped (the tables and CSVs hold every task)")
                 continue
             if plot_curves(g, out / f"curves_{stem}.png") is None:
-                warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
+                warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot", "groups without curves")
             plot_matrix(g, out / f"matrix_{stem}.png")

@@ -1,4 +1,5 @@
-"""Leaderboard plots: learning curves and success matrices (matplotlib, Agg)."""
+"""Leaderboard plots: learning curves and success matrices (matplotlib, Agg), in colour-blind-safe
+colours (Okabe-Ito lines with line styles, viridis matrices)."""
 
 from __future__ import annotations
 
@@ -35,13 +36,25 @@ def _task_boundaries(g: Group) -> list[float]:
 
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
 
+#: Okabe & Ito's colour-blind-safe palette (black left out: it is the axes' colour).
+OKABE_ITO = ("#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999")
+#: SVG dash patterns, one per pass through the palette: 8 colours x 4 styles tell 32 lines apart.
+DASHES = ("", "6,3", "2,2", "8,3,2,3")
+#: The same line styles for matplotlib.
+LINESTYLES = ("-", "--", ":", "-.")
+
+
+def line_style(j: int) -> tuple[str, str, str]:
+    """(colour, SVG dash pattern, matplotlib line style) of the `j`-th line: colours first, then styles."""
+    k = (j // len(OKABE_ITO)) % len(DASHES)
+    return OKABE_ITO[j % len(OKABE_ITO)], DASHES[k], LINESTYLES[k]
+
 
 def curves_figure(g: Group) -> Any | None:
     """The curve figure of `g`: per eval task, the mean over seeds with a marker at every evaluation
     (open markers, one shape per task, so that overlapping curves stay visible), with more than one
     seed also each seed as a thin line and a ± std band; dashed lines at task changes. None when no
     run of the group has curves."""
-    import matplotlib
     from matplotlib.figure import Figure
 
     runs = [r for r in g.runs if r.curves is not None and len(r.curves)]
@@ -53,7 +66,6 @@ def curves_figure(g: Group) -> Any | None:
     I = len(g.tasks)
     fig = Figure(figsize=(min(6 + 0.5 * I, 16), 4.5), layout="constrained")
     ax = fig.add_subplot()
-    cmap = matplotlib.colormaps["tab10" if I <= 10 else "tab20"]
     for j in range(I):
         sel = ev == j
         if not sel.any():
@@ -62,7 +74,7 @@ def curves_figure(g: Group) -> Any | None:
         cnt = np.bincount(inv)
         mean = np.bincount(inv, weights=val[sel]) / cnt
         var = np.maximum(np.bincount(inv, weights=val[sel] ** 2) / cnt - mean ** 2, 0.0)
-        color = cmap(j % cmap.N)
+        color, _, ls = line_style(j)
         marker = MARKERS[j % len(MARKERS)]
         if len(runs) > 1:
             for r in runs:
@@ -75,7 +87,7 @@ def curves_figure(g: Group) -> Any | None:
             if g.metric_kind == "success":  # a success rate lies in [0, 1], and so does its band
                 lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
             ax.fill_between(s_u, lo, hi, color=color, alpha=0.12, lw=0)
-        ax.plot(s_u, mean, color=color, lw=1.5, marker=marker, ms=5, mfc="none", mew=1.2, alpha=0.9,
+        ax.plot(s_u, mean, color=color, lw=1.5, ls=ls, marker=marker, ms=5, mfc="none", mew=1.2, alpha=0.9,
                 label=f"{j}: {g.tasks[j]}", gid=f"mean-task-{j}")
     for b in _task_boundaries(g):
         ax.axvline(b, color="0.4", ls="--", lw=0.8)
@@ -85,7 +97,8 @@ def curves_figure(g: Group) -> Any | None:
         ax.set_ylim(-0.03, 1.03)
     what = f"mean of {len(runs)} seeds (markers), each seed (thin), ± std" if len(runs) > 1 else "one seed"
     _title(ax, fig, f"{g.label} on {g.stream}: {what}")
-    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8 if I <= 12 else 7, frameon=False,
+              ncol=1 if I <= 16 else 2)  # every task's entry fits beside the axes (cw20 included)
     return fig
 
 
