@@ -250,3 +250,40 @@ def test_the_screenshot_comes_from_the_same_command(tmp_path, capsys):
 
     img = imread(shot)
     assert img.shape[1] == 1400 and img[..., :3].std() > 0.05
+
+
+# ----------------------------------------------------------------------------- B: aggregates across tasks and seeds
+
+
+def test_aggregates_are_rliables_with_figures_per_stream(tmp_path, capsys):
+    pytest.importorskip("rliable", reason="the aggregate extra: pip install corl-bench[aggregate]")
+    from scipy import stats
+
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 4), "ant-dir-4": ("return", 2)})
+    out = tmp_path / "agg"
+    assert res.main([str(root), "--aggregate", "--aggregate-reps", "50", "--out", str(out),
+                     "--improvement", "alpha,gamma"]) == 0
+    cap = capsys.readouterr()
+    md = cap.out
+    assert "| method | runs | IQM | mean | median | optimality gap |" in md and "## toy" in md
+    assert "## ant-dir-4" not in md and "ant-dir-4 left out" in cap.err  # raw returns: no common scale
+    assert "P(alpha > gamma) = 1.00" in md
+    runs = [res.read_run(d) for d in res.find_runs(root / "toy" / "alpha")]
+    pooled = np.concatenate([res.run_metrics(r)["per_task"]["performance"] for r in runs])
+    iqm = stats.trim_mean(pooled, 0.25)
+    row = next(ln for ln in md.splitlines() if ln.startswith("| alpha |"))
+    assert row.split(" | ")[2].startswith(f"{iqm:.2f} [")
+    names = {p.name for p in out.iterdir()}
+    assert {"aggregates.md", "aggregates.csv", "methods_toy.png", "aggregates_toy.png", "profiles_toy.png",
+            "methods_ant-dir-4.png"} <= names  # every stream's P figure, the return stream's too
+    assert "probability of improvement" in (out / "aggregates.csv").read_text()
+
+
+def test_aggregates_without_rliable_name_the_extra(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "rliable", None)  # as if not installed
+    root = _write_runs(tmp_path / "runs", {"toy": ("success", 2)}, seeds=(0, 1))
+    assert res.main([str(root), "--aggregate"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install corl-bench[aggregate]" in err and err.count("\n") == 1

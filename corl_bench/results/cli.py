@@ -94,6 +94,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "stream: mean return), which fits one column of a two-column paper")
     p.add_argument("--intervals", action="store_true",
                    help="the LaTeX tables show each mean's interval over seeds (always with --columns all)")
+    p.add_argument("--aggregate", action="store_true",
+                   help="instead of the leaderboard, aggregates across tasks and seeds with stratified-bootstrap "
+                        "intervals at --confidence (rliable: pip install corl-bench[aggregate]): per stream and "
+                        "method the IQM, mean, median and optimality gap of the per-task final performance, the "
+                        "probability of improvement (the best method by IQM over the runner-up, or --improvement), "
+                        "and with --out aggregates.md, aggregates.csv and per stream the figures methods_<stream>.png "
+                        "(every method's P with its interval), aggregates_<stream>.png and profiles_<stream>.png")
+    p.add_argument("--improvement", metavar="X,Y", action="append", default=[],
+                   help="with --aggregate: the probability that method X improves on Y (labels as in the "
+                        "leaderboard), on every stream that has both; repeatable")
+    p.add_argument("--aggregate-reps", type=int, default=2000, help="bootstrap resamples of --aggregate")
     p.add_argument("--warnings", choices=["summary", "all"], default="summary",
                    help="all: print every warning; summary: up to 3 one per line, more as one line with their "
                         "count per kind")
@@ -189,6 +200,42 @@ def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
     for r in runs:
         check_names(r)
     return paired_markdown(pair_runs(runs, names[0], names[1]), args.confidence)
+
+
+def aggregate_report(args: argparse.Namespace, rep: Report) -> int:
+    """`--aggregate`: print the aggregates' markdown; with --out also write their CSV and figures."""
+    from corl_bench.results.robust import AggregateError, aggregates_markdown, stream_aggregates, write_aggregates
+
+    pairs = []
+    for text in args.improvement:
+        names = [n.strip() for n in text.split(",")]
+        if len(names) != 2 or not all(names) or names[0] == names[1]:
+            raise RunFormatError(f"--improvement takes two different method labels, X,Y; got {text!r}")
+        pairs.append((names[0], names[1]))
+    labels = {g.label for g in rep.groups}
+    unknown = sorted({n for p in pairs for n in p} - labels)
+    if unknown:
+        raise RunFormatError(f"--improvement: no method {', '.join(map(repr, unknown))} among the runs; they are "
+                             f"{', '.join(sorted(labels))}")
+    if args.aggregate_reps < 10:
+        raise RunFormatError(f"--aggregate-reps must be at least 10; got {args.aggregate_reps}")
+    try:
+        aggs = stream_aggregates(rep.groups, args.confidence, args.aggregate_reps, args.bootstrap_seed, pairs)
+    except AggregateError as exc:
+        print(f"corl-report: error: {exc}", file=sys.stderr)
+        return 2
+    if not aggs:
+        raise RunFormatError("--aggregate: no stream with success rates (or --normalize-returns) among the runs")
+    skipped = sorted({g.stream for g in rep.groups} - {a.stream for a in aggs})
+    if skipped:
+        warn(f"--aggregate: {', '.join(skipped)} left out: raw returns are not on one scale across tasks "
+             "(--normalize-returns puts them on one)")
+    md = aggregates_markdown(aggs, args.confidence, args.aggregate_reps, args.decimals)
+    sys.stdout.write(md)
+    if args.out is not None:
+        write_aggregates(args.out, rep.groups, rep.aggs, aggs, md, plots=not args.no_plots)
+        print(f"\nwrote {args.out}", file=sys.stderr)
+    return 0
 
 
 def _load(paths: Sequence[str | os.PathLike[str]], what: str) -> list[RunResult]:
@@ -414,6 +461,8 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             sys.stdout.write(vs_paper_report(args))
             return 0
         rep = build_report(args)
+        if args.aggregate:
+            return aggregate_report(args, rep)
     except (RunFormatError, FileNotFoundError, ValueError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
