@@ -19,8 +19,10 @@ from corl_bench.results.aggregate import (
     Group,
     RefKey,
     aggregate_group,
+    collected_warnings,
     group_reference,
     group_runs,
+    print_warnings,
     reference_aucs,
     warn,
 )
@@ -37,6 +39,7 @@ from corl_bench.results.tables import (
     leaderboard_csv,
     leaderboard_latex,
     leaderboard_markdown,
+    parse_columns,
     per_task_csv,
     slug,
     stream_tables,
@@ -85,6 +88,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what is printed: the markdown leaderboard, its CSV (mean, std, CI per metric), LaTeX "
                         "tables (booktabs) or one self-contained HTML page (sortable tables, curves, matrices, "
                         "each run's command, data sha256 and machine; --out writes it as index.html)")
+    p.add_argument("--columns", metavar="P,FT,F", default=None,
+                   help="the LaTeX tables' metric columns, by their titles (P, FT, FT paper, F, P+FT-F, CW P, CW F, "
+                        "CW FT, mean return), or all for every column and the protocol; default P,FT,F (a return "
+                        "stream: mean return), which fits one column of a two-column paper")
+    p.add_argument("--intervals", action="store_true",
+                   help="the LaTeX tables show each mean's interval over seeds (always with --columns all)")
+    p.add_argument("--aggregate", action="store_true",
+                   help="instead of the leaderboard, aggregates across tasks and seeds with stratified-bootstrap "
+                        "intervals at --confidence (rliable: pip install corl-bench[aggregate]): per stream and "
+                        "method the IQM, mean, median and optimality gap of the per-task final performance, the "
+                        "probability of improvement (the best method by IQM over the runner-up, or --improvement), "
+                        "and with --out aggregates.md, aggregates.csv and per stream the figures methods_<stream>.png "
+                        "(every method's P with its interval), aggregates_<stream>.png and profiles_<stream>.png")
+    p.add_argument("--improvement", metavar="X,Y", action="append", default=[],
+                   help="with --aggregate: the probability that method X improves on Y (labels as in the "
+                        "leaderboard), on every stream that has both; repeatable")
+    p.add_argument("--aggregate-reps", type=int, default=2000, help="bootstrap resamples of --aggregate")
+    p.add_argument("--warnings", choices=["summary", "all"], default="summary",
+                   help="all: print every warning; summary: up to 3 one per line, more as one line with their "
+                        "count per kind")
+    p.add_argument("--screenshot", metavar="PNG", type=Path, default=None,
+                   help="also save a picture of the HTML page's top (1,400 px wide) here, taken by headless "
+                        "Chromium (e.g. docs/images/leaderboard-page.png)")
     p.add_argument("--reference", metavar="DIR", action="append", default=None,
                    help="single-task reference runs (or folders of them) for Continual World's forward "
                         "transfer, matched by task, quality and steps per task; repeatable")
@@ -176,6 +202,42 @@ def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
     return paired_markdown(pair_runs(runs, names[0], names[1]), args.confidence)
 
 
+def aggregate_report(args: argparse.Namespace, rep: Report) -> int:
+    """`--aggregate`: print the aggregates' markdown; with --out also write their CSV and figures."""
+    from corl_bench.results.robust import AggregateError, aggregates_markdown, stream_aggregates, write_aggregates
+
+    pairs = []
+    for text in args.improvement:
+        names = [n.strip() for n in text.split(",")]
+        if len(names) != 2 or not all(names) or names[0] == names[1]:
+            raise RunFormatError(f"--improvement takes two different method labels, X,Y; got {text!r}")
+        pairs.append((names[0], names[1]))
+    labels = {g.label for g in rep.groups}
+    unknown = sorted({n for p in pairs for n in p} - labels)
+    if unknown:
+        raise RunFormatError(f"--improvement: no method {', '.join(map(repr, unknown))} among the runs; they are "
+                             f"{', '.join(sorted(labels))}")
+    if args.aggregate_reps < 10:
+        raise RunFormatError(f"--aggregate-reps must be at least 10; got {args.aggregate_reps}")
+    try:
+        aggs = stream_aggregates(rep.groups, args.confidence, args.aggregate_reps, args.bootstrap_seed, pairs)
+    except AggregateError as exc:
+        print(f"corl-report: error: {exc}", file=sys.stderr)
+        return 2
+    if not aggs:
+        raise RunFormatError("--aggregate: no stream with success rates (or --normalize-returns) among the runs")
+    skipped = sorted({g.stream for g in rep.groups} - {a.stream for a in aggs})
+    if skipped:
+        warn(f"--aggregate: {', '.join(skipped)} left out: raw returns are not on one scale across tasks "
+             "(--normalize-returns puts them on one)")
+    md = aggregates_markdown(aggs, args.confidence, args.aggregate_reps, args.decimals)
+    sys.stdout.write(md)
+    if args.out is not None:
+        write_aggregates(args.out, rep.groups, rep.aggs, aggs, md, plots=not args.no_plots)
+        print(f"\nwrote {args.out}", file=sys.stderr)
+    return 0
+
+
 def _load(paths: Sequence[str | os.PathLike[str]], what: str) -> list[RunResult]:
     """Complete runs among `paths`; an incomplete or unreadable run is skipped with a one-line warning."""
     runs = []
@@ -188,14 +250,14 @@ def _read_or_warn(d: Path, what: str) -> list[RunResult]:
     try:
         r = read_run(d)
     except RunFormatError as exc:
-        warn(f"skipping {what} {d}: " + " ".join(str(exc).split()))
+        warn(f"skipping {what} {d}: " + " ".join(str(exc).split()), f"unreadable {what}s skipped")
         return []
     except OSError as exc:  # a file that fails on read (EIO): this run is skipped, the report goes on
-        warn(f"skipping {what} {d}: {exc.filename or d}: {exc.strerror or exc}")
+        warn(f"skipping {what} {d}: {exc.filename or d}: {exc.strerror or exc}", f"unreadable {what}s skipped")
         return []
     if not r.complete:
         warn(f"skipping incomplete {what} {d}: missing (after_task, eval_task) {r.missing_cells[:6]}"
-              f"{' ...' if len(r.missing_cells) > 6 else ''}")
+             f"{' ...' if len(r.missing_cells) > 6 else ''}", f"incomplete {what}s skipped")
         return []
     return [r]
 
@@ -286,11 +348,12 @@ def report_of_runs(runs: Sequence[RunResult], refs: dict[RefKey, float] | None =
         if refs and g.metric_kind == "success":
             ref, used = group_reference(g, refs)
             if used - {g.algo}:
-                warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)")
+                warn(f"CW FT of {g.label} on {g.stream}: reference runs of {sorted(used)} (averaged where several)",
+                     "CW FT against another algorithm's reference runs")
             missing = sorted({t for t, v in zip(g.tasks, ref) if not math.isfinite(v)})
             if missing:
                 warn(f"no reference run with {g.steps_per_task} steps per task for {missing}: CW FT of {g.label} "
-                      f"on {g.stream} is undefined")
+                     f"on {g.stream} is undefined", "CW FT undefined for lack of reference runs")
         norm = normalize_returns and g.metric_kind == "return"
         g.per_run = [run_metrics(r, reference_aucs=ref, ft_p0=ft_p0,
                                  return_range=data_return_range(r, data_root) if norm else None)
@@ -361,9 +424,19 @@ def _docs(paths: Sequence[str], update: bool) -> int:
 
 @pipe_safe
 def main(argv: Sequence[str] | None = None) -> int:
-    """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status."""
+    """`corl-report RUN_DIRS... [--out DIR] [--reference DIR]`; returns the exit status. Warnings are
+    collected and printed at the end: a few one per line, more as one summary line."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    with collected_warnings() as collected:
+        try:
+            return _main(parser, args)
+        finally:
+            print_warnings(collected, show_all=args.warnings == "all")
+
+
+def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """`main` once the arguments are parsed."""
     if not 0.0 < args.confidence < 1.0:
         parser.error("--confidence must be in (0, 1)")
     try:
@@ -388,6 +461,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             sys.stdout.write(vs_paper_report(args))
             return 0
         rep = build_report(args)
+        if args.aggregate:
+            return aggregate_report(args, rep)
     except (RunFormatError, FileNotFoundError, ValueError) as exc:
         print(f"corl-report: error: {exc}", file=sys.stderr)
         return 2
@@ -401,8 +476,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     groups, aggs = rep.groups, rep.aggs
     md = leaderboard_markdown(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                               method=rep.ci_method)
-    tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
-                            method=rep.ci_method)
+    try:
+        tex = leaderboard_latex(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
+                                method=rep.ci_method, columns=parse_columns(args.columns), intervals=args.intervals)
+    except ValueError as exc:
+        print(f"corl-report: error: {exc}", file=sys.stderr)
+        return 2
     table = leaderboard_csv(groups, aggs)
     page = leaderboard_html(groups, aggs, args.decimals, show_cw=rep.show_cw, confidence=args.confidence,
                             method=rep.ci_method)
@@ -416,6 +495,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"corl-report: error: {describe_os_error(exc)}", file=sys.stderr)
             return 1
         print(f"\nwrote {args.out}", file=sys.stderr)
+    if args.screenshot is not None:
+        from corl_bench.results.screenshot import ScreenshotError, screenshot
+
+        try:
+            screenshot(page, args.screenshot)
+        except ScreenshotError as exc:
+            print(f"corl-report: error: --screenshot: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.screenshot}", file=sys.stderr)
     return 0
 
 
@@ -434,5 +522,5 @@ def _write_outputs(out: Path, groups: Sequence[Group], md: str, table: str, tex:
                      "show; its plots were skipped (the tables and CSVs hold every task)")
                 continue
             if plot_curves(g, out / f"curves_{stem}.png") is None:
-                warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot")
+                warn(f"{g.label} on {g.stream}: no curves.parquet, no curve plot", "groups without curves")
             plot_matrix(g, out / f"matrix_{stem}.png")
