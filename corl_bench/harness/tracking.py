@@ -124,29 +124,14 @@ def scalars(record: Mapping[str, Any], tasks: Sequence[str] = (),
                     yield f"{event}/{key}/{i}", x
 
 
-def _optimizers(obj: Any, depth: int = 3) -> Iterator[tuple[str, Any]]:
-    """(attribute name, optimizer) of every torch optimizer reachable from `obj`'s attributes
-    (through the project's own objects and small containers, `depth` levels down)."""
+def _optimizers(obj: Any) -> Iterator[tuple[str, Any]]:
+    """(attribute name, optimizer) of the torch optimizers among `obj`'s own attributes (the
+    learner core's is `optimizer`; a plugin's, such as a generator's, are not the learner's)."""
     import torch
 
-    seen: set[int] = set()
-    todo: list[tuple[str, Any, int]] = [("", obj, 0)]
-    while todo:
-        name, o, d = todo.pop(0)
-        if id(o) in seen:
-            continue
-        seen.add(id(o))
-        if isinstance(o, torch.optim.Optimizer):
-            yield name, o
-            continue
-        if d >= depth or isinstance(o, (torch.nn.Module, torch.Tensor)):
-            continue
-        if isinstance(o, (list, tuple)) and len(o) <= 32:
-            todo += [(name, v, d + 1) for v in o]
-        elif isinstance(o, dict) and len(o) <= 32:
-            todo += [(str(k), v, d + 1) for k, v in o.items()]
-        elif type(o).__module__.split(".")[0] in ("corl_bench", "corl_bench_baselines", "cod") or d == 0:
-            todo += [(k, v, d + 1) for k, v in vars(o).items()] if hasattr(o, "__dict__") else []
+    for name, value in vars(obj).items() if hasattr(obj, "__dict__") else ():
+        if isinstance(value, torch.optim.Optimizer):
+            yield name, value
 
 
 def optimizer_stats(algo: Any) -> dict[str, float]:
