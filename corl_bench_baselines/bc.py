@@ -260,6 +260,7 @@ class BCLearner(LearnerCore):
             parts.append(self.sample_current(b - n_rep))
         if n_rep > 0:
             parts.extend(self.replay_batches(n_rep))
+            self.replayed_rows += n_rep
         return Batch.cat(parts)
 
     def bc_loss(self, pred: torch.Tensor, batch: Batch) -> torch.Tensor:

@@ -38,3 +38,43 @@ def one_line(err: str) -> bool:
     """A command's stderr is one line (log and warning lines aside) and holds no traceback."""
     lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("INFO ", "WARNING ", "warning: "))]
     return len(lines) == 1 and "Traceback" not in err
+
+
+def learners_taking_plugins() -> list[str]:
+    """The registered learners (not plugins) a composition may give plugins to."""
+    from corl_bench.algorithms import get_algorithm, list_algorithms, list_plugins
+    from corl_bench.learner import refusal
+
+    return [n for n in list_algorithms() if n not in list_plugins() and refusal(get_algorithm(n)) is None]
+
+
+def representative_learners(plugin: str) -> list[str]:
+    """The learner `plugin` runs on alone, and the first registered learner of every other model."""
+    from corl_bench.algorithms import get_algorithm, get_plugin
+
+    own = get_plugin(plugin).alone_on()
+    out, models = [own], {get_algorithm(own).load().model}
+    for n in learners_taking_plugins():
+        model = get_algorithm(n).load().model
+        if model not in models:
+            out.append(n)
+            models.add(model)
+    return out
+
+
+def fits(learner: str, plugin: str) -> bool:
+    """Whether `learner+plugin` composes by what the two declare: the plugin's `models`, a
+    row-mixing replay only on a learner that mixes rows, and no plugin the learner runs itself."""
+    from corl_bench.algorithms import get_algorithm, get_plugin
+    from corl_bench.learner import ReplayPlugin
+
+    base, p = get_algorithm(learner).load(), get_plugin(plugin).load()
+    if p.models is not None and base.model not in p.models:
+        return False
+    if issubclass(p, ReplayPlugin) and p.mixes_rows() and not base.mixes_replay_rows:
+        return False
+    return p not in base.builtin_plugins
+
+
+#: The project's own plugins (the documented composition table lists exactly these).
+BUILTIN_PLUGINS = ("l2", "ewc", "mas", "agem", "il-rehearsal", "dgr", "tdgr", "cril", "packnet", "si", "der")

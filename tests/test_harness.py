@@ -693,15 +693,28 @@ def _composition_table() -> list[tuple[str, str, bool]]:
             for learner, cell in zip(learners, row[1:], strict=True)]
 
 
-@pytest.mark.parametrize("learner, plugin, allowed", _composition_table())
+def _composition_cases() -> list[tuple[str, str, bool]]:
+    """(learner, plugin, allowed) derived from the registry: every registered plugin (third-party
+    ones included) on its own learner and on the first registered learner of each other model,
+    allowed as the plugin and the learner declare (`helpers.fits`); plus the documented table's
+    cells (tests/test_method_api.py checks that the table says what the declarations say)."""
+    cases = set(_composition_table())
+    for plugin in registry.list_plugins():
+        for learner in helpers.representative_learners(plugin):
+            cases.add((learner, plugin, helpers.fits(learner, plugin)))
+    return sorted(cases)
+
+
+@pytest.mark.parametrize("learner, plugin, allowed", _composition_cases())
 def test_every_composition_of_the_table_runs(learner, plugin, allowed, data_root, tmp_path):
-    """Each `yes` of the documented table trains and evaluates end to end through the harness, with
-    the plugin's hook visibly at work on the second task; each `no` is refused with a reason."""
+    """Each allowed composition (the documented table's and those derived from every registered
+    plugin's declarations) trains and evaluates end to end through the harness, with the plugin's
+    hook visibly at work on the second task; each refused one is refused with a reason."""
     from corl_bench.algorithms import CompositionError
 
     name = f"{learner}+{plugin}"
     if not allowed:
-        with pytest.raises(CompositionError, match=f"{plugin} does not fit"):
+        with pytest.raises(CompositionError, match=f"{plugin} (does not fit|mixes replayed rows)"):
             get_algorithm(name)
         return
     # a planner replans every 4th step here: evaluation is what this run spends its time on, and

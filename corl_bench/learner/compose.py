@@ -127,7 +127,12 @@ def what_composes() -> str:
             models = get_plugin(n).load().models
         except (ImportError, AttributeError):
             continue
-        described.append(n if models is None else f"{n} ({', '.join(models)} only)")
+        try:
+            mixes = issubclass(cls := get_plugin(n).load(), ReplayPlugin) and cls.mixes_rows()
+        except (ImportError, AttributeError):
+            mixes = False
+        described.append(f"{n} (learners that mix rows only)" if models is None and mixes
+                         else n if models is None else f"{n} ({', '.join(models)} only)")
     return f"one learner of {', '.join(learners)} plus any plugins of {', '.join(described)}"
 
 

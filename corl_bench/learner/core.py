@@ -54,6 +54,9 @@ class LearnerCore(PluginHost, Algorithm):
         self.io = TaskIO(info)
         self.normalizers = self.io.normalizers
         self.book = TaskBook(joint=self.joint)
+        #: rows trained on that a replay chose (a `batch_source` step counts its whole batch), since
+        #: this object was made: not logged and not checkpointed, what shows a replay at work
+        self.replayed_rows = 0
 
     def init_rngs(self, np_seed: int, train_seed: int) -> None:
         """The learner's data-order generator `np_rng` and training-noise generator `train_gen`
@@ -162,6 +165,8 @@ class LearnerCore(PluginHost, Algorithm):
         self.book.check_ready()
         self.before_update()
         source = self.plugin_batch_source()
+        if source is not None:
+            self.replayed_rows += int(self.config.batch_size)
         self.optimizer.zero_grad(set_to_none=True)
         logs, step = self.backward(source)
         extra = dict(self.after_backward())

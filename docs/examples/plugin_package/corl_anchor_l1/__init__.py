@@ -1,4 +1,4 @@
-"""Anchor-L1: an example continual-learning method written as a corl-bench plugin, outside the project.
+"""Anchor-L1: an example continual-learning method (a regularizer) written as a corl-bench plugin, outside the project.
 
 From the second task on, the training loss gets `l1_lambda * sum_j |theta_j - theta*_j|`, theta*
 the network's parameters when the task began: a pull towards the previous task's solution that,
@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from corl_bench.config import doc_field
-from corl_bench.learner import Plugin
+from corl_bench.learner import RegularizerPlugin
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class AnchorL1Config:
             raise ValueError(f"l1_lambda must be >= 0, got {self.l1_lambda}")
 
 
-class AnchorL1Plugin(Plugin):
+class AnchorL1Plugin(RegularizerPlugin):
     """An L1 pull towards the parameters at the start of each task (an example plugin)."""
 
     name = "anchor-l1"
