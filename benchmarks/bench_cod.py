@@ -30,6 +30,7 @@ import torch
 from cod.agent import CoD, CoDConfig
 from corl_bench.algorithms import StreamInfo
 from corl_bench.data.dataset import OfflineDataset
+from corl_bench.harness.runconfig import PROTOCOLS
 from corl_bench.nn import precision
 from corl_bench.nn.diffusion import GaussianDiffusion
 from corl_bench.nn.unet import TemporalUnet
@@ -148,6 +149,10 @@ def main(argv: list[str] | None = None) -> dict:
         for prec in ("fp32", "bf16", "auto"):
             r = agent_rates(dataclasses.replace(cfg, precision=prec), steps, batches)
             r["speedup_vs_reference"] = {k: round(v / ref[k], 2) for k, v in r.items() if k in ref}
+            # the harness's protocol of the same name owns the budget: what one task costs here
+            r["seconds_per_step"] = 1 / r["train_steps_per_s"]
+            r["projected_hours_per_task"] = PROTOCOLS[name].steps_per_task / r["train_steps_per_s"] / 3600 \
+                if name in PROTOCOLS else None
             row[f"cod_{prec}"] = r
         result[name] = row
     result["machine"]["load_average_end"] = [round(x, 2) for x in os.getloadavg()]

@@ -23,7 +23,8 @@ class DiffuserConfig:
     """Configuration of Continual Diffuser and its variants: the planner's own fields (`CoDConfig`
     adds its rehearsal plugin's)."""
 
-    steps_per_task: int = doc_field(500_000, "optimizer steps per task (update() calls)")
+    steps_per_task: int = doc_field(250_000, "optimizer steps per task (update() calls); the authors' loop runs "
+                                    "500,000 micro-batches of 32 per task, 2 accumulated per step")
     batch_size: int = doc_field(32, "windows per micro-batch")
     grad_accum: int = doc_field(2, "micro-batches accumulated into one optimizer step")
     lr: float = doc_field(3e-4, "Adam learning rate (one optimizer across tasks)")

@@ -480,7 +480,7 @@ def test_presets_and_registry_variants():
     presets = CoD.presets()
     assert set(presets) >= {"smoke", "cpu", "paper", "authors"}
     p, au = presets["paper"], presets["authors"]
-    assert (p.dim, p.dim_mults, p.horizon, p.diffusion_steps, p.steps_per_task) == (128, (1, 4, 8), 48, 200, 500_000)
+    assert (p.dim, p.dim_mults, p.horizon, p.diffusion_steps, p.steps_per_task) == (128, (1, 4, 8), 48, 200, 250_000)
     assert (p.batch_size, p.grad_accum, p.guidance, p.cond_dropout) == (32, 2, 1.2, 0.25)
     assert (p.rehearsal_every, p.rehearsal_fraction) == (2, 0.1)
     assert (au.rehearsal_every, au.rehearsal_fraction) == (14, 0.01)

@@ -291,3 +291,15 @@ def test_a_plain_runs_identity_is_unchanged_and_the_file_is_outside_it():
     from_file = RunConfig(algo="finetune", stream="push-v3", preset="smoke",
                           experiment={"path": "/x.yaml", "sha256": "0" * 64, "text": "algo: finetune\n"})
     assert run_identity(to_dict(from_file), {"lr": 0.001}, {"steps_per_task": 20}, ["abc"])["hash"] == ident["hash"]
+
+
+def test_the_paper_preset_is_the_authors_schedule():
+    """Before: --preset paper trained 100,000 steps per task and evaluated 10 episodes, while the
+    authors run 500,000 micro-batches of 32 (250,000 optimizer steps of 64 windows), 30 episodes."""
+    from cod.agent import CoD
+    from corl_bench.harness.runner import PROTOCOLS
+
+    paper, cod = PROTOCOLS["paper"], CoD.presets()["paper"]
+    assert (paper.steps_per_task, paper.eval_episodes, paper.evals_per_task) == (250_000, 30, 10)
+    assert (cod.steps_per_task, cod.batch_size, cod.grad_accum) == (250_000, 32, 2)
+    assert cod.steps_per_task * cod.grad_accum == 500_000

@@ -26,7 +26,7 @@ CPU_STEPS_PER_TASK = 3000
 #: The largest batch a config may ask for: beyond it a step would exhaust a workstation's memory.
 MAX_BATCH = 65_536
 #: Gradient steps per task of the `paper` protocol (and of algorithm-only presets such as cod's `authors`).
-PAPER_STEPS_PER_TASK = 100_000
+PAPER_STEPS_PER_TASK = 250_000
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ PROTOCOLS: dict[str, Protocol] = {
     # one evaluation per task (at its end): on 2 cores evaluation otherwise dominates a cw10 run;
     # 20 episodes per task make a cell a multiple of 0.05, not of 0.2
     "cpu": Protocol(steps_per_task=CPU_STEPS_PER_TASK, eval_episodes=20, evals_per_task=1, log_every=100),
-    "paper": Protocol(steps_per_task=PAPER_STEPS_PER_TASK, eval_episodes=10, evals_per_task=10, log_every=1000),
+    "paper": Protocol(steps_per_task=PAPER_STEPS_PER_TASK, eval_episodes=30, evals_per_task=10, log_every=1000),
 }
 
 
