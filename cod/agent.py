@@ -65,7 +65,7 @@ from corl_bench.nn.importance import mean_squared_grads
 from corl_bench.nn.unet import TemporalUnet
 from corl_bench.rehearsal import RehearsalBuffer
 
-from .compat import upgrade_planner_state
+from .compat import current_config_record, upgrade_planner_state
 from .config import PROBE_SAMPLE_BATCH, CoDConfig, DiffuserConfig, NarrowNetworkWarning, check_width, lr_at, make_adam
 from .rehearsal import RehearsalPlugin
 
@@ -95,7 +95,9 @@ class CoD(LearnerCore):
         which are the paper's."""
         return {
             "paper": {},
-            "authors": {"rehearsal_every": 14, "rehearsal_fraction": 0.01, "rehearsal_where": "tail"},
+            # the rehearsal the authors' code ships, for a planner that rehearses
+            "authors": {"rehearsal_every": 14, "rehearsal_fraction": 0.01, "rehearsal_where": "tail"}
+            if cls.rehearses else {},
             # calibrated on one 2-core CPU (docs/cod.md, benchmarks/calibrate_cod.py): x0-prediction,
             # a U-Net wider than Meta-World's 43-channel transition, two levels, short windows in
             # large batches (more first-action targets per step), the first state in the condition
@@ -145,7 +147,7 @@ class CoD(LearnerCore):
         self.conditions = self.io.conditions
         self.return_scale = np.ones(self.num_tasks, np.float32)
         self.return_best = np.ones(self.num_tasks, np.float32)
-        self.uses_rehearsal = bool(config.rehearsal) and self.rehearses
+        self.uses_rehearsal = self.rehearses and bool(config.rehearsal)
 
         self._queue: np.ndarray | None = None  # per evaluation episode: queued plan actions (actions_per_plan > 1)
         self._queue_pos = np.zeros(0, np.int64)
@@ -446,7 +448,9 @@ class CoD(LearnerCore):
         self.return_best = np.asarray(state["return_best"], np.float32).copy()
 
     def check_state(self, state: dict[str, Any]) -> None:
-        saved = from_dict(type(self.config), state["own"]["config"])  # a checkpoint of another variant is refused
+        fields = {f.name for f in dataclasses.fields(self.config)}
+        saved = from_dict(type(self.config), current_config_record(state["own"]["config"], fields))  # another
+        # variant's checkpoint is refused
         diff = [k for k in self.arch_fields if getattr(saved, k) != getattr(self.config, k)]
         if diff:
             raise ValueError(f"checkpoint config differs from this agent's in {diff}")

@@ -33,7 +33,7 @@ def config_record_without_variant_flags(record: dict[str, Any], joint: bool, lor
                          f"planner's (multitask={joint}, lora={lora})")
     if "lora_rank" not in fields:
         record.pop("lora_rank", None)
-    return record
+    return current_config_record(record, fields)
 
 
 def upgrade_planner_state(state: dict[str, Any], *, joint: bool, fields: set[str],
@@ -60,3 +60,13 @@ def upgrade_planner_state(state: dict[str, Any], *, joint: bool, fields: set[str
     generators = {"train_gen": state["train_gen"], "sample_gen": state["sample_gen"]}
     return {"format": STATE_FORMAT, "network": state["model"], "optimizer": state["optimizer"],
             "np_rng": state["rng"], "generators": generators, **io, **book, "plugins": plugins, "own": own}
+
+
+#: Fields the configs of cod-multitask and cod-lora carried, unused, until their rehearsal was
+#: declared where it means something (the sequential planner's `CoDConfig` alone).
+_FORMER_REHEARSAL_FIELDS = ("rehearsal", "rehearsal_every", "rehearsal_fraction", "rehearsal_where")
+
+
+def current_config_record(record: dict[str, Any], fields: set[str]) -> dict[str, Any]:
+    """A checkpoint's config record without the rehearsal fields this planner's config no longer has."""
+    return {k: v for k, v in record.items() if k in fields or k not in _FORMER_REHEARSAL_FIELDS}

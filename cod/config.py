@@ -58,7 +58,6 @@ class DiffuserConfig:
     ema_decay: float = doc_field(0.995, "EMA decay of the evaluated weights")
     ema_every: int = doc_field(10, "optimizer steps between EMA updates")
     ema_start: int = doc_field(2000, "global step before which the EMA copies the live weights")
-    rehearsal: bool = doc_field(True, "run the rehearsal plugin (ignored by cod-multitask and cod-lora)")
     condition: str = doc_field("task", "'task' (condition vector) or 'return' (CoD-RCR)")
     return_target: float = doc_field(1.0, "CoD-RCR: evaluation target as a fraction of the best return")
     precision: str = doc_field("auto", "'auto' (bf16 autocast where a one-time measurement on this machine finds "
@@ -94,10 +93,19 @@ class DiffuserConfig:
             raise ValueError("cond_dropout must be in [0, 1)")
 
 
-#: The planner's fields, then its rehearsal plugin's (`corl_bench.rehearsal.RehearsalConfig`:
-#: upsilon, xi, which episodes), merged by the core's one config composition.
-CoDConfig = compose_config("CoDConfig", DiffuserConfig, [RehearsalConfig], module="cod.agent",
-                           owners=["the rehearsal plugin"], base_owner="the planner")
+@dataclass(frozen=True)
+class RehearsalSwitch:
+    """The sequential planner's switch for its rehearsal plugin (a planner trained on every task at
+    once, or one whose shared weights freeze, has neither the switch nor the plugin's fields)."""
+
+    rehearsal: bool = doc_field(True, "run the rehearsal plugin (cod-norehearsal: False)")
+
+
+#: The sequential planner's fields: the planner's, its rehearsal switch, then its rehearsal plugin's
+#: (`cod.rehearsal.RehearsalConfig`: upsilon, xi, which episodes), merged by the core's one config
+#: composition. cod-multitask and cod-lora take `DiffuserConfig` (and LoRA's rank) alone.
+CoDConfig = compose_config("CoDConfig", DiffuserConfig, [RehearsalSwitch, RehearsalConfig], module="cod.agent",
+                           owners=["the planner", "the rehearsal plugin"], base_owner="the planner")
 
 
 LR_DECAYS = ("constant", "cosine")

@@ -62,7 +62,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cod.agent import CoD, CoDConfig
+from cod.agent import CoD, CoDConfig, DiffuserConfig
 from cod.variants import CoDMultitask
 from corl_bench.algorithms import StreamInfo
 from corl_bench.config import doc_field
@@ -192,10 +192,9 @@ class DecisionDiffuser(CoD):
 
 # ----------------------------------------------------------------------------------------- MTDiff
 @dataclass(frozen=True)
-class MTDiffConfig(CoDConfig):
+class MTDiffConfig(DiffuserConfig):
     """MTDiff: a multi-task diffusion planner conditioned on task prompts (trained on all tasks)."""
 
-    rehearsal: bool = doc_field(False, "unused (multitask)")
     condition: str = doc_field("return", "'return': prompt + scaled return-to-go; 'task': the prompt alone")
     prompt_segments: int = doc_field(2, "trajectory segments in one prompt")
     prompt_length: int = doc_field(4, "steps of each prompt segment")
@@ -215,7 +214,7 @@ class MTDiff(CoDMultitask):
 
     @classmethod
     def learner_presets(cls) -> dict[str, dict[str, Any]]:
-        out = _planner_presets(rehearsal=False, condition="return")
+        out = _planner_presets(condition="return")
         out["smoke"].update(**SMOKE_PLANNER, prompt_segments=1, prompt_length=2, prompts_per_task=2, prompt_episodes=2)
         return out
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from cod.agent import CoD, CoDConfig, make_adam
+from cod.agent import CoD, DiffuserConfig, make_adam
 from corl_bench.config import doc_field
 from corl_bench.learner import JOINT_REFUSAL
 from corl_bench.nn.unet import TemporalUnet
@@ -41,6 +41,7 @@ if TYPE_CHECKING:
 class CoDMultitask(CoD):
     """CoD trained on all tasks at once (the upper bound)."""
 
+    Config = DiffuserConfig   # all data at hand: no rehearsal and no switch for it
     joint = True
     rehearses = False
     refusal_reason = JOINT_REFUSAL
@@ -56,8 +57,9 @@ class CoDMultitask(CoD):
 
 
 @dataclass(frozen=True)
-class CoDLoRAConfig(CoDConfig):
-    """CoD-LoRA: CoD's fields and the adapters' rank."""
+class CoDLoRAConfig(DiffuserConfig):
+    """CoD-LoRA: the planner's fields and the adapters' rank (no rehearsal: only the current
+    task's adapters train)."""
 
     lora_rank: int = doc_field(64, "rank of each LoRA adapter")
 

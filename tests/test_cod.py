@@ -371,8 +371,9 @@ def _check_plain(obj, path="state"):
 @pytest.mark.parametrize("variant", ["cod", "cod-lora"])
 def test_state_dict_round_trip_gives_identical_actions_and_updates(variant, tmp_path):
     info = make_info(3)
-    cfg = dataclasses.replace(get_algorithm(variant).make_config("smoke"), horizon=8, rehearsal_every=2,
-                              ema_every=2, ema_start=4)
+    rehearsal = {"rehearsal_every": 2} if variant == "cod" else {}   # cod-lora has no rehearsal
+    cfg = dataclasses.replace(get_algorithm(variant).make_config("smoke"), horizon=8, ema_every=2, ema_start=4,
+                              **rehearsal)
     datas = [make_dataset(seed=i) for i in range(3)]
     cls = get_algorithm(variant).load()
     a = cls(info, cfg, seed=1)
@@ -490,9 +491,16 @@ def test_presets_and_registry_variants():
     assert get_algorithm("cod-lora").load() is CoDLoRA and get_algorithm("cod-multitask").load() is CoDMultitask
     assert not {"lora", "multitask", "lora_rank"} & {f.name for f in dataclasses.fields(CoDConfig)}
     lora = CoDLoRA.presets()
+    from cod.agent import DiffuserConfig
+
+    planner = [f.name for f in dataclasses.fields(DiffuserConfig)]   # the variants' fields: no rehearsal ones
     assert (lora["paper"].lora_rank, lora["smoke"].lora_rank) == (64, 4) and lora["cpu"] == CoDLoRA.Config(
-        **{f.name: getattr(presets["cpu"], f.name) for f in dataclasses.fields(CoDConfig)})
-    assert CoDMultitask.presets()["cpu"] == presets["cpu"] and CoDMultitask.joint and not CoD.joint
+        **{n: getattr(presets["cpu"], n) for n in planner})
+    assert CoDMultitask.presets()["cpu"] == DiffuserConfig(**{n: getattr(presets["cpu"], n) for n in planner})
+    assert CoDMultitask.joint and not CoD.joint
+    for variant in (CoDLoRA, CoDMultitask):   # rehearsal only where it means something
+        assert not {"rehearsal", "rehearsal_every", "rehearsal_fraction"} & {f.name for f in
+                                                                            dataclasses.fields(variant.Config)}
     for f in dataclasses.fields(CoDLoRA.Config):
         assert f.metadata.get("doc"), f.name
     with pytest.raises(ValueError):
