@@ -51,7 +51,9 @@ def test_tensorboard_gets_every_log_record(data, tmp_path):
     tags = set(acc.Tags()["scalars"])
     assert {"update/loss", "eval/success/push-v3", "eval/success/window-close-v3", "eval_start/success/push-v3",
             "done/performance"} <= tags
-    assert tags == _log_names(d) | {"update/step_time_s"}  # the step time is the tracker's own clock
+    # the step time is the tracker's own clock; learning rate and gradient norm the harness's own
+    # measurements, which go to the trackers and not into log.jsonl (the golden files compare it)
+    assert tags == _log_names(d) | {"update/step_time_s", "update/lr", "update/grad_norm"}
     losses = [json.loads(x)["loss"] for x in (d / "log.jsonl").read_text().splitlines() if '"update"' in x]
     assert [e.value for e in acc.Scalars("update/loss")] == pytest.approx(losses)
 

@@ -240,13 +240,16 @@ class Run:
     def log_path(self) -> Path:
         return self.dir / LOG_FILE
 
-    def _log(self, record: dict[str, Any]) -> None:
+    def _log(self, record: dict[str, Any], tracked: dict[str, Any] | None = None) -> None:
+        """One record in log.jsonl (what the algorithm logged: the golden files compare it bit for
+        bit) and, with the harness's own measurements `tracked` (learning rate, gradient norm)
+        added, in every tracker."""
         if self._log_file is None:
             self._log_file = open(self.log_path, "a")  # noqa: SIM115 - closed in close()
         self._log_file.write(json.dumps(record) + "\n")
         self._log_file.flush()
         for t in self._trackers:  # the same record, under the same names (corl_bench.harness.tracking)
-            t.log(record)
+            t.log({**record, **tracked} if tracked else record)
 
     def _truncate_log(self) -> None:
         """Cut log.jsonl back to what it held at the checkpoint, so that the steps redone after a
@@ -485,8 +488,8 @@ class Run:
                             f"(--set lr=...) or check the data, then corl-run --resume {self.dir}")
                     bar.update(1)
                     if g % self.protocol.log_every == 0 or s == self.steps_per_task:
-                        self._log({"event": "update", "step": g, "task": i, **optimizer_stats(algo),
-                                   **{k: float(v) for k, v in logs.items()}})
+                        self._log({"event": "update", "step": g, "task": i, **{k: float(v) for k, v in logs.items()}},
+                                  tracked=optimizer_stats(algo))
                     if s in self.eval_steps and s != self.steps_per_task:
                         self._evaluate(after_task=None, train_task=i)
                     if s == self.steps_per_task:

@@ -108,6 +108,16 @@ def _data_episodes_of(r: RunResult) -> tuple[int, ...]:
         return ()
 
 
+def _trained_mixed(r: RunResult) -> bool:
+    """Whether `r` trained on datasets of differing sizes as a mix (`--mixed-data`, or before the
+    run recorded that flag, sizes that differ off any data version): a data version's own per-task
+    sizes (the paper's 999 episodes for Ant-dir goal 19 beside 1,000) are no mix."""
+    rc = r.config.get("run_config") or {}
+    if "mixed_data" in rc:
+        return bool(rc["mixed_data"])
+    return not rc.get("data_version")
+
+
 def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides,
     training episodes per task), sorted; tasks must agree within a group. Groups of one algorithm
@@ -143,7 +153,7 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
             parts.append(f"{'/'.join(map(str, g.eval_episodes))} episodes")
         if len({o[5] for o in others}) > 1:
             parts.append(" ".join(g.overrides) or "defaults")
-        if len(set(g.data_episodes)) > 1:  # trained with --mixed-data: the label always says so
+        if len(set(g.data_episodes)) > 1 and any(_trained_mixed(r) for r in g.runs):  # the label always says so
             parts.append(f"mixed data {'/'.join(map(str, sorted(set(g.data_episodes))))} ep/task")
         elif len({o[6] for o in others}) > 1:
             eps = sorted(set(g.data_episodes))
