@@ -4,6 +4,7 @@ memory is declared and recorded; the composition table says what the plugins dec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -80,10 +81,18 @@ def test_each_example_runs_alone_and_beside_ewc_through_the_harness(name, exampl
 def test_the_examples_are_one_of_each_kind_and_their_refusals_come_from_their_declarations(examples):
     assert issubclass(AnchorPlugin, RegularizerPlugin)
     assert issubclass(EpisodicReplayPlugin, ReplayPlugin) and EpisodicReplayPlugin.mixes_rows()
+    assert EpisodicReplayPlugin.models == ("bc",)
     assert issubclass(GaussianReplayPlugin, ReplayPlugin) and GaussianReplayPlugin.models == ("bc",)
     get_algorithm("cod+anchor")   # a regularizer of the learner protocol's names runs on the planner too
-    with pytest.raises(CompositionError, match="mixes replayed rows into the batch.*whole batches only"):
+    with pytest.raises(CompositionError, match="episodic-replay does not fit the diffusion learner: it mixes rows"):
         get_algorithm("cod+episodic-replay")
+
+    class AnyModel(EpisodicReplayPlugin):   # no models declared: the kind refuses the planner itself
+        name, models = "any-model-replay", None
+
+    registry.register_plugin("any-model-replay", AnyModel)
+    with pytest.raises(CompositionError, match="mixes replayed rows into the batch.*whole batches only"):
+        get_algorithm("cod+any-model-replay")
     with pytest.raises(CompositionError, match="labels its generated states"):
         get_algorithm("cod+gaussian-replay")
     with pytest.raises(CompositionError, match="both choose the replayed rows"):
@@ -123,6 +132,13 @@ def test_a_replay_that_replays_nothing_is_caught(monkeypatch):
 def test_memory_is_declared_by_a_config_field():
     with pytest.raises(TypeError, match="not a field of its Config"):
         type("Forgetful", (Plugin,), {"name": "forgetful", "memory_field": "keep"})
+
+    @dataclasses.dataclass(frozen=True)
+    class Sized:
+        reservoir_size: int = 2000
+
+    with pytest.raises(TypeError, match="must be a float field"):   # before: recorded as 1.0
+        type("Reservoir", (Plugin,), {"name": "reservoir", "Config": Sized, "memory_field": "reservoir_size"})
     algo = tiny(get_algorithm("finetune+il-rehearsal").load(), make_info(2), rehearsal_fraction=0.25)
     assert algo.kept_data_fraction == 0.25   # before any training: what config.json records
 

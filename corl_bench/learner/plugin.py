@@ -88,7 +88,12 @@ class Plugin:
     def kept_data_fraction(self) -> float:
         """Fraction of each finished task's episodes this method keeps: its config's
         `memory_field` (known before training, so the run's config.json records it)."""
-        return 0.0 if self.memory_field is None else float(getattr(self.config, self.memory_field))
+        if self.memory_field is None:
+            return 0.0
+        value = float(getattr(self.config, self.memory_field))
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{self.memory_field} = {value} is no fraction of each task's episodes (0 to 1)")
+        return value
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -100,9 +105,13 @@ class Plugin:
             raise TypeError(f"{cls.__name__} chooses the rows of a step (batch_source or replay_rows) but is no "
                             "ReplayPlugin: derive from corl_bench.learner.ReplayPlugin, which makes the learner "
                             "use them")
-        if cls.memory_field is not None and (cls.Config is None or cls.memory_field not in
-                                             getattr(cls.Config, "__dataclass_fields__", {})):
-            raise TypeError(f"{cls.__name__}.memory_field {cls.memory_field!r} is not a field of its Config")
+        if cls.memory_field is not None:
+            field = getattr(cls.Config, "__dataclass_fields__", {}).get(cls.memory_field)
+            if field is None:
+                raise TypeError(f"{cls.__name__}.memory_field {cls.memory_field!r} is not a field of its Config")
+            if field.type not in (float, "float"):
+                raise TypeError(f"{cls.__name__}.memory_field {cls.memory_field!r} must be a float field: the fraction "
+                                "of each finished task's episodes kept (a memory of fixed size is no fraction)")
 
     def num_parameters(self) -> int:
         """Parameters of the networks this method adds (a generator, a dynamics model)."""

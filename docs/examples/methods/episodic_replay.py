@@ -3,8 +3,9 @@
 After each task it keeps `replay_memory` of the task's episodes (the project's shared memory,
 `RehearsalBuffer`); from the second task on, `replay_share` of every batch's rows are drawn
 uniformly from everything kept, each row with its own task's condition and normalizer. It is a
-`ReplayPlugin` that mixes rows (`replay_rows` / `replay_batches`), so it runs on the BC learner
-and is refused on the planner, which takes whole batches only.
+`ReplayPlugin` that mixes rows (`replay_rows` / `replay_batches`) built with the BC learner's
+`make_batch`, so it runs on the BC learner and is refused on the planner, which takes whole
+batches only.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ class EpisodicReplayPlugin(ReplayPlugin):
     name = "episodic-replay"
     Config = EpisodicReplayConfig
     learner = "finetune"              # named alone: the BC learner with this method
+    models = ("bc",)                  # it uses the BC learner's make_batch
+    models_why = "it mixes rows built with the BC learner's make_batch into the batch"
     memory_field = "replay_memory"    # what it keeps, recorded in config.json as kept_data_fraction
     log_keys = ("replayed",)          # in every update's logs from the second task on
 
