@@ -75,7 +75,8 @@ class RunConfig:
     out: str = doc_field("runs", "directory under which the run directory is created")
     name: str | None = doc_field(None, "run directory name (default: <stream>/<algo>/<preset>-seed<seed>)")
     tensorboard: bool = doc_field(False, "also write TensorBoard scalars (needs the tensorboard package)")
-    wandb: bool = doc_field(False, "also log to Weights & Biases in offline mode (needs wandb; `wandb sync` later)")
+    wandb: bool = doc_field(False, "also log to Weights & Biases (needs wandb; online when the user's W&B environment "
+                                   "says so, offline otherwise: `wandb sync` later)")
     stop_after_steps: int | None = doc_field(None, "testing aid: stop (as if killed) after this many global steps")
     experiment: dict[str, str] | None = dataclasses.field(  # recorded, not part of the run's identity
         default=None, compare=False, metadata={"doc": "the experiment file (path, sha256, text) of corl-run --config"})
