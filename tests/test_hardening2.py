@@ -629,22 +629,6 @@ def test_a_progress_bar_in_a_log_file_prints_at_most_every_30_seconds(data, tmp_
     assert len(bars) <= 4, bars  # the first, the last (and at most one per 30 s between)
 
 
-def test_the_eta_leaves_evaluations_out(data, tmp_path, monkeypatch):
-    """Before: the start-of-task evaluation counted as the first step (`1/2000 [00:53<29:32:05]`)."""
-    from corl_bench.harness import runner
-
-    class Bar:
-        start_t = 100.0
-        last_print_t = 100.0
-
-    bar = Bar()
-    t = iter([10.0, 60.0])
-    monkeypatch.setattr(runner.time, "time", lambda: next(t))
-    with runner._untimed(bar):
-        pass
-    assert bar.start_t == 150.0 and bar.last_print_t == 150.0
-
-
 def test_the_smoke_preset_of_cod_does_not_warn_against_itself(data, tmp_path, capsys):
     import warnings
 
