@@ -13,6 +13,7 @@ import helpers
 import numpy as np
 import pytest
 from test_baselines import make_info, make_task_data, tiny
+from test_harness import data_root  # noqa: F401 -- the harness tests' two-task data, collected once
 
 from corl_bench import algorithms as registry
 from corl_bench.algorithms import CompositionError, get_algorithm, get_plugin, list_plugins
@@ -28,16 +29,6 @@ from methods.gaussian_replay import GaussianReplayPlugin  # noqa: E402
 
 EXAMPLES = {"anchor": AnchorPlugin, "episodic-replay": EpisodicReplayPlugin, "gaussian-replay": GaussianReplayPlugin}
 STREAM = "push-v3,window-close-v3"
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    from corl_bench.collect import collect_dataset
-
-    root = tmp_path_factory.mktemp("datasets")
-    for task in ("push-v3", "window-close-v3"):
-        collect_dataset(task, "expert", episodes=4, root=root, progress=False)
-    return str(root)
 
 
 @pytest.fixture
@@ -64,7 +55,7 @@ def replayed_on_second_task(name: str, steps: int = 8) -> int:
 
 # ------------------------------------------------------------------- the examples run
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
-def test_each_example_runs_alone_and_beside_ewc_through_the_harness(name, examples, data_root, tmp_path):
+def test_each_example_runs_alone_and_beside_ewc_through_the_harness(name, examples, data_root, tmp_path):  # noqa: F811
     """`finetune+X` and `X+ewc` train and evaluate end to end, X visibly at work on task 1, and the
     memory a method declares is what config.json records."""
     for algo in (f"finetune+{name}", f"{name}+ewc"):
