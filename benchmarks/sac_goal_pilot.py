@@ -15,6 +15,14 @@ Everything needed to go on is saved in `--save-dir` after each evaluation (model
 records; written then renamed), and the same command resumes from it; `best.zip` holds the model
 of the best evaluation so far. One JSON line per evaluation
 goes to stderr (and `--out`), a summary with the first step at >= 0.8 of the paper to stdout.
+
+A lagging goal's expert, start to card (the best evaluation's actor, then the paper's 1,000 episodes):
+
+    python benchmarks/sac_goal_pilot.py --goal ant-dir-16 --method warm --save-dir DIR --steps 250000 \
+        --refill 50000 --stop-at-target --target 0.9 --export-actor data_cards/paper/ant-dir-16/expert_actors.pt
+    corl-collect --env ant-dir-16 --quality expert --data-version paper --policy sac --seed 0 \
+        --sac-actors data_cards/paper/ant-dir-16/expert_actors.pt
+    corl-data card ant-dir-16 --quality expert --root $CORL_BENCH_HOME/versions/paper/datasets --out data_cards/paper
 """
 
 from __future__ import annotations
@@ -58,6 +66,49 @@ def _learner(method: str, env: Any, seed: int, gradient_steps: int | None) -> An
     return cls("MlpPolicy", env, **kw)
 
 
+def _command(argv: list[str]) -> str:
+    """The training command as a card records it; the save folder is the machine's own, so it reads DIR."""
+    out, after_save = ["python", "benchmarks/sac_goal_pilot.py"], False
+    for a in argv:
+        out.append("DIR" if after_save else "--save-dir=DIR" if a.startswith("--save-dir=") else a)
+        after_save = a == "--save-dir"
+    return " ".join(out)
+
+
+def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Namespace, state: dict[str, Any],
+                      argv: list[str]) -> Path:
+    """Write `best.zip`'s actor as an actors file: the shared SAC's `train.json` record plus a `finetune`
+    entry (goal, method, refill, training steps, wall time, best ratio, machine, command), which the
+    data card turns into its sentence on how this goal's expert was made."""
+    import shutil
+    import tempfile
+
+    from stable_baselines3 import SAC
+
+    from corl_bench.collect.sac import export_actors
+    from corl_bench.machine import cpu_model, cpu_vector_isa
+
+    best = state["best"]
+    refill = int((state.get("refill") or {}).get("steps", 0))  # refill_buffer's record: the steps put in first
+    train = json.loads((sac_dir / "train.json").read_text())
+    train["finetune"] = {
+        "goal": args.goal,
+        "method": "warm start from the shared SAC at 780k (actor, critics, entropy coefficient), every episode on "
+                  "the goal, the buffer kept",
+        "refill": refill, "updates_steps": int(best["steps"]) - refill, "gradient_steps": 8, "train_freq": 8,
+        "wall_seconds": float(best["wall_s"]), "best_ratio": best["ratio"],
+        "machine": f"{cpu_model()} ({cpu_vector_isa() or 'unknown ISA'}), {os.cpu_count()} cores",
+        "command": _command(argv)}
+    with tempfile.TemporaryDirectory() as tmp:
+        steps = int(SAC.load(save / "best.zip", device="cpu").num_timesteps)
+        named = Path(tmp) / f"step_{steps:09d}.zip"  # the actors file names its entry by the model's step
+        shutil.copyfile(save / "best.zip", named)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        export_actors([named], out, train)
+    print(f"sac_goal_pilot: wrote {out} (best evaluation: {best['ratio']} at {best['steps']} steps)", file=sys.stderr)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--goal", required=True, help="the goal, e.g. ant-dir-10")
@@ -71,7 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=5, help="evaluation episodes (default 5)")
     ap.add_argument("--seed", type=int, default=123, help="evaluation seed (sac_goals.py's default)")
     ap.add_argument("--train-seed", type=int, default=0, help="training seed of a fresh learner (default 0)")
-    ap.add_argument("--stop-at-target", action="store_true", help="stop once the goal is at >= 0.8 of the paper")
+    ap.add_argument("--stop-at-target", action="store_true",
+                    help="stop once an evaluation reaches --target of the paper's return")
+    ap.add_argument("--target", type=float, default=TARGET,
+                    help=f"the ratio --stop-at-target stops at (default {TARGET}; the cards' band is {TARGET})")
+    ap.add_argument("--export-actor", metavar="FILE.pt",
+                    help="warm: at the end, write the best evaluation's actor as a card's actors file (no critics), "
+                         "with the shared SAC's training record and how this fine-tune made it")
     ap.add_argument("--out", help="also append every evaluation to this JSON-lines file")
     args = ap.parse_args(argv)
 
@@ -160,9 +217,16 @@ def main(argv: list[str] | None = None) -> int:
         n = min(args.eval_every - done % args.eval_every, args.steps - done)
         model.learn(total_timesteps=n, reset_num_timesteps=False)
         evaluate()
-        if args.stop_at_target and state["records"][-1]["ratio"] >= TARGET:
+        if args.stop_at_target and state["records"][-1]["ratio"] >= args.target:
             break
     env.close()
+    if args.export_actor:
+        if args.method != "warm":
+            print("sac_goal_pilot: --export-actor writes a warm start's actor (fresh learners have no shared record)",
+                  file=sys.stderr)
+            return 2
+        export_best_actor(save, Path(args.export_actor), sac_dir_for(tasks, datasets_dir(args.root)), args,
+                          state, argv if argv is not None else sys.argv[1:])
     recs = state["records"]
     first = next((r for r in recs if r["ratio"] >= TARGET), None)
     best = max(recs, key=lambda r: r["ratio"])
