@@ -434,6 +434,8 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
                                                                              "seed", "hyperparameters",
                                                                              "wall_seconds")}
             | {"goals": len(ds.metadata["sac_training"].get("tasks") or [task])}
+            | ({"finetune": ds.metadata["sac_training"]["finetune"]}  # a per-goal expert: how it was made
+               if ds.metadata["sac_training"].get("finetune") else {})
             if ds.metadata.get("sac_training") else None, **extra}
 
 
@@ -611,8 +613,9 @@ def _locomotion_table(loco: list[dict[str, Any]]) -> list[str]:
         pol = e.get("policy") or "-"
         sac = e.get("sac_training")
         if sac:
+            ft = sac.get("finetune") if isinstance(sac.get("finetune"), dict) else None
             pol += (f" ({sac['steps_done']} steps" + (", goal-conditioned" if sac.get("goal_conditioned") else "")
-                    + ")")
+                    + (f", then {int(ft.get('updates_steps') or 0):,} on this goal alone" if ft else "") + ")")
         lines.append(f"| [{e['task']}]({e['card']}) | {goal} | {e['quality']} | "
                      f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
                      f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
