@@ -89,16 +89,16 @@ def test_first_difference_sees_bytes_as_the_checksum_does(carded):
     assert first_difference(a, b) == "rewards first differs at episode 0, step 5 (row 5; 1 of 600 rows differ)"
 
 
-def _committed_entries():
-    return read_manifest(CARDS / "manifest.json")["datasets"] if (CARDS / "manifest.json").exists() else {}
+def _committed_entries(cards: Path = CARDS):
+    return read_manifest(cards / "manifest.json")["datasets"] if (cards / "manifest.json").exists() else {}
 
 
-@pytest.mark.parametrize("key", sorted(_committed_entries()))
-def test_every_committed_card_records_a_complete_command(key):
+@pytest.mark.parametrize("cards,key", [(c, k) for c in (CARDS, CARDS / "paper") for k in sorted(_committed_entries(c))])
+def test_every_committed_card_records_a_complete_command(cards, key):
     """The recorded command parses as it stands (no flag corl-collect lacks) and names everything
     that decides the bytes: task, quality, episodes, policy, seed, and the medium calibration or
-    the SAC budget; re-collection needs nothing else."""
-    e = _committed_entries()[key]
+    the SAC budget; re-collection needs nothing else. Both data versions' cards."""
+    e = _committed_entries(cards)[key]
     argv = shlex.split(e["command"])
     assert argv[0] == "corl-collect"
     args = collect_parser().parse_args(argv[1:])  # exits on an unknown flag
@@ -111,6 +111,25 @@ def test_every_committed_card_records_a_complete_command(key):
     elif e["policy"] == "sac":
         assert "--sac-steps" in argv and "--sac-hp" in argv
     assert len(e["sha256"]) == 64
+
+
+def test_a_card_rolled_out_from_committed_actors_reproduces_without_training(tmp_path, capsys):
+    """A card whose command names `--sac-actors` (the Ant-dir cards) re-collects from that file: the
+    note says so, nothing is trained, and the bytes match."""
+    from corl_bench.collect.cli import main as collect_main
+
+    actors = "data_cards/ant-dir-4/expert_actors.pt"
+    if not (REPO / actors).is_file():
+        pytest.skip("no committed actors for ant-dir-4")
+    root, cards = tmp_path / "datasets", tmp_path / "cards"
+    argv = ["--env", "ant-dir-4", "--quality", "expert", "--episodes", "2", "--policy", "sac", "--seed", "0",
+            "--sac-actors", str(REPO / actors), "--out", str(root), "--no-progress"]
+    assert collect_main(argv) in (0, None)
+    write_cards([root / "ant-dir-4" / "expert.hdf5"], cards)
+    assert data_main(["reproduce", "ant-dir-4", "expert", "--cards", str(cards), "--root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "(no training)" in out and "the command trains it" not in out
+    assert "match: ant-dir-4/expert re-collects to its card's bytes" in out
 
 
 @pytest.mark.parametrize("task", ["push-wall-v3", "window-close-v3"])
