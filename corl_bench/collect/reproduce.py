@@ -126,14 +126,13 @@ def reproduce(task: str, quality: str, manifest: str | Path, *, cache_root: str 
     root = datasets_dir(cache_root)
     with tempfile.TemporaryDirectory(prefix="corl-reproduce-") as tmp_name:
         tmp = Path(tmp_name)
-        if getattr(args, "sac_actors", None):  # the command itself rolls out committed actors: nothing to train
-            reused, note = False, f"rolls out the SAC actors its command names, {args.sac_actors} (no training)"
-        else:
-            reused, note = _reuse_sac(entry, args, tmp, root)
+        reused, note = _reuse_sac(entry, args, tmp, root)
         actors = Path(manifest).parent / str(entry.get("actors")) if entry.get("actors") else None
-        if not reused and not getattr(args, "sac_actors", None) and actors is not None and actors.exists():
+        if not reused and actors is not None and actors.exists():
             argv = [*argv, "--sac-actors", str(actors)]  # the card's committed actors instead of a new SAC
             note = f"rolled out the card's committed SAC actors {actors.name} (no training)"
+        elif not reused and getattr(args, "sac_actors", None):  # the command itself names committed actors
+            note = f"rolls out the SAC actors its command names, {args.sac_actors} (no training)"
         if say is not None:
             say(f"card      {key}: {entry['command']}")
             if note:
