@@ -83,8 +83,6 @@ def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Names
     import shutil
     import tempfile
 
-    from stable_baselines3 import SAC
-
     from corl_bench.collect.sac import export_actors
     from corl_bench.machine import cpu_model, cpu_vector_isa
 
@@ -100,7 +98,7 @@ def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Names
         "machine": f"{cpu_model()} ({cpu_vector_isa() or 'unknown ISA'}), {os.cpu_count()} cores",
         "command": _command(argv)}
     with tempfile.TemporaryDirectory() as tmp:
-        steps = int(SAC.load(save / "best.zip", device="cpu").num_timesteps)
+        steps = int(state["start_step"]) + int(best["steps"])  # the best model's own step count
         named = Path(tmp) / f"step_{steps:09d}.zip"  # the actors file names its entry by the model's step
         shutil.copyfile(save / "best.zip", named)
         out.parent.mkdir(parents=True, exist_ok=True)
