@@ -318,9 +318,10 @@ def train_record(train_info: dict[str, Any]) -> dict[str, Any]:
     return {k: train_info.get(k) for k in TRAIN_RECORD_KEYS}
 
 
-def _save_actors(doc: dict[str, Any], out: Path) -> None:
-    """torch.save through an open file, so the bytes depend on the contents only (given a path, torch
-    names the archive's folder after the file, here a random temporary name), then fsync and rename."""
+def save_actors(doc: dict[str, Any], out: Path) -> None:
+    """Write an actors file's contents: torch.save through an open file, so the bytes depend on the
+    contents only (given a path, torch names the archive's folder after the file, here a random
+    temporary name), then fsync and rename."""
     import torch
 
     with atomic_path(out, suffix=".pt") as tmp_path, open(tmp_path, "wb") as fh:
@@ -354,7 +355,7 @@ def export_actors(paths: Sequence[str | Path], out: Path, train_info: dict[str, 
     train = json.loads(json.dumps(train_record(train_info)))
     doc = {"format": ACTORS_FORMAT, "checkpoints": [Path(p).name for p in paths], "policy": settings,
            "actors": actors, "train": train}
-    _save_actors(doc, out)
+    save_actors(doc, out)
     return out
 
 
@@ -362,7 +363,7 @@ def subset_actors(doc: dict[str, Any], keep: Sequence[int], out: Path) -> Path:
     """Write entries `keep` of an actors file's contents (`read_actors`) as an actors file of their own."""
 
     sub = dict(doc, checkpoints=[doc["checkpoints"][k] for k in keep], actors=[doc["actors"][k] for k in keep])
-    _save_actors(sub, out)
+    save_actors(sub, out)
     return out
 
 
@@ -391,7 +392,7 @@ def merge_actors(docs: Sequence[dict[str, Any]], out: Path) -> Path:
     longest = max(docs, key=lambda d: int(d["train"].get("steps_done") or 0))
     steps = sorted(entries)
     merged = dict(longest, checkpoints=[entries[s][0] for s in steps], actors=[entries[s][1] for s in steps])
-    _save_actors(merged, out)
+    save_actors(merged, out)
     return out
 
 
