@@ -34,11 +34,11 @@ from sac_goals import goal_returns  # noqa: E402  (the cards' evaluation: same e
 CARDS = Path(__file__).resolve().parent.parent / "data_cards" / "paper"
 
 
-def _source(name: str) -> dict[str, Any]:
+def _source(name: str, cards: Path = CARDS) -> dict[str, Any]:
     """A committed per-goal actors file's contents (one actor)."""
     from corl_bench.collect.sac import read_actors
 
-    path = CARDS / name / "expert_actors.pt"
+    path = cards / name / "expert_actors.pt"
     if not path.exists():
         raise SystemExit(f"ant_symmetry: {path} not found: the source must be a goal with a committed actors file")
     doc = read_actors(path)
@@ -47,14 +47,14 @@ def _source(name: str) -> dict[str, Any]:
     return doc
 
 
-def mapped(source: str, goal: str) -> tuple[dict[str, Any], dict[str, Any]]:
+def mapped(source: str, goal: str, cards: Path = CARDS) -> tuple[dict[str, Any], dict[str, Any]]:
     """The source's actors file mapped to `goal` by the nearest image, and the record of how."""
     from corl_bench.collect.symmetry import map_actor, nearest_images
     from corl_bench.tasks import get_task
 
     src, dst = get_task(source), get_task(goal)
     gap, element = nearest_images(src.param["goal"], dst.param["goal"])[0]
-    doc = _source(source)
+    doc = _source(source, cards)
     actor = map_actor(doc["actors"][0], element, np.asarray(src.condition, np.float64))
     record = {"source": source, "symmetry": element.name, "quarter_turns": element.quarter_turns,
               "mirror": element.mirror, "source_degrees": round(math.degrees(src.param["goal"]), 2),
@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--goal", required=True)
     e.add_argument("--out", required=True, metavar="FILE.pt")
     for p in (s, e):
+        p.add_argument("--cards", default=str(CARDS), help="where the sources' actors files are (default: "
+                       "this checkout's data_cards/paper)")
         p.add_argument("--episodes", type=int, default=5, help="evaluation episodes (default 5, the pilot's)")
         p.add_argument("--seed", type=int, default=123, help="evaluation seed (the pilot's default)")
     args = ap.parse_args(argv)
@@ -114,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         paper = float(paper_reference(goal, "expert")["locomotion"]["mean_return"])
         for source in sources:
             t0 = time.perf_counter()
-            doc, record = mapped(source, goal)
+            doc, record = mapped(source, goal, Path(args.cards))
             rets = evaluate(doc, goal, args.episodes, args.seed)
             row = {"goal": goal} | record | {"return": round(float(np.mean(rets)), 1),
                                              "returns": [round(r, 1) for r in rets], "paper": round(paper, 1),

@@ -8,6 +8,9 @@ back into the shared file of actors):
 - `warm`: the shared goal-conditioned SAC checkpoint (actor, critics, entropy coefficient), every
   episode on this goal. Its replay buffer was not committed, so the buffer is filled first with the
   policy's own actions (no updates: random actions undo the training) and then kept for good.
+- `mapped`: as `warm`, but from another goal's fine-tuned model (`--from-model`, a `best.zip` of
+  `--from-goal`) carried to this goal by the Ant's symmetry nearest to it (actor and critics mapped,
+  optimizer moments afresh; `corl_bench.collect.symmetry`): a fast gait of a nearby direction.
 - `sac` / `tqc` / `crossq`: a fresh learner on the goal alone (TQC and CrossQ from sb3-contrib).
 
 Evaluation is `sac_goals.py`'s: deterministic actions, the same seeds as the cards' goal table.
@@ -83,17 +86,30 @@ def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Names
     import shutil
     import tempfile
 
-    from corl_bench.collect.sac import export_actors
+    from corl_bench.collect.sac import export_actors, read_actors
     from corl_bench.machine import cpu_model, cpu_vector_isa
 
     best = state["best"]
     refill = int((state.get("refill") or {}).get("steps", 0))  # refill_buffer's record: the steps put in first
     train = json.loads((sac_dir / "train.json").read_text())
+    mapped = state.get("mapped")
+    method = ("warm start from the shared SAC at 780k (actor, critics, entropy coefficient), every episode on the "
+              "goal, the buffer kept")
+    if mapped:
+        method = (f"warm start from {mapped['source']}'s fine-tuned model (actor, critics, entropy coefficient) "
+                  f"carried to this goal by the Ant's symmetry ({mapped['symmetry']}; its image of "
+                  f"{mapped['source']} lies {mapped['gap_degrees']} deg from this goal), every episode on the goal, "
+                  "the buffer kept")
+    if mapped:  # the source's own fine-tune, as its committed actors file records it
+        cards = Path(__file__).resolve().parent.parent / "data_cards" / "paper"
+        src_actors = cards / mapped["source"] / "expert_actors.pt"
+        if src_actors.exists():
+            mapped = mapped | {"source_finetune": read_actors(src_actors)["train"].get("finetune")}
     train["finetune"] = {
         "goal": args.goal,
-        "method": "warm start from the shared SAC at 780k (actor, critics, entropy coefficient), every episode on "
-                  "the goal, the buffer kept",
-        "refill": refill, "updates_steps": int(best["steps"]) - refill, "gradient_steps": 8, "train_freq": 8,
+        "method": method,
+        **({"mapped_from": mapped} if mapped else {}),
+        "refill": refill, "updates_steps": max(0, int(best["steps"]) - refill), "gradient_steps": 8, "train_freq": 8,
         "wall_seconds": float(best["wall_s"]), "best_ratio": best["ratio"],
         "machine": f"{cpu_model()} ({cpu_vector_isa() or 'unknown ISA'}), {os.cpu_count()} cores",
         "command": _command(argv)}
@@ -110,7 +126,9 @@ def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Names
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--goal", required=True, help="the goal, e.g. ant-dir-10")
-    ap.add_argument("--method", choices=("warm", "sac", "tqc", "crossq"), default="warm")
+    ap.add_argument("--method", choices=("warm", "mapped", "sac", "tqc", "crossq"), default="warm")
+    ap.add_argument("--from-model", metavar="ZIP", help="mapped: the SAC model file to start from (e.g. a best.zip)")
+    ap.add_argument("--from-goal", help="mapped: the goal --from-model was trained on, e.g. ant-dir-7")
     ap.add_argument("--save-dir", required=True, help="checkpoints and records; the same command resumes from it")
     ap.add_argument("--root", help="datasets root holding the shared SAC (default: $CORL_BENCH_HOME/datasets)")
     ap.add_argument("--steps", type=int, default=300_000, help="training env steps (default 300000)")
@@ -145,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sac_goal_pilot: {args.goal} is not an Ant-dir goal (e.g. {tasks[0]})", file=sys.stderr)
         return 2
     goal = tasks.index(args.goal)
+    if args.method == "mapped" and not (args.from_model and args.from_goal in tasks):
+        print("sac_goal_pilot: --method mapped needs --from-model ZIP and --from-goal (an Ant-dir goal)",
+              file=sys.stderr)
+        return 2
     paper = float(paper_reference(args.goal, "expert")["locomotion"]["mean_return"])
     save = Path(args.save_dir)
     save.mkdir(parents=True, exist_ok=True)
@@ -179,6 +201,15 @@ def main(argv: list[str] | None = None) -> int:
             model.train_freq, model.gradient_steps = 1, args.gradient_steps
             model._convert_train_freq()
         state["start_step"] = int(model.num_timesteps)
+    elif args.method == "mapped":
+        from corl_bench.collect.symmetry import map_model, nearest_images
+
+        src = get_task(args.from_goal)
+        gap, element = nearest_images(src.param["goal"], get_task(args.goal).param["goal"])[0]
+        model = SAC.load(args.from_model, env=env, device="cpu")
+        map_model(model, element, np.asarray(src.condition, np.float64))
+        state["start_step"] = int(model.num_timesteps)
+        state["mapped"] = {"source": args.from_goal, "symmetry": element.name, "gap_degrees": round(gap, 2)}
     else:
         model = _learner(args.method, env, args.train_seed, args.gradient_steps)
     t0 = time.perf_counter() - state["wall_s"]
@@ -207,8 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         _replace(save / "model.tmp.zip", model_path)  # last: its presence means the other two are whole
 
     if not state["records"]:
-        if args.method == "warm":
-            evaluate()  # the shared policy's own number at step 0
+        if args.method in ("warm", "mapped"):
+            evaluate()  # the starting policy's own number at step 0
             state["refill"] = refill_buffer(model, args.refill)
     while int(model.num_timesteps) - state["start_step"] < args.steps:
         done = int(model.num_timesteps) - state["start_step"]
@@ -219,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             break
     env.close()
     if args.export_actor:
-        if args.method != "warm":
+        if args.method not in ("warm", "mapped"):
             print("sac_goal_pilot: --export-actor writes a warm start's actor (fresh learners have no shared record)",
                   file=sys.stderr)
             return 2

@@ -186,3 +186,41 @@ def map_actor(state: dict[str, Any], element: AntSymmetry, source_condition: np.
         out[f"{name}.weight"] = (m @ out[f"{name}.weight"].double()).to(w.dtype)
         out[f"{name}.bias"] = (m @ out[f"{name}.bias"].double()).to(w.dtype)
     return out
+
+
+def map_critic(state: dict[str, Any], element: AntSymmetry, source_condition: np.ndarray) -> dict[str, Any]:
+    """An SB3 SAC critic's weights (`critic.state_dict()`, each Q network reading the observation with
+    its condition, then the action) turned into the mapped task's critic: Q'(s, a) = Q(g^-1 s, c, g^-1 a)
+    for the source condition c, the same folding as `map_actor`'s first layer."""
+    import torch
+
+    inv_obs = torch.from_numpy(np.linalg.inv(element.obs_matrix()))
+    inv_act = torch.from_numpy(element.act_matrix().T)  # a signed permutation: its inverse is its transpose
+    cond = torch.as_tensor(np.asarray(source_condition, np.float64))
+    out = {k: v.detach().clone() for k, v in state.items()}
+    firsts = sorted(k[: -len(".0.weight")] for k in out if k.endswith(".0.weight"))
+    if not firsts:
+        raise ValueError("no Q network found in this critic's weights (expected keys like qf0.0.weight)")
+    for q in firsts:
+        w, b = out[f"{q}.0.weight"], out[f"{q}.0.bias"]
+        n_cond = w.shape[1] - OBS_DIM - ACT_DIM
+        if n_cond != len(source_condition):
+            raise ValueError(f"{q} reads {w.shape[1]} inputs, not {OBS_DIM} + {len(source_condition)} + {ACT_DIM}")
+        w64 = w.double()
+        out[f"{q}.0.bias"] = (b.double() + w64[:, OBS_DIM:OBS_DIM + n_cond] @ cond).to(b.dtype)
+        new_w = torch.zeros_like(w64)
+        new_w[:, :OBS_DIM] = w64[:, :OBS_DIM] @ inv_obs
+        new_w[:, OBS_DIM + n_cond:] = w64[:, OBS_DIM + n_cond:] @ inv_act
+        out[f"{q}.0.weight"] = new_w.to(w.dtype)
+    return out
+
+
+def map_model(model: Any, element: AntSymmetry, source_condition: np.ndarray) -> None:
+    """Map a loaded SB3 SAC model (actor, critic, target critic) in place, to warm-start the mapped
+    task from it; the optimizers' moments belong to the old layout, so they start afresh."""
+    pol = model.policy
+    pol.actor.load_state_dict(map_actor(pol.actor.state_dict(), element, source_condition))
+    for net in (pol.critic, pol.critic_target):
+        net.load_state_dict(map_critic(net.state_dict(), element, source_condition))
+    for opt in (pol.actor.optimizer, pol.critic.optimizer):
+        opt.state.clear()
