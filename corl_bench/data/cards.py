@@ -504,16 +504,53 @@ def _actors_sentence(meta: dict[str, Any], summary: dict[str, Any], actors: str 
             "from them without training.")
 
 
+def _tune_clause(ft: dict[str, Any]) -> str:
+    """How one fine-tune ran: method, refill, training steps, wall time, best evaluation, command."""
+    return (f"{ft.get('method')}; {ft.get('refill', 0):,} steps of the policy's own actions into the buffer, then "
+            f"{ft.get('updates_steps', 0):,} env steps of training at {ft.get('gradient_steps', 8)} updates per "
+            f"{ft.get('train_freq', 8)} steps, {ft.get('wall_seconds', 0) / 60:.0f} min on one core; its best "
+            f"evaluation, {ft.get('best_ratio')} of the paper's return, is this actor; `{ft.get('command')}`")
+
+
 def _finetune_sentence(sac: dict[str, Any]) -> str:
-    """How a per-goal expert was fine-tuned from the shared SAC, where its actors file records it."""
+    """How a per-goal expert was made from the shared SAC, where its actors file records it: a
+    fine-tune on this goal, another goal's fine-tune carried here by the Ant's symmetry, or both."""
     ft = sac.get("finetune")
     if not isinstance(ft, dict):
         return ""
-    return (f" This dataset's actor is not that policy's: it was fine-tuned from it on {ft.get('goal')} alone "
-            f"({ft.get('method')}; {ft.get('refill', 0):,} steps of the policy's own actions into the buffer, then "
-            f"{ft.get('updates_steps', 0):,} env steps of training at {ft.get('gradient_steps', 8)} updates per "
-            f"{ft.get('train_freq', 8)} steps, {ft.get('wall_seconds', 0) / 60:.0f} min on one core; its best "
-            f"evaluation, {ft.get('best_ratio')} of the paper's return, is this actor; `{ft.get('command')}`).")
+    sym = ft.get("symmetry") if isinstance(ft.get("symmetry"), dict) else None
+    if sym and ft.get("mapped_to"):  # another goal's actor, mapped, no training here
+        return (f" This dataset's actor is not that policy's: it was fine-tuned from it on {ft.get('goal')} alone "
+                f"({_tune_clause(ft).replace(', is this actor', '')}), then carried to this goal without further "
+                f"training by the Ant's body symmetry `{sym.get('symmetry')}` (legs relabelled, the frame turned "
+                f"or mirrored; exact in MuJoCo), whose image of {ft.get('goal')}'s direction "
+                f"({sym.get('image_degrees')}°) lies {sym.get('gap_degrees')}° from this goal's; mapped, it "
+                f"evaluated at {sym.get('ratio')} of this goal's paper return over 5 episodes "
+                f"(`python benchmarks/ant_symmetry.py export --source {ft.get('goal')} --goal {ft.get('mapped_to')} "
+                "--out FILE`).")
+    src = ft.get("mapped_from") if isinstance(ft.get("mapped_from"), dict) else None
+    if src:  # a warm start from another goal's model, mapped by the symmetry
+        first = src.get("source_finetune") or {}
+        return (f" This dataset's actor is not that policy's: the policy was first fine-tuned on {src.get('source')} "
+                f"alone ({first.get('updates_steps', 0):,} env steps), that model carried to this goal by the Ant's "
+                f"body symmetry `{src.get('symmetry')}` ({src.get('gap_degrees')}° from this goal), then "
+                f"fine-tuned here ({_tune_clause(ft)}).")
+    return f" This dataset's actor is not that policy's: it was fine-tuned from it on {ft.get('goal')} alone " \
+           f"({_tune_clause(ft)})."
+
+
+def _finetune_phrase(ft: dict[str, Any] | None) -> str:
+    """The goal table's words for how a per-goal expert went on from the shared SAC."""
+    if not ft:
+        return ""
+    if ft.get("mapped_to"):
+        return f", then {int(ft.get('updates_steps') or 0):,} on {ft.get('goal')} alone, mapped here by symmetry"
+    src = ft.get("mapped_from") if isinstance(ft.get("mapped_from"), dict) else None
+    if src:
+        first = int((src.get("source_finetune") or {}).get("updates_steps") or 0)
+        return (f", then {first:,} on {src.get('source')}, mapped here by symmetry, then "
+                f"{int(ft.get('updates_steps') or 0):,} on this goal")
+    return f", then {int(ft.get('updates_steps') or 0):,} on this goal alone"
 
 
 def _budget_sentence(sac: dict[str, Any], summary: dict[str, Any]) -> str:
@@ -615,7 +652,7 @@ def _locomotion_table(loco: list[dict[str, Any]]) -> list[str]:
         if sac:
             ft = sac.get("finetune") if isinstance(sac.get("finetune"), dict) else None
             pol += (f" ({sac['steps_done']} steps" + (", goal-conditioned" if sac.get("goal_conditioned") else "")
-                    + (f", then {int(ft.get('updates_steps') or 0):,} on this goal alone" if ft else "") + ")")
+                    + _finetune_phrase(ft) + ")")
         lines.append(f"| [{e['task']}]({e['card']}) | {goal} | {e['quality']} | "
                      f"{', '.join(streams_of(e['task'], e['quality'])) or '-'} | {pol} | {e['episodes']} | "
                      f"{e['transitions']} | {e['return_mean']:.1f} ± {e['return_std']:.1f} | {pref} | "
