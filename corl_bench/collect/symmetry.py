@@ -31,9 +31,7 @@ _MOTOR_JOINT = (6, 7, 0, 1, 2, 3, 4, 5)  # motor m drives joint _MOTOR_JOINT[m] 
 OBS_DIM, ACT_DIM = 27, 8
 
 
-def _turn(deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[c, -s], [s, c]])
+_QUARTER = np.array([[0.0, -1.0], [1.0, 0.0]])  # a counter-clockwise quarter turn of (x, y), exact in floats
 
 
 @dataclass(frozen=True)
@@ -63,7 +61,7 @@ class AntSymmetry:
     def _plane(self) -> np.ndarray:
         """The map of horizontal (x, y) vector components."""
         m = np.diag([1.0, -1.0]) if self.mirror else np.eye(2)
-        return _turn(90 * self.quarter_turns) @ m
+        return np.linalg.matrix_power(_QUARTER, self.quarter_turns) @ m
 
     def _legs(self) -> tuple[np.ndarray, np.ndarray]:
         """The leg permutation (leg k -> leg perm[k]) and each joint's sign, as a map on the 8 joints."""
