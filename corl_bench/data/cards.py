@@ -508,8 +508,10 @@ def _tune_clause(ft: dict[str, Any]) -> str:
     """How one fine-tune ran: method, refill, training steps, wall time, best evaluation, command."""
     return (f"{ft.get('method')}; {ft.get('refill', 0):,} steps of the policy's own actions into the buffer, then "
             f"{ft.get('updates_steps', 0):,} env steps of training at {ft.get('gradient_steps', 8)} updates per "
-            f"{ft.get('train_freq', 8)} steps, {ft.get('wall_seconds', 0) / 60:.0f} min on one core; its best "
-            f"evaluation, {ft.get('best_ratio')} of the paper's return, is this actor; `{ft.get('command')}`")
+            f"{ft.get('train_freq', 8)} steps, {ft.get('wall_seconds', 0) / 60:.0f} min on one core"
+            + (f" of {ft['machine']}" if ft.get("machine") else "")
+            + f"; its best evaluation, {ft.get('best_ratio')} of the paper's return, is this actor; "
+              f"`{ft.get('command')}`")
 
 
 def _finetune_sentence(sac: dict[str, Any]) -> str:
