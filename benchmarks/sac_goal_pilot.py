@@ -100,7 +100,7 @@ def export_best_actor(save: Path, out: Path, sac_dir: Path, args: argparse.Names
                   f"carried to this goal by the Ant's symmetry ({mapped['symmetry']}; its image of "
                   f"{mapped['source']} lies {mapped['gap_degrees']} deg from this goal), every episode on the goal, "
                   "the buffer kept")
-    if mapped:  # the source's own fine-tune, as its committed actors file records it
+        # the source's own fine-tune, as its committed actors file records it
         cards = Path(__file__).resolve().parent.parent / "data_cards" / "paper"
         src_actors = cards / mapped["source"] / "expert_actors.pt"
         if src_actors.exists():
