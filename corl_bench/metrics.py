@@ -437,10 +437,13 @@ def compute_all(
 
     `curves` (mapping of columns step/train_task/eval_task/value) adds Continual World's
     `cw_performance`, `cw_forgetting` (last `CW_LAST` logged evaluations) and per-task `cw_auc`,
-    `cw_forgetting`; `reference_aucs` (AUC^b per position from single-task runs, NaN where none)
-    adds per-task `cw_ft`, their mean as `cw_ft` over the positions whose reference is below 1.0
-    (FT_i is 0/0 at a perfect reference; a missing reference or curve keeps the mean NaN), and that
-    count as `cw_ft_tasks` (success or normalized streams only).
+    `cw_forgetting`, and `cw_ft_half`, the mean of Continual World's FT_i against a constant
+    reference AUC of 0.5 (with one evaluation per task the AUC is p_i(i), so it equals `ft_end`;
+    with several it is the area under task i's curve during its own training); `reference_aucs`
+    (AUC^b per position from single-task runs, NaN where none) adds per-task `cw_ft`, their mean as
+    `cw_ft` over the positions whose reference is below 1.0 (FT_i is 0/0 at a perfect reference; a
+    missing reference or curve keeps the mean NaN), and that count as `cw_ft_tasks` (success or
+    normalized streams only).
     """
     if metric_kind not in METRIC_KINDS:
         raise ValueError(f"metric_kind must be one of {METRIC_KINDS}; got {metric_kind!r}")
@@ -493,6 +496,8 @@ def compute_all(
         cw_final = (cw_final_per_task(curves, I) - shift) * scale
         out["cw_performance"] = float(np.mean(cw_final))
         out["cw_forgetting"] = float(np.mean(cw_f))
+        if scores_01:  # Continual World's FT against a constant reference AUC of 0.5, as the paper's formula uses
+            out["cw_ft_half"] = float(np.mean(cw_forward_transfer(aucs, AUC_REF)))
         per["cw_auc"] = aucs.tolist()
         per["cw_forgetting"] = cw_f.tolist()
         if reference_aucs is not None and scores_01:

@@ -164,6 +164,8 @@ def test_cw_forward_transfer_hand():
     out = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
                         curves=_two_task_curves(), reference_aucs=[0.2, 0.9])
     assert out["cw_ft"] == pytest.approx(-0.5) and out["cw_ft_tasks"] == 2
+    # against the constant reference 0.5 instead: FT = [(0.6 - 0.5) / 0.5, (0.75 - 0.5) / 0.5], mean 0.35
+    assert out["cw_ft_half"] == pytest.approx(0.35)
     np.testing.assert_allclose(out["per_task"]["cw_ft"], [0.5, -1.5])
     # a perfect reference for position 1: its FT_1 is undefined, the mean is over position 0 alone
     part = m.compute_all(np.array([[0, 0], [1.0, 0.1], [0.6, 1.0]]), "success",
