@@ -44,6 +44,9 @@ def _source(name: str, cards: Path = CARDS) -> dict[str, Any]:
     doc = read_actors(path)
     if len(doc["actors"]) != 1:
         raise SystemExit(f"ant_symmetry: {path} holds {len(doc['actors'])} actors; a source needs exactly one")
+    first = (doc["train"].get("finetune") or {}).get("goal")
+    if (doc["train"].get("finetune") or {}).get("mapped_to"):  # its record would describe another goal's training
+        raise SystemExit(f"ant_symmetry: {name}'s actor is {first}'s mapped by symmetry; map from --source {first}")
     return doc
 
 
