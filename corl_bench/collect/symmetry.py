@@ -63,8 +63,8 @@ class AntSymmetry:
         m = np.diag([1.0, -1.0]) if self.mirror else np.eye(2)
         return np.linalg.matrix_power(_QUARTER, self.quarter_turns) @ m
 
-    def _legs(self) -> tuple[np.ndarray, np.ndarray]:
-        """The leg permutation (leg k -> leg perm[k]) and each joint's sign, as a map on the 8 joints."""
+    def _legs(self) -> np.ndarray:
+        """The 8 x 8 signed permutation of the joints (qpos order): legs relabelled, hips and ankles signed."""
         perm = list(range(4))
         if self.mirror:
             perm = [_MIRROR[k] for k in perm]
