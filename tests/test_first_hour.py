@@ -46,6 +46,15 @@ def test_corl_run_alone_says_what_it_will_do_lists_every_missing_dataset_and_wri
     assert not out.exists() and not (isolated_cache / "datasets").exists()  # nothing created
 
 
+def test_the_missing_data_hint_sizes_the_version_asked(tmp_path, isolated_cache, capsys):
+    """`--data-version small` asks for 50-episode data: the hint sizes that, not the paper's counts."""
+    assert cli.main(["--algo", "finetune", "--stream", "push-wall-v3", "--data-version", "small",
+                     "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert "the small version's size: 50 episodes per dataset" in err and "the paper's size" not in err
+    assert "corl-collect --env push-wall-v3 --quality expert --data-version small" in err
+
+
 def test_collect_commands_cover_a_stream_or_name_the_tasks():
     p = Path("x")
     cw4 = [MissingData(t, "medium", p) for t in NAMED_STREAMS["cw4"][0]]

@@ -226,11 +226,15 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
                 present.append(f"{task}/{quality}")
     if present:
         lines.append(f"  present ({len(present)}): " + ", ".join(present))
-    n, _t, mb = dataset_size(missing[0].task, missing[0].quality)
-    total = sum(dataset_size(m.task, m.quality)[2] for m in missing)
+    from corl_bench.data.versions import get_data_version
+
+    episodes = get_data_version(data_version).episodes if data_version else None  # small: 50; paper: its counts
+    n, _t, mb = dataset_size(missing[0].task, missing[0].quality, episodes)
+    total = sum(dataset_size(m.task, m.quality, episodes)[2] for m in missing)
+    size = "the paper's size" if episodes is None else f"the {data_version} version's size"
     defaulted = data_version == "paper" and quick  # the paper version by default: the plain command makes it
     cmds = collect_commands(missing, None, None) if defaulted else collect_commands(missing, root, data_version)
-    lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with (the paper's size: {n:,} episodes per "
+    lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with ({size}: {n:,} episodes per "
                  f"dataset, about {mb:,.0f} MB each, {total:,.0f} MB in all; it prints its time estimate first):")
     lines += [f"    {c}" for c in cmds]
     if data_version is None if quick is None else quick:
