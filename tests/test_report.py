@@ -873,3 +873,17 @@ def test_vs_paper_sets_each_row_beside_the_papers_and_says_what_the_seeds_carry(
     two = {"performance": M.aggregate([0.98, 0.97]), "forgetting": M.aggregate([0.0, 0.0])}
     assert verdict(two, 2, {"performance": 0.98, "forgetting": -0.01}, "success") == "within the tolerance (n = 2)"
     assert verdict(two, 2, {"performance": 0.98}, "success") == "within the tolerance (n = 2) (P only)"
+
+
+def test_runs_with_denser_curves_are_their_own_group(tmp_path):
+    """A rerun of a seed with 5 evaluations per task (same algorithm, config and seed) is not pooled
+    with the 1-evaluation runs as a duplicate seed: its group is labelled by its evaluations."""
+    root = tmp_path / "runs"
+    plain = make_run(root / "a", "alpha", "toy2", 0, TOY, *ALPHA[0])
+    dense = make_run(root / "b", "alpha", "toy2", 0, TOY, *ALPHA[0])
+    cfg = json.loads((dense / "config.json").read_text())
+    cfg["protocol"] = {"evals_per_task": 5}
+    (dense / "config.json").write_text(json.dumps(cfg))
+    groups = res.group_runs([res.read_run(d) for d in (plain, dense)])
+    assert sorted(g.label for g in groups) == ["alpha", "alpha (5 evaluations per task)"]
+    assert all(len(g.runs) == 1 for g in groups)

@@ -120,13 +120,14 @@ def _trained_mixed(r: RunResult) -> bool:
 
 def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides,
-    training episodes per task), sorted; tasks must agree within a group. Groups of one algorithm
-    on one stream get labels that say what tells them apart (e.g. `alpha (paper)`, `alpha (500
-    steps)`, `alpha (data 50 ep/task)`)."""
+    training episodes per task, observation noise, evaluations per task), sorted; tasks must agree
+    within a group. Groups of one algorithm on one stream get labels that say what tells them
+    apart (e.g. `alpha (paper)`, `alpha (500 steps)`, `alpha (data 50 ep/task)`, `alpha (5
+    evaluations per task)`)."""
     groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
         key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), r.overrides,
-               _data_episodes_of(r), r.obs_noise or "")
+               _data_episodes_of(r), r.obs_noise or "", r.evals_per_task)
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
@@ -160,11 +161,13 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
             parts.append(f"data {'/'.join(map(str, eps))} ep/task" if eps else "data not recorded")
         if len({o[7] for o in others}) > 1:
             parts.append(f"obs noise {k[7]}" if k[7] else "clean data")
+        if k[8] != 1 and len({o[8] for o in others}) > 1:  # only the denser curve is marked
+            parts.append(f"{k[8]} evaluations per task")
         g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
         seeds = g.seeds
         if len(set(seeds)) != len(seeds):
             warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
-    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]))]
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]))]
 
 
 #: (task, quality, steps per task, algorithm, data version) of single-task reference runs.

@@ -103,6 +103,15 @@ class RunResult:
         return s if v == "small" else f"{s}@{v}"
 
     @property
+    def evals_per_task(self) -> int:
+        """Evaluations of the current task during its training (the curve's resolution; 1 by default)."""
+        for block in (self.config.get("protocol"), self.config.get("run_config")):
+            v = block.get("evals_per_task") if isinstance(block, Mapping) else None
+            if isinstance(v, int) and not isinstance(v, bool):
+                return v
+        return 1
+
+    @property
     def obs_noise(self) -> str | None:
         """The run's training-data observation noise 'ETA:RHO' (None: clean data)."""
         rc = self.config.get("run_config")
