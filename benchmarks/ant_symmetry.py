@@ -50,14 +50,13 @@ def _source(name: str, cards: Path = CARDS) -> dict[str, Any]:
     return doc
 
 
-def mapped(source: str, goal: str, cards: Path = CARDS) -> tuple[dict[str, Any], dict[str, Any]]:
+def mapped(source: str, doc: dict[str, Any], goal: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """The source's actors file mapped to `goal` by the nearest image, and the record of how."""
     from corl_bench.collect.symmetry import map_actor, nearest_images
     from corl_bench.tasks import get_task
 
     src, dst = get_task(source), get_task(goal)
     gap, element = nearest_images(src.param["goal"], dst.param["goal"])[0]
-    doc = _source(source, cards)
     actor = map_actor(doc["actors"][0], element, np.asarray(src.condition, np.float64))
     record = {"source": source, "symmetry": element.name, "quarter_turns": element.quarter_turns,
               "mirror": element.mirror, "source_degrees": round(math.degrees(src.param["goal"]), 2),
@@ -114,12 +113,13 @@ def main(argv: list[str] | None = None) -> int:
         if name not in names:
             print(f"ant_symmetry: {unknown_name_error('Ant-dir goal', name, names)}", file=sys.stderr)
             return 2
+    docs = {source: _source(source, Path(args.cards)) for source in sources}  # each file read once
     best: dict[str, Any] = {}
     for goal in goals:
         paper = float(paper_reference(goal, "expert")["locomotion"]["mean_return"])
         for source in sources:
             t0 = time.perf_counter()
-            doc, record = mapped(source, goal, Path(args.cards))
+            doc, record = mapped(source, docs[source], goal)
             rets = evaluate(doc, goal, args.episodes, args.seed)
             row = {"goal": goal} | record | {"return": round(float(np.mean(rets)), 1),
                                              "returns": [round(r, 1) for r in rets], "paper": round(paper, 1),

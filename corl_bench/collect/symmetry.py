@@ -127,11 +127,9 @@ def check_on_env(element: AntSymmetry, steps: int = 50, seed: int = 0) -> dict[s
     """Run two Ant-v5 envs side by side, the second in the mapped state with mapped actions, and
     return the largest gaps between the mapped observation and the second env's, between the
     reward terms (control, contact, healthy), and between the mapped and measured torso velocities."""
-    import gymnasium as gym
+    from corl_bench.suites.locomotion import ant_v5
 
-    make = lambda: gym.make("Ant-v5", include_cfrc_ext_in_observation=False, max_episode_steps=None,  # noqa: E731
-                            disable_env_checker=True).unwrapped
-    a_env, b_env = make(), make()
+    a_env, b_env = ant_v5(), ant_v5()
     a_env.reset(seed=seed)
     b_env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -156,6 +154,28 @@ def check_on_env(element: AntSymmetry, steps: int = 50, seed: int = 0) -> dict[s
     return worst
 
 
+def _fold_first_layer(w: Any, b: Any, element: AntSymmetry, cond: Any, with_action: bool) -> tuple[Any, Any]:
+    """A first layer reading [observation, condition(, action)] turned into one reading the mapped
+    observation (and action): the inverse maps (transposes: signed permutations) go into the
+    weights, the fixed source condition into the bias, and the condition inputs get zero weights."""
+    import torch
+
+    w64 = w.double()
+    c = slice(OBS_DIM, OBS_DIM + len(cond))
+    bias = b.double() + w64[:, c] @ cond
+    new_w = torch.zeros_like(w64)
+    new_w[:, :OBS_DIM] = w64[:, :OBS_DIM] @ torch.from_numpy(element.obs_matrix().T)
+    if with_action:
+        new_w[:, c.stop:] = w64[:, c.stop:] @ torch.from_numpy(element.act_matrix().T)
+    return new_w.to(w.dtype), bias.to(b.dtype)
+
+
+def _condition(source_condition: np.ndarray) -> Any:
+    import torch
+
+    return torch.as_tensor(np.asarray(source_condition, np.float64))
+
+
 def map_actor(state: dict[str, Any], element: AntSymmetry, source_condition: np.ndarray) -> dict[str, Any]:
     """An SB3 SAC actor's weights (`actor.state_dict()`) turned into the actor of the mapped task:
     it reads an observation of the mapped task, acts as the original would in the unmapped state with
@@ -165,22 +185,16 @@ def map_actor(state: dict[str, Any], element: AntSymmetry, source_condition: np.
     squashed Gaussian is odd in its mean, so sampling maps too)."""
     import torch
 
-    inv_obs = torch.from_numpy(np.linalg.inv(element.obs_matrix()))  # mapped obs -> original obs
-    act = torch.from_numpy(element.act_matrix())
     out = {k: v.detach().clone() for k, v in state.items()}
-    w, b = out["latent_pi.0.weight"], out["latent_pi.0.bias"]
+    w = out["latent_pi.0.weight"]
     extra = w.shape[1] - OBS_DIM
     if extra != len(source_condition):
         raise ValueError(f"the actor reads {w.shape[1]} inputs: {OBS_DIM} observations and {extra} condition "
                          f"values, but the source condition has {len(source_condition)}")
-    w64 = w.double()
-    cond = torch.as_tensor(np.asarray(source_condition, np.float64))
-    out["latent_pi.0.bias"] = (b.double() + w64[:, OBS_DIM:] @ cond).to(b.dtype)
-    new_w = torch.zeros_like(w64)
-    new_w[:, :OBS_DIM] = w64[:, :OBS_DIM] @ inv_obs
-    out["latent_pi.0.weight"] = new_w.to(w.dtype)
-    perm = act.abs()
-    for name, m in (("mu", act), ("log_std", perm)):
+    out["latent_pi.0.weight"], out["latent_pi.0.bias"] = _fold_first_layer(
+        w, out["latent_pi.0.bias"], element, _condition(source_condition), with_action=False)
+    act = torch.from_numpy(element.act_matrix())
+    for name, m in (("mu", act), ("log_std", act.abs())):
         out[f"{name}.weight"] = (m @ out[f"{name}.weight"].double()).to(w.dtype)
         out[f"{name}.bias"] = (m @ out[f"{name}.bias"].double()).to(w.dtype)
     return out
@@ -190,26 +204,17 @@ def map_critic(state: dict[str, Any], element: AntSymmetry, source_condition: np
     """An SB3 SAC critic's weights (`critic.state_dict()`, each Q network reading the observation with
     its condition, then the action) turned into the mapped task's critic: Q'(s, a) = Q(g^-1 s, c, g^-1 a)
     for the source condition c, the same folding as `map_actor`'s first layer."""
-    import torch
-
-    inv_obs = torch.from_numpy(np.linalg.inv(element.obs_matrix()))
-    inv_act = torch.from_numpy(element.act_matrix().T)  # a signed permutation: its inverse is its transpose
-    cond = torch.as_tensor(np.asarray(source_condition, np.float64))
     out = {k: v.detach().clone() for k, v in state.items()}
     firsts = sorted(k[: -len(".0.weight")] for k in out if k.endswith(".0.weight"))
     if not firsts:
         raise ValueError("no Q network found in this critic's weights (expected keys like qf0.0.weight)")
+    cond = _condition(source_condition)
     for q in firsts:
-        w, b = out[f"{q}.0.weight"], out[f"{q}.0.bias"]
-        n_cond = w.shape[1] - OBS_DIM - ACT_DIM
-        if n_cond != len(source_condition):
+        w = out[f"{q}.0.weight"]
+        if w.shape[1] != OBS_DIM + len(source_condition) + ACT_DIM:
             raise ValueError(f"{q} reads {w.shape[1]} inputs, not {OBS_DIM} + {len(source_condition)} + {ACT_DIM}")
-        w64 = w.double()
-        out[f"{q}.0.bias"] = (b.double() + w64[:, OBS_DIM:OBS_DIM + n_cond] @ cond).to(b.dtype)
-        new_w = torch.zeros_like(w64)
-        new_w[:, :OBS_DIM] = w64[:, :OBS_DIM] @ inv_obs
-        new_w[:, OBS_DIM + n_cond:] = w64[:, OBS_DIM + n_cond:] @ inv_act
-        out[f"{q}.0.weight"] = new_w.to(w.dtype)
+        out[f"{q}.0.weight"], out[f"{q}.0.bias"] = _fold_first_layer(w, out[f"{q}.0.bias"], element, cond,
+                                                                      with_action=True)
     return out
 
 

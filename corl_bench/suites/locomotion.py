@@ -32,14 +32,19 @@ def ant_dir_goal(goal_id: int) -> float:
     return float(_ant_goals()["goal_radians"][str(goal_id)])
 
 
+def ant_v5() -> gym.Env:
+    """Gymnasium's Ant-v5 as Ant-dir uses it: 27 observations (no contact forces), no time limit."""
+    return gym.make("Ant-v5", include_cfrc_ext_in_observation=False, max_episode_steps=None,
+                    disable_env_checker=True).unwrapped
+
+
 class DirectionalLocomotionEnv(SeededEpisodes):
     """Ant-v5 / HalfCheetah-v5 rewarded for moving along the task's direction."""
 
     def __init__(self, task: TaskSpec, seed: int = 0) -> None:
         super().__init__(task, seed)
         if task.suite == "ant-dir":
-            self._env = gym.make("Ant-v5", include_cfrc_ext_in_observation=False,
-                                 max_episode_steps=None, disable_env_checker=True).unwrapped
+            self._env = ant_v5()
             g = task.param["goal"]
             self._dir = (math.cos(g), math.sin(g))
         else:
