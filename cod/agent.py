@@ -85,6 +85,10 @@ class CoD(LearnerCore):
                    "cod-norehearsal without (set rehearsal_every, rehearsal_fraction, rehearsal_where on cod)")
     #: Whether this planner may run its built-in rehearsal plugin (the config's `rehearsal` says if it does).
     rehearses: ClassVar[bool] = True
+    #: Config fields only the sampler reads (`plan`, `act_episodes`): changeable in a re-evaluation.
+    evaluation_fields: ClassVar[frozenset[str]] = frozenset({
+        "guidance", "sampler", "sampling_steps", "sampling_grid", "eta", "temperature", "actions_per_plan",
+        "clip_denoised", "return_target"})
     #: Config fields a checkpoint must share with this planner (the network's shape and inputs).
     arch_fields: ClassVar[tuple[str, ...]] = ("horizon", "dim", "dim_mults", "diffusion_steps", "condition",
                                               "state_condition", "prediction")

@@ -68,6 +68,9 @@ class Algorithm(ABC):
     """
 
     Config: ClassVar[type]
+    #: Config fields read only when acting, never in training (a sampler's settings): a finished
+    #: run's weights can be evaluated again with them changed (`corl-run --reevaluate`).
+    evaluation_fields: ClassVar[frozenset[str]] = frozenset()
 
     def __init__(self, info: StreamInfo, config: Any, *, device: str = "cpu", seed: int = 0) -> None:
         self.info = info

@@ -232,6 +232,20 @@ class CheckpointStore:
             fix = f"no intact checkpoint is left: start the run again (move {self.run_dir} away first)"
         raise CheckpointError(f"{latest} {what}; {fix}")
 
+    def load_task_file(self, name: str) -> dict[str, Any]:
+        """The task-boundary checkpoint `name` (e.g. `task03.pt`), verified against the sha256
+        latest.json recorded when it was written; CheckpointError (one line) otherwise."""
+        m = self.marker() or {}
+        digest = (m.get("tasks") or {}).get(name) if isinstance(m.get("tasks"), dict) else None
+        if not isinstance(digest, str):
+            raise CheckpointError(f"{self.dir / self.MARKER} records no {name}: this run kept no checkpoint of "
+                                  "that task boundary")
+        data = self._verified(name, digest)
+        if data is None:
+            what = "is missing" if not (self.dir / name).exists() else "is damaged (its sha256 is not the one recorded)"
+            raise CheckpointError(f"{self.dir / name} {what}; it was not used")
+        return deserialize(data, self.dir / name)
+
     def restore_previous(self) -> dict[str, Any]:
         """Make the verified previous checkpoint the latest again (the damaged latest is kept as
         `latest.pt.damaged`); returns the marker now in force."""

@@ -28,6 +28,7 @@ examples:
   corl-run --algo cod+ewc --stream cw4                     # a composition: CoD with EWC on its U-Net
   corl-run --algo finetune,agem --stream cw10 --seeds 0,1,2 --publish results/   # copy results into results/
   corl-run --resume runs/cw10/finetune/cpu-seed0           # continue a killed run
+  corl-run --reevaluate runs/cw4/cod/cpu-seed0 --set temperature=0   # same weights, another sampler setting
   corl-run --list                                          # algorithms, streams, presets
   corl-run --algo cod --show-config                        # every config field of an algorithm
 
@@ -101,6 +102,11 @@ def _parser() -> argparse.ArgumentParser:
                    "without it a missing dataset stops the command before anything is written")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue a killed run (with --publish: publish it when it finishes)")
+    p.add_argument("--reevaluate", default=None, metavar="RUN_DIR",
+                   help="evaluate a finished run's weights again (its task-boundary checkpoints, the same "
+                        "evaluation episodes) with settings training never reads changed: --set (e.g. cod's "
+                        "temperature=0) and --eval-episodes; into <stream>/<algo>/<changes>/<preset>-seed<k> "
+                        "under --out (default: beside the run); --publish as for a run")
     p.add_argument("--previous-checkpoint", action="store_true",
                    help="with --resume: go back to the checkpoint before the latest (when the latest is damaged; "
                         "it is kept as latest.pt.damaged) and continue from there")
@@ -302,6 +308,8 @@ def _show_config(args: argparse.Namespace) -> int:
     return 0
 
 
+#: What may go with --reevaluate: the evaluation-time changes, where the result goes, the display.
+REEVALUATE_OPTIONS = frozenset({"reevaluate", "overrides", "eval_episodes", "out", "publish", "no_progress"})
 #: What may go with --resume: options that change neither the run nor where it lives.
 RESUME_OPTIONS = frozenset({"resume", "previous_checkpoint", "trust_checkpoint", "publish", "no_progress"})
 
@@ -374,6 +382,27 @@ def resume_conflicts(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         return []
     given = [k for k, v in vars(args).items() if k not in RESUME_OPTIONS and v != parser.get_default(k)]
     return ["--" + ("set" if k == "overrides" else k.replace("_", "-")) for k in sorted(given)]
+
+
+def _reevaluate(args: argparse.Namespace, out_given: bool) -> int:
+    """`--reevaluate RUN_DIR [--set K=V ...] [--eval-episodes N] [--out DIR] [--publish DIR]`."""
+    from corl_bench.harness.runner import launch_name, reevaluate, reevaluation_config
+
+    if args.publish:
+        from corl_bench.fsutil import check_writable_dir
+
+        check_writable_dir(args.publish, "--publish")
+    out = args.out if out_given else None
+    cfg = reevaluation_config(args.reevaluate, args.overrides, args.eval_episodes, out)
+    print(f"corl-run: re-evaluating {args.reevaluate} ({', '.join(args.overrides) or 'its own settings'}"
+          f"{f', {args.eval_episodes} episodes per task' if args.eval_episodes else ''}) into {cfg.run_dir()}")
+    d = reevaluate(args.reevaluate, args.overrides, args.eval_episodes, out, progress=not args.no_progress)
+    print(result_line(d))
+    if args.publish:
+        from corl_bench.results import publish_run
+
+        print(f"  published {publish_run(d, Path(args.publish) / launch_name(d))}")
+    return 0
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -570,6 +599,16 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(from_file + given)
         args.overrides = last_set_wins(args.overrides)
     with_resume = resume_conflicts(args, parser)  # before the defaults below fill in what was not given
+    out_given = args.out != parser.get_default("out")
+    if args.reevaluate:
+        extra = [k for k, v in vars(args).items()
+                 if k not in REEVALUATE_OPTIONS and v != parser.get_default(k) and k != "experiment"]
+        if extra:
+            opts = ", ".join("--" + k.replace("_", "-") for k in sorted(extra))
+            print(f"corl-run: error: --reevaluate evaluates the run as its config.json records it, so {opts} "
+                  "cannot go with it (only --set of evaluation-time fields, --eval-episodes, --out, --publish)",
+                  file=sys.stderr)
+            return 2
     args.experiment = record
     from corl_bench.collect.collector import CollectionError
     from corl_bench.data.format import DatasetError
@@ -594,6 +633,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--previous-checkpoint goes with --resume RUN_DIR")
         if args.trust_checkpoint and not args.resume:
             raise ValueError("--trust-checkpoint goes with --resume RUN_DIR")
+        if args.reevaluate:
+            if args.resume:
+                raise ValueError("--reevaluate and --resume go separately: finish the run, then re-evaluate it")
+            return _reevaluate(args, out_given)
         if args.resume:
             if with_resume:
                 raise ValueError(f"--resume continues the run exactly as its config.json records it, so "

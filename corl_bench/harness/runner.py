@@ -144,6 +144,8 @@ class Run:
         self.store = CheckpointStore(self.dir / "checkpoints")
         self._held = contextlib.ExitStack()
         self._identity: dict[str, Any] | None = None
+        #: Set by `reevaluate`: the run whose checkpoints this one evaluates (recorded in config.json).
+        self.reevaluated_from: dict[str, Any] | None = None
 
     # ----------------------------------------------------------------- setup
     def numerics(self) -> dict[str, Any]:
@@ -168,7 +170,8 @@ class Run:
                 "numerics": self.numerics(), "data_version": self.cfg.data_version or "small",
                 "obs_noise": self.cfg.obs_noise,
                 "python": platform.python_version(),
-                "torch": torch.__version__, "command": " ".join(sys.argv)}
+                "torch": torch.__version__, "command": " ".join(sys.argv),
+                **({"reevaluated_from": self.reevaluated_from} if self.reevaluated_from else {})}
 
     def _check_seeds_disjoint(self, record: dict[str, Any]) -> None:
         eval_seeds = self.evaluator.all_seeds()
@@ -527,6 +530,67 @@ class Run:
         return self.dir
 
 
+    def evaluate_checkpoints(self, source: CheckpointStore, progress: bool = True) -> Path:
+        """Evaluate, instead of training, the weights of another run's task-boundary checkpoints
+        (`source`, verified, each carrying `source_identity`): the evaluation before training and
+        p_0(start) with the freshly built learner (the same seed builds the same weights), p_i(start)
+        from task i-1's checkpoint after `begin_task(i)`, and matrix row i from task i's, each at the
+        source's global step. Writes this run's matrix, start evaluations, metrics and summary."""
+        from corl_bench.harness.progress import RunProgress
+
+        st = self.state
+        total = self.n * self.steps_per_task
+        st["global_step"] = total  # no training here: the display counts evaluations only
+        self.algo = self._build_algo()
+        bar = RunProgress(self, disable=not progress)
+        self._trackers.append(bar)
+        t0 = time.perf_counter()
+        want = (self.reevaluated_from or {}).get("identity")
+
+        def load(i: int) -> None:
+            name = f"task{i:02d}.pt"
+            ckpt = source.load_task_file(name)
+            ident = ckpt.get("identity") if isinstance(ckpt.get("identity"), dict) else {}
+            if want is not None and ident.get("hash") != want:
+                raise IdentityMismatch(f"{source.dir / name} was written by another run than the one its "
+                                       "config.json describes (identity hash differs); it was not evaluated")
+            self.algo = self._build_algo()
+            for j in ckpt["harness"]["began"]:
+                self.algo.begin_task(j, self.stream[j].task, self.stream[j].dataset())
+            self.algo.load_state_dict(ckpt["algo"])
+            st["global_step"] = int(ckpt["harness"]["global_step"])
+
+        try:
+            st["global_step"] = 0
+            self._evaluate(after_task=-1, train_task=-1)
+            st["phase"] = "train"
+            if self.algo.trains_jointly:
+                for e in self.stream:
+                    self.algo.begin_task(e.index, e.task, e.dataset())
+            for i in range(self.n):
+                st["task"] = i
+                if not self.algo.trains_jointly:
+                    if i > 0:
+                        load(i - 1)
+                    self.algo.begin_task(i, self.stream[i].task, self.stream[i].dataset())
+                    st["global_step"] = i * self.steps_per_task
+                self._evaluate_start(i)
+                load(i)
+                self._evaluate(after_task=i, train_task=i)
+        finally:
+            bar.close()
+        st["task"], st["phase"] = self.n, "done"
+        wall = time.perf_counter() - t0
+        metrics = results.write_metrics(self.dir, ft_p0=self.cfg.ft_p0)
+        results.write_summary(self.dir, {"wall_time_s": round(wall, 2), "peak_memory_mb": round(_peak_memory_mb(), 1),
+                                         "global_steps": total, "parameters": self.algo.num_parameters(),
+                                         "reevaluated_from": self.reevaluated_from,
+                                         "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+        self._log({"event": "done", "step": total, "wall_time_s": wall, "reevaluation": True,
+                   **{k: v for k, v in metrics.items() if isinstance(v, (int, float))}})
+        return self.dir
+
+
 def run(cfg: RunConfig, progress: bool = True) -> Path:
     """Run `cfg` from the start; returns the run directory."""
     _set_threads()
@@ -570,6 +634,72 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
     return int(latest.get("task", -1)) >= n
 
 
+def reevaluation_config(source: str | os.PathLike, overrides: list[str] | tuple[str, ...] = (),
+                        eval_episodes: int | None = None, out: str | os.PathLike | None = None) -> RunConfig:
+    """The `RunConfig` of a re-evaluation of the finished run `source`: its own, with `overrides`
+    of the algorithm's `evaluation_fields` (and another `eval_episodes`) added, in a sibling folder
+    named after them (`<stream>/<algo>/<folder>-temperature0/<preset>-seed<k>`), under `out`
+    (default: where the source was launched). ValueError naming the fix for a field training reads."""
+    source = Path(source)
+    if not is_finished(source):
+        raise ValueError(f"{source} is not a finished run (no metrics.json, or checkpoints short of its last task); "
+                         f"finish it first with corl-run --resume {source}")
+    cfg = read_run_config(source)
+    spec = get_algorithm(cfg.algo)
+    allowed = spec.load().evaluation_fields
+    spec.make_config(cfg.preset, list(cfg.overrides) + list(overrides))  # unknown keys: close-match suggestions
+    keys = [o.split("=", 1)[0].strip() for o in overrides]
+    bad = [k for k in keys if k not in allowed]
+    if bad:
+        can = f"those of {cfg.algo} are {', '.join(sorted(allowed))}" if allowed else f"{cfg.algo} has none"
+        raise ValueError(f"--reevaluate changes only settings that training never reads; {', '.join(bad)} "
+                         f"{'is' if len(bad) == 1 else 'are'} read in training ({can}); train a new run for it")
+    if eval_episodes is not None and eval_episodes < 1:
+        raise ValueError("--eval-episodes must be >= 1")
+    parts = [f"{k}{o.split('=', 1)[1].strip()}" for k, o in zip(keys, overrides)]
+    if eval_episodes is not None:
+        parts.append(f"eval_episodes{eval_episodes}")
+    folder = "-".join(parts) or "reevaluated"
+    rel = launch_name(source)
+    root = Path(out) if out is not None else source.resolve().parents[len(rel.parts) - 1]
+    if len(rel.parts) >= 4:  # already in a folder of its own (a sweep point, a tag)
+        name = rel.parent.parent / f"{rel.parent.name}-{folder}" / rel.name
+    else:
+        name = rel.parent / folder / rel.name
+    return dataclasses.replace(cfg, overrides=tuple(cfg.overrides) + tuple(overrides), out=str(root), name=str(name),
+                               eval_episodes=eval_episodes if eval_episodes is not None else cfg.eval_episodes,
+                               stop_after_steps=None)
+
+
+def reevaluate(source: str | os.PathLike, overrides: list[str] | tuple[str, ...] = (),
+               eval_episodes: int | None = None, out: str | os.PathLike | None = None,
+               progress: bool = True) -> Path:
+    """Evaluate a finished run's weights again with evaluation-time settings changed (a sampler's
+    temperature, more evaluation episodes), in a run directory of its own (`reevaluation_config`):
+    the same weights on the same evaluation episodes, so it pairs with the source by seed and by
+    weights. A deterministic learner evaluated with nothing changed gives the source's numbers
+    exactly; a sampling planner gives a fresh draw of its sampling noise. A re-evaluation already
+    finished is left as it is; one interrupted starts again (it only evaluates)."""
+    source = Path(source)
+    cfg = reevaluation_config(source, overrides, eval_episodes, out)
+    record = results.read_json(source / results.CONFIG_FILE)
+    origin = {"run": str(launch_name(source)), "identity": (record.get("identity") or {}).get("hash"),
+              "changed": list(overrides) + ([f"eval_episodes={eval_episodes}"] if eval_episodes is not None else [])}
+    target = cfg.run_dir()
+    if (target / results.METRICS_FILE).exists() and (target / results.SUMMARY_FILE).exists():
+        done = results.read_json(target / results.CONFIG_FILE).get("reevaluated_from") or {}
+        if done.get("identity") == origin["identity"]:
+            return target
+    _set_threads()
+    r = Run(cfg)
+    r.reevaluated_from = origin
+    try:
+        r.start()
+        return r.evaluate_checkpoints(CheckpointStore(source / "checkpoints"), progress=progress)
+    finally:
+        r.close()
+
+
 def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: int | None = None,
            previous_checkpoint: bool = False, trust_checkpoint: bool = False) -> Path:
     """Continue a killed run from its latest checkpoint (verified; with `previous_checkpoint`, from
@@ -594,4 +724,5 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, stop_after_steps: 
 __all__ = ["CPU_STEPS_PER_TASK", "ERROR_FILE", "LOG_FILE", "MAX_BATCH", "PAPER_STEPS_PER_TASK", "PROTOCOLS", "Protocol",
            "Run", "RunConfig", "RunDirectoryMoved", "RunFailed", "RunStopped", "STOP_AT_CHECKPOINT", "TrainingDiverged",
            "algorithm_config", "build_stream", "check_data_sizes", "check_device", "check_trackers", "is_finished",
-           "launch_name", "parse_obs_noise", "read_run_config", "resume", "run", "tracker_names"]
+           "launch_name", "parse_obs_noise", "read_run_config", "reevaluate", "reevaluation_config", "resume", "run",
+           "tracker_names"]

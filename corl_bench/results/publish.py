@@ -15,7 +15,7 @@ from corl_bench.results.store import CONFIG_FILE, METRICS_FILE, PUBLISHED_FILES,
 # ----------------------------------------------------------------------------- publishing
 
 #: Command-line options whose value is a place on the machine that ran (hidden when published).
-_PATH_OPTIONS = ("--out", "--data-root", "--publish", "--resume")
+_PATH_OPTIONS = ("--out", "--data-root", "--publish", "--resume", "--reevaluate")
 
 
 def public_config(config: Mapping[str, Any]) -> dict[str, Any]:
