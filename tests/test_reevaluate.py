@@ -67,6 +67,10 @@ def test_sampler_setting_changes_in_its_own_folder(finished, tmp_path):
     assert "temperature=0" in cfg["run_config"]["overrides"]
     m = json.loads((d / "metrics.json").read_text())
     assert 0.0 <= m["performance"] <= 1.0
+    from corl_bench.results.aggregate import group_runs
+
+    labels = sorted(g.label for g in group_runs([res.read_run(cod), res.read_run(d)]))
+    assert labels == ["cod (2 episodes, defaults)", "cod (3 episodes, temperature=0, re-evaluated)"]
     # p_i(start) for i > 0 comes from task i-1's checkpoint, whose sampler state it continues
     src_start = res.read_run(cod).start
     same = reevaluate(cod, out=tmp_path / "same", progress=False)

@@ -120,14 +120,14 @@ def _trained_mixed(r: RunResult) -> bool:
 
 def group_runs(runs: Sequence[RunResult]) -> list[Group]:
     """Runs grouped by (algo, stream, preset, steps per task, evaluation episodes, overrides,
-    training episodes per task, observation noise, evaluations per task), sorted; tasks must agree
-    within a group. Groups of one algorithm on one stream get labels that say what tells them
-    apart (e.g. `alpha (paper)`, `alpha (500 steps)`, `alpha (data 50 ep/task)`, `alpha (5
-    evaluations per task)`)."""
+    training episodes per task, observation noise, evaluations per task, re-evaluated or not), sorted;
+    tasks must agree within a group. Groups of one algorithm on one stream get labels that say what
+    tells them apart (e.g. `alpha (paper)`, `alpha (500 steps)`, `alpha (data 50 ep/task)`, `alpha (5
+    evaluations per task)`); a re-evaluation (`corl-run --reevaluate`) always says so."""
     groups: dict[tuple[Any, ...], Group] = {}
     for r in runs:
         key = (r.algo, r.stream, r.preset, r.steps_per_task, tuple(r.eval_episodes), r.overrides,
-               _data_episodes_of(r), r.obs_noise or "", r.evals_per_task)
+               _data_episodes_of(r), r.obs_noise or "", r.evals_per_task, r.reevaluated_from is not None)
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(r.algo, r.stream, r.preset, r.metric_kind, r.tasks, r.steps_per_task,
@@ -163,11 +163,14 @@ def group_runs(runs: Sequence[RunResult]) -> list[Group]:
             parts.append(f"obs noise {k[7]}" if k[7] else "clean data")
         if k[8] != 1 and len({o[8] for o in others}) > 1:  # only the denser curve is marked
             parts.append(f"{k[8]} evaluations per task")
+        if k[9]:  # always said: its wall time is evaluations only, its weights another row's
+            parts.append("re-evaluated")
         g.label = f"{g.algo} ({', '.join(parts)})" if parts else g.algo
         seeds = g.seeds
         if len(set(seeds)) != len(seeds):
             warn(f"{g.label} on {g.stream}: the same seed appears more than once ({seeds}); all are counted")
-    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]))]
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8],
+                                                              k[9]))]
 
 
 #: (task, quality, steps per task, algorithm, data version) of single-task reference runs.

@@ -112,6 +112,13 @@ class RunResult:
         return 1
 
     @property
+    def reevaluated_from(self) -> str | None:
+        """The run whose weights this one evaluated again (`corl-run --reevaluate`), None for a run
+        that trained its own."""
+        v = self.config.get("reevaluated_from")
+        return str(v.get("run")) if isinstance(v, Mapping) and v.get("run") else None
+
+    @property
     def obs_noise(self) -> str | None:
         """The run's training-data observation noise 'ETA:RHO' (None: clean data)."""
         rc = self.config.get("run_config")
