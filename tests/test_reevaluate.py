@@ -127,3 +127,6 @@ def test_cli(finished, tmp_path, capsys):
     assert one_line(err) and "read in training" in err
     assert run_main(["--reevaluate", str(cod), "--seeds", "3"]) == 2
     assert "--seeds cannot go with it" in capsys.readouterr().err
+    assert run_main(["--reevaluate", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert one_line(err) and "holds no run" in err

@@ -633,9 +633,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--previous-checkpoint goes with --resume RUN_DIR")
         if args.trust_checkpoint and not args.resume:
             raise ValueError("--trust-checkpoint goes with --resume RUN_DIR")
-        if args.reevaluate:
-            if args.resume:
-                raise ValueError("--reevaluate and --resume go separately: finish the run, then re-evaluate it")
+        if args.reevaluate:  # --resume beside it was refused above with the other options
             return _reevaluate(args, out_given)
         if args.resume:
             if with_resume:

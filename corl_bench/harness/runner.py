@@ -641,6 +641,9 @@ def reevaluation_config(source: str | os.PathLike, overrides: list[str] | tuple[
     named after them (`<stream>/<algo>/<folder>-temperature0/<preset>-seed<k>`), under `out`
     (default: where the source was launched). ValueError naming the fix for a field training reads."""
     source = Path(source)
+    if not (source / results.CONFIG_FILE).exists():
+        raise FileNotFoundError(f"{source} holds no run (no config.json there); give a run directory, "
+                                "e.g. runs/cw10/cod/cpu-seed0")
     if not is_finished(source):
         raise ValueError(f"{source} is not a finished run (no metrics.json, or checkpoints short of its last task); "
                          f"finish it first with corl-run --resume {source}")
