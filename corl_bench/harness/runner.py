@@ -529,13 +529,13 @@ class Run:
                    **{k: v for k, v in metrics.items() if isinstance(v, (int, float))}})
         return self.dir
 
-
     def evaluate_checkpoints(self, source: CheckpointStore, progress: bool = True) -> Path:
         """Evaluate, instead of training, the weights of another run's task-boundary checkpoints
-        (`source`, verified, each carrying `source_identity`): the evaluation before training and
-        p_0(start) with the freshly built learner (the same seed builds the same weights), p_i(start)
-        from task i-1's checkpoint after `begin_task(i)`, and matrix row i from task i's, each at the
-        source's global step. Writes this run's matrix, start evaluations, metrics and summary."""
+        (`source`: each verified, and carrying the identity `reevaluated_from` names): the
+        evaluation before training and p_0(start) with the freshly built learner (the same seed
+        builds the same weights), p_i(start) from task i-1's checkpoint after `begin_task(i)`, and
+        matrix row i from task i's, each at the source's global step. Writes this run's matrix,
+        start evaluations, metrics and summary."""
         from corl_bench.harness.progress import RunProgress
 
         st = self.state
@@ -638,7 +638,8 @@ def reevaluation_config(source: str | os.PathLike, overrides: list[str] | tuple[
                         eval_episodes: int | None = None, out: str | os.PathLike | None = None) -> RunConfig:
     """The `RunConfig` of a re-evaluation of the finished run `source`: its own, with `overrides`
     of the algorithm's `evaluation_fields` (and another `eval_episodes`) added, in a sibling folder
-    named after them (`<stream>/<algo>/<folder>-temperature0/<preset>-seed<k>`), under `out`
+    named after them (`<stream>/<algo>/temperature0/<preset>-seed<k>`; a source in a folder of its
+    own gets `<folder>-temperature0`), under `out`
     (default: where the source was launched). ValueError naming the fix for a field training reads."""
     source = Path(source)
     if not (source / results.CONFIG_FILE).exists():
