@@ -31,15 +31,16 @@ def mean_rate(strength: float) -> float:
     return strength if strength <= 0.5 else 1.0 - 1.0 / (4.0 * strength)
 
 
-class _Actor:
-    """A scripted expert behind the evaluator's `act` interface, perturbed at `rate(slot)` per step."""
+class PerturbedExpert:
+    """A scripted expert behind the evaluator's interface, its actions replaced by uniform random
+    ones at a rate per episode slot (drawn per episode as the collector does, or one fixed rate)."""
 
     def __init__(self, task, expert: str, strength: float, per_episode: bool, seed: int) -> None:
         """`per_episode`: draw each episode's rate from `strength` as the collector does; else
         `strength` is the rate itself, at every step."""
-        from corl_bench.collect.policies import ScriptedPolicy
+        from calibrate_cod import ExpertActor  # the scripts import each other from this folder
 
-        self.policy = ScriptedPolicy(task, expert)
+        self.expert = ExpertActor(task, expert)
         self.strength, self.per_episode = strength, per_episode
         self.rng = np.random.default_rng(seed)
         self.rates: np.ndarray | None = None
@@ -50,25 +51,30 @@ class _Actor:
         draws = np.minimum(1.0, 2.0 * self.strength * self.rng.random(len(mask)))
         self.rates = np.where(mask, draws if self.per_episode else self.strength, self.rates)
 
-    def act(self, obs: np.ndarray, tasks: np.ndarray) -> np.ndarray:
-        expert = np.clip(np.stack([self.policy.act(o) for o in obs]), -1.0, 1.0)
+    def act_episodes(self, obs: np.ndarray, tasks: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        """Actions for the evaluator's rows `episodes` (a subset of the slots: finished episodes
+        and the other group are left out), each perturbed at its own episode's rate."""
+        assert self.rates is not None, "the evaluator resets every episode before it acts"
+        expert = self.expert.act(obs, tasks)
         rand = self.rng.uniform(-1.0, 1.0, expert.shape)
-        swap = self.rng.random(len(obs)) < self.rates[: len(obs)]
+        swap = self.rng.random(len(obs)) < self.rates[np.asarray(episodes)]
         return np.where(swap[:, None], rand, expert)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Print (and return) one record per task and policy."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default="push-wall-v3", help="comma-separated Meta-World tasks")
     ap.add_argument("--quality", default="medium", help="the dataset whose perturbation is read (default: medium)")
     ap.add_argument("--data-root", default=None, help="datasets root (default: $CORL_BENCH_HOME/datasets)")
     ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task (default: 20)")
     ap.add_argument("--seed", type=int, default=0, help="the run seed whose evaluation episodes are used")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     from corl_bench.harness.evaluation import BatchedEvaluator
     from corl_bench.streams import make_stream
 
+    records = []
     for name in [t for t in args.tasks.split(",") if t]:
         entry = make_stream([name], quality=args.quality, root=args.data_root)[0]
         meta = entry.dataset().metadata
@@ -80,14 +86,16 @@ def main() -> None:
         cases = [("expert", 0.0, False), ("behaviour", strength, True),
                  ("per-step", mean_rate(strength), False), ("random", 1.0, False)]
         for label, s, per_episode in cases:
-            actor = _Actor(entry.task, expert, s, per_episode, args.seed)
+            actor = PerturbedExpert(entry.task, expert, s, per_episode, args.seed)
             t0 = time.perf_counter()
             res = ev.evaluate(actor)
-            print(json.dumps({"task": name, "policy": label, "strength": strength, "expert": expert,
-                              "rate": s, "per_episode": per_episode,
-                              "success": float(res.values[0]), "episodes": args.episodes, "seed": args.seed,
-                              "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+            rec = {"task": name, "policy": label, "strength": strength, "expert": expert, "rate": s,
+                   "per_episode": per_episode, "success": float(res.values[0]), "episodes": args.episodes,
+                   "seed": args.seed, "seconds": round(time.perf_counter() - t0, 1)}
+            print(json.dumps(rec), flush=True)
+            records.append(rec)
         ev.close()
+    return records
 
 
 if __name__ == "__main__":

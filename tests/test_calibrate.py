@@ -41,3 +41,23 @@ def test_expert_noise_compares_the_noisy_expert_with_itself_on_the_same_episodes
 def test_expert_noise_refuses_a_task_without_a_scripted_expert_in_one_line():
     with pytest.raises(SystemExit, match="no scripted expert"):
         helpers.benchmark("expert_noise").main(["--task", "ant-dir-10"])
+
+
+def test_medium_behaviour_rates_follow_their_episodes():
+    """benchmarks/medium_behaviour.py: the mean per-step rate of the collector's per-episode rule,
+    and each evaluator row perturbed at its own episode's rate (rows are a subset of the slots)."""
+    mb = helpers.benchmark("medium_behaviour")
+    u = (np.arange(200_000) + 0.5) / 200_000
+    for s in (0.25, 0.5, 0.75, 1.0):
+        assert mb.mean_rate(s) == pytest.approx(np.minimum(1, 2 * s * u).mean(), abs=1e-4)
+    task = get_task("push-back-v3")
+    actor = mb.PerturbedExpert(task, "metaworld", 1.0, per_episode=False, seed=0)
+    actor.reset_episodes(np.ones(4, bool))
+    actor.rates[:] = [0.0, 1.0, 0.0, 1.0]
+    env = task.make_env(seed=EVAL_SEED_BASE)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(2)])
+    expert = actor.expert.act(obs, np.zeros(2, np.int64))
+    got = actor.act_episodes(obs, np.zeros(2, np.int64), np.array([0, 2]))  # two rate-0 episodes
+    np.testing.assert_array_equal(got, expert)
+    got = actor.act_episodes(obs, np.zeros(2, np.int64), np.array([1, 3]))  # two rate-1 episodes
+    assert not np.allclose(got, expert)
