@@ -20,6 +20,15 @@ def stream_info(num_tasks: int, obs_dim: int, act_dim: int, *, conditions: np.nd
                       np.full(act_dim, high, np.float32), tuple(f"{prefix}{i}" for i in range(num_tasks)), metric)
 
 
+def collect_expert(stream: str, root: Path, episodes: int) -> Path:
+    """Scripted-expert datasets of every task of `stream` (comma-separated names) under `root`."""
+    from corl_bench.collect import collect_dataset
+
+    for t in stream.split(","):
+        collect_dataset(t, "expert", episodes=episodes, root=root, progress=False)
+    return root
+
+
 def benchmark(name: str) -> ModuleType:
     """`benchmarks/<name>.py` as a module (benchmarks/ is scripts, not a package), imported by its
     name with the folder on sys.path, as the scripts import each other: one module per script."""

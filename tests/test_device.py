@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import collect_expert
 
 from corl_bench.algorithms import get_algorithm, list_algorithms
-from corl_bench.collect import collect_dataset
 from corl_bench.data.loaders import load_dataset
 from corl_bench.streams import make_stream
 
@@ -22,9 +22,7 @@ STREAM = "push-v3,window-close-v3"
 
 @pytest.fixture(scope="module")
 def stream(tmp_path_factory):
-    root = tmp_path_factory.mktemp("devdata")
-    for t in STREAM.split(","):
-        collect_dataset(t, "expert", episodes=2, root=root, progress=False)
+    root = collect_expert(STREAM, tmp_path_factory.mktemp("devdata"), episodes=2)
     s = make_stream(STREAM, root=root)
     for e in s:
         e._data = load_dataset(e.name, "expert", root=root)  # loaded before the default device changes

@@ -19,10 +19,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from helpers import one_line
+from helpers import collect_expert, one_line
 
 from corl_bench import results as res
-from corl_bench.collect import collect_dataset
 from corl_bench.collect.cli import main as collect_main
 from corl_bench.data.format import read_dataset
 from corl_bench.data_cli import main as data_main
@@ -39,10 +38,7 @@ _one_line = one_line
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    r = tmp_path_factory.mktemp("h2data")
-    for t in STREAM.split(","):
-        collect_dataset(t, "expert", episodes=3, root=r, progress=False)
-    return r
+    return collect_expert(STREAM, tmp_path_factory.mktemp("h2data"), episodes=3)
 
 
 def _run_args(data, out, *extra):

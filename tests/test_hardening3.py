@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import one_line
+from helpers import collect_expert, one_line
 
 from corl_bench import results as res
 from corl_bench.collect import collect_dataset
@@ -29,10 +29,7 @@ _one_line = one_line
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    r = tmp_path_factory.mktemp("h3data")
-    for t in STREAM.split(","):
-        collect_dataset(t, "expert", episodes=3, root=r, progress=False)
-    return r
+    return collect_expert(STREAM, tmp_path_factory.mktemp("h3data"), episodes=3)
 
 
 def _cfg(data, out, **kw) -> RunConfig:
@@ -116,9 +113,7 @@ def test_an_edited_config_json_is_refused(paused, capsys):
 # ------------------------------------------------------------------- 4: data changed under a paused run
 def test_data_recollected_under_a_paused_run_is_refused(tmp_path, capsys):
     """Before: rc 0, training went on with the new data while config.json kept the old sha256."""
-    root = tmp_path / "data"
-    for t in STREAM.split(","):
-        collect_dataset(t, "expert", episodes=3, root=root, progress=False)
+    root = collect_expert(STREAM, tmp_path / "data", episodes=3)
     d = _stopped(_cfg(root, tmp_path / "b"))
     collect_dataset("push-v3", "expert", episodes=3, root=root, progress=False, seed=1, force=True)
     _refused(d, capsys, "data of stream position(s) 0 changed")

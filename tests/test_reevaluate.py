@@ -8,10 +8,9 @@ import shutil
 
 import numpy as np
 import pytest
-from helpers import one_line
+from helpers import collect_expert, one_line
 
 from corl_bench import results as res
-from corl_bench.collect import collect_dataset
 from corl_bench.harness.checkpoint import CheckpointError
 from corl_bench.harness.cli import main as run_main
 from corl_bench.harness.identity import IdentityMismatch
@@ -23,10 +22,7 @@ STREAM = "push-v3,window-close-v3"
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    r = tmp_path_factory.mktemp("reevaldata")
-    for t in STREAM.split(","):
-        collect_dataset(t, "expert", episodes=3, root=r, progress=False)
-    return r
+    return collect_expert(STREAM, tmp_path_factory.mktemp("reevaldata"), episodes=3)
 
 
 @pytest.fixture(scope="module")

@@ -378,9 +378,13 @@ def resume_conflicts(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     """The options given beside --resume that would change the run (--set, --algo, --seeds,
     --steps-per-task, ...): refused rather than silently ignored, since a resume continues the run
     as its config.json records it."""
-    if not args.resume:
-        return []
-    given = [k for k, v in vars(args).items() if k not in RESUME_OPTIONS and v != parser.get_default(k)]
+    return options_beyond(args, parser, RESUME_OPTIONS) if args.resume else []
+
+
+def options_beyond(args: argparse.Namespace, parser: argparse.ArgumentParser, allowed: frozenset[str]) -> list[str]:
+    """The options given (not at their defaults) outside `allowed`, as the user typed them (`--set`
+    for the overrides): what --resume and --reevaluate refuse rather than silently ignore."""
+    given = [k for k, v in vars(args).items() if k not in allowed and v != parser.get_default(k)]
     return ["--" + ("set" if k == "overrides" else k.replace("_", "-")) for k in sorted(given)]
 
 
@@ -601,11 +605,10 @@ def main(argv: list[str] | None = None) -> int:
     with_resume = resume_conflicts(args, parser)  # before the defaults below fill in what was not given
     out_given = args.out != parser.get_default("out")
     if args.reevaluate:
-        extra = [k for k, v in vars(args).items()
-                 if k not in REEVALUATE_OPTIONS and v != parser.get_default(k) and k != "experiment"]
+        extra = options_beyond(args, parser, REEVALUATE_OPTIONS)
         if extra:
-            opts = ", ".join("--" + k.replace("_", "-") for k in sorted(extra))
-            print(f"corl-run: error: --reevaluate evaluates the run as its config.json records it, so {opts} "
+            print(f"corl-run: error: --reevaluate evaluates the run as its config.json records it, so "
+                  f"{', '.join(extra)} "
                   "cannot go with it (only --set of evaluation-time fields, --eval-episodes, --out, --publish)",
                   file=sys.stderr)
             return 2

@@ -570,10 +570,9 @@ class Run:
             for i in range(self.n):
                 st["task"] = i
                 if not self.algo.trains_jointly:
-                    if i > 0:
-                        load(i - 1)
+                    if i > 0:  # loaded again for row i-1, whose evaluation here moved the sampler
+                        load(i - 1)  # state the source's p_i(start) continued
                     self.algo.begin_task(i, self.stream[i].task, self.stream[i].dataset())
-                    st["global_step"] = i * self.steps_per_task
                 self._evaluate_start(i)
                 load(i)
                 self._evaluate(after_task=i, train_task=i)
