@@ -151,20 +151,26 @@ def forward_transfer(R: Any, start: Any = None, ft_p0: str = "measured") -> floa
     return float(forward_transfer_per_task(R, start, ft_p0).mean())
 
 
-def paper_start_values(R: Any) -> np.ndarray:
+def paper_start_values(R: Any, restarts: Sequence[int] = ()) -> np.ndarray:
     """The paper's and t-DGR's p_i(start): R[i-1][i], the model trained through task i - 1
-    evaluated on task i (the matrix's row i), and 0 for the first task."""
-    return start_values(R, None, "zero")
+    evaluated on task i (the matrix's row i), and 0 for the first task and for every position in
+    `restarts` (t-DGR's CW20 starts its second pass of CW10 at 0 again: position 10)."""
+    s = start_values(R, None, "zero")
+    bad = [int(k) for k in restarts if not 0 < int(k) < s.size]
+    if bad:
+        raise ValueError(f"restart positions {bad} are outside 1..{s.size - 1}")
+    s[[int(k) for k in restarts]] = 0.0
+    return s
 
 
-def forward_transfer_paper_per_task(R: Any) -> np.ndarray:
+def forward_transfer_paper_per_task(R: Any, restarts: Sequence[int] = ()) -> np.ndarray:
     """FT_i with the paper's start value (`paper_start_values`): R[i-1][i] + p_i(i) - 1."""
-    return forward_transfer_per_task(R, paper_start_values(R))
+    return forward_transfer_per_task(R, paper_start_values(R, restarts))
 
 
-def forward_transfer_paper(R: Any) -> float:
+def forward_transfer_paper(R: Any, restarts: Sequence[int] = ()) -> float:
     """The paper's and t-DGR's FT, reported as `ft_paper`: mean of `forward_transfer_paper_per_task`."""
-    return float(forward_transfer_paper_per_task(R).mean())
+    return float(forward_transfer_paper_per_task(R, restarts).mean())
 
 
 def forward_transfer_end_per_task(R: Any) -> np.ndarray:
@@ -418,12 +424,14 @@ def compute_all(
     curves: Any = None,
     reference_aucs: Any = None,
     return_range: tuple[Any, Any] | None = None,
+    paper_restarts: Sequence[int] = (),
 ) -> dict[str, Any]:
     """Every metric of one run, JSON-ready (lists and floats; NaN stays NaN, see `results`).
 
     Scalars: `performance` (P), `forgetting` (F), `ft` (the paper's FT formula with p_i(start)
     measured after `begin_task`), `ft_paper` (the same formula with the paper's and t-DGR's start,
-    R[i-1][i] and 0 for the first task), `ft_end` (2 p_i(i) - 1: the success after the task's own
+    R[i-1][i], and 0 for the first task and at each of `paper_restarts`, recorded as
+    `ft_paper_restarts`), `ft_end` (2 p_i(i) - 1: the success after the task's own
     training in both AUC points), `total_score` (P + FT - F), `total_score_paper`
     (P + FT_paper - F), `bwt`, and `ft_p0`, the p_0(start) convention of `ft`. Per position in
     `per_task`: `performance`, `forgetting`, `ft`, `ft_paper`, `bwt`, `start` (p_i(start)). `matrix`: R as
@@ -471,7 +479,9 @@ def compute_all(
     out["forgetting"] = forgetting(M)
     out["ft"] = forward_transfer(M, st_used) if has_ft else None
     out["total_score"] = total_score(M, st_used) if has_ft else None
-    out["ft_paper"] = forward_transfer_paper(M) if scores_01 else None
+    restarts = [int(k) for k in paper_restarts]
+    out["ft_paper"] = forward_transfer_paper(M, restarts) if scores_01 else None
+    out["ft_paper_restarts"] = restarts
     out["ft_end"] = forward_transfer_end(M) if scores_01 else None
     out["total_score_paper"] = out["performance"] + out["ft_paper"] - out["forgetting"] if scores_01 else None
     out["bwt"] = backward_transfer(M)
@@ -479,7 +489,7 @@ def compute_all(
         "performance": final_performance_per_task(M).tolist(),
         "forgetting": forgetting_per_task(M).tolist(),
         "ft": forward_transfer_per_task(M, st_used).tolist() if has_ft else None,
-        "ft_paper": forward_transfer_paper_per_task(M).tolist() if scores_01 else None,
+        "ft_paper": forward_transfer_paper_per_task(M, restarts).tolist() if scores_01 else None,
         "ft_end": forward_transfer_end_per_task(M).tolist() if scores_01 else None,
         "bwt": backward_transfer_per_task(M).tolist(),
         "start": None if st_used is None else st_used.tolist(),

@@ -42,6 +42,17 @@ NAMED_STREAMS: dict[str, tuple[tuple[str, ...], str, str, str]] = {
 }
 
 
+def pass_starts(tasks: Sequence[str]) -> tuple[int, ...]:
+    """Where a stream that is one sequence of tasks run several times over (CW20 = CW10 twice)
+    begins each pass after the first: (10,) for cw20, () for a stream that does not repeat itself
+    whole. t-DGR's forward transfer restarts its start value at these positions."""
+    n = len(tasks)
+    for period in range(1, n):
+        if n % period == 0 and tuple(tasks) == tuple(tasks[:period]) * (n // period):
+            return tuple(range(period, n, period))
+    return ()
+
+
 STREAMS_TABLE_BEGIN = "<!-- generated: corl_bench.stream_defs.streams_markdown() -->"
 STREAMS_TABLE_END = "<!-- /generated -->"
 

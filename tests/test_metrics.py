@@ -242,6 +242,28 @@ def test_ft_end_uses_the_success_after_each_tasks_training_twice():
     assert m.compute_all(R3, "return")["ft_end"] is None  # raw returns: no 0.5 reference
 
 
+def test_ft_paper_restarts_its_start_value_at_each_pass_of_a_repeated_stream():
+    from corl_bench.stream_defs import NAMED_STREAMS, pass_starts
+
+    assert pass_starts(NAMED_STREAMS["cw20"][0]) == (10,)
+    assert pass_starts(NAMED_STREAMS["cw10"][0]) == ()
+    assert pass_starts(["a", "b", "a"]) == () and pass_starts(list("abababab")) == (2, 4, 6)
+    # two passes of a 2-task stream: position 2 starts again from 0 instead of R[2][2] (= 0.6)
+    R = np.array([[0.0, 0.0, 0.0, 0.0],
+                  [0.8, 0.1, 0.8, 0.1],
+                  [0.7, 0.9, 0.6, 0.9],
+                  [0.9, 0.8, 0.9, 0.8],
+                  [0.9, 0.9, 0.9, 0.95]])
+    np.testing.assert_allclose(m.paper_start_values(R), [0.0, 0.1, 0.6, 0.8])
+    np.testing.assert_allclose(m.paper_start_values(R, [2]), [0.0, 0.1, 0.0, 0.8])
+    plain, again = m.compute_all(R, "success"), m.compute_all(R, "success", paper_restarts=[2])
+    assert again["ft_paper_restarts"] == [2] and plain["ft_paper_restarts"] == []
+    assert again["ft_paper"] == pytest.approx(plain["ft_paper"] - 0.6 / 4)
+    assert again["per_task"]["ft_paper"][2] == pytest.approx(0.0 + 0.9 - 1)
+    with pytest.raises(ValueError, match="outside"):
+        m.paper_start_values(R, [0])
+
+
 def test_compute_all_success_names():
     out = m.compute_all(R3, "success")
     assert out["performance"] == pytest.approx(2.2 / 3)

@@ -32,6 +32,7 @@ from corl_bench.results.store import (
     validate_config,
     write_json,
 )
+from corl_bench.stream_defs import pass_starts
 
 # ----------------------------------------------------------------------------- readers
 
@@ -280,6 +281,13 @@ def check_values(values: np.ndarray | None, success: bool, where: Any) -> None:
         raise RunFormatError(f"{where}: {int(bad.sum())} value(s) are not {rng} (e.g. {v[bad][0]!r})")
 
 
+def _pass_starts(run: RunResult) -> tuple[int, ...]:
+    """`pass_starts` of the run's (task, quality) sequence: where a repeated stream (cw20) begins again."""
+    tasks = list(run.tasks)
+    qualities = run.config.get("qualities") or [None] * len(tasks)
+    return pass_starts([f"{t}:{q}" for t, q in zip(tasks, qualities)])
+
+
 def run_metrics(
     run: RunResult,
     *,
@@ -290,7 +298,8 @@ def run_metrics(
     """`compute_all` of a complete run, with algo/stream/seed/preset/tasks for context.
 
     The paper's FT uses the run's p_i(start) (start_eval.parquet; a run without it falls back to
-    the matrix's R[i, i]) and `ft_p0`, by default the convention recorded in the run's config."""
+    the matrix's R[i, i]) and `ft_p0`, by default the convention recorded in the run's config;
+    `ft_paper` restarts at each new pass of a repeated stream (cw20: position 10), as t-DGR's does."""
     if not run.complete:
         raise RunFormatError(
             f"{run.path}: incomplete evaluation matrix, missing (after_task, eval_task) cells "
@@ -303,7 +312,7 @@ def run_metrics(
     curves = run.curves if run.curves is not None and len(run.curves) else None
     out.update(M.compute_all(run.matrix, run.metric_kind, start=run.start, ft_p0=ft_p0 or run.ft_p0,
                              curves=curves, reference_aucs=reference_aucs if curves is not None else None,
-                             return_range=return_range))
+                             return_range=return_range, paper_restarts=_pass_starts(run)))
     return out
 
 
