@@ -78,6 +78,22 @@ def test_factor_rows_refuse_different_goals_and_a_missing_base(tmp_path):
         res.factor_rows(runs, "s3@paper", "mas")
 
 
+def test_a_group_label_names_a_cell_as_the_base(tmp_path):
+    for seed, R in BASE.items():
+        _run(tmp_path, "cod", seed, R)
+        _run(tmp_path, "cod", seed, np.asarray(R) * 0.5, overrides=("rehearsal_fraction=0.01",))
+        _run(tmp_path, "finetune", seed, np.asarray(R) * 0.2)
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    rows = res.factor_rows(runs, "s3@paper", "cod (rehearsal_fraction=0.01)")
+    assert rows[0].is_base and rows[0].label == "cod (rehearsal_fraction=0.01)"
+    by = {r.label: r for r in rows[1:]}
+    # the default arm against the half-size cell: +P/2 per seed; finetune (0.2 P) against it: -0.3 P
+    assert by["cod (defaults)"].diffs["performance"][0] == pytest.approx(np.mean([2.5 / 6, 2.6 / 6]))
+    assert by["finetune"].diffs["performance"][0] == pytest.approx(np.mean([-0.3 * 2.5 / 3, -0.3 * 2.6 / 3]))
+    with pytest.raises(res.RunFormatError, match="give a group's label: cod \\(defaults\\)"):
+        res.factor_rows(runs, "s3@paper", "cod (rehearsal_fraction=0.5)")
+
+
 def test_factors_through_the_command_line_and_marked_docs(tmp_path, capsys, monkeypatch):
     for seed, R in BASE.items():
         _run(tmp_path / "r", "cod", seed, R)

@@ -148,9 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "number; the seed count where under 3)")
     p.add_argument("--factors", metavar="STREAM:ALGO", default=None,
                    help="instead of the leaderboard, every arm and cell among the runs against ALGO's default runs on "
-                        "STREAM, paired by seed: P, F and forgetting before the last task, each row's means and its "
+                        "STREAM (or, where ALGO is a group's label as the tables print it, that group's runs), "
+                        "paired by seed: P, F and forgetting before the last task, each row's means and its "
                         "differences with a Student-t interval; rows on the stream's first k tasks are compared with "
-                        "the base after task k-1, e.g. --factors cw10@paper:cod results/cw10@paper results/cw10")
+                        "the base after task k-1, e.g. --factors cw10@paper:cod results/cw10@paper results/cw10, or "
+                        "--factors 'cw4@paper:cod (temperature=0, re-evaluated)' results/cw4@paper")
     p.add_argument("--grid", metavar="ALGO:ROW,COL", default=None,
                    help="instead of the leaderboard, the sensitivity grid of one algorithm over two config "
                         "fields (each cell: P, forgetting before the last task and success right after each "

@@ -2,7 +2,9 @@
 (`corl-report --factors STREAM:ALGO`).
 
 The base is the default-arm runs (no overrides, the preset's budget, clean data) of ALGO on
-STREAM, e.g. `cod` on `cw10@paper`. Every other group among the runs is a row if its tasks are
+STREAM, e.g. `cod` on `cw10@paper`; or, where ALGO is a group's label as the tables print it
+(`cod-norehearsal (temperature=0, re-evaluated)`), that group's runs, so that a cell can be the
+base of its own comparisons. Every other group among the runs is a row if its tasks are
 the base's tasks or their first k: another data version of the same stream (the data factor),
 a `--set` cell (memory), a `--steps-per-task` cell (budget), another algorithm (an arm), or a
 run on the stream's first k tasks. Within one seed a prefix stream trains exactly as the full
@@ -69,12 +71,20 @@ def _eval_seeds(r: RunResult, k: int) -> list:
 
 
 def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: float = 0.9) -> list[FactorRow]:
-    """The base row (ALGO's default arm on STREAM) first, then every comparable group."""
-    base_list = [r for r in runs if r.stream == stream and r.algo == algo and is_default_arm(r)]
+    """The base row (ALGO's default arm on STREAM, or the group labelled ALGO) first, then every
+    comparable group."""
+    groups = group_runs(list(runs))
+    labelled = [g for g in groups if g.stream == stream and g.label == algo]
+    if labelled:
+        base_list = list(labelled[0].runs)
+    else:
+        base_list = [r for r in runs if r.stream == stream and r.algo == algo and is_default_arm(r)]
     if not base_list:
         have = sorted({f"{r.stream}:{r.algo}" for r in runs})
+        labels = sorted(g.label for g in groups if g.stream == stream)
         raise RunFormatError(f"--factors {stream}:{algo}: no default-arm run of {algo} on {stream} "
-                             f"(found: {', '.join(have[:12]) or 'none'})")
+                             f"(found: {', '.join(have[:12]) or 'none'}"
+                             + (f"; or give a group's label: {', '.join(labels[:12])}" if labels else "") + ")")
     presets = sorted({r.preset for r in base_list})
     if len(presets) > 1:
         raise RunFormatError(f"--factors {stream}:{algo}: its default runs have several presets ({presets}); give "
@@ -87,11 +97,12 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
         base_runs[r.seed] = r
     tasks = base_list[0].tasks
     rows = []
-    for g in group_runs(list(runs)):
+    for g in groups:
         k = len(g.tasks)
         if g.tasks != tasks[:k] or g.preset != presets[0]:
             continue
-        is_base = g.stream == stream and g.algo == algo and all(is_default_arm(r) for r in g.runs)
+        is_base = (g is labelled[0] if labelled else
+                   g.stream == stream and g.algo == algo and all(is_default_arm(r) for r in g.runs))
         means = {key: float(np.mean([fn(r.matrix) for r in g.runs])) for key, _, fn in QUANTITIES}
         diffs: dict[str, tuple[float, tuple[float, float]]] = {}
         paired = []
