@@ -17,7 +17,7 @@ TASKS = ["hammer-v3", "push-v3", "reach-v3"]
 
 
 def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", overrides=(), episodes=5000,
-         eval_base=7, steps=100):
+         eval_base=7, steps=100, machine=None):
     k = len(tasks)
     stream = "s3" if k == 3 else "s3-prefix"
     d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{seed}"
@@ -26,6 +26,8 @@ def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", o
            "eval_seeds": {"base": eval_base + seed, "per_position": [[eval_base + seed, j] for j in range(k)]},
            "train_data": [{"task": t, "episodes": episodes, "sha256": version} for t in tasks],
            "run_config": {"overrides": list(overrides), "steps_per_task": None, "obs_noise": None}}
+    if machine is not None:
+        cfg["machine"] = machine
     res.write_config(d, cfg)
     R = np.asarray(R, float)
     res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j], "value": float(R[a, j]),
@@ -76,6 +78,28 @@ def test_factor_rows_refuse_different_goals_and_a_missing_base(tmp_path):
         res.factor_rows(runs, "s3@paper", "cod")
     with pytest.raises(res.RunFormatError, match="no default-arm run of mas"):
         res.factor_rows(runs, "s3@paper", "mas")
+
+
+def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_path):
+    avx512 = {"cpu": "AMD EPYC", "cpu_isa": "avx2+avx512f", "cpus": 2}
+    avx2 = {"cpu": "AMD EPYC", "cpu_isa": "avx2", "cpus": 2}
+    for seed, R in BASE.items():
+        _run(tmp_path, "cod", seed, R, machine=avx512)
+        # seed 0 of the cell on the same class, seed 1 on another: only seed 1 is named
+        _run(tmp_path, "finetune", seed, R, machine=avx512 if seed == 0 else avx2)
+    _run(tmp_path, "cod", 0, BASE[0], overrides=("rehearsal_fraction=0.01",), machine={"cpu": "AMD EPYC", "cpus": 2})
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    rows = res.factor_rows(runs, "s3@paper", "cod")
+    by = {r.label: r for r in rows}
+    assert by["finetune"].mixed_machines == (
+        "s3@paper seed 1 pairs runs of two machine classes: finetune on AMD EPYC [avx2] "
+        "against cod on AMD EPYC [avx2+avx512f]",)
+    cell = next(r for lab, r in by.items() if "rehearsal_fraction" in lab)
+    assert cell.mixed_machines and "only one recorded" in cell.mixed_machines[0]
+    md = res.factor_markdown(rows, "s3@paper", "cod")
+    assert md.count("*Machines*:") == 1 and "s3@paper seed 1 pairs runs of two machine classes" in md
+    paired = res.paired_markdown(res.pair_runs(runs, "finetune", "cod"))
+    assert "*Machines*: s3@paper seed 1 pairs runs of two machine classes" in paired and "seed 0 pairs" not in paired
 
 
 def test_a_group_label_names_a_cell_as_the_base(tmp_path):

@@ -25,7 +25,7 @@ import numpy as np
 
 from corl_bench import metrics as M
 from corl_bench.results.aggregate import group_runs
-from corl_bench.results.paired import Pair, is_default_arm, precision_mismatches
+from corl_bench.results.paired import Pair, is_default_arm, machine_mismatches, precision_mismatches
 from corl_bench.results.read import RunResult
 from corl_bench.results.store import RunFormatError
 from corl_bench.results.tables import md_text
@@ -50,6 +50,7 @@ class FactorRow:
     diffs: dict[str, tuple[float, tuple[float, float]]]  # key -> (mean difference, CI)
     is_base: bool = False
     mixed_precision: tuple[str, ...] = ()  # one line per paired seed whose runs' numerics differ
+    mixed_machines: tuple[str, ...] = ()  # one line per paired seed whose runs' machine classes differ
 
 
 def parse_factor_spec(text: str) -> tuple[str, str]:
@@ -119,12 +120,13 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                 d = [fn(r.matrix) - fn(_cut(b.matrix, k)) for r, b in paired]
                 if d:
                     diffs[key] = (float(np.mean(d)), M.t_interval(d, confidence))
-        mixed = tuple(line for r, b in paired
-                      for line in precision_mismatches([Pair(g.stream, g.preset, r.seed, r, b)]))
+        pairs = [Pair(g.stream, g.preset, r.seed, r, b) for r, b in paired]
+        mixed = tuple(precision_mismatches(pairs))
+        machines = tuple(machine_mismatches(pairs))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
         rows.append(FactorRow(label, g.stream, eps, g.steps_per_task, tuple(g.seeds), means,
-                              tuple(r.seed for r, _ in paired), diffs, is_base, mixed))
+                              tuple(r.seed for r, _ in paired), diffs, is_base, mixed, machines))
     rows.sort(key=lambda r: (not r.is_base, r.stream != stream, r.stream, r.label))
     return rows
 
@@ -152,11 +154,12 @@ def factor_markdown(rows: Sequence[FactorRow], stream: str, algo: str, confidenc
         diffs = ["—" if r.is_base else _diff_cell(r.diffs.get(k)) for k, _, _ in QUANTITIES]
         head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {r.steps_per_task} | {seeds} | "
         out.append(head + " | ".join(cells + diffs) + " |")
-    mixed = [line for r in rows for line in r.mixed_precision]
-    if mixed:
-        from corl_bench.results.aggregate import warn
+    from corl_bench.results.aggregate import warn
 
-        for line in mixed:
+    for title, lines in (("Precision", [line for r in rows for line in r.mixed_precision]),
+                         ("Machines", [line for r in rows for line in r.mixed_machines])):
+        for line in lines:
             warn(line)
-        out += ["", "*Precision*: " + "; ".join(md_text(line, 400) for line in mixed) + "."]
+        if lines:
+            out += ["", f"*{title}*: " + "; ".join(md_text(line, 400) for line in lines) + "."]
     return "\n".join(out) + "\n"

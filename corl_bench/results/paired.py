@@ -118,6 +118,29 @@ def precision_mismatches(pairs: Sequence[Pair]) -> list[str]:
     return out
 
 
+def machine_mismatches(pairs: Sequence[Pair]) -> list[str]:
+    """One line per seed whose two runs ran on different machine classes (CPU model, or vector
+    instruction sets where both runs recorded them) or on unrecorded ones: such a pair is still paired
+    by data and goals, but its difference also holds the two machines' numerics, so a table says so."""
+    def desc(c: tuple[str, str | None]) -> str:
+        return c[0] + (f" [{c[1]}]" if c[1] else "")
+
+    out = []
+    for p in pairs:
+        (ma, ia), (mb, ib) = p.a.cpu_class, p.b.cpu_class
+        if ma != mb or (ia and ib and ia != ib):
+            verb = "pairs runs of two machine classes"
+        elif "unknown" in (ma, mb):
+            verb = "pairs runs of unrecorded machines"
+        elif (ia is None) != (ib is None):
+            verb = "pairs runs of one CPU model whose instruction sets only one recorded"
+        else:
+            continue
+        out.append(f"{p.stream} seed {p.seed} {verb}: {p.a.algo} on {desc(p.a.cpu_class)} "
+                   f"against {p.b.algo} on {desc(p.b.cpu_class)}")
+    return out
+
+
 def summarize(pairs: Sequence[Pair], quantity: str, confidence: float = 0.9) -> PairedSummary:
     """The per-seed values of `quantity` (a key of `QUANTITIES`) for A and B and their paired difference."""
     fn = QUANTITIES[quantity][0]
@@ -149,13 +172,13 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
-    mixed = precision_mismatches(pairs)
-    if mixed:
-        from corl_bench.results.aggregate import warn
+    from corl_bench.results.aggregate import warn
 
-        for line in mixed:
+    for title, lines in (("Precision", precision_mismatches(pairs)), ("Machines", machine_mismatches(pairs))):
+        for line in lines:
             warn(line)
-        out += ["*Precision*: " + "; ".join(mixed) + ".", ""]
+        if lines:
+            out += [f"*{title}*: " + "; ".join(lines) + ".", ""]
     tasks = [md_text(t) for t in pairs[0].a.tasks]
     per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
                 ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",

@@ -151,6 +151,17 @@ class RunResult:
         return {"train": "unknown", "sample": "unknown"}
 
     @property
+    def cpu_class(self) -> tuple[str, str | None]:
+        """The machine class the run computed on: (CPU model, or 'unknown', with ', GPU' on a GPU run;
+        its vector instruction sets, None where not recorded), from config.json's `machine`. Runs of two
+        classes differ in their last bits for one seed, so paired comparisons say when a pair crosses."""
+        m = self.config.get("machine")
+        if not isinstance(m, Mapping) or not m.get("cpu"):
+            return ("unknown", None)
+        gpu = f", {m['gpu']}" if self.config.get("device", "cpu") != "cpu" and m.get("gpu") else ""
+        return (str(m["cpu"]) + gpu, str(m["cpu_isa"]) if m.get("cpu_isa") else None)
+
+    @property
     def seed(self) -> int:
         return int(self.config["seed"])
 
