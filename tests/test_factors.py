@@ -17,15 +17,16 @@ TASKS = ["hammer-v3", "push-v3", "reach-v3"]
 
 
 def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", overrides=(), episodes=5000,
-         eval_base=7, steps=100, machine=None):
+         eval_base=7, steps=100, machine=None, evals_per_task=None):
     k = len(tasks)
     stream = "s3" if k == 3 else "s3-prefix"
-    d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{seed}"
+    d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{evals_per_task}-{seed}"
     cfg = {"algo": algo, "stream": stream, "seed": seed, "preset": "cpu", "tasks": tasks, "metric": "success",
            "steps_per_task": steps, "data_version": version,
            "eval_seeds": {"base": eval_base + seed, "per_position": [[eval_base + seed, j] for j in range(k)]},
            "train_data": [{"task": t, "episodes": episodes, "sha256": version} for t in tasks],
-           "run_config": {"overrides": list(overrides), "steps_per_task": None, "obs_noise": None}}
+           "run_config": {"overrides": list(overrides), "steps_per_task": None, "obs_noise": None,
+                          "evals_per_task": evals_per_task}}
     if machine is not None:
         cfg["machine"] = machine
     res.write_config(d, cfg)
@@ -98,6 +99,9 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
     assert cell.mixed_machines and "only one recorded" in cell.mixed_machines[0]
     md = res.factor_markdown(rows, "s3@paper", "cod")
     assert md.count("*Machines*:") == 1 and "s3@paper seed 1 pairs runs of two machine classes" in md
+    # a run of the same seed with 5 evaluations per task is a cell of its own, not a second default run
+    _run(tmp_path, "finetune", 0, BASE[0], machine=avx512, evals_per_task=5)
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
     paired = res.paired_markdown(res.pair_runs(runs, "finetune", "cod"))
     assert "*Machines*: s3@paper seed 1 pairs runs of two machine classes" in paired and "seed 0 pairs" not in paired
 

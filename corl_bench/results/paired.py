@@ -73,11 +73,15 @@ def _check_pair(a: RunResult, b: RunResult) -> None:
 
 
 def is_default_arm(r: RunResult) -> bool:
-    """A run of its algorithm's defaults: no overrides, the protocol preset's own budget, clean data
-    (the cells of a grid or a factor table are compared by `corl-report --grid` / `--factors`)."""
+    """A run of its algorithm's defaults: no overrides, the protocol preset's own budget and curve
+    evaluations (no --steps-per-task, no --evals-per-task: a run with 5 evaluations per task is a
+    cell of its own, not a second default run of its seed), clean unmixed data (the cells of a grid
+    or a factor table are compared by `corl-report --grid` / `--factors`). --eval-episodes is not
+    checked: quick-track runs gave the preset's 20 explicitly."""
     rc = r.config.get("run_config")
-    steps = rc.get("steps_per_task") if isinstance(rc, dict) else None
-    return not r.overrides and steps is None and r.obs_noise is None
+    rc = rc if isinstance(rc, dict) else {}
+    return (not r.overrides and rc.get("steps_per_task") is None and rc.get("evals_per_task") is None
+            and not rc.get("mixed_data") and r.obs_noise is None)
 
 
 def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]:
