@@ -88,7 +88,10 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
         _run(tmp_path, "cod", seed, R, machine=avx512)
         # seed 0 of the cell on the same class, seed 1 on another: only seed 1 is named
         _run(tmp_path, "finetune", seed, R, machine=avx512 if seed == 0 else avx2)
-    _run(tmp_path, "cod", 0, BASE[0], overrides=("rehearsal_fraction=0.01",), machine={"cpu": "AMD EPYC", "cpus": 2})
+    _run(tmp_path, "cod", 0, BASE[0], overrides=("rehearsal_fraction=0.01",),
+         machine={"cpu": "AMD EPYC", "cpus": 2})
+    _run(tmp_path, "cod", 1, BASE[1], overrides=("rehearsal_fraction=0.5",),  # a recorded name carries no markup
+         machine={"cpu": "<script>x</script>[a](javascript:y)", "cpu_isa": "avx2", "cpus": 2})
     runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
     rows = res.factor_rows(runs, "s3@paper", "cod")
     by = {r.label: r for r in rows}
@@ -98,6 +101,7 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
     cell = next(r for lab, r in by.items() if "rehearsal_fraction" in lab)
     assert cell.mixed_machines and "only one recorded" in cell.mixed_machines[0]
     md = res.factor_markdown(rows, "s3@paper", "cod")
+    assert "<script" not in md and "](" not in md
     assert md.count("*Machines*:") == 1 and "s3@paper seed 1 pairs runs of two machine classes" in md
     # a run of the same seed with 5 evaluations per task is a cell of its own, not a second default run
     _run(tmp_path, "finetune", 0, BASE[0], machine=avx512, evals_per_task=5)

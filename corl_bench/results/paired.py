@@ -126,8 +126,10 @@ def machine_mismatches(pairs: Sequence[Pair]) -> list[str]:
     """One line per seed whose two runs ran on different machine classes (CPU model, or vector
     instruction sets where both runs recorded them) or on unrecorded ones: such a pair is still paired
     by data and goals, but its difference also holds the two machines' numerics, so a table says so."""
+    from corl_bench.results.tables import plain_text  # recorded strings carry no markup into a table
+
     def desc(c: tuple[str, str | None]) -> str:
-        return c[0] + (f" [{c[1]}]" if c[1] else "")
+        return plain_text(c[0]) + (f" [{plain_text(c[1], 200)}]" if c[1] else "")
 
     out = []
     for p in pairs:
