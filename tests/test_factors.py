@@ -12,6 +12,7 @@ from corl_bench import metrics as M
 from corl_bench import results as res
 from corl_bench.collect import collect_dataset
 from corl_bench.harness.runner import RunConfig, run
+from corl_bench.results.paired import Pair, machine_mismatches
 
 TASKS = ["hammer-v3", "push-v3", "reach-v3"]
 
@@ -97,9 +98,9 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
     by = {r.label: r for r in rows}
     assert by["finetune"].mixed_machines == (
         "s3@paper seed 1 pairs runs of two machine classes: finetune on AMD EPYC [avx2] "
-        "against cod on AMD EPYC [avx2+avx512f]",)
+        "against the base on AMD EPYC [avx2+avx512f]",)
     cell = next(r for lab, r in by.items() if "rehearsal_fraction" in lab)
-    assert cell.mixed_machines and "only one recorded" in cell.mixed_machines[0]
+    assert cell.mixed_machines and "only one run recorded" in cell.mixed_machines[0]
     md = res.factor_markdown(rows, "s3@paper", "cod")
     assert "<script" not in md and "](" not in md
     assert md.count("*Machines*:") == 1 and "s3@paper seed 1 pairs runs of two machine classes" in md
@@ -107,7 +108,14 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
     _run(tmp_path, "finetune", 0, BASE[0], machine=avx512, evals_per_task=5)
     runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
     paired = res.paired_markdown(res.pair_runs(runs, "finetune", "cod"))
-    assert "*Machines*: s3@paper seed 1 pairs runs of two machine classes" in paired and "seed 0 pairs" not in paired
+    assert "*Machines*: s3@paper seed 1 pairs runs of two machine classes: finetune on AMD EPYC [avx2]" in paired
+    assert "seed 0 pairs" not in paired
+    # one line per kind of mismatch, naming its seeds
+    ft1 = next(r for r in runs if r.algo == "finetune" and r.seed == 1)
+    cod1 = next(r for r in runs if r.algo == "cod" and r.seed == 1 and not r.overrides)
+    lines = machine_mismatches([Pair("s", "cpu", 0, ft1, cod1), Pair("s", "cpu", 1, ft1, cod1)])
+    assert lines == ["s seeds 0, 1 pair runs of two machine classes: finetune on AMD EPYC [avx2] "
+                     "against cod on AMD EPYC [avx2+avx512f]"]
 
 
 def test_a_group_label_names_a_cell_as_the_base(tmp_path):

@@ -122,7 +122,7 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                     diffs[key] = (float(np.mean(d)), M.t_interval(d, confidence))
         pairs = [Pair(g.stream, g.preset, r.seed, r, b) for r, b in paired]
         mixed = tuple(precision_mismatches(pairs))
-        machines = tuple(machine_mismatches(pairs))
+        machines = tuple(machine_mismatches(pairs, (g.label, "the base")))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
         rows.append(FactorRow(label, g.stream, eps, g.steps_per_task, tuple(g.seeds), means,

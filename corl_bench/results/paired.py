@@ -122,28 +122,35 @@ def precision_mismatches(pairs: Sequence[Pair]) -> list[str]:
     return out
 
 
-def machine_mismatches(pairs: Sequence[Pair]) -> list[str]:
-    """One line per seed whose two runs ran on different machine classes (CPU model, or vector
-    instruction sets where both runs recorded them) or on unrecorded ones: such a pair is still paired
-    by data and goals, but its difference also holds the two machines' numerics, so a table says so."""
+def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = None) -> list[str]:
+    """One line per kind of machine mismatch among the pairs, naming its seeds: runs on different
+    machine classes (CPU model, or vector instruction sets where both runs recorded them), on
+    unrecorded ones, or of one model whose sets only one run recorded. Such a pair is still paired by
+    data and goals, but its difference also holds the two machines' numerics, so a table says so.
+    `names` are what to call the two sides (default: the runs' algorithms)."""
     from corl_bench.results.tables import plain_text  # recorded strings carry no markup into a table
 
     def desc(c: tuple[str, str | None]) -> str:
         return plain_text(c[0]) + (f" [{plain_text(c[1], 200)}]" if c[1] else "")
 
-    out = []
+    kinds: dict[tuple[str, str, str, str, str, str], list[int]] = {}
     for p in pairs:
         (ma, ia), (mb, ib) = p.a.cpu_class, p.b.cpu_class
         if ma != mb or (ia and ib and ia != ib):
-            verb = "pairs runs of two machine classes"
+            verb = "two machine classes"
         elif "unknown" in (ma, mb):
-            verb = "pairs runs of unrecorded machines"
+            verb = "unrecorded machines"
         elif (ia is None) != (ib is None):
-            verb = "pairs runs of one CPU model whose instruction sets only one recorded"
+            verb = "one CPU model whose instruction sets only one run recorded"
         else:
             continue
-        out.append(f"{p.stream} seed {p.seed} {verb}: {p.a.algo} on {desc(p.a.cpu_class)} "
-                   f"against {p.b.algo} on {desc(p.b.cpu_class)}")
+        a, b = names or (p.a.algo, p.b.algo)
+        kinds.setdefault((p.stream, verb, a, desc(p.a.cpu_class), b, desc(p.b.cpu_class)), []).append(p.seed)
+    out = []
+    for (stream, verb, a, da, b, db), seeds in kinds.items():
+        many = len(seeds) > 1
+        out.append(f"{stream} seed{'s' if many else ''} {', '.join(map(str, seeds))} pair{'' if many else 's'} "
+                   f"runs of {verb}: {a} on {da} against {b} on {db}")
     return out
 
 
