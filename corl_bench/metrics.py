@@ -156,10 +156,11 @@ def paper_start_values(R: Any, restarts: Sequence[int] = ()) -> np.ndarray:
     evaluated on task i (the matrix's row i), and 0 for the first task and for every position in
     `restarts` (t-DGR's CW20 starts its second pass of CW10 at 0 again: position 10)."""
     s = start_values(R, None, "zero")
-    bad = [int(k) for k in restarts if not 0 < int(k) < s.size]
+    ks = [int(k) for k in restarts]
+    bad = [k for k in ks if not 0 < k < s.size]
     if bad:
         raise ValueError(f"restart positions {bad} are outside 1..{s.size - 1}")
-    s[[int(k) for k in restarts]] = 0.0
+    s[ks] = 0.0
     return s
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from corl_bench import metrics as M
 from corl_bench.results.aggregate import group_runs
-from corl_bench.results.paired import Pair, is_default_arm, machine_mismatches, precision_mismatches
+from corl_bench.results.paired import Pair, is_default_arm, machine_mismatches, mismatch_notes, precision_mismatches
 from corl_bench.results.read import RunResult
 from corl_bench.results.store import RunFormatError
 from corl_bench.results.tables import md_text
@@ -154,12 +154,8 @@ def factor_markdown(rows: Sequence[FactorRow], stream: str, algo: str, confidenc
         diffs = ["—" if r.is_base else _diff_cell(r.diffs.get(k)) for k, _, _ in QUANTITIES]
         head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {r.steps_per_task} | {seeds} | "
         out.append(head + " | ".join(cells + diffs) + " |")
-    from corl_bench.results.aggregate import warn
-
-    for title, lines in (("Precision", [line for r in rows for line in r.mixed_precision]),
-                         ("Machines", [line for r in rows for line in r.mixed_machines])):
-        for line in lines:
-            warn(line)
-        if lines:
-            out += ["", f"*{title}*: " + "; ".join(md_text(line, 400) for line in lines) + "."]
+    kinds = (("Precision", [line for r in rows for line in r.mixed_precision]),
+             ("Machines", [line for r in rows for line in r.mixed_machines]))
+    for note in mismatch_notes(kinds, lambda line: md_text(line, 400)):
+        out += ["", note]
     return "\n".join(out) + "\n"

@@ -128,14 +128,12 @@ def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = No
     unrecorded ones, or of one model whose sets only one run recorded. Such a pair is still paired by
     data and goals, but its difference also holds the two machines' numerics, so a table says so.
     `names` are what to call the two sides (default: the runs' algorithms)."""
-    from corl_bench.results.tables import plain_text  # recorded strings carry no markup into a table
-
-    def desc(c: tuple[str, str | None]) -> str:
-        return plain_text(c[0]) + (f" [{plain_text(c[1], 200)}]" if c[1] else "")
+    from corl_bench.results.tables import machine_class_text  # recorded strings carry no markup
 
     kinds: dict[tuple[str, str, str, str, str, str], list[int]] = {}
     for p in pairs:
-        (ma, ia), (mb, ib) = p.a.cpu_class, p.b.cpu_class
+        ca, cb = p.a.cpu_class, p.b.cpu_class
+        (ma, ia), (mb, ib) = ca, cb
         if ma != mb or (ia and ib and ia != ib):
             verb = "two machine classes"
         elif "unknown" in (ma, mb):
@@ -145,13 +143,27 @@ def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = No
         else:
             continue
         a, b = names or (p.a.algo, p.b.algo)
-        kinds.setdefault((p.stream, verb, a, desc(p.a.cpu_class), b, desc(p.b.cpu_class)), []).append(p.seed)
+        kinds.setdefault((p.stream, verb, a, machine_class_text(*ca), b, machine_class_text(*cb)), []).append(p.seed)
     out = []
     for (stream, verb, a, da, b, db), seeds in kinds.items():
         many = len(seeds) > 1
         out.append(f"{stream} seed{'s' if many else ''} {', '.join(map(str, seeds))} pair{'' if many else 's'} "
                    f"runs of {verb}: {a} on {da} against {b} on {db}")
     return out
+
+
+def mismatch_notes(kinds: Sequence[tuple[str, Sequence[str]]], escape: Callable[[str], str] = str) -> list[str]:
+    """Warn each (title, lines) kind's lines and return one '*Title*: a; b.' note per kind that has
+    any (`escape`: how a line goes into the note): the *Precision* and *Machines* notes of a table."""
+    from corl_bench.results.aggregate import warn
+
+    notes = []
+    for title, lines in kinds:
+        for line in lines:
+            warn(line)
+        if lines:
+            notes.append(f"*{title}*: " + "; ".join(escape(line) for line in lines) + ".")
+    return notes
 
 
 def summarize(pairs: Sequence[Pair], quantity: str, confidence: float = 0.9) -> PairedSummary:
@@ -185,13 +197,8 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
-    from corl_bench.results.aggregate import warn
-
-    for title, lines in (("Precision", precision_mismatches(pairs)), ("Machines", machine_mismatches(pairs))):
-        for line in lines:
-            warn(line)
-        if lines:
-            out += [f"*{title}*: " + "; ".join(lines) + ".", ""]
+    for note in mismatch_notes((("Precision", precision_mismatches(pairs)), ("Machines", machine_mismatches(pairs)))):
+        out += [note, ""]
     tasks = [md_text(t) for t in pairs[0].a.tasks]
     per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
                 ("Forgetting per task", "F_i = p_i(i) - p_i(I-1); negative: the task gained later",

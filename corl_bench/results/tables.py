@@ -155,6 +155,11 @@ def _cw_ft_note(members: Sequence[Group], n_tasks: int) -> str:
             " (undefined where the reference is already perfect).")
 
 
+def machine_class_text(cpu: Any, isa: Any = None) -> str:
+    """'CPU model [vector instruction sets]' from recorded strings, through `plain_text` (no markup)."""
+    return plain_text(cpu) + (f" [{plain_text(isa, 200)}]" if isa else "")
+
+
 def machine_note(members: Sequence[Group]) -> str:
     """'Machine: <CPU> [<vector instruction sets>] (<n> CPUs[, GPU])' from the runs' config.json
     (several: joined by '; '); runs recorded before the instruction sets were name the model only."""
@@ -163,9 +168,8 @@ def machine_note(members: Sequence[Group]) -> str:
         for r in g.runs:
             m = r.config.get("machine")
             if isinstance(m, Mapping) and m.get("cpu"):
-                isa = f" [{plain_text(m['cpu_isa'], 200)}]" if m.get("cpu_isa") else ""
                 cpus = m.get("cpus") if isinstance(m.get("cpus"), int) else "?"
-                desc = (f"{plain_text(m['cpu'])}{isa} ({cpus} CPUs"
+                desc = (f"{machine_class_text(m['cpu'], m.get('cpu_isa'))} ({cpus} CPUs"
                         + (f", {plain_text(m['gpu'])}" if m.get("gpu") else "") + ")")
                 seen[desc] = None
     if not seen:
