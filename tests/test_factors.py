@@ -18,7 +18,7 @@ TASKS = ["hammer-v3", "push-v3", "reach-v3"]
 
 
 def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", overrides=(), episodes=5000,
-         eval_base=7, steps=100, machine=None, evals_per_task=None):
+         eval_base=7, steps=100, machine=None, evals_per_task=None, numerics=None):
     k = len(tasks)
     stream = "s3" if k == 3 else "s3-prefix"
     d = root / f"{algo}-{stream}-{version}-{'-'.join(overrides)}-{evals_per_task}-{seed}"
@@ -30,6 +30,8 @@ def _run(root: Path, algo: str, seed: int, R, *, tasks=TASKS, version="paper", o
                           "evals_per_task": evals_per_task}}
     if machine is not None:
         cfg["machine"] = machine
+    if numerics is not None:
+        cfg["numerics"] = numerics
     res.write_config(d, cfg)
     R = np.asarray(R, float)
     res.write_matrix(d, [{"after_task": a - 1, "eval_task": j, "task_name": tasks[j], "value": float(R[a, j]),
@@ -88,7 +90,8 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
     for seed, R in BASE.items():
         _run(tmp_path, "cod", seed, R, machine=avx512)
         # seed 0 of the cell on the same class, seed 1 on another: only seed 1 is named
-        _run(tmp_path, "finetune", seed, R, machine=avx512 if seed == 0 else avx2)
+        _run(tmp_path, "finetune", seed, R, machine=avx512 if seed == 0 else avx2,
+             numerics={"train": "bf16", "sample": "bf16"})
     _run(tmp_path, "cod", 0, BASE[0], overrides=("rehearsal_fraction=0.01",),
          machine={"cpu": "AMD EPYC", "cpus": 2})
     _run(tmp_path, "cod", 1, BASE[1], overrides=("rehearsal_fraction=0.5",),  # a recorded name carries no markup
@@ -101,6 +104,10 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
         "against the base on AMD EPYC [avx2+avx512f]",)
     cell = next(r for lab, r in by.items() if "rehearsal_fraction" in lab)
     assert cell.mixed_machines and "only one run recorded" in cell.mixed_machines[0]
+    # precision gets one line per kind too, naming the row and its seeds
+    assert by["finetune"].mixed_precision == (
+        "s3@paper seeds 0, 1 pair different precisions: finetune (train bf16, sample bf16) "
+        "against the base (train fp32, sample fp32)",)
     md = res.factor_markdown(rows, "s3@paper", "cod")
     assert "<script" not in md and "](" not in md
     assert md.count("*Machines*:") == 1 and "s3@paper seed 1 pairs runs of two machine classes" in md
@@ -118,7 +125,7 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
                      "against cod on AMD EPYC [avx2+avx512f]"]
 
 
-def test_a_group_label_names_a_cell_as_the_base(tmp_path):
+def test_a_group_label_names_a_cell_as_the_base(tmp_path, monkeypatch):
     for seed, R in BASE.items():
         _run(tmp_path, "cod", seed, R)
         _run(tmp_path, "cod", seed, np.asarray(R) * 0.5, overrides=("rehearsal_fraction=0.01",))
@@ -132,6 +139,18 @@ def test_a_group_label_names_a_cell_as_the_base(tmp_path):
     assert by["finetune"].diffs["performance"][0] == pytest.approx(np.mean([-0.3 * 2.5 / 3, -0.3 * 2.6 / 3]))
     with pytest.raises(res.RunFormatError, match="give a group's label: cod \\(defaults\\)"):
         res.factor_rows(runs, "s3@paper", "cod (rehearsal_fraction=0.5)")
+    # two groups under one label: the base would be a guess, so it is refused
+    from corl_bench.results import factors
+
+    def alike(rs):
+        groups = res.group_runs(rs)
+        for g in groups:
+            if g.algo == "cod":
+                g.label = "cod (x)"
+        return groups
+    monkeypatch.setattr(factors, "group_runs", alike)
+    with pytest.raises(res.RunFormatError, match="2 groups have that label"):
+        res.factor_rows(runs, "s3@paper", "cod (x)")
 
 
 def test_factors_through_the_command_line_and_marked_docs(tmp_path, capsys, monkeypatch):

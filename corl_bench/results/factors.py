@@ -76,6 +76,10 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
     comparable group."""
     groups = group_runs(list(runs))
     labelled = [g for g in groups if g.stream == stream and g.label == algo]
+    if len(labelled) > 1:  # a label names its group; two alike would make the base a guess
+        paths = "; ".join(str(g.runs[0].path) for g in labelled)
+        raise RunFormatError(f"--factors {stream}:{algo}: {len(labelled)} groups have that label (first runs: "
+                             f"{paths}); give corl-report the runs of one")
     if labelled:
         base_list = list(labelled[0].runs)
     else:
@@ -121,8 +125,9 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                 if d:
                     diffs[key] = (float(np.mean(d)), M.t_interval(d, confidence))
         pairs = [Pair(g.stream, g.preset, r.seed, r, b) for r, b in paired]
-        mixed = tuple(precision_mismatches(pairs))
-        machines = tuple(machine_mismatches(pairs, (g.label, "the base")))
+        sides = (g.label, "the base")
+        mixed = tuple(precision_mismatches(pairs, sides))
+        machines = tuple(machine_mismatches(pairs, sides))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
         rows.append(FactorRow(label, g.stream, eps, g.steps_per_task, tuple(g.seeds), means,

@@ -108,18 +108,28 @@ def pair_runs(runs: Sequence[RunResult], algo_a: str, algo_b: str) -> list[Pair]
     return pairs
 
 
-def precision_mismatches(pairs: Sequence[Pair]) -> list[str]:
-    """One line per seed whose two runs trained or sampled at different precisions (or where either
-    run's precision is unknown): a paired difference then mixes numerics with the method."""
-    out = []
+def precision_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = None) -> list[str]:
+    """One line per kind of precision mismatch among the pairs, naming its seeds: the two runs trained
+    or sampled at different precisions, or either run's precision is unknown. A paired difference
+    then mixes numerics with the method. `names` are what to call the two sides (default: the
+    runs' algorithms)."""
+    kinds: dict[tuple[str, str, str, str, str, str], list[int]] = {}
     for p in pairs:
         na, nb = p.a.numerics, p.b.numerics
         if na != nb or "unknown" in (*na.values(), *nb.values()):
             def desc(n: dict[str, str]) -> str:
                 return f"train {n['train']}, sample {n['sample']}"
-            verb = "pairs different precisions" if na != nb else "pairs runs of unrecorded precision"
-            out.append(f"{p.stream} seed {p.seed} {verb}: {p.a.algo} ({desc(na)}) against {p.b.algo} ({desc(nb)})")
-    return out
+            verb = "different precisions" if na != nb else "runs of unrecorded precision"
+            a, b = names or (p.a.algo, p.b.algo)
+            kinds.setdefault((p.stream, verb, a, desc(na), b, desc(nb)), []).append(p.seed)
+    return [f"{stream} {_seeds_pair(seeds)} {verb}: {a} ({da}) against {b} ({db})"
+            for (stream, verb, a, da, b, db), seeds in kinds.items()]
+
+
+def _seeds_pair(seeds: Sequence[int]) -> str:
+    """'seed 0 pairs' or 'seeds 0, 1 pair': the subject and verb of a mismatch line."""
+    many = len(seeds) > 1
+    return f"seed{'s' if many else ''} {', '.join(map(str, seeds))} pair{'' if many else 's'}"
 
 
 def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = None) -> list[str]:
@@ -144,12 +154,8 @@ def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = No
             continue
         a, b = names or (p.a.algo, p.b.algo)
         kinds.setdefault((p.stream, verb, a, machine_class_text(*ca), b, machine_class_text(*cb)), []).append(p.seed)
-    out = []
-    for (stream, verb, a, da, b, db), seeds in kinds.items():
-        many = len(seeds) > 1
-        out.append(f"{stream} seed{'s' if many else ''} {', '.join(map(str, seeds))} pair{'' if many else 's'} "
-                   f"runs of {verb}: {a} on {da} against {b} on {db}")
-    return out
+    return [f"{stream} {_seeds_pair(seeds)} runs of {verb}: {a} on {da} against {b} on {db}"
+            for (stream, verb, a, da, b, db), seeds in kinds.items()]
 
 
 def mismatch_notes(kinds: Sequence[tuple[str, Sequence[str]]], escape: Callable[[str], str] = str) -> list[str]:
