@@ -125,6 +125,35 @@ def test_pairs_across_machine_classes_are_named_in_factor_and_paired_tables(tmp_
                      "against cod on AMD EPYC [avx2+avx512f]"]
 
 
+def test_same_machine_pairs_only_runs_of_one_class_and_names_the_rest(tmp_path, capsys):
+    avx512 = {"cpu": "AMD EPYC", "cpu_isa": "avx2+avx512f", "cpus": 2}
+    avx2 = {"cpu": "AMD EPYC", "cpu_isa": "avx2", "cpus": 2}
+    for seed, R in BASE.items():
+        _run(tmp_path, "cod", seed, R, machine=avx512)
+        _run(tmp_path, "finetune", seed, np.asarray(R) * (0.5 if seed == 0 else 0.1),
+             machine=avx512 if seed == 0 else avx2)
+    runs = [res.read_run(d) for d in res.find_runs([tmp_path])]
+    ft = next(r for r in res.factor_rows(runs, "s3@paper", "cod", same_machine=True) if r.label == "finetune")
+    # only seed 0 is paired: its difference alone, not the mean over both seeds
+    assert ft.paired_seeds == (0,) and ft.mixed_machines == ()
+    assert ft.diffs["performance"][0] == pytest.approx(-0.5 * 2.5 / 3)
+    assert ft.left_out == ("s3@paper seed 1 pairs runs of two machine classes: finetune on AMD EPYC [avx2] "
+                           "against the base on AMD EPYC [avx2+avx512f]",)
+    assert res.main(["--paired", "finetune,cod", "--same-machine", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| 0 |" in out and "| 1 |" not in out and "*Left out by --same-machine*: s3@paper seed 1" in out
+    assert res.main(["--paired", "finetune,cod", str(tmp_path)]) == 0  # without it both seeds pair
+    assert "| 1 |" in capsys.readouterr().out
+    # no pair of one class at all: one line naming the fix; the flag alone is refused
+    only = tmp_path / "only"
+    _run(only, "cod", 1, BASE[1], machine=avx512)
+    _run(only, "finetune", 1, BASE[1], machine=avx2)
+    assert res.main(["--paired", "finetune,cod", "--same-machine", str(only)]) == 2
+    assert "drop --same-machine" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        res.main(["--same-machine", str(tmp_path)])
+
+
 def test_a_group_label_names_a_cell_as_the_base(tmp_path, monkeypatch):
     for seed, R in BASE.items():
         _run(tmp_path, "cod", seed, R)

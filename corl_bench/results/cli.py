@@ -31,7 +31,7 @@ from corl_bench.results.factors import factor_markdown, factor_rows, parse_facto
 from corl_bench.results.grid import grid_cells, grid_markdown, parse_grid
 from corl_bench.results.html import leaderboard_html
 from corl_bench.results.normalize import data_return_range
-from corl_bench.results.paired import pair_runs, paired_markdown
+from corl_bench.results.paired import machine_mismatches, pair_runs, paired_markdown, same_machine_pairs
 from corl_bench.results.plots import plot_curves, plot_matrix
 from corl_bench.results.read import RunResult, read_run, run_metrics
 from corl_bench.results.store import SUMMARY_FILE, RunFormatError
@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "differences with a Student-t interval; rows on the stream's first k tasks are compared with "
                         "the base after task k-1, e.g. --factors cw10@paper:cod results/cw10@paper results/cw10, or "
                         "--factors 'cw4@paper:cod (temperature=0, re-evaluated)' results/cw4@paper")
+    p.add_argument("--same-machine", action="store_true",
+                   help="with --paired or --factors: pair only runs that recorded one machine class (CPU model "
+                        "and vector instruction sets), leaving out, and naming, the seeds whose two runs did not")
     p.add_argument("--grid", metavar="ALGO:ROW,COL", default=None,
                    help="instead of the leaderboard, the sensitivity grid of one algorithm over two config "
                         "fields (each cell: P, forgetting before the last task and success right after each "
@@ -188,7 +191,8 @@ def factors_report(args: argparse.Namespace, root: Path | None = None) -> str:
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
     for r in runs:
         check_names(r)
-    return factor_markdown(factor_rows(runs, stream, algo, args.confidence), stream, algo, args.confidence)
+    rows = factor_rows(runs, stream, algo, args.confidence, same_machine=args.same_machine)
+    return factor_markdown(rows, stream, algo, args.confidence)
 
 
 def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
@@ -201,7 +205,14 @@ def paired_report(args: argparse.Namespace, root: Path | None = None) -> str:
     runs = [r for d in run_dirs for r in _read_or_warn(d, "run")]
     for r in runs:
         check_names(r)
-    return paired_markdown(pair_runs(runs, names[0], names[1]), args.confidence)
+    pairs, left_out = pair_runs(runs, names[0], names[1]), []
+    if args.same_machine:
+        pairs, left_out = same_machine_pairs(pairs)
+        if not pairs:
+            raise RunFormatError(f"--same-machine: no seed has runs of {names[0]} and {names[1]} on one recorded "
+                                 f"machine class ({'; '.join(machine_mismatches(left_out))}); drop --same-machine "
+                                 "to pair across machines, with the differences named")
+    return paired_markdown(pairs, args.confidence, left_out)
 
 
 def aggregate_report(args: argparse.Namespace, rep: Report) -> int:
@@ -446,6 +457,8 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             return _docs(args.update_docs or args.check_docs, update=bool(args.update_docs))
         if not args.runs:
             parser.error("give run directories (or --check-docs / --update-docs)")
+        if args.same_machine and not (args.paired or args.factors):
+            parser.error("--same-machine goes with --paired A,B or --factors STREAM:ALGO")
         if args.out is not None:
             from corl_bench.fsutil import check_writable_dir
 

@@ -25,7 +25,14 @@ import numpy as np
 
 from corl_bench import metrics as M
 from corl_bench.results.aggregate import group_runs
-from corl_bench.results.paired import Pair, is_default_arm, machine_mismatches, mismatch_notes, precision_mismatches
+from corl_bench.results.paired import (
+    Pair,
+    is_default_arm,
+    machine_mismatches,
+    mismatch_notes,
+    precision_mismatches,
+    same_machine_pairs,
+)
 from corl_bench.results.read import RunResult
 from corl_bench.results.store import RunFormatError
 from corl_bench.results.tables import md_text
@@ -49,8 +56,9 @@ class FactorRow:
     paired_seeds: tuple[int, ...]
     diffs: dict[str, tuple[float, tuple[float, float]]]  # key -> (mean difference, CI)
     is_base: bool = False
-    mixed_precision: tuple[str, ...] = ()  # one line per paired seed whose runs' numerics differ
-    mixed_machines: tuple[str, ...] = ()  # one line per paired seed whose runs' machine classes differ
+    mixed_precision: tuple[str, ...] = ()  # one line per kind of pair whose runs' numerics differ
+    mixed_machines: tuple[str, ...] = ()  # one line per kind of pair whose runs' machine classes differ
+    left_out: tuple[str, ...] = ()  # pairs --same-machine dropped, one line per kind
 
 
 def parse_factor_spec(text: str) -> tuple[str, str]:
@@ -71,9 +79,10 @@ def _eval_seeds(r: RunResult, k: int) -> list:
     return list(per[:k]) if isinstance(per, list) else []
 
 
-def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: float = 0.9) -> list[FactorRow]:
+def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: float = 0.9,
+                same_machine: bool = False) -> list[FactorRow]:
     """The base row (ALGO's default arm on STREAM, or the group labelled ALGO) first, then every
-    comparable group."""
+    comparable group; `same_machine` pairs only runs of one recorded machine class."""
     groups = group_runs(list(runs))
     labelled = [g for g in groups if g.stream == stream and g.label == algo]
     if len(labelled) > 1:  # a label names its group; two alike would make the base a guess
@@ -110,7 +119,8 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                    g.stream == stream and g.algo == algo and all(is_default_arm(r) for r in g.runs))
         means = {key: float(np.mean([fn(r.matrix) for r in g.runs])) for key, _, fn in QUANTITIES}
         diffs: dict[str, tuple[float, tuple[float, float]]] = {}
-        paired = []
+        pairs: list[Pair] = []
+        dropped: list[Pair] = []
         if not is_base:
             for r in g.runs:
                 b = base_runs.get(r.seed)
@@ -119,19 +129,21 @@ def factor_rows(runs: Sequence[RunResult], stream: str, algo: str, confidence: f
                 if _eval_seeds(r, k) != _eval_seeds(b, k):
                     raise RunFormatError(f"{r.path} and {b.path} (seed {r.seed}) were evaluated on different goals; "
                                          "they cannot be paired")
-                paired.append((r, b))
+                pairs.append(Pair(g.stream, g.preset, r.seed, r, b))
+            if same_machine:
+                pairs, dropped = same_machine_pairs(pairs)
             for key, _, fn in QUANTITIES:
-                d = [fn(r.matrix) - fn(_cut(b.matrix, k)) for r, b in paired]
+                d = [fn(p.a.matrix) - fn(_cut(p.b.matrix, k)) for p in pairs]
                 if d:
                     diffs[key] = (float(np.mean(d)), M.t_interval(d, confidence))
-        pairs = [Pair(g.stream, g.preset, r.seed, r, b) for r, b in paired]
         sides = (g.label, "the base")
         mixed = tuple(precision_mismatches(pairs, sides))
         machines = tuple(machine_mismatches(pairs, sides))
+        left_out = tuple(machine_mismatches(dropped, sides))
         label = g.label
         eps = "/".join(str(e) for e in sorted(set(g.data_episodes))) or "—"
         rows.append(FactorRow(label, g.stream, eps, g.steps_per_task, tuple(g.seeds), means,
-                              tuple(r.seed for r, _ in paired), diffs, is_base, mixed, machines))
+                              tuple(p.seed for p in pairs), diffs, is_base, mixed, machines, left_out))
     rows.sort(key=lambda r: (not r.is_base, r.stream != stream, r.stream, r.label))
     return rows
 
@@ -160,7 +172,8 @@ def factor_markdown(rows: Sequence[FactorRow], stream: str, algo: str, confidenc
         head = f"| {md_text(label)} | {md_text(r.stream)} | {r.data_episodes} | {r.steps_per_task} | {seeds} | "
         out.append(head + " | ".join(cells + diffs) + " |")
     kinds = (("Precision", [line for r in rows for line in r.mixed_precision]),
-             ("Machines", [line for r in rows for line in r.mixed_machines]))
+             ("Machines", [line for r in rows for line in r.mixed_machines]),
+             ("Left out by --same-machine", [line for r in rows for line in r.left_out]))
     for note in mismatch_notes(kinds, lambda line: md_text(line, 400)):
         out += ["", note]
     return "\n".join(out) + "\n"

@@ -132,6 +132,18 @@ def _seeds_pair(seeds: Sequence[int]) -> str:
     return f"seed{'s' if many else ''} {', '.join(map(str, seeds))} pair{'' if many else 's'}"
 
 
+def _machine_verb(a: RunResult, b: RunResult) -> str | None:
+    """How two runs' machine records differ (None: one recorded class, model and instruction sets)."""
+    (ma, ia), (mb, ib) = a.cpu_class, b.cpu_class
+    if ma != mb or (ia and ib and ia != ib):
+        return "two machine classes"
+    if "unknown" in (ma, mb):
+        return "unrecorded machines"
+    if (ia is None) != (ib is None):
+        return "one CPU model whose instruction sets only one run recorded"
+    return None
+
+
 def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = None) -> list[str]:
     """One line per kind of machine mismatch among the pairs, naming its seeds: runs on different
     machine classes (CPU model, or vector instruction sets where both runs recorded them), on
@@ -142,20 +154,21 @@ def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = No
 
     kinds: dict[tuple[str, str, str, str, str, str], list[int]] = {}
     for p in pairs:
-        ca, cb = p.a.cpu_class, p.b.cpu_class
-        (ma, ia), (mb, ib) = ca, cb
-        if ma != mb or (ia and ib and ia != ib):
-            verb = "two machine classes"
-        elif "unknown" in (ma, mb):
-            verb = "unrecorded machines"
-        elif (ia is None) != (ib is None):
-            verb = "one CPU model whose instruction sets only one run recorded"
-        else:
+        verb = _machine_verb(p.a, p.b)
+        if verb is None:
             continue
         a, b = names or (p.a.algo, p.b.algo)
-        kinds.setdefault((p.stream, verb, a, machine_class_text(*ca), b, machine_class_text(*cb)), []).append(p.seed)
+        kinds.setdefault((p.stream, verb, a, machine_class_text(*p.a.cpu_class), b,
+                          machine_class_text(*p.b.cpu_class)), []).append(p.seed)
     return [f"{stream} {_seeds_pair(seeds)} runs of {verb}: {a} on {da} against {b} on {db}"
             for (stream, verb, a, da, b, db), seeds in kinds.items()]
+
+
+def same_machine_pairs(pairs: Sequence[Pair]) -> tuple[list[Pair], list[Pair]]:
+    """(kept, left out): `--same-machine` keeps only the pairs whose two runs recorded one machine
+    class, so a difference holds no second machine's numerics (at the cost of seeds)."""
+    kept = [p for p in pairs if _machine_verb(p.a, p.b) is None]
+    return kept, [p for p in pairs if _machine_verb(p.a, p.b) is not None]
 
 
 def mismatch_notes(kinds: Sequence[tuple[str, Sequence[str]]], escape: Callable[[str], str] = str) -> list[str]:
@@ -186,9 +199,10 @@ def _f(x: float) -> str:
     return "—" if not math.isfinite(x) else f"{x:+.2f}"
 
 
-def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
+def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9, left_out: Sequence[Pair] = ()) -> str:
     """Markdown: one table per quantity (a row per seed, then the mean and its t interval), then
-    each task's success (or return) right after its own training and its forgetting, for both algorithms."""
+    each task's success (or return) right after its own training and its forgetting, for both
+    algorithms; `left_out`: pairs `--same-machine` dropped, named in a note."""
     from corl_bench.results.tables import md_text
 
     a_name, b_name = md_text(pairs[0].a.algo), md_text(pairs[0].b.algo)
@@ -203,7 +217,8 @@ def paired_markdown(pairs: Sequence[Pair], confidence: float = 0.9) -> str:
         out += [f"| {seed} | {x:.2f} | {y:.2f} | {_f(d)} |" for seed, x, y, d in zip(s.seeds, s.a, s.b, s.diff)]
         ci = "—" if not math.isfinite(s.ci[0]) else f"[{s.ci[0]:+.2f}, {s.ci[1]:+.2f}]"
         out += [f"| mean | {np.mean(s.a):.2f} | {np.mean(s.b):.2f} | {_f(s.mean)} {ci} |", ""]
-    for note in mismatch_notes((("Precision", precision_mismatches(pairs)), ("Machines", machine_mismatches(pairs)))):
+    for note in mismatch_notes((("Precision", precision_mismatches(pairs)), ("Machines", machine_mismatches(pairs)),
+                                ("Left out by --same-machine", machine_mismatches(left_out)))):
         out += [note, ""]
     tasks = [md_text(t) for t in pairs[0].a.tasks]
     per_task = ((f"{value.capitalize()} right after its own training", "p_i(i)", M.own_training_per_task),
