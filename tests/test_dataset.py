@@ -95,6 +95,18 @@ def test_load_dataset_from_cache_and_missing(isolated_cache, three_episodes):
     assert ds.num_episodes == 3 and ds.task == "push-v3"
 
 
+def test_load_dataset_finds_what_plain_corl_collect_made(isolated_cache, three_episodes):
+    """Before: plain corl-collect wrote the paper version, and load_dataset's error named that same command."""
+    with pytest.raises(DatasetNotFoundError, match="--quality expert --data-version small"):
+        corl_bench.load_dataset("push-v3")
+    write_dataset(three_episodes, isolated_cache / "versions" / "paper" / "datasets" / "push-v3" / "expert.hdf5")
+    with pytest.raises(DatasetNotFoundError, match="data_version=\"paper\""):
+        corl_bench.load_dataset("push-v3")
+    assert corl_bench.load_dataset("push-v3", data_version="paper").num_episodes == 3
+    with pytest.raises(DatasetNotFoundError, match="--quality medium --data-version paper"):
+        corl_bench.load_dataset("push-v3", "medium", data_version="paper")
+
+
 def test_import_d4rl(tmp_path, three_episodes):
     p = tmp_path / "d4rl.hdf5"
     q = three_episodes.qlearning_dataset()

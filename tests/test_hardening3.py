@@ -650,6 +650,32 @@ def test_plain_corl_collect_of_meta_world_makes_the_paper_data_version(tmp_path,
     assert seen["out"] is None and seen["episodes"] == 3 and "scripted_expert" not in seen
 
 
+def test_the_paper_version_rolls_out_ant_dir_cards_committed_actors(tmp_path, isolated_cache, monkeypatch, capsys):
+    """Before: `corl-collect --stream ant-dir-4 --data-version paper` trained a new SAC per goal (hours,
+    other data) although the paper cards' own commands roll out committed actors."""
+    import json
+
+    from corl_bench.collect import launchers
+    from corl_bench.collect.cli import main as collect_main
+
+    cards = tmp_path / "data_cards" / "paper"
+    cards.mkdir(parents=True)
+    (tmp_path / "a10.pt").write_bytes(b"actors")  # goal 15's card names a file that is not there
+    cmd = "corl-collect --env ant-dir-{g} --quality expert --episodes 1000 --policy sac --seed 0 --sac-actors a{g}.pt"
+    (cards / "manifest.json").write_text(json.dumps({"datasets": {
+        f"ant-dir-{g}/expert": {"command": cmd.format(g=g)} for g in (10, 15)}}))
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    monkeypatch.setattr(launchers, "collect_many",
+                        lambda jobs, **kw: calls.append(([j.task for j in jobs], kw.get("sac_actors"))) or [])
+    assert collect_main(["--env", "ant-dir-10,ant-dir-15", "--data-version", "paper", "--no-progress"]) == 0
+    assert sorted(calls, key=str) == sorted([(["ant-dir-10"], "a10.pt"), (["ant-dir-15"], None)], key=str)
+    assert "rolling out its card's committed actors a10.pt" in capsys.readouterr().out
+    calls.clear()  # without a data version (or with --sac-actors given) nothing is taken from the cards
+    assert collect_main(["--env", "ant-dir-10", "--episodes", "2", "--no-progress"]) == 0
+    assert calls == [(["ant-dir-10"], None)]
+
+
 def test_corl_run_trains_on_the_paper_version_and_refuses_it_at_another_size(data, isolated_cache, tmp_path,
                                                                              capsys):
     """A stream in the paper version's folder at other sizes than the paper's is refused, naming the datasets."""

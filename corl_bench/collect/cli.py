@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import re
+import shlex
 import sys
 import time
 import warnings
@@ -86,7 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--data-version", choices=list(DATA_VERSIONS),
                      help="collect a named data version into its own folder of the cache, with its sizes and "
                           "experts: small (50 episodes, Meta-World's experts: the first cards) or paper (5,000 "
-                          "expert / 2,000 medium episodes, corrected experts; $CORL_BENCH_HOME/versions/paper)")
+                          "expert / 2,000 medium episodes, corrected experts; $CORL_BENCH_HOME/versions/paper); "
+                          "Ant-dir and Cheetah-dir datasets whose cards there were rolled out from committed SAC "
+                          "actors are rolled out from those again (run it in the repository checkout)")
     how.add_argument("--force", action="store_true", help="replace an existing dataset; partial work of other "
                                                           "settings is dropped, of the same settings resumed")
     how.add_argument("--launcher", choices=("local", "ray"), default="local",
@@ -294,7 +297,8 @@ def _plan(tasks: list[str], qualities: list[str], args: argparse.Namespace, befo
         target = _resolve_target(t, q, None, args.out)[0]
         if before.get(target) is not None and not args.force:
             # kept as it is when it matches; every one that would be refused is named now, before any work
-            same = [Job(t2, q2) for t2, q2, k2 in zip(tasks, qualities, kinds) if (k2, q2) == (kind, q)]
+            same = [Job(t2, q2) for t2, q2, k2 in zip(tasks, qualities, kinds) if (k2, q2) == (kind, q)
+                    and _actors_for(args, t2, q2) == _actors_for(args, t, q)]
             kw = {k: v for k, v in _job_options(args, {}, kind, q, same).items() if k != "policy"}
             what = existing_conflict(t, q, episodes=args.episodes, policy=kind, seed=args.seed, out=args.out, **kw)
             if what:
@@ -343,8 +347,10 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
         notes = []
         if pl.saved:
             notes.append(f"{pl.saved} episodes already saved by an interrupted run: resuming")
-        if pl.policy == "sac" and args.sac_actors is not None:
-            notes.append(f"rolling out the actors of {Path(args.sac_actors).name} (no training); SAC rollouts take "
+        actors = _actors_for(args, pl.task, pl.quality)
+        if pl.policy == "sac" and actors is not None:
+            whose = "" if args.sac_actors is not None else "its card's committed "
+            notes.append(f"rolling out {whose}actors {actors} (no training); SAC rollouts take "
                          "longer than this random-action estimate")
         elif pl.policy == "sac":
             notes.append(f"after training SAC for {args.sac_steps:,} steps, the longest part (its own bar shows "
@@ -432,6 +438,9 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         args.scripted_expert = version.scripted_expert
     if args.scripted_expert is None:
         args.scripted_expert = "metaworld"
+    args.card_actors = {}
+    if args.data_version is not None and args.sac_actors is None and args.policy in (None, "sac"):
+        args.card_actors = _card_actors(get_data_version(args.data_version).cards, tasks, qualities)
 
     for opt, value, low in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                             ("--chunk-size", args.chunk_size, 1), ("--sac-steps", args.sac_steps, 1),
@@ -499,6 +508,34 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(RAY_MISSING)
 
 
+def _card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tuple[str, str], str]:
+    """{(task, quality): actors file} for each SAC dataset whose card in `cards` (a folder with
+    manifest.json, relative to the working directory) was collected from committed SAC actors that
+    are there: a data version's Ant-dir or Cheetah-dir experts are then rolled out from those, as
+    the card's command does, instead of training a SAC for hours."""
+    from corl_bench.collect.collector import default_policy
+
+    manifest = Path(cards) / "manifest.json"
+    if not manifest.exists():
+        return {}
+    entries = json.loads(manifest.read_text()).get("datasets", {})
+    found = {}
+    for t, q in zip(tasks, qualities):
+        cmd = entries.get(f"{t}/{q}", {}).get("command")
+        argv = shlex.split(cmd) if isinstance(cmd, str) else []
+        if default_policy(t, q) != "sac" or "--sac-actors" not in argv[:-1]:
+            continue
+        actors = argv[argv.index("--sac-actors") + 1]
+        if Path(actors).exists():
+            found[(t, q)] = actors
+    return found
+
+
+def _actors_for(args: argparse.Namespace, task: str, quality: str) -> str | None:
+    """The SAC actors a dataset is rolled out from: --sac-actors, else its card's (`_card_actors`)."""
+    return args.sac_actors if args.sac_actors is not None else getattr(args, "card_actors", {}).get((task, quality))
+
+
 def _job_options(args: argparse.Namespace, opts: dict, kind: str, quality: str, jobs: list) -> dict:
     """The collector's keyword options for one group of datasets (one policy kind and quality)."""
     kw = dict(opts, policy=kind)
@@ -515,8 +552,9 @@ def _job_options(args: argparse.Namespace, opts: dict, kind: str, quality: str, 
                   sac_learning_starts=args.sac_learning_starts, sac_save_buffer=not args.no_sac_save_buffer)
         if args.sac_hp:
             kw["sac_hyperparameters"] = _parse_hp(args.sac_hp)
-        if args.sac_actors is not None:
-            kw["sac_actors"] = args.sac_actors
+        actors = {_actors_for(args, j.task, quality) for j in jobs}  # one file per group (see main)
+        if len(actors) == 1 and None not in actors:
+            kw["sac_actors"] = actors.pop()
         if args.sac_medium_pool is not None and quality == "medium":
             kw["sac_medium_pool"] = args.sac_medium_pool_pair
         if args.sac_medium_band is not None and quality == "medium":
@@ -584,10 +622,11 @@ def main(argv: list[str] | None = None) -> int:
     jobs_by_kind: dict[tuple, list[Job]] = {}
     for t, q in zip(tasks, qualities):
         kind = args.policy or default_policy(t, q)
-        jobs_by_kind.setdefault((kind, q, get_task(t).suite), []).append(Job(t, q))
+        actors = _actors_for(args, t, q) if kind == "sac" else None  # a card's actors roll out one dataset
+        jobs_by_kind.setdefault((kind, q, get_task(t).suite, actors), []).append(Job(t, q))
     paths: list[Path] = []
     try:
-        for (kind, quality, _suite), jobs in jobs_by_kind.items():
+        for (kind, quality, _suite, _actors), jobs in jobs_by_kind.items():
             kw = _job_options(args, opts, kind, quality, jobs)
             by_chunk: dict[int, list[Job]] = {}
             for j in jobs:
