@@ -349,9 +349,10 @@ def _announce(plans: list[_Plan], args: argparse.Namespace) -> dict[Path, int]:
             notes.append(f"{pl.saved} episodes already saved by an interrupted run: resuming")
         actors = _actors_for(args, pl.task, pl.quality)
         if pl.policy == "sac" and actors is not None:
-            whose = "" if args.sac_actors is not None else "its card's committed "
-            notes.append(f"rolling out {whose}actors {actors} (no training); SAC rollouts take "
-                         "longer than this random-action estimate")
+            whose = f"the actors of {Path(actors).name}" if args.sac_actors is not None else \
+                f"its card's committed actors {actors}"
+            notes.append(f"rolling out {whose} (no training); SAC rollouts take longer than this random-action "
+                         "estimate")
         elif pl.policy == "sac":
             notes.append(f"after training SAC for {args.sac_steps:,} steps, the longest part (its own bar shows "
                          "its rate); SAC rollouts take longer than this random-action estimate")
