@@ -676,6 +676,33 @@ def test_the_paper_version_rolls_out_ant_dir_cards_committed_actors(tmp_path, is
     assert calls == [(["ant-dir-10"], None)]
 
 
+def test_plain_corl_run_of_ant_dir_takes_the_paper_version_its_cards_make_in_minutes(tmp_path, isolated_cache,
+                                                                                       monkeypatch):
+    """Before: a locomotion stream always kept the default cache, so plain corl-run never trained on
+    the paper's Ant-dir data and its hint was a SAC trained for hours per goal."""
+    import json
+
+    from corl_bench.data.cache import dataset_path
+    from corl_bench.harness.cli import default_data_versions
+    from corl_bench.harness.runconfig import RunConfig
+
+    goals = ("ant-dir-10", "ant-dir-15", "ant-dir-19", "ant-dir-25")
+    cfg = RunConfig(algo="finetune", stream="ant-dir-4", preset="smoke")
+    monkeypatch.chdir(tmp_path)
+    assert default_data_versions([cfg])[0].data_version is None  # no cards here: the default cache
+    cards = tmp_path / "data_cards" / "paper"
+    cards.mkdir(parents=True)
+    for g in goals:
+        (tmp_path / f"{g}.pt").write_bytes(b"actors")
+    (cards / "manifest.json").write_text(json.dumps({"datasets": {
+        f"{g}/expert": {"command": f"corl-collect --env {g} --policy sac --sac-actors {g}.pt"} for g in goals}}))
+    assert default_data_versions([cfg])[0].data_version == "paper"
+    for g in goals:  # data made with plain corl-collect (a trained SAC) in the default cache is what it finds
+        dataset_path(g, "expert", None).parent.mkdir(parents=True)
+        dataset_path(g, "expert", None).write_bytes(b"")
+    assert default_data_versions([cfg])[0].data_version is None
+
+
 def test_corl_run_trains_on_the_paper_version_and_refuses_it_at_another_size(data, isolated_cache, tmp_path,
                                                                              capsys):
     """A stream in the paper version's folder at other sizes than the paper's is refused, naming the datasets."""

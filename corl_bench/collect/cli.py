@@ -441,7 +441,7 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
         args.scripted_expert = "metaworld"
     args.card_actors = {}
     if args.data_version is not None and args.sac_actors is None and args.policy in (None, "sac"):
-        args.card_actors = _card_actors(get_data_version(args.data_version).cards, tasks, qualities)
+        args.card_actors = card_actors(get_data_version(args.data_version).cards, tasks, qualities)
 
     for opt, value, low in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                             ("--chunk-size", args.chunk_size, 1), ("--sac-steps", args.sac_steps, 1),
@@ -509,7 +509,7 @@ def _check_args(args: argparse.Namespace, tasks: list[str], qualities: list[str]
             bad(RAY_MISSING)
 
 
-def _card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tuple[str, str], str]:
+def card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tuple[str, str], str]:
     """{(task, quality): actors file} for each SAC dataset whose card in `cards` (a folder with
     manifest.json, relative to the working directory) was collected from committed SAC actors that
     are there: a data version's Ant-dir or Cheetah-dir experts are then rolled out from those, as
@@ -533,7 +533,7 @@ def _card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tup
 
 
 def _actors_for(args: argparse.Namespace, task: str, quality: str) -> str | None:
-    """The SAC actors a dataset is rolled out from: --sac-actors, else its card's (`_card_actors`)."""
+    """The SAC actors a dataset is rolled out from: --sac-actors, else its card's (`card_actors`)."""
     return args.sac_actors if args.sac_actors is not None else getattr(args, "card_actors", {}).get((task, quality))
 
 

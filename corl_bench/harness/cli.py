@@ -214,6 +214,7 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
     from corl_bench.data.cache import datasets_dir
     from corl_bench.data.format import DatasetError, read_metadata
     from corl_bench.harness.launch import collect_commands
+    from corl_bench.tasks import get_task
 
     absent = [m for m in missing if m.problem is None]
     bad = [m for m in missing if m.problem is not None]
@@ -238,7 +239,8 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
     n, _t, mb = dataset_size(missing[0].task, missing[0].quality, episodes)
     total = sum(dataset_size(m.task, m.quality, episodes)[2] for m in missing)
     size = "the paper's size" if episodes is None else f"the {data_version} version's size"
-    defaulted = data_version == "paper" and quick  # the paper version by default: the plain command makes it
+    # the paper version by default: the plain command makes it (Meta-World; locomotion needs --data-version paper)
+    defaulted = data_version == "paper" and quick and all(get_task(m.task).suite == "metaworld" for m in missing)
     cmds = collect_commands(missing, None, None) if defaulted else collect_commands(missing, root, data_version)
     lines.append(f"Make {'them all' if len(missing) > 1 else 'it'} with ({size}: {n:,} episodes per "
                  f"dataset, about {mb:,.0f} MB each, {total:,.0f} MB in all; it prints its time estimate first):")
@@ -247,8 +249,14 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
         lines.append("For a quick try, small datasets: corl-collect --episodes 50 with the same --env/--stream (into "
                      "the default cache, which corl-run then finds), or run this corl-run again with --collect 50.")
     from corl_bench.collect import default_policy
+    from corl_bench.collect.cli import card_actors
 
-    if any(default_policy(m.task, m.quality) == "sac" for m in missing):
+    sac = [m for m in missing if default_policy(m.task, m.quality) == "sac"]
+    cards = get_data_version(data_version).cards if data_version else None
+    if sac and cards and len(card_actors(cards, [m.task for m in sac], [m.quality for m in sac])) == len(sac):
+        lines.append("These tasks have no scripted expert: their cards' committed SAC actors are rolled out "
+                     "(no SAC is trained; run it in the repository checkout, where data_cards/ is).")
+    elif sac:
         lines.append("These tasks have no scripted expert: each dataset comes from a SAC policy trained first "
                      "(--sac-steps, 1,000,000 by default: hours on a CPU; --sac-shared trains one for a stream).")
     return "\n".join(lines)
@@ -318,8 +326,12 @@ def default_data_versions(configs: Sequence[RunConfig]) -> list[RunConfig]:
     """Without --data-version or --data-root, a Meta-World stream trains on the paper data version
     (what plain `corl-collect` makes), unless the default cache alone holds the stream's data (made
     with `--episodes N`, or the 50-episode cards): then that, said in one line with the flag that
-    picks the other. Locomotion streams keep the default cache until their paper-size data exists."""
+    picks the other. A locomotion stream (Ant-dir, Cheetah-dir; plain corl-collect trains a SAC for
+    those) takes the paper version where it holds the data, or where the paper cards roll every
+    dataset out from committed actors (then the missing-data hint is minutes, not a SAC's hours)."""
+    from corl_bench.collect.cli import card_actors
     from corl_bench.data.cache import dataset_path, datasets_dir
+    from corl_bench.data.versions import get_data_version
     from corl_bench.harness.runner import build_stream
 
     out: list[RunConfig] = []
@@ -329,12 +341,16 @@ def default_data_versions(configs: Sequence[RunConfig]) -> list[RunConfig]:
             out.append(c)
             continue
         stream = build_stream(c)
-        if any(e.task.suite != "metaworld" for e in stream):
-            out.append(c)
-            continue
         paper = dataclasses.replace(c, data_version="paper")
         have_paper = all(dataset_path(e.name, e.quality, paper.datasets_root()).exists() for e in stream)
         have_cache = all(dataset_path(e.name, e.quality, None).exists() for e in stream)
+        if any(e.task.suite != "metaworld" for e in stream):
+            tasks, qualities = [e.name for e in stream], [e.quality for e in stream]
+            from_cards = len(card_actors(get_data_version("paper").cards, tasks, qualities)) == \
+                len(set(zip(tasks, qualities)))
+            if not (have_paper or (from_cards and not have_cache)):
+                out.append(c)
+                continue
         if have_paper or not have_cache:
             out.append(paper)
             if have_cache:
