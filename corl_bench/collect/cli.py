@@ -519,7 +519,10 @@ def card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tupl
     manifest = Path(cards) / "manifest.json"
     if not manifest.exists():
         return {}
-    entries = json.loads(manifest.read_text()).get("datasets", {})
+    try:
+        entries = json.loads(manifest.read_text()).get("datasets", {})
+    except (OSError, ValueError, AttributeError):  # an unreadable manifest names no actors: a SAC is trained
+        return {}
     found = {}
     for t, q in zip(tasks, qualities):
         cmd = entries.get(f"{t}/{q}", {}).get("command")
