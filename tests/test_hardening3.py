@@ -657,12 +657,13 @@ def test_the_paper_version_rolls_out_ant_dir_cards_committed_actors(tmp_path, is
 
     from corl_bench.collect import launchers
     from corl_bench.collect.cli import main as collect_main
+    from corl_bench.data.cards import MANIFEST_FORMAT
 
     cards = tmp_path / "data_cards" / "paper"
     cards.mkdir(parents=True)
     (tmp_path / "a10.pt").write_bytes(b"actors")  # goal 15's card names a file that is not there
     cmd = "corl-collect --env ant-dir-{g} --quality expert --episodes 1000 --policy sac --seed 0 --sac-actors a{g}.pt"
-    (cards / "manifest.json").write_text(json.dumps({"datasets": {
+    (cards / "manifest.json").write_text(json.dumps({"format": MANIFEST_FORMAT, "datasets": {
         f"ant-dir-{g}/expert": {"command": cmd.format(g=g)} for g in (10, 15)}}))
     monkeypatch.chdir(tmp_path)
     calls = []
@@ -683,6 +684,7 @@ def test_plain_corl_run_of_ant_dir_takes_the_paper_version_its_cards_make_in_min
     import json
 
     from corl_bench.data.cache import dataset_path
+    from corl_bench.data.cards import MANIFEST_FORMAT
     from corl_bench.harness.cli import default_data_versions
     from corl_bench.harness.runconfig import RunConfig
 
@@ -694,7 +696,7 @@ def test_plain_corl_run_of_ant_dir_takes_the_paper_version_its_cards_make_in_min
     cards.mkdir(parents=True)
     for g in goals:
         (tmp_path / f"{g}.pt").write_bytes(b"actors")
-    (cards / "manifest.json").write_text(json.dumps({"datasets": {
+    (cards / "manifest.json").write_text(json.dumps({"format": MANIFEST_FORMAT, "datasets": {
         f"{g}/expert": {"command": f"corl-collect --env {g} --policy sac --sac-actors {g}.pt"} for g in goals}}))
     assert default_data_versions([cfg])[0].data_version == "paper"
     for g in goals:  # data made with plain corl-collect (a trained SAC) in the default cache is what it finds

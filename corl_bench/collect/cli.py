@@ -515,22 +515,25 @@ def card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tupl
     are there: a data version's Ant-dir or Cheetah-dir experts are then rolled out from those, as
     the card's command does, instead of training a SAC for hours."""
     from corl_bench.collect.collector import default_policy
+    from corl_bench.data.cards import read_manifest
+    from corl_bench.data.errors import DatasetError
 
     manifest = Path(cards) / "manifest.json"
-    if not manifest.exists():
-        return {}
     try:
-        entries = json.loads(manifest.read_text()).get("datasets", {})
-    except (OSError, ValueError, AttributeError):  # an unreadable manifest names no actors: a SAC is trained
+        entries = read_manifest(manifest)["datasets"] if manifest.exists() else {}
+    except DatasetError:  # an unreadable manifest names no actors: a SAC is trained
         return {}
     found = {}
     for t, q in zip(tasks, qualities):
         cmd = entries.get(f"{t}/{q}", {}).get("command")
         argv = shlex.split(cmd) if isinstance(cmd, str) else []
-        if default_policy(t, q) != "sac" or "--sac-actors" not in argv[:-1]:
+        if default_policy(t, q) != "sac" or argv[:1] != ["corl-collect"]:
             continue
-        actors = argv[argv.index("--sac-actors") + 1]
-        if Path(actors).exists():
+        try:  # the card's command read by corl-collect's own parser, as corl-data reproduce reads it
+            actors = build_parser().parse_args(argv[1:]).sac_actors
+        except SystemExit:
+            continue
+        if actors is not None and Path(actors).exists():
             found[(t, q)] = actors
     return found
 

@@ -167,8 +167,8 @@ def machine_mismatches(pairs: Sequence[Pair], names: tuple[str, str] | None = No
 def same_machine_pairs(pairs: Sequence[Pair]) -> tuple[list[Pair], list[Pair]]:
     """(kept, left out): `--same-machine` keeps only the pairs whose two runs recorded one machine
     class, so a difference holds no second machine's numerics (at the cost of seeds)."""
-    kept = [p for p in pairs if _machine_verb(p.a, p.b) is None]
-    return kept, [p for p in pairs if _machine_verb(p.a, p.b) is not None]
+    same = [_machine_verb(p.a, p.b) is None for p in pairs]
+    return [p for p, s in zip(pairs, same) if s], [p for p, s in zip(pairs, same) if not s]
 
 
 def mismatch_notes(kinds: Sequence[tuple[str, Sequence[str]]], escape: Callable[[str], str] = str) -> list[str]:
