@@ -225,6 +225,14 @@ def test_cards_match_the_data(root, tmp_path, capsys):
     push_row = next(r for r in readme.splitlines() if r.startswith("| [push-v3](push-v3/medium.md) |"))
     assert "scripted + perturbation 0.600" in push_row
     assert "## What each quality means" in readme and "| random | not part of the paper's benchmark" in readme
+    # the card's load line reads the folder it was written for: plain in the default cards, with the
+    # version's name in a version's cards folder (there plain load_dataset would look in the default cache)
+    assert 'ds = load_dataset("reach-v3", "expert")  # or' in (cards / "reach-v3" / "expert.md").read_text()
+    paper_cards = tmp_path / "data_cards" / "paper"
+    assert data_main(["card", str(root / "reach-v3" / "expert.hdf5"), "--out", str(paper_cards)]) == 0
+    line = next(s for s in (paper_cards / "reach-v3" / "expert.md").read_text().splitlines()
+                if s.startswith("ds = load_dataset("))
+    assert line.startswith('ds = load_dataset("reach-v3", "expert", data_version="paper")  # or')
 
 
 

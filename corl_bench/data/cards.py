@@ -347,9 +347,23 @@ def _sac_lines(meta: dict[str, Any], summary: dict[str, Any], actors: str | None
     return lines
 
 
-def _format_lines(meta: dict[str, Any], summary: dict[str, Any]) -> list[str]:
+def cards_version(out_dir: str | os.PathLike) -> str | None:
+    """The data version whose committed cards folder `out_dir` is (its path ends with that folder),
+    other than the default one; None elsewhere. A card there says how to load that version's file."""
+    from corl_bench.data.versions import DATA_VERSIONS, DEFAULT_VERSION
+
+    parts = Path(out_dir).resolve().parts
+    for name, version in DATA_VERSIONS.items():
+        tail = Path(version.cards).parts
+        if name != DEFAULT_VERSION and parts[-len(tail):] == tail:
+            return name
+    return None
+
+
+def _format_lines(meta: dict[str, Any], summary: dict[str, Any], data_version: str | None) -> list[str]:
     """How to reproduce and load the file, its checksums and provenance."""
     task, quality = summary["task"], summary["quality"]
+    version = f", data_version=\"{data_version}\"" if data_version else ""
     return ["", "## Reproduce", "", "```", str(meta.get("command")), "```", "",
             "## Format", "",
             "One HDF5 file (corl-bench format version "
@@ -359,7 +373,7 @@ def _format_lines(meta: dict[str, Any], summary: dict[str, Any]) -> list[str]:
             "seed,final_observations}` (episode k seeded `episode_seed(seed, k)`); JSON metadata with the full "
             "provenance. Load it with", "", "```python",
             "from corl_bench.data.loaders import load_dataset",
-            f"ds = load_dataset(\"{task}\", \"{quality}\")  # or source=\"hf://ORG/REPO\"", "```", "",
+            f"ds = load_dataset(\"{task}\", \"{quality}\"{version})  # or source=\"hf://ORG/REPO\"", "```", "",
             "## Checksums", "", f"- data sha256 (stored in the file, checked on load): `{summary['sha256']}`",
             f"- file sha256: `{summary.get('file_sha256')}`", "", "## Provenance", "",
             f"- created {meta.get('created')}, corl-bench {meta.get('package_version')}",
@@ -367,13 +381,15 @@ def _format_lines(meta: dict[str, Any], summary: dict[str, Any]) -> list[str]:
             f"- collection: {json.dumps(meta.get('collection', {}))}", ""]
 
 
-def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None) -> str:
+def card_text(ds: OfflineDataset, summary: dict[str, Any], png_name: str, actors: str | None = None,
+              data_version: str | None = None) -> str:
     """The card's Markdown (front matter through `huggingface_hub.DatasetCardData`); `actors` is the
-    committed actors file of the data, relative to the cards directory, if it has one."""
+    committed actors file of the data, relative to the cards directory, if it has one; `data_version`
+    the version (other than the default) whose folder `load_dataset` must be told to read."""
     meta = ds.metadata
     paper = paper_reference(summary["task"], summary["quality"])
     lines = (_statistics_lines(meta, summary, png_name) + _paper_lines(paper, summary["suite"])
-             + _policy_lines(meta) + _sac_lines(meta, summary, actors) + _format_lines(meta, summary))
+             + _policy_lines(meta) + _sac_lines(meta, summary, actors) + _format_lines(meta, summary, data_version))
     return f"---\n{_card_data(meta, summary, paper).to_yaml()}\n---\n\n" + "\n".join(lines)
 
 
@@ -420,7 +436,7 @@ def write_card(path: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str,
     elif actors is not None and actors.exists():  # the SAC actors that made the data, committed with the card
         atomic_copy(actors, out / f"{quality}_actors.pt")
         extra["actors"] = f"{task}/{quality}_actors.pt"
-    card = DatasetCard(card_text(ds, summary, png.name, extra.get("actors")))
+    card = DatasetCard(card_text(ds, summary, png.name, extra.get("actors"), cards_version(out_dir)))
     atomic_write_text(out / f"{quality}.md", str(card))
     return {**summary, "file": f"{task}/{quality}.hdf5", "card": f"{task}/{quality}.md",
             "histogram": f"{task}/{png.name}", "command": ds.metadata.get("command"),
