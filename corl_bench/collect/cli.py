@@ -12,6 +12,7 @@ import shlex
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -523,19 +524,26 @@ def card_actors(cards: str, tasks: list[str], qualities: list[str]) -> dict[tupl
         entries = read_manifest(manifest)["datasets"] if manifest.exists() else {}
     except DatasetError:  # an unreadable manifest names no actors: a SAC is trained
         return {}
-    found = {}
+    found, parser = {}, build_parser()
     for t, q in zip(tasks, qualities):
         cmd = entries.get(f"{t}/{q}", {}).get("command")
         argv = shlex.split(cmd) if isinstance(cmd, str) else []
         if default_policy(t, q) != "sac" or argv[:1] != ["corl-collect"]:
             continue
         try:  # the card's command read by corl-collect's own parser, as corl-data reproduce reads it
-            actors = build_parser().parse_args(argv[1:]).sac_actors
+            actors = parser.parse_args(argv[1:]).sac_actors
         except SystemExit:
             continue
         if actors is not None and Path(actors).exists():
             found[(t, q)] = actors
     return found
+
+
+def cards_roll_out(cards: str, pairs: Sequence[tuple[str, str]]) -> bool:
+    """Whether every (task, quality) of `pairs` (repeats counted once) is rolled out from its card's
+    committed SAC actors in `cards` (`card_actors`), so that no SAC has to be trained for them."""
+    unique = sorted(set(pairs))
+    return len(card_actors(cards, [t for t, _ in unique], [q for _, q in unique])) == len(unique)
 
 
 def _actors_for(args: argparse.Namespace, task: str, quality: str) -> str | None:

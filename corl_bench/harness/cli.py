@@ -249,11 +249,11 @@ def _missing_message(missing: Sequence[MissingData], root: str | None, needed: d
         lines.append("For a quick try, small datasets: corl-collect --episodes 50 with the same --env/--stream (into "
                      "the default cache, which corl-run then finds), or run this corl-run again with --collect 50.")
     from corl_bench.collect import default_policy
-    from corl_bench.collect.cli import card_actors
+    from corl_bench.collect.cli import cards_roll_out
 
     sac = [m for m in missing if default_policy(m.task, m.quality) == "sac"]
     cards = get_data_version(data_version).cards if data_version else None
-    if sac and cards and len(card_actors(cards, [m.task for m in sac], [m.quality for m in sac])) == len(sac):
+    if sac and cards and cards_roll_out(cards, [(m.task, m.quality) for m in sac]):
         lines.append("These tasks have no scripted expert: their cards' committed SAC actors are rolled out "
                      "(no SAC is trained; run it in the repository checkout, where data_cards/ is).")
     elif sac:
@@ -329,7 +329,7 @@ def default_data_versions(configs: Sequence[RunConfig]) -> list[RunConfig]:
     picks the other. A locomotion stream (Ant-dir, Cheetah-dir; plain corl-collect trains a SAC for
     those) takes the paper version where it holds the data, or where the paper cards roll every
     dataset out from committed actors (then the missing-data hint is minutes, not a SAC's hours)."""
-    from corl_bench.collect.cli import card_actors
+    from corl_bench.collect.cli import cards_roll_out
     from corl_bench.data.cache import dataset_path, datasets_dir
     from corl_bench.data.versions import get_data_version
     from corl_bench.harness.runner import build_stream
@@ -344,13 +344,11 @@ def default_data_versions(configs: Sequence[RunConfig]) -> list[RunConfig]:
         paper = dataclasses.replace(c, data_version="paper")
         have_paper = all(dataset_path(e.name, e.quality, paper.datasets_root()).exists() for e in stream)
         have_cache = all(dataset_path(e.name, e.quality, None).exists() for e in stream)
-        if any(e.task.suite != "metaworld" for e in stream):
-            tasks, qualities = [e.name for e in stream], [e.quality for e in stream]
-            from_cards = len(card_actors(get_data_version("paper").cards, tasks, qualities)) == \
-                len(set(zip(tasks, qualities)))
-            if not (have_paper or (from_cards and not have_cache)):
-                out.append(c)
-                continue
+        pairs = [(e.name, e.quality) for e in stream]
+        if any(e.task.suite != "metaworld" for e in stream) and not have_paper and (
+                have_cache or not cards_roll_out(get_data_version("paper").cards, pairs)):
+            out.append(c)  # locomotion keeps the default cache unless the paper version has or makes its data
+            continue
         if have_paper or not have_cache:
             out.append(paper)
             if have_cache:
